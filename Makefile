@@ -1,0 +1,37 @@
+# Two entry points for a fresh machine: `make demo` (the arm writes a digit on the emulator)
+# and `make test` (lint + the whole test suite). Both build the venv inside the repo first.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: venv demo test lint models report clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --upgrade pip
+	# torch first and pinned, so nothing can resolve an unpinned (CUDA) torch.
+	$(BIN)/pip install "torch==2.13.0"
+	$(BIN)/pip install -e ".[train,dev]"
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/python -m tools.demo --digit 3 --save out/demo
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q
+
+models: $(STAMP)
+	$(BIN)/python -m tools.make_models
+
+report: $(STAMP)
+	$(BIN)/cal-eval --models runtime/models --out report
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,1 @@
+"""firmware_proto package."""

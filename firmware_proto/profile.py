@@ -1,0 +1,194 @@
+"""Device profile: one TOML file describes an arm (geometry, limits, servos, pen, camera).
+
+The emulator loads it and exposes it through the control table; the runtime learns it from
+the device. The pure geometry helpers here (paper frame <-> board mm, brush width) are the
+single definition every part shares, so the trainer's simulated writer, the emulator's ink
+and the runtime's vision cannot drift apart.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+PROFILES_DIR = Path(__file__).parent / "profiles"
+DEFAULT_PROFILE = PROFILES_DIR / "scara_hobby_v1.toml"
+
+PAPER_SIZE = 28.0  # the writing box is 28 x 28 paper units (the MNIST frame)
+Z_MAX = 5.0  # paper units of the brush-height coordinate
+
+
+class ProfileError(ValueError):
+    """A device profile is missing a field or holds an impossible value."""
+
+
+@dataclass(frozen=True)
+class ServoModel:
+    name: str
+    speed_dps: float
+    stall_torque_nm: float
+    deadband_deg: float
+    backlash_deg: float
+    kp: float
+    kd: float
+
+
+@dataclass(frozen=True)
+class Joint:
+    name: str
+    id: int
+    servo: ServoModel
+    min_deg: float
+    max_deg: float
+    home_deg: float
+
+    def within(self, deg: float) -> bool:
+        return self.min_deg <= deg <= self.max_deg
+
+
+@dataclass(frozen=True)
+class Pen:
+    contact_z: float
+    width_at_contact_px: float
+    width_at_zero_px: float
+    lift_mm_per_unit: float
+
+    def width_px(self, z: float) -> float:
+        """Stroke width in paper pixels for brush height z; 0 at or above contact (pen up)."""
+        if z >= self.contact_z:
+            return 0.0
+        press = (self.contact_z - max(z, 0.0)) / self.contact_z
+        return self.width_at_contact_px + press * (self.width_at_zero_px - self.width_at_contact_px)
+
+
+@dataclass(frozen=True)
+class WritingBox:
+    center_mm: tuple[float, float]
+    size_mm: float
+    marker_size_mm: float
+    marker_dict: str
+    marker_ids: tuple[int, int, int, int]
+
+    @property
+    def mm_per_unit(self) -> float:
+        return self.size_mm / PAPER_SIZE
+
+    def paper_to_board(self, x: float, y: float) -> tuple[float, float]:
+        """Paper (column, row) in 0..28 -> board mm. Image rows grow toward the arm base."""
+        s = self.mm_per_unit
+        cx, cy = self.center_mm
+        return cx + (x - PAPER_SIZE / 2) * s, cy - (y - PAPER_SIZE / 2) * s
+
+    def board_to_paper(self, bx: float, by: float) -> tuple[float, float]:
+        s = self.mm_per_unit
+        cx, cy = self.center_mm
+        return (bx - cx) / s + PAPER_SIZE / 2, (cy - by) / s + PAPER_SIZE / 2
+
+    def corners_mm(self) -> list[tuple[float, float]]:
+        """Box corners in board mm: top-left, top-right, bottom-right, bottom-left (paper frame)."""
+        return [self.paper_to_board(x, y) for x, y in ((0, 0), (28, 0), (28, 28), (0, 28))]
+
+
+@dataclass(frozen=True)
+class Camera:
+    width: int
+    height: int
+    fov_deg: float
+    position_mm: tuple[float, float, float]
+    look_at_mm: tuple[float, float, float]
+    distortion_k1: float
+    fps: int
+
+
+@dataclass(frozen=True)
+class DeviceProfile:
+    name: str
+    model_number: int
+    firmware_version: int
+    protocol_version: int
+    watchdog_timeout_ms: int
+    upper_mm: float
+    fore_mm: float
+    elbow_branch: str
+    box: WritingBox
+    pen: Pen
+    shoulder: Joint
+    elbow: Joint
+    pen_joint: Joint
+    bridge_id: int
+    camera: Camera
+    servos: dict[str, ServoModel] = field(default_factory=dict)
+    source: str = ""
+
+    @property
+    def joints(self) -> tuple[Joint, Joint, Joint]:
+        return (self.shoulder, self.elbow, self.pen_joint)
+
+    def pen_z_to_deg(self, z: float) -> float:
+        j = self.pen_joint
+        return j.min_deg + (min(max(z, 0.0), Z_MAX) / Z_MAX) * (j.max_deg - j.min_deg)
+
+    def pen_deg_to_z(self, deg: float) -> float:
+        j = self.pen_joint
+        return (deg - j.min_deg) / (j.max_deg - j.min_deg) * Z_MAX
+
+
+def _req(table: dict, key: str, where: str):
+    if key not in table:
+        raise ProfileError(f"device profile: missing '{key}' in [{where}]; see firmware_proto/profiles/")
+    return table[key]
+
+
+def load_profile(path: str | Path | None = None) -> DeviceProfile:
+    """Load a device profile TOML (default: the shipped hobby SCARA)."""
+    p = Path(path) if path else DEFAULT_PROFILE
+    try:
+        raw = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ProfileError(f"device profile not found: {p}; pass --profile with an existing TOML") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ProfileError(f"device profile {p} is not valid TOML: {e}") from None
+
+    servos = {
+        name: ServoModel(name=name, **{k: float(v) for k, v in spec.items()})
+        for name, spec in _req(raw, "servos", "root").items()
+    }
+
+    def joint(name: str) -> Joint:
+        spec = _req(_req(raw, "joints", "root"), name, "joints")
+        sname = _req(spec, "servo", f"joints.{name}")
+        if sname not in servos:
+            raise ProfileError(f"device profile: joint {name} names servo '{sname}' with no [servos.{sname}]")
+        j = Joint(name, int(spec["id"]), servos[sname], float(spec["min_deg"]), float(spec["max_deg"]),
+                  float(spec["home_deg"]))
+        if not j.min_deg < j.max_deg or not j.within(j.home_deg):
+            raise ProfileError(f"device profile: joint {name} limits/home inconsistent")
+        return j
+
+    dev, links, box, pen, cam = (_req(raw, k, "root") for k in ("device", "links", "writing_box", "pen", "camera"))
+    prof = DeviceProfile(
+        name=str(dev["name"]),
+        model_number=int(dev["model_number"]),
+        firmware_version=int(dev["firmware_version"]),
+        protocol_version=int(dev["protocol_version"]),
+        watchdog_timeout_ms=int(dev["watchdog_timeout_ms"]),
+        upper_mm=float(links["upper_mm"]),
+        fore_mm=float(links["fore_mm"]),
+        elbow_branch=str(links.get("elbow_branch", "right")),
+        box=WritingBox(tuple(box["center_mm"]), float(box["size_mm"]), float(box["marker_size_mm"]),
+                       str(box["marker_dict"]), tuple(box["marker_ids"])),
+        pen=Pen(float(pen["contact_z"]), float(pen["width_at_contact_px"]), float(pen["width_at_zero_px"]),
+                float(pen["lift_mm_per_unit"])),
+        shoulder=joint("shoulder"),
+        elbow=joint("elbow"),
+        pen_joint=joint("pen"),
+        bridge_id=int(_req(raw, "bridge", "root")["id"]),
+        camera=Camera(int(cam["width"]), int(cam["height"]), float(cam["fov_deg"]), tuple(cam["position_mm"]),
+                      tuple(cam["look_at_mm"]), float(cam["distortion_k1"]), int(cam["fps"])),
+        servos=servos,
+        source=str(p),
+    )
+    if not 0 < prof.pen.contact_z <= Z_MAX:
+        raise ProfileError("device profile: pen.contact_z must be in (0, 5]")
+    return prof

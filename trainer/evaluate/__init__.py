@@ -1,0 +1,1 @@
+"""Evaluation: metrics, the MNIST classifier, cal-eval and the report."""
