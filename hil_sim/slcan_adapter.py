@@ -1,0 +1,378 @@
+"""The emulator's USB-CAN adapter: the device side of the slcan (Lawicel ASCII) protocol.
+
+`SlcanAdapter` is the pure core: bytes from the host in, reply bytes out; the CAN frames the host
+transmits go to a callback (the arm's CanDeviceAdapter) whose replies come back as `t...` lines.
+It answers like a Lawicel CANUSB: CR for OK, BEL for an error (a command in the wrong channel
+state, bad hex, wrong length), `z`/`Z` after a transmitted frame. python-can's slcan backend
+sends `C`, `S8`, an empty line, `O`, `O` at open without reading any reply; with these rules the
+first `C` (channel already closed) and the second `O` (already open) get BEL and the channel ends
+open at 1 Mbit/s, which is what a real adapter does.
+
+`SlcanPtyServer` / `SlcanTcpServer` run the core on a pty (host opens `/dev/pts/N`, python-can
+channel `/dev/pts/N@1000000`) or on a TCP port (channel `socket://127.0.0.1:PORT`) in a thread.
+`python -m hil_sim.slcan_adapter` serves the shipped profile's control tables that way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import select
+import signal
+import socket
+import sys
+import threading
+import time
+import tty
+from collections.abc import Callable, Iterable
+
+import can
+
+OK = b"\r"
+ERR = b"\a"
+BITRATES = {0: 10_000, 1: 20_000, 2: 50_000, 3: 100_000, 4: 125_000, 5: 250_000, 6: 500_000, 7: 750_000,
+            8: 1_000_000}
+HW_VERSION = "10"
+SW_VERSION = "13"
+SERIAL_NUMBER = "CA01"
+MAX_LINE = 64  # longest valid command is T + 8 id + 1 dlc + 16 data = 26 chars; beyond that is garbage
+STATUS_OVERRUN = 0x08  # F flags bit 3: data overrun (we dropped frames to the host)
+
+OnFrame = Callable[[can.Message], Iterable[can.Message]]
+
+
+class SlcanAdapter:
+    """Pure slcan adapter state machine: `feed(host_bytes) -> reply_bytes`."""
+
+    def __init__(self, on_frame: OnFrame | None = None, default_bitrate: int = 1_000_000) -> None:
+        self.on_frame = on_frame
+        self.bitrate = default_bitrate  # a CANable remembers the last rate; O without S uses it
+        self.is_open = False
+        self.listen_only = False
+        self.timestamps = False
+        self.flags = 0
+        self._line = bytearray()
+        self._overlong = False
+        self._t0 = time.monotonic()
+        self.frames_from_host = 0
+        self.frames_to_host = 0
+        self.errors = 0  # commands answered with BEL
+
+    # ---- host -> adapter -------------------------------------------------------------------
+    def feed(self, data: bytes) -> bytes:
+        """Consume host bytes (any chunking); return everything the adapter sends back."""
+        out = bytearray()
+        for b in data:
+            if b == 0x0D:
+                if self._overlong:
+                    self._overlong = False
+                    out += self._bel()
+                else:
+                    out += self._command(bytes(self._line))
+                self._line.clear()
+            elif b == 0x0A:
+                continue  # tolerate CRLF from terminal programs
+            elif len(self._line) >= MAX_LINE:
+                self._overlong = True  # garbage: drop until the next CR, then answer BEL once
+                self._line.clear()
+            elif not self._overlong:
+                self._line.append(b)
+        return bytes(out)
+
+    def _bel(self) -> bytes:
+        self.errors += 1
+        return ERR
+
+    def _command(self, line: bytes) -> bytes:
+        if not line:
+            return OK
+        try:
+            text = line.decode("ascii")
+        except UnicodeDecodeError:
+            return self._bel()
+        cmd, arg = text[0], text[1:]
+        if cmd in "tTrR":
+            return self._transmit(cmd, arg)
+        if cmd == "S":
+            if self.is_open or len(arg) != 1 or not arg.isdigit() or int(arg) not in BITRATES:
+                return self._bel()
+            self.bitrate = BITRATES[int(arg)]
+            return OK
+        if cmd == "s":  # BTR0/BTR1 registers: accepted, rate unknown to us
+            if self.is_open or len(arg) != 4 or not _is_hex(arg):
+                return self._bel()
+            return OK
+        if cmd in "OL":
+            if self.is_open or arg:
+                return self._bel()
+            self.is_open, self.listen_only = True, cmd == "L"
+            return OK
+        if cmd == "C":
+            if not self.is_open or arg:
+                return self._bel()
+            self.is_open = False
+            return OK
+        if cmd == "V" and not arg:
+            return f"V{HW_VERSION}{SW_VERSION}\r".encode()
+        if cmd == "N" and not arg:
+            return f"N{SERIAL_NUMBER}\r".encode()
+        if cmd == "F" and not arg:
+            if not self.is_open:
+                return self._bel()
+            flags, self.flags = self.flags, 0  # reading the flags clears them, as on a CANUSB
+            return f"F{flags:02X}\r".encode()
+        if cmd == "Z" and arg in ("0", "1"):
+            if self.is_open:
+                return self._bel()
+            self.timestamps = arg == "1"
+            return OK
+        return self._bel()
+
+    def _transmit(self, cmd: str, arg: str) -> bytes:
+        if not self.is_open or self.listen_only:
+            return self._bel()
+        extended = cmd in "TR"
+        id_len = 8 if extended else 3
+        if len(arg) < id_len + 1 or not _is_hex(arg[:id_len]) or not arg[id_len].isdigit():
+            return self._bel()
+        arb_id, dlc = int(arg[:id_len], 16), int(arg[id_len])
+        payload = arg[id_len + 1:]
+        remote = cmd in "rR"
+        if dlc > 8 or arb_id > (0x1FFFFFFF if extended else 0x7FF):
+            return self._bel()
+        if remote:
+            if payload:
+                return self._bel()
+            data = b""
+        else:
+            if len(payload) != 2 * dlc or not _is_hex(payload):
+                return self._bel()
+            data = bytes.fromhex(payload)
+        msg = can.Message(arbitration_id=arb_id, is_extended_id=extended, is_remote_frame=remote, dlc=dlc,
+                          data=data, timestamp=time.time(), is_rx=True)
+        self.frames_from_host += 1
+        reply = bytearray(b"Z\r" if extended else b"z\r")
+        if self.on_frame is not None:
+            reply += self.to_host(self.on_frame(msg))
+        return bytes(reply)
+
+    # ---- bus -> host -----------------------------------------------------------------------
+    def to_host(self, msgs: Iterable[can.Message]) -> bytes:
+        """Encode frames the bus delivers to the host; dropped (not an error) while closed."""
+        out = bytearray()
+        for m in msgs:
+            if self.is_open:
+                out += self.encode_frame(m)
+                self.frames_to_host += 1
+        return bytes(out)
+
+    def encode_frame(self, m: can.Message) -> bytes:
+        if m.is_extended_id:
+            head = f"{'R' if m.is_remote_frame else 'T'}{m.arbitration_id:08X}{m.dlc:d}"
+        else:
+            head = f"{'r' if m.is_remote_frame else 't'}{m.arbitration_id:03X}{m.dlc:d}"
+        body = "" if m.is_remote_frame else bytes(m.data).hex().upper()
+        stamp = f"{int((time.monotonic() - self._t0) * 1000) % 60000:04X}" if self.timestamps else ""
+        return f"{head}{body}{stamp}\r".encode()
+
+    def note_overrun(self) -> None:
+        self.flags |= STATUS_OVERRUN
+
+
+def _is_hex(s: str) -> bool:
+    return bool(s) and all(c in "0123456789abcdefABCDEF" for c in s)
+
+
+Tick = Callable[[float], Iterable[can.Message]]
+
+
+class _Server:
+    """Shared loop: read host bytes, feed the adapter, write replies; call `tick` periodically."""
+
+    OUT_CAP = 1 << 16  # bytes queued for a host that is not reading; beyond this frames are dropped
+
+    def __init__(self, on_frame: OnFrame, tick: Tick | None = None, tick_period_s: float = 0.01,
+                 lock: threading.Lock | None = None) -> None:
+        self._on_frame = on_frame
+        self._tick = tick
+        self._period = tick_period_s
+        self._lock = lock or threading.Lock()  # the device is shared with the emulator's control loop
+        self.adapter = SlcanAdapter(self._locked_frame)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+
+    def _locked_frame(self, msg: can.Message) -> list[can.Message]:
+        with self._lock:
+            return list(self._on_frame(msg))
+
+    def _ticked(self) -> bytes:
+        if self._tick is None:
+            return b""
+        with self._lock:
+            msgs = list(self._tick(time.monotonic()))
+        return self.adapter.to_host(msgs)
+
+    def _pump(self, fd: int, out: bytearray, next_tick: float) -> tuple[bool, float]:
+        """One select round on `fd`. Returns (peer still there, next tick time)."""
+        wait = max(0.0, next_tick - time.monotonic()) if self._tick else self._period
+        r, _w, _ = select.select([fd], [fd] if out else [], [], wait)
+        if r:
+            try:
+                data = os.read(fd, 4096)
+            except OSError:  # EIO: every slave fd of the pty closed
+                data = b""
+            if not data:
+                return False, next_tick
+            out += self.adapter.feed(data)
+        if self._tick and time.monotonic() >= next_tick:
+            extra = self._ticked()
+            if len(out) + len(extra) > self.OUT_CAP:
+                self.adapter.note_overrun()
+            else:
+                out += extra
+            next_tick = time.monotonic() + self._period
+        if out:
+            try:
+                n = os.write(fd, out)
+                del out[:n]
+            except BlockingIOError:
+                pass
+            except OSError:
+                return False, next_tick
+        return True, next_tick
+
+    def start(self) -> _Server:
+        self._thread = threading.Thread(target=self._run_guarded, name=type(self).__name__, daemon=True)
+        self._thread.start()
+        return self
+
+    def _run_guarded(self) -> None:
+        try:
+            self._run()
+        except BaseException as e:  # surfaced to the owner through .error / stop()
+            self.error = e
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        self._close()
+        if self.error is not None:
+            raise RuntimeError(f"slcan server failed: {self.error}") from self.error
+
+    def _close(self) -> None:
+        pass
+
+    def __enter__(self) -> _Server:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+class SlcanPtyServer(_Server):
+    """slcan adapter on a pseudo-terminal; the host opens `self.path` (e.g. `/dev/pts/7`)."""
+
+    def __init__(self, on_frame: OnFrame, tick: Tick | None = None, tick_period_s: float = 0.01,
+                 lock: threading.Lock | None = None) -> None:
+        super().__init__(on_frame, tick, tick_period_s, lock)
+        self._master, self._slave = os.openpty()
+        # Raw from the start (no echo, no CR translation) and keep our slave fd open, so the
+        # master never sees EIO between host sessions and the host can reconnect.
+        tty.setraw(self._slave)
+        os.set_blocking(self._master, False)
+        self.path = os.ttyname(self._slave)
+
+    @property
+    def channel(self) -> str:
+        """python-can slcan channel string for this pty."""
+        return f"{self.path}@1000000"
+
+    def _run(self) -> None:
+        out = bytearray()
+        next_tick = time.monotonic()
+        while not self._stop.is_set():
+            alive, next_tick = self._pump(self._master, out, next_tick)
+            if not alive:
+                time.sleep(self._period)
+
+    def _close(self) -> None:
+        for fd in (self._master, self._slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+class SlcanTcpServer(_Server):
+    """slcan adapter on a TCP port (python-can channel `socket://HOST:PORT`), one host at a time."""
+
+    def __init__(self, on_frame: OnFrame, tick: Tick | None = None, tick_period_s: float = 0.01,
+                 lock: threading.Lock | None = None, host: str = "127.0.0.1", port: int = 0) -> None:
+        super().__init__(on_frame, tick, tick_period_s, lock)
+        self._sock = socket.create_server((host, port))
+        self._sock.settimeout(0.1)
+        self.host, self.port = self._sock.getsockname()[:2]
+
+    @property
+    def channel(self) -> str:
+        return f"socket://{self.host}:{self.port}"
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self._sock.accept()
+            except TimeoutError:
+                continue
+            with conn:
+                conn.setblocking(False)
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                self.adapter = SlcanAdapter(self._locked_frame)  # a new USB plug-in: fresh adapter state
+                out = bytearray()
+                next_tick = time.monotonic()
+                while not self._stop.is_set():
+                    alive, next_tick = self._pump(conn.fileno(), out, next_tick)
+                    if not alive:
+                        break
+
+    def _close(self) -> None:
+        self._sock.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Serve the profile's control tables as an slcan USB-CAN adapter until SIGINT/SIGTERM."""
+    from firmware_proto.can_device import CanDeviceAdapter
+    from firmware_proto.device import ControlTableDevice
+    from firmware_proto.profile import ProfileError, load_profile
+
+    ap = argparse.ArgumentParser(prog="python -m hil_sim.slcan_adapter", description=main.__doc__)
+    ap.add_argument("--profile", help="device profile TOML (default: the shipped hobby SCARA)")
+    ap.add_argument("--node", type=int, default=1, help="CAN node id of the arm, 1..15 (default 1)")
+    ap.add_argument("--tcp", type=int, metavar="PORT", help="serve on TCP PORT (socket://) instead of a pty")
+    args = ap.parse_args(argv)
+    try:
+        profile = load_profile(args.profile)
+        adapter = CanDeviceAdapter(ControlTableDevice(profile), node=args.node)
+        if args.tcp is not None:
+            server: _Server = SlcanTcpServer(adapter.handle, adapter.poll, port=args.tcp)
+        else:
+            server = SlcanPtyServer(adapter.handle, adapter.poll)
+    except (ProfileError, ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    with server:
+        print(f"slcan channel: {server.channel}", flush=True)  # type: ignore[attr-defined]
+        while not done.wait(0.2):
+            if server.error is not None:
+                break
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
