@@ -1,0 +1,152 @@
+"""UCI pen-digits (id 81) original trajectories, UNIPEN 1.0 text (pendigits-orig.tra / .tes).
+
+Each sample is ``.SEGMENT DIGIT <range> ? "<label>"``, ``.COMMENT <label> <writer> <sample-no>``, then
+strokes ``.PEN_DOWN``, ``x y`` lines, ``.PEN_UP`` (+ ``.DT 100``). Tablet y points up; we flip it so
+strokes are in image orientation (x right, y down), still in tablet units.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from .mnist import sha256_of
+from .paths import DataCorruptError, DataMissingError, resolve_data_dir
+
+TABLET_SIZE = 500  # raw coordinates lie inside a 500x500 box; y_image = TABLET_SIZE - y_tablet
+HOW_TO_GET_PENDIGITS = ("obtain pendigits-orig.tra.Z from the UCI ML Repository (dataset id 81, "
+                        "'Pen-Based Recognition of Handwritten Digits'), decompress it with gzip -d into "
+                        "<data-dir>/pendigits/; see docs/data.md")
+KNOWN_SHA256 = {"pendigits-orig.tra": "a66225d68d7d68591e62944df1ad33b3f5aa608e2df2505844b41f5568a80da4"}
+
+
+@dataclass(frozen=True)
+class PenSample:
+    """One handwritten digit: label 0..9, writer id (local to the file), position in the file, strokes.
+
+    ``strokes`` are float64 [n,2] arrays of (x, y) tablet units in image orientation (y down),
+    one per pen-down; between strokes the pen is lifted.
+    """
+
+    label: int
+    writer: int
+    index: int
+    strokes: list[np.ndarray] = field(repr=False)
+    sample_no: int = -1  # the writer-local sample number from the .COMMENT line
+
+    @property
+    def n_points(self) -> int:
+        return sum(len(s) for s in self.strokes)
+
+
+def _bad(path: Path, lineno: int, what: str) -> DataCorruptError:
+    return DataCorruptError(f"pen-digits file {path} line {lineno}: {what}; re-obtain it: {HOW_TO_GET_PENDIGITS}")
+
+
+def _parse(path: Path, lines: Iterator[str]) -> list[PenSample]:
+    samples: list[PenSample] = []
+    label = writer = sample_no = -1
+    strokes: list[np.ndarray] | None = None
+    pts: list[tuple[int, int]] | None = None
+    lineno = 0
+
+    def close_sample() -> None:
+        if strokes is None:
+            return
+        if not strokes:
+            raise _bad(path, lineno, f"sample {len(samples)} has no strokes")
+        samples.append(PenSample(label, writer, len(samples), strokes, sample_no))
+
+    for lineno, raw in enumerate(lines, 1):  # noqa: B007 - lineno is read by close_sample
+        line = raw.strip()
+        if not line:
+            continue
+        if line[0] != ".":
+            if pts is None:
+                raise _bad(path, lineno, "coordinates outside .PEN_DOWN/.PEN_UP")
+            parts = line.split()
+            if len(parts) != 2:
+                raise _bad(path, lineno, f"expected 'x y', got {line!r}")
+            try:
+                pts.append((int(parts[0]), int(parts[1])))
+            except ValueError:
+                raise _bad(path, lineno, f"expected integer 'x y', got {line!r}") from None
+            continue
+        key = line.split(None, 1)[0]
+        if key == ".SEGMENT":
+            if pts is not None:
+                raise _bad(path, lineno, ".SEGMENT inside an open stroke (missing .PEN_UP)")
+            close_sample()
+            try:
+                label = int(line.rsplit('"', 2)[-2])
+            except (IndexError, ValueError):
+                raise _bad(path, lineno, f"cannot read the label of {line!r}") from None
+            strokes, writer, sample_no = [], -1, -1
+        elif key == ".COMMENT":
+            parts = line.split()
+            if strokes is None or len(parts) != 4:
+                raise _bad(path, lineno, f"unexpected {line!r}")
+            if int(parts[1]) != label:
+                raise _bad(path, lineno, f"comment label {parts[1]} differs from the segment label {label}")
+            writer, sample_no = int(parts[2]), int(parts[3])
+        elif key == ".PEN_DOWN":
+            if strokes is None or pts is not None:
+                raise _bad(path, lineno, ".PEN_DOWN outside a sample or inside a stroke")
+            pts = []
+        elif key == ".PEN_UP":
+            if pts is None or strokes is None:
+                raise _bad(path, lineno, ".PEN_UP without .PEN_DOWN")
+            if not pts:
+                raise _bad(path, lineno, "empty stroke")
+            a = np.asarray(pts, dtype=np.float64)
+            a[:, 1] = TABLET_SIZE - a[:, 1]
+            strokes.append(a)
+            pts = None
+        elif key in (".DT", ".INCLUDE", ".LEXICON", ".HIERARCHY"):
+            continue
+        else:
+            raise _bad(path, lineno, f"unknown keyword {key}")
+    if pts is not None:
+        raise _bad(path, lineno, "file ends inside a stroke (truncated?)")
+    close_sample()
+    return samples
+
+
+def parse_unipen(path: str | os.PathLike[str], check: bool = True) -> list[PenSample]:
+    """Parse a pen-digits UNIPEN file. With ``check``, a known file's sha256 is verified first."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataMissingError(f"missing pen-digits file {path}; {HOW_TO_GET_PENDIGITS}")
+    want = KNOWN_SHA256.get(path.name)
+    if check and want is not None and sha256_of(path) != want:
+        raise DataCorruptError(f"pen-digits file {path} is corrupt (sha256 mismatch); re-obtain it: "
+                               f"{HOW_TO_GET_PENDIGITS}")
+    try:
+        with open(path, encoding="ascii") as f:
+            samples = _parse(path, f)
+    except UnicodeDecodeError as e:
+        raise DataCorruptError(f"pen-digits file {path} is not ASCII text ({e}); re-obtain it: "
+                               f"{HOW_TO_GET_PENDIGITS}") from e
+    if not samples:
+        raise DataCorruptError(f"pen-digits file {path} holds no samples; re-obtain it: {HOW_TO_GET_PENDIGITS}")
+    return samples
+
+
+@lru_cache(maxsize=2)
+def _load_cached(path: str, mtime_ns: int) -> tuple[PenSample, ...]:
+    return tuple(parse_unipen(path))
+
+
+def load_pendigits(split: str = "tra", data_dir: str | os.PathLike[str] | None = None) -> list[PenSample]:
+    """All samples of ``pendigits-orig.<split>`` (only "tra", the 30 training writers, is shipped)."""
+    if split not in ("tra", "tes"):
+        raise ValueError(f"split must be 'tra' or 'tes', got {split!r}")
+    p = resolve_data_dir(data_dir) / "pendigits" / f"pendigits-orig.{split}"
+    if not p.is_file():
+        raise DataMissingError(f"missing pen-digits file {p}; {HOW_TO_GET_PENDIGITS}")
+    return list(_load_cached(str(p.resolve()), p.stat().st_mtime_ns))
