@@ -1,0 +1,95 @@
+"""Camera sources: a USB index or a URL, always returning a frame taken *now*.
+
+- `http(s)://...` still-image URLs (e.g. the emulator's /snapshot.jpg, most IP cameras): one
+  fresh HTTP GET per frame, so there is no buffer that could hold a stale image.
+- A USB index (`0`) or a stream URL (rtsp://, an MJPEG stream): cv2.VideoCapture; before each
+  read we drop what the driver has buffered, because VideoCapture hands out the *oldest*
+  queued frame, which predates the move we just waited for.
+"""
+
+from __future__ import annotations
+
+import time
+import urllib.error
+import urllib.request
+
+import cv2
+import numpy as np
+
+
+class CameraError(RuntimeError):
+    """The camera cannot be opened or returned no frame."""
+
+
+class Camera:
+    def grab(self) -> np.ndarray:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self) -> Camera:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class SnapshotCamera(Camera):
+    """A still-image URL fetched once per frame."""
+
+    def __init__(self, url: str, timeout_s: float = 5.0, retries: int = 2) -> None:
+        self.url = url
+        self.timeout_s = timeout_s
+        self.retries = retries
+
+    def grab(self) -> np.ndarray:
+        last = ""
+        for attempt in range(self.retries + 1):
+            try:
+                req = urllib.request.Request(self.url, headers={"Cache-Control": "no-cache"})
+                with urllib.request.urlopen(req, timeout=self.timeout_s) as r:
+                    data = r.read()
+                frame = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+                if frame is None:
+                    raise CameraError(f"camera {self.url} returned {len(data)} bytes that are not an image")
+                return frame
+            except (urllib.error.URLError, OSError, TimeoutError) as e:
+                last = str(getattr(e, "reason", e))
+                time.sleep(0.05 * (attempt + 1))
+        raise CameraError(f"camera unreachable at {self.url} ({last}); check --camera or the device's camera endpoint")
+
+
+class CaptureCamera(Camera):
+    """cv2.VideoCapture on a USB index or a stream URL."""
+
+    def __init__(self, source: int | str, flush: int = 4) -> None:
+        self.source = source
+        self.flush = flush
+        self.cap = cv2.VideoCapture(source)
+        if not self.cap.isOpened():
+            raise CameraError(f"cannot open camera {source!r}; check --camera (a USB index like 0 or a URL)")
+        self.cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
+
+    def grab(self) -> np.ndarray:
+        for _ in range(self.flush):  # discard buffered frames so the one we decode is current
+            self.cap.grab()
+        ok, frame = self.cap.read()
+        if not ok or frame is None:
+            raise CameraError(f"camera {self.source!r} returned no frame")
+        return frame
+
+    def close(self) -> None:
+        self.cap.release()
+
+
+def open_camera(source: str | int) -> Camera:
+    """`0`/`1`.. -> USB camera; `http(s)://` -> snapshot per frame, unless it is marked as a stream
+    (`.mjpg`, `/stream`, `?action=stream`), which goes to VideoCapture like rtsp:// and files."""
+    s = str(source).strip()
+    if s.isdigit():
+        return CaptureCamera(int(s))
+    low = s.lower()
+    if low.startswith(("http://", "https://")) and not any(t in low for t in (".mjpg", "/stream", "action=stream")):
+        return SnapshotCamera(s)
+    return CaptureCamera(s)

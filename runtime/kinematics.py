@@ -1,0 +1,174 @@
+"""Analytic kinematics of the two-link writing arm (pure numpy, shared with the trainer).
+
+Board frame (docs/contracts.md): mm, origin at the shoulder axis, +x right, +y away from the
+base. The shoulder angle is measured from +x, counter-clockwise; the elbow angle is relative to
+the upper arm. The profile fixes one elbow branch so that a point has exactly one pose: the arm
+never flips between branches mid-stroke. Limits are *checked*, never clipped: clipping a joint
+would silently move the pen somewhere else on the board.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_proto.profile import PAPER_SIZE, Z_MAX, DeviceProfile, WritingBox
+
+TICKS_PER_DEG = 4096.0 / 360.0
+TICK_CENTER = 2048  # profile 0 deg == tick 2048 (docs/contracts.md, protocol ids)
+TICK_MAX = 4095
+
+
+class KinematicsError(ValueError):
+    """Base of the typed kinematics errors."""
+
+
+class UnreachableError(KinematicsError):
+    """A board point is outside the annulus the two links can reach."""
+
+
+class JointLimitError(KinematicsError):
+    """A pose needs a joint angle outside the device's limits (or outside the tick range)."""
+
+
+@dataclass(frozen=True)
+class Limits:
+    min_deg: float
+    max_deg: float
+
+
+@dataclass(frozen=True)
+class ArmGeometry:
+    """What IK needs to know about an arm; built from a profile or from the device's control table."""
+
+    upper_mm: float
+    fore_mm: float
+    elbow_branch: str  # "right": elbow to the right of the shoulder->tip line (elbow angle > 0)
+    shoulder: Limits
+    elbow: Limits
+    pen: Limits  # pen servo: z=0 -> pen.min_deg (pressed), z=Z_MAX -> pen.max_deg (lifted)
+
+    def __post_init__(self) -> None:
+        if self.elbow_branch not in ("right", "left"):
+            raise KinematicsError(f"elbow_branch must be 'right' or 'left', got {self.elbow_branch!r}")
+        if self.upper_mm <= 0 or self.fore_mm <= 0:
+            raise KinematicsError("link lengths must be positive")
+
+    @classmethod
+    def from_profile(cls, p: DeviceProfile) -> ArmGeometry:
+        return cls(p.upper_mm, p.fore_mm, p.elbow_branch,
+                   Limits(p.shoulder.min_deg, p.shoulder.max_deg),
+                   Limits(p.elbow.min_deg, p.elbow.max_deg),
+                   Limits(p.pen_joint.min_deg, p.pen_joint.max_deg))
+
+    @property
+    def reach_mm(self) -> tuple[float, float]:
+        """Inner and outer radius of the reachable annulus (ignoring joint limits)."""
+        return abs(self.upper_mm - self.fore_mm), self.upper_mm + self.fore_mm
+
+    @property
+    def branch_sign(self) -> float:
+        return 1.0 if self.elbow_branch == "right" else -1.0
+
+
+def forward(g: ArmGeometry, shoulder_deg, elbow_deg):
+    """Joint angles (deg, scalars or arrays) -> pen tip in board mm."""
+    q1 = np.radians(shoulder_deg)
+    q12 = q1 + np.radians(elbow_deg)
+    return (g.upper_mm * np.cos(q1) + g.fore_mm * np.cos(q12),
+            g.upper_mm * np.sin(q1) + g.fore_mm * np.sin(q12))
+
+
+# Points within this many mm outside the annulus are numerical noise at the fully stretched /
+# folded pose; anything further is a real request for an impossible point.
+_REACH_TOL_MM = 1e-9
+
+
+def inverse(g: ArmGeometry, bx, by) -> tuple[np.ndarray, np.ndarray]:
+    """Board mm (arrays) -> (shoulder_deg, elbow_deg) on the fixed elbow branch.
+
+    Raises UnreachableError naming the first point outside the reachable annulus.
+    """
+    bx = np.asarray(bx, dtype=np.float64)
+    by = np.asarray(by, dtype=np.float64)
+    l1, l2 = g.upper_mm, g.fore_mm
+    r2 = bx * bx + by * by
+    c2 = (r2 - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
+    bad = np.abs(c2) > 1.0 + _REACH_TOL_MM
+    if bad.any():
+        i = int(np.flatnonzero(bad.ravel())[0])
+        px, py = float(bx.ravel()[i]), float(by.ravel()[i])
+        lo, hi = g.reach_mm
+        raise UnreachableError(f"point ({px:.2f}, {py:.2f}) mm is {math.hypot(px, py):.2f} mm from the shoulder; "
+                               f"the arm reaches {lo:.1f}..{hi:.1f} mm")
+    c2 = np.clip(c2, -1.0, 1.0)
+    q2 = g.branch_sign * np.arccos(c2)
+    q1 = np.arctan2(by, bx) - np.arctan2(l2 * np.sin(q2), l1 + l2 * np.cos(q2))
+    # Wrap the shoulder into [min, min + 360) so a limit range like -10..190 is represented
+    # contiguously (atan2 alone would report 185 deg as -175 deg).
+    lo = g.shoulder.min_deg
+    q1d = (np.degrees(q1) - lo) % 360.0 + lo
+    return q1d, np.degrees(q2)
+
+
+def pen_deg(g: ArmGeometry, z):
+    """Brush height z (paper units 0..5) -> pen servo degrees (linear, docs/contracts.md)."""
+    z = np.clip(np.asarray(z, dtype=np.float64), 0.0, Z_MAX)
+    return g.pen.min_deg + z / Z_MAX * (g.pen.max_deg - g.pen.min_deg)
+
+
+def deg_to_ticks(deg) -> np.ndarray:
+    """Profile degrees -> servo ticks (0 deg = 2048), rounded to the nearest tick."""
+    return np.rint(TICK_CENTER + np.asarray(deg, dtype=np.float64) * TICKS_PER_DEG).astype(np.int64)
+
+
+def check_limits(g: ArmGeometry, shoulder_deg, elbow_deg, pen_deg_) -> None:
+    """Raise JointLimitError naming the first joint/sample outside its limits or the tick range."""
+    for name, lim, q in (("shoulder", g.shoulder, shoulder_deg), ("elbow", g.elbow, elbow_deg),
+                         ("pen", g.pen, pen_deg_)):
+        q = np.asarray(q, dtype=np.float64).ravel()
+        bad = (q < lim.min_deg) | (q > lim.max_deg) | ~np.isfinite(q)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise JointLimitError(f"{name} would need {q[i]:.2f} deg (limits {lim.min_deg:g}..{lim.max_deg:g})")
+        t = deg_to_ticks(q)
+        if (t < 0).any() or (t > TICK_MAX).any():
+            i = int(np.flatnonzero((t < 0) | (t > TICK_MAX))[0])
+            raise JointLimitError(f"{name} {q[i]:.2f} deg is outside the servo's tick range 0..{TICK_MAX}")
+
+
+def paper_to_board(box: WritingBox, x, y) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised WritingBox.paper_to_board (same formula, arrays in and out)."""
+    s = box.mm_per_unit
+    cx, cy = box.center_mm
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    return cx + (x - PAPER_SIZE / 2) * s, cy - (y - PAPER_SIZE / 2) * s
+
+
+def paper_to_joints(g: ArmGeometry, box: WritingBox, x, y, z) -> np.ndarray:
+    """Paper points (x, y in 0..28, z in 0..5) -> checked joint degrees, shape [..., 3].
+
+    Raises UnreachableError / JointLimitError; nothing is returned unless every point is valid.
+    """
+    bx, by = paper_to_board(box, x, y)
+    q1, q2 = inverse(g, bx, by)
+    qp = pen_deg(g, np.broadcast_to(np.asarray(z, dtype=np.float64), q1.shape))
+    check_limits(g, q1, q2, qp)
+    return np.stack([q1, q2, qp], axis=-1)
+
+
+def box_fits(g: ArmGeometry, box: WritingBox, samples: int = 29) -> str | None:
+    """None if every point of the writing box (edges and a grid inside) has a pose within limits;
+    otherwise the reason it does not fit. Joint limits are not convex in board space, so a grid
+    (2 mm spacing for the shipped box) is checked rather than only the corners."""
+    u = np.linspace(0.0, PAPER_SIZE, samples)
+    xx, yy = np.meshgrid(u, u)
+    try:
+        paper_to_joints(g, box, xx, yy, 0.0)
+        paper_to_joints(g, box, xx, yy, Z_MAX)
+    except KinematicsError as e:
+        return f"the writing box (centre {box.center_mm} mm, {box.size_mm:g} mm wide) does not fit the arm: {e}"
+    return None

@@ -1,0 +1,151 @@
+"""The trained generator as the runtime sees it: one GRU step in ONNX plus its sampling statistics.
+
+Artifact contract (docs/contracts.md, "Model artifact"): `digit_D.onnx` with inputs `image`
+[1,784] and `h` [1,28], outputs `mean` [1,3] and `h_out` [1,28], and metadata_props holding
+format_version, digit, k, T, h0_mean, h0_std, point_std, pen, ... The runtime samples
+h0 = h0_mean + h0_std * N(0, 1) and Q_i = T * clip(N(mean, point_std), 0, 1).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from runtime.digits import CANVAS, HIDDEN, K_PER_DIGIT, T_SCALE
+
+FORMAT_VERSION = "1"
+DEFAULT_MODELS_DIR = Path(__file__).resolve().parent / "models"
+
+
+class ModelError(ValueError):
+    """A model file is missing, unreadable, or does not match the artifact contract."""
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    path: Path
+    digit: int
+    k: int
+    T: tuple[float, float, float]
+    h0_mean: np.ndarray
+    h0_std: np.ndarray
+    point_std: np.ndarray
+    pen: dict
+    fitness: float | None
+    versions: dict
+    raw: dict = field(repr=False, default_factory=dict)
+
+
+def model_path(models_dir: str | Path, digit: int) -> Path:
+    return Path(models_dir) / f"digit_{digit}.onnx"
+
+
+def _json(meta: dict, key: str, path: Path):
+    if key not in meta:
+        raise ModelError(f"{path}: metadata_props has no '{key}'; re-export the model with the current trainer")
+    try:
+        return json.loads(meta[key])
+    except json.JSONDecodeError as e:
+        raise ModelError(f"{path}: metadata '{key}' is not JSON ({e}); re-export the model") from None
+
+
+def _vector(meta: dict, key: str, n: int, path: Path) -> np.ndarray:
+    v = np.asarray(_json(meta, key, path), dtype=np.float32)
+    if v.shape != (n,) or not np.isfinite(v).all():
+        raise ModelError(f"{path}: metadata '{key}' must be {n} finite numbers, got shape {v.shape}")
+    return v
+
+
+def parse_metadata(meta: dict, path: Path, expect_digit: int | None = None) -> ModelInfo:
+    """Validate metadata_props against the contract; raise ModelError naming the file and the field."""
+    fv = meta.get("format_version")
+    if fv != FORMAT_VERSION:
+        raise ModelError(f"{path}: model format_version {fv!r}, this runtime reads {FORMAT_VERSION!r}; "
+                         "re-export the model or update cal-runtime")
+    try:
+        digit, k = int(meta["digit"]), int(meta["k"])
+    except (KeyError, ValueError):
+        raise ModelError(f"{path}: metadata 'digit' and 'k' must be integers") from None
+    if expect_digit is not None and digit != expect_digit:
+        raise ModelError(f"{path}: file is for digit {expect_digit} but the model says digit {digit}")
+    if not 0 <= digit <= 9 or k != K_PER_DIGIT[digit]:
+        raise ModelError(f"{path}: digit {digit} needs k={K_PER_DIGIT[digit] if 0 <= digit <= 9 else '?'}, "
+                         f"model has k={k}")
+    T = tuple(float(t) for t in _json(meta, "T", path))
+    if len(T) != 3 or T != T_SCALE:
+        raise ModelError(f"{path}: metadata T={T} differs from the digit spec {T_SCALE}")
+    ps = _vector(meta, "point_std", 3, path)
+    h0s = _vector(meta, "h0_std", HIDDEN, path)
+    if (ps < 0).any() or (h0s < 0).any():
+        raise ModelError(f"{path}: point_std and h0_std must be >= 0")
+    fitness = meta.get("fitness")
+    return ModelInfo(path=path, digit=digit, k=k, T=T, h0_mean=_vector(meta, "h0_mean", HIDDEN, path), h0_std=h0s,
+                     point_std=ps, pen=_json(meta, "pen", path) if "pen" in meta else {},
+                     fitness=float(fitness) if fitness not in (None, "") else None,
+                     versions=_json(meta, "versions", path) if "versions" in meta else {}, raw=dict(meta))
+
+
+class Policy:
+    """One loaded generator. `step(image, h) -> (mean, h_out)`; sampling is seeded by the caller's rng."""
+
+    def __init__(self, path: str | Path, expect_digit: int | None = None) -> None:
+        self.path = Path(path)
+        if not self.path.is_file():
+            d = f"digit {expect_digit}" if expect_digit is not None else "this model"
+            raise ModelError(f"no model for {d}: {self.path} does not exist; pass --models DIR with digit_D.onnx "
+                             "files (make models rebuilds them)")
+        so = ort.SessionOptions()
+        # One thread: a single 28-unit GRU step is latency-bound, and extra threads only contend.
+        so.intra_op_num_threads = 1
+        so.inter_op_num_threads = 1
+        so.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(self.path), sess_options=so, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own untyped errors for a corrupt file
+            raise ModelError(f"{self.path}: onnxruntime cannot load it ({str(e).splitlines()[0]})") from None
+        meta = self.session.get_modelmeta().custom_metadata_map
+        self.info = parse_metadata(meta, self.path, expect_digit)
+        self._check_io()
+        self._T = np.asarray(self.info.T, dtype=np.float64)
+        self._ps = self.info.point_std.astype(np.float64)
+        self._h0m = self.info.h0_mean
+        self._h0s = self.info.h0_std
+        self._outputs = ["mean", "h_out"]
+
+    def _check_io(self) -> None:
+        ins = {i.name: i.shape for i in self.session.get_inputs()}
+        outs = {o.name for o in self.session.get_outputs()}
+        if set(ins) != {"image", "h"} or not {"mean", "h_out"} <= outs:
+            raise ModelError(f"{self.path}: expected inputs image,h and outputs mean,h_out; got "
+                             f"inputs {sorted(ins)} outputs {sorted(outs)}")
+
+    @property
+    def digit(self) -> int:
+        return self.info.digit
+
+    @property
+    def k(self) -> int:
+        return self.info.k
+
+    def initial_hidden(self, rng: np.random.Generator) -> np.ndarray:
+        h = self._h0m + self._h0s * rng.standard_normal(HIDDEN).astype(np.float32)
+        return h.astype(np.float32).reshape(1, HIDDEN)
+
+    def step(self, image: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One GRU step: image 28x28 (or 784) float in [0,1], h [1,28] -> (mean [3] in 0..1, h_out [1,28])."""
+        x = np.ascontiguousarray(image, dtype=np.float32).reshape(1, CANVAS * CANVAS)
+        mean, h_out = self.session.run(self._outputs, {"image": x, "h": h})
+        return mean[0], h_out
+
+    def sample_point(self, mean: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Q = T * clip(N(mean, point_std), 0, 1) in paper units (x, y in 0..28, z in 0..5)."""
+        u = mean + self._ps * rng.standard_normal(3)
+        return self._T * np.clip(u, 0.0, 1.0)
+
+
+def load_policy(models_dir: str | Path, digit: int) -> Policy:
+    return Policy(model_path(models_dir, digit), expect_digit=digit)

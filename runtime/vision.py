@@ -1,0 +1,128 @@
+"""Camera frame -> the 28x28 image the GRU sees (the paper's W(.), docs/contracts.md).
+
+Pipeline: find the four ArUco markers just outside the writing box corners -> homography from
+their corners to the paper frame -> rectify the box to 280x280 (10 px per paper unit) ->
+binarise ink against the board's own white level -> cv2.INTER_AREA to 28x28, float32 in [0, 1],
+1 = ink. runtime/render.py computes the same quantity analytically.
+
+The trainer imports this module, so it holds no device or link code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from firmware_proto.profile import PAPER_SIZE, WritingBox
+from runtime.digits import CANVAS
+
+RECT_PX = 280  # rectified box side: 10 px per paper unit
+PX_PER_UNIT = RECT_PX / PAPER_SIZE
+# Gap between a box corner and the nearest corner of its marker, in mm on the board.
+# The emulator's renderer uses marker_layout_mm() too (through firmware_proto? no: hil_sim may not import
+# runtime), so this constant and the layout below are the single written definition; docs/runtime.md says so.
+MARKER_GAP_MM = 2.0
+INK_FRACTION = 0.55  # a rectified pixel is ink if darker than this fraction of the board's white level
+
+
+class VisionError(RuntimeError):
+    """The board markers could not be found (camera pointed away, occluded, or wrong dictionary)."""
+
+
+def marker_layout_mm(box: WritingBox, gap_mm: float = MARKER_GAP_MM) -> dict[int, np.ndarray]:
+    """Board-mm corners of each marker, in ArUco corner order (TL, TR, BR, BL as printed).
+
+    Markers are printed upright in the paper frame (their top edge toward paper y = 0, i.e. away
+    from the base), each diagonally outside its box corner: ids[0] top-left, ids[1] top-right,
+    ids[2] bottom-right, ids[3] bottom-left of the box.
+    """
+    m = box.marker_size_mm / box.mm_per_unit  # marker side in paper units
+    g = gap_mm / box.mm_per_unit
+    p = PAPER_SIZE
+    # top-left paper corner of each marker square
+    origins = [(-g - m, -g - m), (p + g, -g - m), (p + g, p + g), (-g - m, p + g)]
+    out = {}
+    for mid, (x0, y0) in zip(box.marker_ids, origins, strict=True):
+        paper = [(x0, y0), (x0 + m, y0), (x0 + m, y0 + m), (x0, y0 + m)]
+        out[int(mid)] = np.array([box.paper_to_board(x, y) for x, y in paper], dtype=np.float64)
+    return out
+
+
+def marker_layout_paper(box: WritingBox, gap_mm: float = MARKER_GAP_MM) -> dict[int, np.ndarray]:
+    return {mid: np.array([box.board_to_paper(x, y) for x, y in c]) for mid, c in marker_layout_mm(box, gap_mm).items()}
+
+
+@dataclass
+class VisionResult:
+    image: np.ndarray  # 28x28 float32 in [0, 1], 1 = ink
+    board: np.ndarray  # 280x280 uint8 grey rectified view of the box
+    ink: np.ndarray  # 280x280 bool
+    markers_seen: tuple[int, ...]
+    reused_homography: bool
+
+
+class BoardVision:
+    """Finds the box in a frame and turns it into the GRU's input. Keeps the last good homography,
+    so a frame where the arm hides a marker still rectifies (the camera is fixed to the board)."""
+
+    def __init__(self, box: WritingBox, gap_mm: float = MARKER_GAP_MM, ink_fraction: float = INK_FRACTION) -> None:
+        self.box = box
+        self.ink_fraction = ink_fraction
+        name = box.marker_dict
+        if not hasattr(cv2.aruco, name):
+            raise VisionError(f"unknown ArUco dictionary {name!r} in the device's writing box")
+        self._detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name)),
+                                                 cv2.aruco.DetectorParameters())
+        self._targets = {mid: c * PX_PER_UNIT for mid, c in marker_layout_paper(box, gap_mm).items()}
+        self.homography: np.ndarray | None = None
+
+    def find_markers(self, grey: np.ndarray) -> dict[int, np.ndarray]:
+        corners, ids, _ = self._detector.detectMarkers(grey)
+        found: dict[int, np.ndarray] = {}
+        if ids is None:
+            return found
+        for c, i in zip(corners, ids.ravel(), strict=True):
+            if int(i) in self._targets:
+                found[int(i)] = c.reshape(4, 2).astype(np.float64)
+        return found
+
+    def locate(self, grey: np.ndarray) -> tuple[np.ndarray, tuple[int, ...], bool]:
+        found = self.find_markers(grey)
+        # Two markers give 8 non-collinear correspondences: enough for a homography; more is better.
+        if len(found) >= 2:
+            src = np.concatenate([found[i] for i in sorted(found)])
+            dst = np.concatenate([self._targets[i] for i in sorted(found)])
+            H, _ = cv2.findHomography(src, dst, 0)
+            if H is not None:
+                self.homography = H
+                return H, tuple(sorted(found)), False
+        if self.homography is not None:
+            return self.homography, tuple(sorted(found)), True
+        raise VisionError(f"board markers not found (saw ids {sorted(found)}, need >= 2 of "
+                          f"{list(self.box.marker_ids)} from {self.box.marker_dict}); point the camera at the box")
+
+    def rectify(self, frame: np.ndarray) -> tuple[np.ndarray, tuple[int, ...], bool]:
+        grey = frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+        H, seen, reused = self.locate(grey)
+        board = cv2.warpPerspective(grey, H, (RECT_PX, RECT_PX), flags=cv2.INTER_LINEAR,
+                                    borderMode=cv2.BORDER_REPLICATE)
+        return board, seen, reused
+
+    def binarise(self, board: np.ndarray) -> np.ndarray:
+        # The board's white level from its brightest pixels: robust to lighting, and an empty box
+        # (all white) stays empty instead of being split in two by an adaptive threshold.
+        white = float(np.percentile(board, 95))
+        return board < self.ink_fraction * white
+
+    def process(self, frame: np.ndarray) -> VisionResult:
+        board, seen, reused = self.rectify(frame)
+        ink = self.binarise(board)
+        return VisionResult(to_canvas(ink), board, ink, seen, reused)
+
+
+def to_canvas(ink: np.ndarray) -> np.ndarray:
+    """280x280 binary ink -> 28x28 float32 coverage in [0, 1] (INTER_AREA, the contract's resample)."""
+    img = cv2.resize(ink.astype(np.float32), (CANVAS, CANVAS), interpolation=cv2.INTER_AREA)
+    return np.clip(img, 0.0, 1.0).astype(np.float32)
