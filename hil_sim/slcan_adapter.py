@@ -146,7 +146,7 @@ class SlcanAdapter:
                 return self._bel()
             data = b""
         else:
-            if len(payload) != 2 * dlc or not _is_hex(payload):
+            if len(payload) != 2 * dlc or (payload and not _is_hex(payload)):
                 return self._bel()
             data = bytes.fromhex(payload)
         msg = can.Message(arbitration_id=arb_id, is_extended_id=extended, is_remote_frame=remote, dlc=dlc,
