@@ -1,0 +1,94 @@
+"""The ONNX policy loader: metadata validation with clear errors, seeded sampling, one GRU step in onnxruntime."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime import policy as P
+from runtime.digits import K_PER_DIGIT
+
+onnx = pytest.importorskip("onnx")
+from onnx import TensorProto, helper, numpy_helper  # noqa: E402
+
+
+def write_step_model(path: Path, digit: int, seed: int = 0, meta_over: dict | None = None) -> Path:
+    """A real ONNX graph with the artifact's signature: mean = sigmoid(xW + hU + b), h_out = tanh(xA + hB)."""
+    rng = np.random.default_rng(seed)
+    inits = [numpy_helper.from_array(a.astype(np.float32), n) for n, a in (
+        ("W", rng.normal(0, 0.05, (784, 3))), ("U", rng.normal(0, 0.3, (28, 3))), ("b", rng.normal(0, 0.5, (3,))),
+        ("A", rng.normal(0, 0.05, (784, 28))), ("B", rng.normal(0, 0.3, (28, 28))))]
+    nodes = [helper.make_node("MatMul", ["image", "W"], ["xw"]), helper.make_node("MatMul", ["h", "U"], ["hu"]),
+             helper.make_node("Add", ["xw", "hu"], ["s0"]), helper.make_node("Add", ["s0", "b"], ["s1"]),
+             helper.make_node("Sigmoid", ["s1"], ["mean"]),
+             helper.make_node("MatMul", ["image", "A"], ["xa"]), helper.make_node("MatMul", ["h", "B"], ["hb"]),
+             helper.make_node("Add", ["xa", "hb"], ["s2"]), helper.make_node("Tanh", ["s2"], ["h_out"])]
+    g = helper.make_graph(nodes, "gru_step",
+                          [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 784]),
+                           helper.make_tensor_value_info("h", TensorProto.FLOAT, [1, 28])],
+                          [helper.make_tensor_value_info("mean", TensorProto.FLOAT, [1, 3]),
+                           helper.make_tensor_value_info("h_out", TensorProto.FLOAT, [1, 28])], inits)
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    m.ir_version = 8
+    meta = {"format_version": "1", "digit": str(digit), "k": str(K_PER_DIGIT[digit]), "T": json.dumps([28, 28, 5]),
+            "h0_mean": json.dumps([0.0] * 28), "h0_std": json.dumps([0.1] * 28),
+            "point_std": json.dumps([0.02, 0.02, 0.05]),
+            "pen": json.dumps({"contact_z": 4.0, "width_at_contact_px": 1.0, "width_at_zero_px": 3.2}),
+            "fitness": "-0.5", "versions": json.dumps({"cal-robot": "test"})}
+    meta.update(meta_over or {})
+    for k, v in meta.items():
+        if v is not None:
+            helper.set_model_props(m, {**{p.key: p.value for p in m.metadata_props}, k: v})
+    onnx.checker.check_model(m)
+    onnx.save(m, str(path))
+    return path
+
+
+def test_loads_and_steps_and_samples_reproducibly(tmp_path: Path) -> None:
+    write_step_model(tmp_path / "digit_3.onnx", 3)
+    pol = P.load_policy(tmp_path, 3)
+    assert pol.k == 7 and pol.digit == 3
+    runs = []
+    for _ in range(2):
+        rng = np.random.default_rng(123)
+        h = pol.initial_hidden(rng)
+        img = np.zeros((28, 28), np.float32)
+        pts = []
+        for _ in range(pol.k):
+            mean, h = pol.step(img, h)
+            assert mean.shape == (3,) and ((mean >= 0) & (mean <= 1)).all()
+            pts.append(pol.sample_point(mean, rng))
+        runs.append(np.array(pts))
+    assert np.array_equal(runs[0], runs[1])
+    q = runs[0]
+    assert (q[:, :2] >= 0).all() and (q[:, :2] <= 28).all() and (q[:, 2] >= 0).all() and (q[:, 2] <= 5).all()
+    other = np.random.default_rng(124)
+    assert not np.array_equal(pol.sample_point(mean, other), pol.sample_point(mean, np.random.default_rng(123)))
+
+
+def test_missing_model_names_the_digit_and_file(tmp_path: Path) -> None:
+    with pytest.raises(P.ModelError, match=r"no model for digit 4: .*digit_4.onnx"):
+        P.load_policy(tmp_path, 4)
+
+
+@pytest.mark.parametrize("over, msg", [
+    ({"format_version": "2"}, "format_version '2'"),
+    ({"k": "9"}, "needs k=7"),
+    ({"digit": "5"}, "file is for digit 3 but the model says digit 5"),
+    ({"h0_mean": json.dumps([0.0] * 5)}, "'h0_mean' must be 28"),
+    ({"point_std": None}, "no 'point_std'"),
+])
+def test_bad_metadata_is_refused_with_file_and_field(tmp_path: Path, over, msg) -> None:
+    write_step_model(tmp_path / "digit_3.onnx", 3, meta_over=over)
+    with pytest.raises(P.ModelError, match=msg) as ei:
+        P.load_policy(tmp_path, 3)
+    assert "digit_3.onnx" in str(ei.value)
+
+
+def test_corrupt_file_is_a_model_error(tmp_path: Path) -> None:
+    (tmp_path / "digit_1.onnx").write_bytes(b"not an onnx file")
+    with pytest.raises(P.ModelError, match="cannot load"):
+        P.load_policy(tmp_path, 1)

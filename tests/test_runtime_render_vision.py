@@ -1,0 +1,102 @@
+"""Coverage renderer and the camera -> 28x28 pipeline on synthetic perspective frames (real OpenCV, real ArUco)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from firmware_proto.profile import load_profile
+from runtime import vision
+from runtime.render import CoverageCanvas, render_trajectory
+
+PROFILE = load_profile()
+BOX = PROFILE.box
+PEN = PROFILE.pen
+TRAJ = np.array([[6, 5, 5], [21, 6, 1.0], [14, 15, 2.0], [21, 23, 0.5], [7, 22, 3.5], [10, 10, 4.5], [8, 12, 0.0]])
+
+
+def test_single_segment_area_matches_capsule_area() -> None:
+    c = CoverageCanvas(PEN)
+    z = 1.0
+    w = PEN.width_px(z)
+    c.add_segment((6.0, 10.0), (20.0, 12.0), z)
+    length = float(np.hypot(14.0, 2.0))
+    expected = length * w + np.pi * (w / 2) ** 2
+    assert c.image().sum() == pytest.approx(expected, rel=0.03)
+
+
+def test_pen_up_segment_leaves_no_ink_and_first_point_only_places() -> None:
+    img = render_trajectory(np.array([[3, 3, 0.0], [20, 20, PEN.contact_z]]), PEN)
+    assert img.sum() == 0.0
+    img2 = render_trajectory(np.array([[3, 3, 5.0], [20, 20, 0.0]]), PEN)
+    assert img2[3, 3] > 0.5 and img2[20, 20] > 0.5 and img2.max() <= 1.0
+
+
+def test_renderer_agrees_with_trainer_data_rasteriser() -> None:
+    # trainer/data/render.py is the trainer's own rasteriser of the same contract quantity
+    tr = pytest.importorskip("trainer.data.render")
+    ours = render_trajectory(TRAJ, PEN, supersample=4)
+    theirs = tr.render_points(TRAJ, PEN.width_px, supersample=4)
+    assert np.abs(ours - theirs).max() < 1e-6
+
+
+def _synthetic_frame(board_ink: np.ndarray, px_per_mm: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+    """A top-down board image (markers + ink) warped by a perspective homography like a tilted webcam."""
+    layout = vision.marker_layout_mm(BOX)
+    allc = np.concatenate(list(layout.values()))
+    x0, y1 = allc[:, 0].min() - 15, allc[:, 1].max() + 15
+    w = int((allc[:, 0].max() + 15 - x0) * px_per_mm)
+    h = int((y1 - allc[:, 1].min() + 15) * px_per_mm)
+
+    def to_px(bx, by):
+        return (bx - x0) * px_per_mm, (y1 - by) * px_per_mm
+
+    img = np.full((h, w), 235, np.uint8)
+    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, BOX.marker_dict))
+    for mid, c in layout.items():
+        tl = np.array(to_px(*c[0]))
+        side = int(round(BOX.marker_size_mm * px_per_mm))
+        m = cv2.aruco.generateImageMarker(d, mid, side)
+        r, cc = int(round(tl[1])), int(round(tl[0]))
+        img[r:r + side, cc:cc + side] = m
+    # paste the 280x280 ink mask into the box region
+    bx0, by0 = to_px(*BOX.paper_to_board(0, 0))
+    bx1, by1 = to_px(*BOX.paper_to_board(28, 28))
+    ink = cv2.resize(board_ink.astype(np.uint8), (int(round(bx1 - bx0)), int(round(by1 - by0))),
+                     interpolation=cv2.INTER_NEAREST).astype(bool)
+    sub = img[int(round(by0)):int(round(by0)) + ink.shape[0], int(round(bx0)):int(round(bx0)) + ink.shape[1]]
+    sub[ink] = 30
+    # white margin so the outer markers have a quiet zone, then a perspective tilt
+    src = np.float32([[0, 0], [w, 0], [w, h], [0, h]])
+    dst = np.float32([[60, 40], [w - 20, 70], [w + 10, h + 30], [30, h + 10]])
+    H = cv2.getPerspectiveTransform(src, dst)
+    frame = cv2.warpPerspective(img, H, (w + 60, h + 80), flags=cv2.INTER_LINEAR, borderValue=235)
+    return cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR), H
+
+
+def test_vision_recovers_rendered_ink_through_perspective() -> None:
+    canvas = CoverageCanvas(PEN)
+    for i in range(1, len(TRAJ)):
+        canvas.add_segment(TRAJ[i - 1, :2], TRAJ[i, :2], TRAJ[i, 2])
+    frame, _ = _synthetic_frame(canvas.mask)
+    bv = vision.BoardVision(BOX)
+    res = bv.process(frame)
+    assert res.markers_seen == (0, 1, 2, 3)
+    assert res.image.shape == (28, 28) and res.image.dtype == np.float32
+    ref = canvas.image()
+    corr = np.corrcoef(res.image.ravel(), ref.ravel())[0, 1]
+    assert corr > 0.95, corr
+    assert abs(res.image.sum() - ref.sum()) / ref.sum() < 0.1
+
+
+def test_blank_board_is_blank_and_hidden_markers_reuse_last_homography() -> None:
+    frame, _ = _synthetic_frame(np.zeros((280, 280), bool))
+    bv = vision.BoardVision(BOX)
+    assert bv.process(frame).image.max() == 0.0
+    grey = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+    blank = np.full_like(grey, 235)
+    res = bv.process(blank)
+    assert res.reused_homography and res.markers_seen == ()
+    with pytest.raises(vision.VisionError, match="markers not found"):
+        vision.BoardVision(BOX).process(blank)
