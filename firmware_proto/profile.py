@@ -164,6 +164,11 @@ def load_profile(path: str | Path | None = None) -> DeviceProfile:
                   float(spec["home_deg"]))
         if not j.min_deg < j.max_deg or not j.within(j.home_deg):
             raise ProfileError(f"device profile: joint {name} limits/home inconsistent")
+        from firmware_proto.control_table import deg_to_ticks  # late: control_table imports this module
+
+        if not 0 <= deg_to_ticks(j.min_deg) < deg_to_ticks(j.max_deg) <= 4095:
+            raise ProfileError(f"device profile: joint {name} limits {j.min_deg}..{j.max_deg} deg fall outside the "
+                               "servo's tick range (-180 .. +179.9 deg); narrow them")
         return j
 
     dev, links, box, pen, cam = (_req(raw, k, "root") for k in ("device", "links", "writing_box", "pen", "camera"))

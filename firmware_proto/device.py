@@ -1,0 +1,470 @@
+"""ControlTableDevice: the pure protocol state machine of the bridge and its three servos.
+
+`feed(host_bytes) -> reply_bytes` accepts any chunking (a StreamDecoder inside), answers every
+Protocol 2.0 instruction for ids 1..3 (XL430 tables) and the bridge id (200), and calls the hooks
+the emulator registers when a goal, torque, e-stop, reboot or any write is applied. It does no I/O
+and keeps no clock of its own beyond the `now_s` it is given (default: time.monotonic), which the
+watchdog uses. Status return delay is ignored: replies are immediate.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from firmware_proto.control_table import (
+    DEVICE_MANAGED_BITS,
+    Access,
+    ControlTable,
+    Field,
+    StatusWord,
+    bridge_table,
+    servo_table,
+)
+from firmware_proto.packet import (
+    ALERT_BIT,
+    BROADCAST_ID,
+    HEADER,
+    Action,
+    BulkRead,
+    BulkWrite,
+    FactoryReset,
+    FastSyncRead,
+    Packet,
+    Ping,
+    Read,
+    Reboot,
+    RegWrite,
+    Status,
+    StatusError,
+    SyncRead,
+    SyncWrite,
+    UnknownInstruction,
+    Write,
+    crc16,
+    encode,
+)
+from firmware_proto.profile import DeviceProfile
+from firmware_proto.stream import StreamDecoder
+
+GoalHook = Callable[[int, int], None]  # (id, goal ticks)
+TorqueHook = Callable[[int, bool], None]  # (id, enabled)
+EstopHook = Callable[[bool], None]  # latched?
+RebootHook = Callable[[int], None]  # id
+WriteHook = Callable[[int, str, "int | str"], None]  # (id, field name, new value) for every applied field
+
+
+class WriteRejected(Exception):
+    def __init__(self, code: StatusError, why: str) -> None:
+        super().__init__(why)
+        self.code = code
+
+
+@dataclass
+class Unit:
+    """One addressable id: its table layout and its memory."""
+
+    role: str  # "shoulder", "elbow", "pen" or "bridge"
+    table: ControlTable
+    mem: bytearray
+    pending: list[tuple[int, bytes]] | None = None  # registered (REG_WRITE) write waiting for ACTION
+    internal: dict[str, int] = field(default_factory=dict)
+
+    def get(self, name: str) -> int | str:
+        f = self.table.by_name.get(name) or self.table[name]
+        if f.ascii:
+            return f.decode(self.mem[f.address:f.end])
+        return int.from_bytes(self.mem[f.address:f.end], "little", signed=f.signed)
+
+    def put(self, f: Field, value: int | str) -> None:
+        self.mem[f.address:f.end] = f.encode(value)
+
+
+class ControlTableDevice:
+    def __init__(
+        self,
+        profile: DeviceProfile,
+        *,
+        on_goal: GoalHook | None = None,
+        on_torque: TorqueHook | None = None,
+        on_estop: EstopHook | None = None,
+        on_reboot: RebootHook | None = None,
+        on_write: WriteHook | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.profile = profile
+        self.on_goal = on_goal
+        self.on_torque = on_torque
+        self.on_estop = on_estop
+        self.on_reboot = on_reboot
+        self.on_write = on_write
+        self.on_watchdog: Callable[[], None] | None = None
+        self._clock = clock
+        self._decoder = StreamDecoder()
+        self.units: dict[int, Unit] = {}
+        for joint, role in ((profile.shoulder, "shoulder"), (profile.elbow, "elbow"), (profile.pen_joint, "pen")):
+            t = servo_table(profile, joint)
+            self.units[joint.id] = Unit(role, t, t.defaults())
+        bt = bridge_table(profile)
+        self.bridge_id = profile.bridge_id
+        self.units[self.bridge_id] = Unit("bridge", bt, bt.defaults())
+        self._last_rx = self._now = clock()
+        self._rekey: list[tuple[int, int]] = []
+        self.packets_handled = 0
+
+    # ------------------------------------------------------------------ emulator side
+
+    @property
+    def decoder(self) -> StreamDecoder:
+        return self._decoder
+
+    @property
+    def ids(self) -> tuple[int, ...]:
+        return tuple(sorted(self.units))
+
+    def unit(self, dev_id: int) -> Unit:
+        try:
+            return self.units[dev_id]
+        except KeyError:
+            raise KeyError(f"no device id {dev_id}; ids are {self.ids}") from None
+
+    def id_of(self, role: str) -> int:
+        for i, u in self.units.items():
+            if u.role == role:
+                return i
+        raise KeyError(f"no unit with role {role}")
+
+    def get(self, dev_id: int, name: str) -> int | str:
+        if dev_id == self.bridge_id and name == "status_word":
+            return self._status_word()
+        return self.unit(dev_id).get(name)
+
+    def set_internal(self, dev_id: int, name: str, value: int | str) -> None:
+        """Write a measured/internal value (present_*, moving, camera_url, status bits...) bypassing access rules."""
+        u = self.unit(dev_id)
+        u.put(u.table[name], value)
+
+    @property
+    def estop_latched(self) -> bool:
+        return bool(self.units[self.bridge_id].get("estop"))
+
+    def servo_ids(self) -> list[int]:
+        return [i for i, u in self.units.items() if u.role != "bridge"]
+
+    def tick(self, now_s: float | None = None) -> None:
+        """Run the bridge watchdog: torque off if the host has been silent too long with torque on."""
+        now = self._clock() if now_s is None else now_s
+        b = self.units[self.bridge_id]
+        timeout_ms = int(b.get("watchdog_timeout"))
+        if timeout_ms == 0 or (now - self._last_rx) * 1000.0 <= timeout_ms:
+            return
+        if any(self.units[i].get("torque_enable") for i in self.servo_ids()):
+            self._all_torque_off()
+            b.internal["watchdog"] = 1
+            if self.on_watchdog:
+                self.on_watchdog()
+
+    # ------------------------------------------------------------------ host side
+
+    def feed(self, data: bytes, now_s: float | None = None) -> bytes:
+        """Host bytes in (any chunking), reply bytes out."""
+        pkts = self._decoder.feed(data)
+        if not pkts:
+            return b""
+        now = self._clock() if now_s is None else now_s
+        self._now = now
+        out = bytearray()
+        for p in pkts:
+            if isinstance(p, Status):
+                continue  # another device's reply on a shared bus
+            self._last_rx = now
+            self.packets_handled += 1
+            out += self.handle(p)
+        return bytes(out)
+
+    def handle(self, p: Packet) -> bytes:
+        """Answer one decoded instruction packet."""
+        reply = self._dispatch(p)
+        while self._rekey:
+            old, new = self._rekey.pop(0)
+            if old in self.units and new not in self.units:
+                self.units[new] = self.units.pop(old)
+        return reply
+
+    def _dispatch(self, p: Packet) -> bytes:
+        if isinstance(p, Ping):
+            if p.id == BROADCAST_ID:
+                return b"".join(self._ping_reply(i) for i in self.ids)
+            return self._ping_reply(p.id) if p.id in self.units else b""
+        if isinstance(p, UnknownInstruction):
+            return self._reply(p.id, StatusError.INSTRUCTION, level=0) if p.id in self.units else b""
+        if isinstance(p, FastSyncRead):
+            return self._fast_sync_read(p)
+        if isinstance(p, SyncRead):
+            return b"".join(self._read_reply(i, p.address, p.length) for i in p.ids if i in self.units)
+        if isinstance(p, BulkRead):
+            return b"".join(self._read_reply(i, a, n) for i, a, n in p.items if i in self.units)
+        if isinstance(p, SyncWrite):
+            for i, d in p.data.items():
+                if i in self.units:
+                    self._try_write(i, p.address, d)
+            return b""
+        if isinstance(p, BulkWrite):
+            for i, a, d in p.items:
+                if i in self.units:
+                    self._try_write(i, a, d)
+            return b""
+        targets = self.ids if p.id == BROADCAST_ID else ((p.id,) if p.id in self.units else ())
+        out = bytearray()
+        for i in targets:
+            r = self._handle_one(i, p)
+            if p.id != BROADCAST_ID:
+                out += r
+        return bytes(out)
+
+    # ------------------------------------------------------------------ instruction handlers
+
+    def _handle_one(self, i: int, p: Packet) -> bytes:
+        u = self.units[i]
+        if isinstance(p, Read):
+            return self._read_reply(i, p.address, p.length)
+        if isinstance(p, RegWrite):
+            try:
+                self._check_write(u, p.address, p.data)
+            except WriteRejected as e:
+                return self._reply(i, e.code)
+            u.pending = [(p.address, p.data)]
+            if "registered_instruction" in u.table:
+                u.put(u.table["registered_instruction"], 1)
+            return self._reply(i, StatusError.NONE)
+        if isinstance(p, Write):
+            return self._reply(i, self._try_write(i, p.address, p.data))
+        if isinstance(p, Action):
+            if not u.pending:
+                return self._reply(i, StatusError.INSTRUCTION)
+            pending, u.pending = u.pending, None
+            if "registered_instruction" in u.table:
+                u.put(u.table["registered_instruction"], 0)
+            code = StatusError.NONE
+            for a, d in pending:
+                code = self._try_write(i, a, d) or code
+            return self._reply(i, code)
+        if isinstance(p, Reboot):
+            reply = self._reply(i, StatusError.NONE)
+            self._reboot(i, keep_eeprom=True)
+            return reply
+        if isinstance(p, FactoryReset):
+            if p.option not in (0x01, 0x02, 0xFF):
+                return self._reply(i, StatusError.DATA_RANGE)
+            if u.role != "bridge" and u.get("torque_enable"):
+                return self._reply(i, StatusError.ACCESS)
+            reply = self._reply(i, StatusError.NONE)
+            keep = {0x01: ("id",), 0x02: ("id", "baud_rate"), 0xFF: ()}[p.option]
+            saved = {k: u.get(k) for k in keep if k in u.table}
+            self._reboot(i, keep_eeprom=False)
+            for k, v in saved.items():
+                u.put(u.table[k], v)
+            return reply
+        return self._reply(i, StatusError.INSTRUCTION)
+
+    def _ping_reply(self, i: int) -> bytes:
+        u = self.units[i]
+        data = u.table["model_number"].encode(u.get("model_number")) + bytes((int(u.get("firmware_version")),))
+        return self._reply(i, StatusError.NONE, data, level=0)
+
+    def _read_bytes(self, i: int, addr: int, n: int) -> bytes:
+        u = self.units[i]
+        rt = u.table.by_name["realtime_tick"]
+        if addr < rt.end and addr + n > rt.address:
+            u.put(rt, int(self._now * 1000) & 0x7FFF)
+        if i == self.bridge_id and addr < 182 and addr + n > 180:
+            u.put(u.table["status_word"], self._status_word())
+        return bytes(u.mem[addr:addr + n])
+
+    def _read_reply(self, i: int, addr: int, n: int) -> bytes:
+        u = self.units[i]
+        if addr + n > u.table.size:
+            return self._reply(i, StatusError.ACCESS, level=1)
+        return self._reply(i, StatusError.NONE, self._read_bytes(i, addr, n), level=1)
+
+    def _fast_sync_read(self, p: FastSyncRead) -> bytes:
+        # One status packet from the broadcast id: per device error, id, data, then a CRC over the packet
+        # so far (the last device's CRC is the packet CRC). Not byte-stuffed, as dynamixel-sdk reads it.
+        ids = [i for i in p.ids if i in self.units]
+        if not ids:
+            return b""
+        length = 1 + len(ids) * (p.length + 4)
+        pkt = bytearray(HEADER + bytes((BROADCAST_ID, length & 0xFF, length >> 8, 0x55)))
+        for i in ids:
+            u = self.units[i]
+            ok = p.address + p.length <= u.table.size
+            err = self._error_byte(i, StatusError.NONE if ok else StatusError.ACCESS)
+            pkt += bytes((err, i)) + (self._read_bytes(i, p.address, p.length) if ok else bytes(p.length))
+            pkt += crc16(pkt).to_bytes(2, "little")
+        return bytes(pkt)
+
+    def _error_byte(self, i: int, code: int) -> int:
+        u = self.units[i]
+        alert = False
+        if u.role == "bridge":
+            alert = self.estop_latched or bool(u.internal.get("watchdog"))
+        elif u.get("hardware_error_status"):
+            alert = True
+        return int(code) | (ALERT_BIT if alert else 0)
+
+    def _reply(self, i: int, code: int, data: bytes = b"", level: int = 2) -> bytes:
+        """Status packet from id i, unless its status_return_level suppresses this kind of reply."""
+        u = self.units[i]
+        if "status_return_level" in u.table and u.get("status_return_level") < level:
+            return b""
+        return encode(Status(i, self._error_byte(i, code), data))
+
+    # ------------------------------------------------------------------ writes
+
+    def _spans(self, u: Unit, addr: int, data: bytes) -> list[tuple[Field, int | str]]:
+        t = u.table
+        end = addr + len(data)
+        if not data or end > t.size:
+            raise WriteRejected(StatusError.ACCESS, f"write {addr}..{end} outside the table (size {t.size})")
+        out = []
+        a = addr
+        while a < end:
+            f = t.field_at(a)
+            if f is None:
+                raise WriteRejected(StatusError.ACCESS, f"address {a} is not defined")
+            if f.address != a or f.end > end:
+                raise WriteRejected(StatusError.DATA_LENGTH, f"write covers part of {f.name}")
+            out.append((f, f.decode(data[a - addr:f.end - addr])))
+            a = f.end
+        return out
+
+    def _check_write(self, u: Unit, addr: int, data: bytes) -> list[tuple[Field, int | str]]:
+        spans = self._spans(u, addr, data)
+        new = {f.name: v for f, v in spans}
+        torque_on = u.role != "bridge" and bool(u.get("torque_enable"))
+        for f, v in spans:
+            if f.access is Access.R:
+                raise WriteRejected(StatusError.ACCESS, f"{f.name} is read-only")
+            if f.access is Access.EEPROM and torque_on:
+                raise WriteRejected(StatusError.ACCESS, f"{f.name} is EEPROM; turn torque off first")
+            if not f.in_range(v):
+                raise WriteRejected(StatusError.DATA_RANGE, f"{f.name}={v} outside {f.range_text()}")
+        if u.role == "bridge":
+            return spans
+
+        def cur(name: str) -> int:
+            return int(new[name]) if name in new else int(u.get(name))
+
+        if ("min_position_limit" in new or "max_position_limit" in new) and cur("min_position_limit") > cur(
+                "max_position_limit"):
+            raise WriteRejected(StatusError.DATA_LIMIT, "min_position_limit above max_position_limit")
+        if "goal_position" in new and not cur("min_position_limit") <= new["goal_position"] <= cur(
+                "max_position_limit"):
+            raise WriteRejected(StatusError.DATA_LIMIT, "goal_position outside the position limits")
+        if "goal_velocity" in new and abs(new["goal_velocity"]) > cur("velocity_limit"):
+            raise WriteRejected(StatusError.DATA_LIMIT, "goal_velocity beyond velocity_limit")
+        if "goal_pwm" in new and abs(new["goal_pwm"]) > cur("pwm_limit"):
+            raise WriteRejected(StatusError.DATA_LIMIT, "goal_pwm beyond pwm_limit")
+        if "id" in new and new["id"] != u.get("id") and new["id"] in self.units:
+            raise WriteRejected(StatusError.DATA_RANGE, f"id {new['id']} is already taken")
+        if new.get("torque_enable") == 1 and self.estop_latched:
+            raise WriteRejected(StatusError.RESULT_FAIL, "e-stop latched; write bridge estop=0 first")
+        return spans
+
+    def _try_write(self, i: int, addr: int, data: bytes) -> StatusError:
+        u = self.units[i]
+        try:
+            spans = self._check_write(u, addr, data)
+        except WriteRejected as e:
+            if u.role != "bridge" and u.table.field_at(addr) is u.table["goal_position"]:
+                self._count("setpoints_rejected")
+                self.units[self.bridge_id].internal["limit_reject"] = 1
+            return e.code
+        for f, v in spans:
+            self._apply(i, u, f, v)
+        return StatusError.NONE
+
+    def _count(self, name: str) -> None:
+        b = self.units[self.bridge_id]
+        b.put(b.table[name], (int(b.get(name)) + 1) & 0xFFFFFFFF)
+
+    def _apply(self, i: int, u: Unit, f: Field, v: int | str) -> None:
+        old = u.get(f.name)
+        u.put(f, v)
+        if f.name == "id" and v != i:
+            self._rekey.append((i, int(v)))  # after the reply, which still comes from the old id
+        if u.role == "bridge":
+            if f.name == "estop" and v == 1:
+                self._all_torque_off()
+            if f.name == "estop" and v != old and self.on_estop:
+                self.on_estop(bool(v))
+        else:
+            if f.name == "goal_position":
+                self._count("setpoints_accepted")
+                self.units[self.bridge_id].internal["limit_reject"] = 0
+                if self.on_goal:
+                    self.on_goal(i, int(v))
+            if f.name == "torque_enable":
+                if v:
+                    self.units[self.bridge_id].internal["watchdog"] = 0
+                if v != old and self.on_torque:
+                    self.on_torque(i, bool(v))
+        if self.on_write:
+            self.on_write(i, f.name, v)
+
+    def _all_torque_off(self) -> None:
+        for i in self.servo_ids():
+            u = self.units[i]
+            if u.get("torque_enable"):
+                u.put(u.table["torque_enable"], 0)
+                if self.on_torque:
+                    self.on_torque(i, False)
+
+    def _reboot(self, i: int, keep_eeprom: bool) -> None:
+        u = self.units[i]
+        fresh = u.table.defaults()
+        was_on = u.role != "bridge" and bool(u.get("torque_enable"))
+        if keep_eeprom and u.role != "bridge":
+            ram_start = u.table["torque_enable"].address
+            fresh[:ram_start] = u.mem[:ram_start]
+        # measured values belong to the physical world, not the firmware: keep them
+        for f in u.table.fields:
+            if f.name.startswith("present_") or f.name in ("camera_url", "moving", "moving_status"):
+                fresh[f.address:f.end] = u.mem[f.address:f.end]
+        if u.role != "bridge":
+            pos = u.get("present_position")
+            lo, hi = int(u.get("min_position_limit")), int(u.get("max_position_limit"))
+            fresh[116:120] = int(min(max(int(pos), lo), hi)).to_bytes(4, "little", signed=True)
+        u.mem[:] = fresh
+        u.pending = None
+        u.internal.clear()
+        new_id = int(u.get("id"))
+        if new_id != i and new_id not in self.units:
+            self.units[new_id] = self.units.pop(i)
+            i = new_id
+        if was_on and self.on_torque:
+            self.on_torque(i, False)
+        if u.role == "bridge" and self.on_estop:
+            self.on_estop(False)
+        if self.on_reboot:
+            self.on_reboot(i)
+
+    def _status_word(self) -> int:
+        b = self.units[self.bridge_id]
+        servos = [self.units[i] for i in self.servo_ids()]
+        bits = StatusWord.READY
+        if servos and all(s.get("torque_enable") for s in servos):
+            bits |= StatusWord.TORQUE_ON
+        if any(s.get("moving") for s in servos):
+            bits |= StatusWord.MOVING
+        if self.estop_latched:
+            bits |= StatusWord.ESTOP
+        if b.internal.get("watchdog"):
+            bits |= StatusWord.WATCHDOG
+        if any(s.get("hardware_error_status") for s in servos):
+            bits |= StatusWord.HW_ERROR
+        if b.internal.get("limit_reject"):
+            bits |= StatusWord.LIMIT_REJECT
+        stored = int(b.get("status_word"))
+        return (stored & ~int(DEVICE_MANAGED_BITS) & 0xFFFF) | int(bits)

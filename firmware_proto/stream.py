@@ -1,0 +1,128 @@
+"""Streaming Protocol 2.0 decoder: bytes in any chunking -> valid packets + counted, typed errors.
+
+Resynchronisation rules (why no valid frame is lost behind garbage):
+- a candidate starts at every FF FF FD 00; on a bad id/length or CRC the decoder drops one
+  byte and searches again, so a valid header inside a rejected candidate is still found;
+- while a candidate waits for its announced length, a second header inside it (anywhere a
+  stuffed body cannot hold one) ends the candidate at once, so a garbage header with a huge
+  length cannot swallow the frames after it;
+- memory is bounded: with no header pending only the last 3 bytes are kept; a pending
+  candidate never exceeds 7 + MAX_LENGTH bytes.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable, Iterator
+from enum import StrEnum
+
+from firmware_proto.packet import HEADER, MAX_LENGTH, Packet, PacketError, crc16, parse_body, stuff, unstuff, valid_id
+
+
+class DecodeError(StrEnum):
+    GARBAGE = "garbage"  # bytes outside any frame (counted in bytes, in `garbage_bytes`)
+    BAD_HEADER = "bad_header"  # header followed by an impossible id or length
+    CRC = "crc"  # complete candidate with a wrong CRC
+    INTERRUPTED = "interrupted"  # a new header appeared inside a candidate (truncated frame)
+    BAD_STUFFING = "bad_stuffing"  # CRC ok but FF FF FD in the body not followed by FD
+    MALFORMED = "malformed"  # CRC ok but not a packet (status without error byte)
+    TRUNCATED = "truncated"  # stream ended (flush) inside a candidate
+
+
+class StreamDecoder:
+    """Feed bytes with `feed(chunk)`; get the packets completed by that chunk."""
+
+    def __init__(self, on_error: Callable[[DecodeError, bytes], None] | None = None) -> None:
+        self._buf = bytearray()
+        self.errors: Counter[DecodeError] = Counter()
+        self.garbage_bytes = 0
+        self.frames = 0
+        self._on_error = on_error
+
+    @property
+    def buffered(self) -> int:
+        return len(self._buf)
+
+    def _err(self, kind: DecodeError, data: bytes | bytearray = b"") -> None:
+        self.errors[kind] += 1
+        if self._on_error is not None:
+            self._on_error(kind, bytes(data))
+
+    def _garbage(self, n: int) -> None:
+        if n > 0:
+            self.garbage_bytes += n
+            self.errors[DecodeError.GARBAGE] += n
+
+    def feed(self, data: bytes | bytearray | memoryview) -> list[Packet]:
+        buf = self._buf
+        buf += data
+        out: list[Packet] = []
+        pos = 0
+        n = len(buf)
+        while True:
+            i = buf.find(HEADER, pos)
+            if i < 0:
+                keep = max(pos, n - 3)  # a header may be split across chunks
+                self._garbage(keep - pos)
+                pos = keep
+                break
+            self._garbage(i - pos)
+            pos = i
+            if n - i < 7:
+                break
+            dev_id = buf[i + 4]
+            length = buf[i + 5] | (buf[i + 6] << 8)
+            if not valid_id(dev_id) or length < 3 or length > MAX_LENGTH:
+                self._err(DecodeError.BAD_HEADER, buf[i:i + 7])
+                self._garbage(1)
+                pos = i + 1
+                continue
+            total = 7 + length
+            # A header may legally start only at offset total-4 (body ends FF FF, CRC = 0x00FD).
+            j = buf.find(HEADER, i + 1, min(n, i + total - 1))
+            if j >= 0:
+                self._err(DecodeError.INTERRUPTED, buf[i:j])
+                self._garbage(j - i)
+                pos = j
+                continue
+            if n - i < total:
+                break
+            end = i + total
+            if crc16(memoryview(buf)[i:end - 2]) != (buf[end - 2] | (buf[end - 1] << 8)):
+                self._err(DecodeError.CRC, buf[i:end])
+                self._garbage(1)
+                pos = i + 1
+                continue
+            body = bytes(buf[i + 7:end - 2])
+            if b"\xff\xff\xfd" in body:
+                raw, body = body, unstuff(body)
+                if stuff(body) != raw:
+                    self._err(DecodeError.BAD_STUFFING, buf[i:end])
+                    pos = end
+                    continue
+            try:
+                pkt = parse_body(dev_id, body)
+            except PacketError:
+                self._err(DecodeError.MALFORMED, buf[i:end])
+                pos = end
+                continue
+            out.append(pkt)
+            self.frames += 1
+            pos = end
+        if pos:
+            del buf[:pos]
+        return out
+
+    def flush(self) -> None:
+        """End of stream: whatever is buffered is a truncated frame or garbage."""
+        if self._buf.startswith(HEADER):
+            self._err(DecodeError.TRUNCATED, self._buf)
+        self._garbage(len(self._buf))
+        self._buf.clear()
+
+    def iter_packets(self, chunks: Iterator[bytes]) -> Iterator[Packet]:
+        for c in chunks:
+            yield from self.feed(c)
+
+    def reset(self) -> None:
+        self._buf.clear()
