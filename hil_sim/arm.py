@@ -1,0 +1,331 @@
+"""The arm's physics: a pymunk two-link arm (top view) with position servos and a pen lift.
+
+Each joint is a hobby position servo: a motor rotor (the gear train's reflected inertia) pivots
+on the joint axis and drives the link through a backlash gap (a pymunk RotaryLimitJoint with
+the profile's backlash as its slack). The servo electronics read the *output* angle (the pot is
+on the output shaft) and apply a PD torque, clipped to the stall torque and to the motor's
+torque-speed line (which is what limits speed), and switched off inside the deadband. Gear
+friction is a zero-rate SimpleMotor with a small max force (pymunk's idiom for joint friction).
+End stops at the joint limits are RotaryLimitJoints, so a present position never leaves them.
+
+Units inside the space are SI (m, kg, s, N.m); the public API speaks degrees and board mm.
+The step is fixed at 1 kHz; nothing here is random, so a run is a pure function of its inputs.
+Per-step Python work is kept to a few attribute reads and writes through pymunk's cffi handles
+because the controller, not the solver, dominates the cost (SPIKE-NOTES).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import pymunk
+
+from firmware_proto.profile import DeviceProfile, Joint
+
+DT = 0.001  # s, the fixed physics step (1 kHz)
+N_JOINTS = 3  # shoulder, elbow, pen
+
+
+@dataclass(frozen=True)
+class MechParams:
+    """Masses and inertias the profile does not state: a small 3D-printed arm with hobby servos."""
+
+    upper_link_kg: float = 0.035
+    fore_link_kg: float = 0.025
+    elbow_servo_kg: float = 0.055  # MG996R carried at the elbow by the upper arm
+    tip_kg: float = 0.020  # pen holder + SG90 pen lift at the forearm's end
+    rotor_inertia: tuple[float, float, float] = (2.5e-4, 2.5e-4, 2.0e-5)  # reflected gear inertia, kg.m^2
+    pen_lever_inertia: float = 2.0e-5  # kg.m^2, the pen lift's horn + brush carriage
+    gear_friction_nm: tuple[float, float, float] = (0.015, 0.012, 0.002)  # Coulomb friction of each train
+    brush_stiffness_nm_per_unit: float = 0.01  # board pushes the pen servo back when z < contact_z
+
+
+def _rod_moment(mass: float, length: float, cog: float) -> float:
+    """Moment of a uniform rod [0, length] about the body's centre of gravity at `cog`."""
+    return mass * length * length / 12.0 + mass * (length / 2.0 - cog) ** 2
+
+
+class _Fast:
+    """cffi getters/setters of pymunk bodies; falls back to the public properties if absent."""
+
+    def __init__(self) -> None:
+        try:
+            from pymunk._chipmunk_cffi import lib
+
+            self.angle = lib.cpBodyGetAngle
+            self.omega = lib.cpBodyGetAngularVelocity
+            self.set_torque = lib.cpBodySetTorque
+            self.handle = lambda b: b._body
+            # the raw solver step: pymunk's wrapper adds bookkeeping for callbacks we do not use
+            self.space_stepper = lambda sp: (lambda dt, _h=sp._space, _s=lib.cpSpaceStep: _s(_h, dt))
+        except (ImportError, AttributeError):  # pragma: no cover - only on a different pymunk layout
+            self.angle = lambda b: b.angle
+            self.omega = lambda b: b.angular_velocity
+            self.set_torque = lambda b, t: setattr(b, "torque", t)
+            self.handle = lambda b: b
+            self.space_stepper = lambda sp: sp.step
+
+
+@dataclass
+class ServoGains:
+    """Per-joint servo parameters in SI, derived from the profile's servo model."""
+
+    kp: float
+    kd: float
+    stall: float
+    wmax: float  # rad/s
+    deadband: float  # rad, full width
+    backlash: float  # rad
+    lo: float  # rad, joint limits
+    hi: float
+
+    @classmethod
+    def of(cls, j: Joint) -> ServoGains:
+        s = j.servo
+        return cls(s.kp, s.kd, s.stall_torque_nm, math.radians(s.speed_dps), math.radians(s.deadband_deg),
+                   math.radians(s.backlash_deg), math.radians(j.min_deg), math.radians(j.max_deg))
+
+
+class ArmPhysics:
+    """Two-link arm + pen lift in one pymunk space, stepped at a fixed 1 kHz.
+
+    Inputs: `goal_deg[i]` (servo targets), `torque_on[i]`, `stalled[i]` (fault: joint jammed).
+    Outputs after each step: `angle_deg()`, `velocity_dps()`, `load[i]` (signed fraction of stall
+    torque), `tip_mm()` and `z()`. `steps` counts physics steps since power-on (time = steps * DT).
+    """
+
+    def __init__(self, profile: DeviceProfile, mech: MechParams | None = None) -> None:
+        self.profile = profile
+        self.mech = mech or MechParams()
+        self.gains = [ServoGains.of(j) for j in profile.joints]
+        self.steps = 0
+        self._down = False
+        self.goal_deg = [j.home_deg for j in profile.joints]
+        self.torque_on = [False, False, False]
+        self.load = [0.0, 0.0, 0.0]
+        self.stalled = [False, False, False]
+        self._stall_joints: list[pymunk.Constraint | None] = [None, None, None]
+        self._f = _Fast()
+        self._build()
+
+    # ---- construction -------------------------------------------------------------------
+    def _build(self) -> None:
+        p, m = self.profile, self.mech
+        l1, l2 = p.upper_mm / 1000.0, p.fore_mm / 1000.0
+        sp = self.space = pymunk.Space()
+        sp.iterations = 10
+        static = sp.static_body
+
+        # upper arm: rod + elbow servo at its end; body origin on the shoulder axis
+        m1 = m.upper_link_kg + m.elbow_servo_kg
+        c1 = (m.upper_link_kg * l1 / 2 + m.elbow_servo_kg * l1) / m1
+        i1 = _rod_moment(m.upper_link_kg, l1, c1) + m.elbow_servo_kg * (l1 - c1) ** 2
+        # forearm: rod + pen carriage at the tip; body origin on the elbow axis
+        m2 = m.fore_link_kg + m.tip_kg
+        c2 = (m.fore_link_kg * l2 / 2 + m.tip_kg * l2) / m2
+        i2 = _rod_moment(m.fore_link_kg, l2, c2) + m.tip_kg * (l2 - c2) ** 2
+
+        q1, q2 = math.radians(p.shoulder.home_deg), math.radians(p.elbow.home_deg)
+        up = self.upper = pymunk.Body(m1, i1)
+        up.center_of_gravity = (c1, 0.0)
+        up.angle = q1
+        fo = self.fore = pymunk.Body(m2, i2)
+        fo.center_of_gravity = (c2, 0.0)
+        fo.position = (l1 * math.cos(q1), l1 * math.sin(q1))
+        fo.angle = q1 + q2
+        # rotors: small discs on the joint axes carrying the gear train's reflected inertia
+        ri = m.rotor_inertia
+        rs = self.rotor_s = pymunk.Body(0.01, ri[0])
+        rs.angle = q1
+        re = self.rotor_e = pymunk.Body(0.01, ri[1])
+        re.position = fo.position
+        re.angle = q1 + q2
+        # pen lift: rotor + lever on their own axis (its plane is vertical; it shares no joint with the arm)
+        qp = math.radians(p.pen_joint.home_deg)
+        pen_axis = (0.5, 0.5)
+        rp = self.rotor_p = pymunk.Body(0.01, ri[2])
+        rp.position = pen_axis
+        rp.angle = qp
+        pl = self.pen_lever = pymunk.Body(0.01, m.pen_lever_inertia)
+        pl.position = pen_axis
+        pl.angle = qp
+        sp.add(up, fo, rs, re, rp, pl)
+
+        g = self.gains
+        fr = m.gear_friction_nm
+        cons: list[pymunk.Constraint] = [
+            pymunk.PivotJoint(static, up, (0, 0), (0, 0)),
+            pymunk.PivotJoint(up, fo, (l1, 0), (0, 0)),
+            # rotors and the pen lift need no pivots: only angular constraints act on them, so
+            # nothing can push them sideways (and four fewer constraints is a quarter of the solver)
+            # backlash: the output may turn +-backlash/2 relative to the rotor before the gears bite
+            pymunk.RotaryLimitJoint(rs, up, -g[0].backlash / 2, g[0].backlash / 2),
+            pymunk.RotaryLimitJoint(re, fo, -g[1].backlash / 2, g[1].backlash / 2),
+            pymunk.RotaryLimitJoint(rp, pl, -g[2].backlash / 2, g[2].backlash / 2),
+            # end stops at the joint limits (the shoulder's against the base, the elbow's against the upper arm)
+            pymunk.RotaryLimitJoint(static, up, g[0].lo, g[0].hi),
+            pymunk.RotaryLimitJoint(up, fo, g[1].lo, g[1].hi),
+            pymunk.RotaryLimitJoint(static, pl, g[2].lo, g[2].hi),
+        ]
+        for housing, rotor, f in ((static, rs, fr[0]), (up, re, fr[1]), (static, rp, fr[2])):
+            fm = pymunk.SimpleMotor(housing, rotor, 0.0)
+            fm.max_force = f
+            cons.append(fm)
+        for c in cons:
+            c.collide_bodies = False
+        sp.add(*cons)
+        f = self._f
+        self._h = [f.handle(b) for b in (up, fo, rs, re, rp, pl)]
+        self._space_step = f.space_stepper(sp)
+
+    # ---- stepping ------------------------------------------------------------------------
+    def step(self, n: int = 1, on_tip=None, on_lift=None) -> None:
+        """Advance n fixed steps.
+
+        `on_tip(x_mm, y_mm, z)` is called after each step in which the brush was below its contact
+        height (the only steps that can ink), so pen-up travel costs nothing extra; `on_lift()` once
+        when the brush leaves the board.
+        The servo law is inlined (see `servo_torque` for the readable version): a function call
+        per joint per step would cost more than the physics solver.
+        """
+        f = self._f
+        ga, gw, st = f.angle, f.omega, f.set_torque
+        hu, hf, hrs, hre, hrp, hpl = self._h
+        goal0, goal1, goal2 = (math.radians(d) for d in self.goal_deg)
+        d0, d1, d2 = self.torque_on  # a stalled joint still drives: it pushes against the jam
+        (kp0, kd0, s0, iw0, db0), (kp1, kd1, s1, iw1, db1), (kp2, kd2, s2, iw2, db2) = (
+            (g.kp, g.kd, g.stall, 1.0 / g.wmax, g.deadband * 0.5) for g in self.gains)
+        l1, l2 = self.profile.upper_mm, self.profile.fore_mm
+        kb = self.mech.brush_stiffness_nm_per_unit
+        pen = self.profile.pen_joint
+        pmin = math.radians(pen.min_deg)
+        z_per_rad = 5.0 / math.radians(pen.max_deg - pen.min_deg)
+        contact = pmin + self.profile.pen.contact_z / z_per_rad
+        space_step = self._space_step
+        cos, sin = math.cos, math.sin
+        t0 = t1 = t2 = 0.0
+        down = self._down
+        for _ in range(n):
+            a1 = ga(hu)
+            a12 = ga(hf)
+            ap = ga(hpl)
+            if d0:
+                e = goal0 - a1
+                if -db0 < e < db0:
+                    t0 = 0.0
+                else:
+                    w = gw(hu)
+                    t0 = kp0 * e - kd0 * w
+                    hi = s0 * (1.0 - w * iw0)
+                    lo = -s0 * (1.0 + w * iw0)
+                    t0 = (hi if hi < s0 else s0) if t0 > hi else ((lo if lo > -s0 else -s0) if t0 < lo else t0)
+                st(hrs, t0)
+            if d1:
+                e = goal1 - a12 + a1
+                if -db1 < e < db1:
+                    t1 = 0.0
+                else:
+                    w = gw(hf) - gw(hu)
+                    t1 = kp1 * e - kd1 * w
+                    hi = s1 * (1.0 - w * iw1)
+                    lo = -s1 * (1.0 + w * iw1)
+                    t1 = (hi if hi < s1 else s1) if t1 > hi else ((lo if lo > -s1 else -s1) if t1 < lo else t1)
+                st(hre, t1)
+                st(hu, -t1)  # the elbow servo's housing sits on the upper arm
+            if d2:
+                e = goal2 - ap
+                if -db2 < e < db2:
+                    t2 = 0.0
+                else:
+                    w = gw(hpl)
+                    t2 = kp2 * e - kd2 * w
+                    hi = s2 * (1.0 - w * iw2)
+                    lo = -s2 * (1.0 + w * iw2)
+                    t2 = (hi if hi < s2 else s2) if t2 > hi else ((lo if lo > -s2 else -s2) if t2 < lo else t2)
+                st(hrp, t2)
+            if ap < contact:  # the brush touches: bristles push the pen lift up, and it may ink
+                st(hpl, kb * (contact - ap) * z_per_rad)
+                space_step(DT)
+                down = True
+                if on_tip is not None:
+                    a1 = ga(hu)
+                    a12 = ga(hf)
+                    on_tip(l1 * cos(a1) + l2 * cos(a12), l1 * sin(a1) + l2 * sin(a12), (ga(hpl) - pmin) * z_per_rad)
+            else:
+                space_step(DT)
+                if down:
+                    down = False
+                    if on_lift is not None:
+                        on_lift()
+        self._down = down
+        self.steps += n
+        self.load[0] = t0 / s0 if d0 else 0.0
+        self.load[1] = t1 / s1 if d1 else 0.0
+        self.load[2] = t2 / s2 if d2 else 0.0
+
+    # ---- faults that change the mechanism ------------------------------------------------
+    def set_stalled(self, i: int, stalled: bool) -> None:
+        """Jam joint i at its present angle (a stripped gear / obstacle) or free it again."""
+        if stalled == self.stalled[i]:
+            return
+        self.stalled[i] = stalled
+        if stalled:
+            a, b = ((self.space.static_body, self.upper), (self.upper, self.fore),
+                    (self.space.static_body, self.pen_lever))[i]
+            rel = b.angle - a.angle
+            jam = pymunk.RotaryLimitJoint(a, b, rel, rel)
+            jam.collide_bodies = False
+            self._stall_joints[i] = jam
+            self.space.add(jam)
+        else:
+            jam = self._stall_joints[i]
+            if jam is not None:
+                self.space.remove(jam)
+            self._stall_joints[i] = None
+
+    # ---- readouts --------------------------------------------------------------------------
+    @property
+    def time_s(self) -> float:
+        return self.steps * DT
+
+    def angle_deg(self) -> tuple[float, float, float]:
+        a1, a12 = self.upper.angle, self.fore.angle
+        return math.degrees(a1), math.degrees(a12 - a1), math.degrees(self.pen_lever.angle)
+
+    def velocity_dps(self) -> tuple[float, float, float]:
+        w1, w12 = self.upper.angular_velocity, self.fore.angular_velocity
+        return math.degrees(w1), math.degrees(w12 - w1), math.degrees(self.pen_lever.angular_velocity)
+
+    def tip_mm(self) -> tuple[float, float]:
+        a1, a12 = self.upper.angle, self.fore.angle
+        l1, l2 = self.profile.upper_mm, self.profile.fore_mm
+        return l1 * math.cos(a1) + l2 * math.cos(a12), l1 * math.sin(a1) + l2 * math.sin(a12)
+
+    def z(self) -> float:
+        return self.profile.pen_deg_to_z(math.degrees(self.pen_lever.angle))
+
+    def is_settled(self, tol_deg: float | None = None) -> bool:
+        """All joints within their deadband (or tol) of the goal and nearly still."""
+        ang, vel = self.angle_deg(), self.velocity_dps()
+        for i, j in enumerate(self.profile.joints):
+            tol = tol_deg if tol_deg is not None else max(j.servo.deadband_deg, 0.2) + j.servo.backlash_deg
+            if abs(self.goal_deg[i] - ang[i]) > tol or abs(vel[i]) > 2.0:
+                return False
+        return True
+
+
+def servo_torque(err: float, w: float, g: ServoGains) -> float:
+    """Torque of a hobby position servo: PD outside the deadband, clipped to the torque-speed envelope."""
+    if -g.deadband * 0.5 < err < g.deadband * 0.5:
+        return 0.0
+    tau = g.kp * err - g.kd * w
+    # motor torque-speed line: full stall torque at rest, none at no-load speed (in the direction of motion)
+    s = g.stall
+    hi = s * (1.0 - w / g.wmax)
+    lo = -s * (1.0 + w / g.wmax)
+    if hi > s:
+        hi = s
+    if lo < -s:
+        lo = -s
+    return hi if tau > hi else (lo if tau < lo else tau)

@@ -1,0 +1,136 @@
+"""The whiteboard: an ink raster at 10 px/mm over the writing box plus a margin.
+
+Ink is laid along the *simulated* tip path (what the pen actually did, not what it was told),
+only while the brush is below its contact height, as anti-aliased round-capped strokes of
+width `Pen.width_px(z) * mm_per_unit` mm. The raster holds ink coverage (uint8, 255 = fully
+inked); colours, paper texture and lighting are the camera's business.
+
+The tip is sampled every physics step but a segment is only emitted every MIN_STEP_PX of
+travel (or when the width changes), so the cost per inked step is one distance test; the
+chord error over 0.2 mm of path is far below a raster pixel.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from firmware_proto.profile import PAPER_SIZE, DeviceProfile
+
+PX_PER_MM = 10.0
+MARGIN_MM = 22.0  # room for the corner markers (and their quiet zone) around the box
+MIN_STEP_PX = 2.0  # emit a segment after this much tip travel (0.2 mm)
+_SHIFT = 4  # cv2 fixed-point fractional bits
+_ONE = 1 << _SHIFT
+
+
+class Whiteboard:
+    """Ink coverage over the box + margin. Pixel (r, c) centre = board mm via `px_to_mm`."""
+
+    def __init__(self, profile: DeviceProfile) -> None:
+        self.profile = profile
+        box = profile.box
+        half = box.size_mm / 2 + MARGIN_MM
+        cx, cy = box.center_mm
+        self.x0_mm, self.y_top_mm = cx - half, cy + half  # board mm of the raster's top-left corner
+        self.size_px = int(round(2 * half * PX_PER_MM))
+        self.ink = np.zeros((self.size_px, self.size_px), np.uint8)
+        self.mm_per_unit = box.mm_per_unit
+        self._pen = profile.pen
+        self._pending: list[tuple[int, int, int, int, int]] = []
+        self._last: tuple[float, float, int] | None = None  # last emitted point (px) and thickness
+        self._tail: tuple[float, float] | None = None  # newest sample not yet emitted
+        self.inked_samples = 0
+        self.max_inked_z = -1.0  # highest brush height at which ink was laid (checker invariant)
+
+    # ---- geometry ----------------------------------------------------------------------------
+    def mm_to_px(self, x_mm: float, y_mm: float) -> tuple[float, float]:
+        """Board mm -> raster (col, row) in continuous pixel coordinates (pixel centres at +0.5)."""
+        return (x_mm - self.x0_mm) * PX_PER_MM, (self.y_top_mm - y_mm) * PX_PER_MM
+
+    def px_to_mm(self, col: float, row: float) -> tuple[float, float]:
+        return self.x0_mm + col / PX_PER_MM, self.y_top_mm - row / PX_PER_MM
+
+    def box_px(self) -> tuple[int, int, int]:
+        """(col0, row0, size) of the writing box inside the raster."""
+        c0, r0 = self.mm_to_px(*self.profile.box.paper_to_board(0, 0))
+        return int(round(c0)), int(round(r0)), int(round(self.profile.box.size_mm * PX_PER_MM))
+
+    # ---- inking --------------------------------------------------------------------------------
+    def sample(self, x_mm: float, y_mm: float, z: float) -> None:
+        """One simulated tip sample with the brush at height z (called only while it touches)."""
+        w_units = self._pen.width_px(z)
+        if w_units <= 0.0:
+            self.lift()
+            return
+        c = (x_mm - self.x0_mm) * PX_PER_MM
+        r = (self.y_top_mm - y_mm) * PX_PER_MM
+        th = max(1, int(round(w_units * self.mm_per_unit * PX_PER_MM)))
+        self.inked_samples += 1
+        if z > self.max_inked_z:
+            self.max_inked_z = z
+        last = self._last
+        if last is None:  # touch-down: a dot
+            self._pending.append((int(c * _ONE), int(r * _ONE), int(c * _ONE), int(r * _ONE), th))
+            self._last = (c, r, th)
+            self._tail = None
+            return
+        lc, lr, lth = last
+        dc, dr = c - lc, r - lr
+        if dc * dc + dr * dr < MIN_STEP_PX * MIN_STEP_PX and th == lth:
+            self._tail = (c, r)
+            return
+        self._pending.append((int(lc * _ONE), int(lr * _ONE), int(c * _ONE), int(r * _ONE), th))
+        self._last = (c, r, th)
+        self._tail = None
+        if len(self._pending) > 512:
+            self.flush()
+
+    def lift(self) -> None:
+        """The brush left the board: close the stroke at the newest sample."""
+        if self._last is not None and self._tail is not None:
+            lc, lr, lth = self._last
+            c, r = self._tail
+            self._pending.append((int(lc * _ONE), int(lr * _ONE), int(c * _ONE), int(r * _ONE), lth))
+        self._last = None
+        self._tail = None
+
+    def flush(self) -> None:
+        """Draw pending segments (including the open stroke's newest sample) into the raster."""
+        pend = self._pending
+        if self._last is not None and self._tail is not None:
+            lc, lr, lth = self._last
+            c, r = self._tail
+            pend.append((int(lc * _ONE), int(lr * _ONE), int(c * _ONE), int(r * _ONE), lth))
+            self._last = (c, r, lth)
+            self._tail = None
+        ink = self.ink
+        for c0, r0, c1, r1, th in pend:
+            # colour 255 alpha-blends monotonically: overlapping strokes only ever add coverage
+            cv2.line(ink, (c0, r0), (c1, r1), 255, th, cv2.LINE_AA, _SHIFT)
+        pend.clear()
+
+    def clear(self) -> None:
+        self.flush()
+        self.ink[:] = 0
+
+    # ---- views ---------------------------------------------------------------------------------
+    def coverage(self) -> np.ndarray:
+        """Ink coverage in [0, 1] over the whole raster (float32), pending strokes drawn first."""
+        self.flush()
+        return self.ink.astype(np.float32) / 255.0
+
+    def box_coverage(self) -> np.ndarray:
+        """Ink coverage of the writing box only, 10 px per mm, row 0 = paper y 0 (far from the base)."""
+        self.flush()
+        c0, r0, n = self.box_px()
+        return self.ink[r0:r0 + n, c0:c0 + n].astype(np.float32) / 255.0
+
+    def paper28(self) -> np.ndarray:
+        """The box resampled to the 28x28 paper frame (INTER_AREA), 1 = ink: the contract's W(.) done exactly."""
+        return cv2.resize(self.box_coverage(), (int(PAPER_SIZE), int(PAPER_SIZE)), interpolation=cv2.INTER_AREA)
+
+    def snapshot(self) -> np.ndarray:
+        """A copy of the coverage raster (uint8), for the camera and the recorder."""
+        self.flush()
+        return self.ink.copy()
