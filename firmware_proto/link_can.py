@@ -1,0 +1,475 @@
+"""CanLink: the Link API over CAN (cal_robot.dbc), carried by python-can.
+
+Channels: `virtual:NAME` (python-can `virtual`, one process), `slcan:/dev/pts/N` or any pyserial
+URL such as `slcan:socket://127.0.0.1:5000` (a USB-CAN adapter speaking slcan). Without a prefix
+a channel containing "/" is slcan, anything else virtual; `interface=` overrides. The tty rate
+may be given python-can style (`/dev/ttyACM0@115200`) or as `baudrate=`.
+
+Register access goes through REG_READ / REG_WRITE (4 bytes per frame; longer reads are split,
+writes are split on field boundaries), so read_field / write_field / check_version work exactly
+as on serial. send_setpoint is one SETPOINT frame with an 8-bit sequence counter; refusals come
+back asynchronously as ERROR frames and are raised by the next send_setpoint (or at the end of
+stream_setpoints). While open, a thread sends HOST_HEARTBEAT every `heartbeat_s` (0 = never),
+which keeps the arm's watchdog fed. `log_path=` records every frame both ways with python-can's
+Logger (`.log` = candump format, decodable with `python -m cantools decode`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+
+from firmware_proto import can_codec as cc
+from firmware_proto.control_table import ControlTable
+from firmware_proto.link import (
+    CorruptFrame,
+    DeviceStatusError,
+    Link,
+    LinkError,
+    LinkTimeout,
+    PortError,
+    table_for,
+)
+from firmware_proto.packet import StatusError
+
+INTERFACES = ("virtual", "slcan")
+_RESPONSES = frozenset({"REG_READ_RESP", "REG_WRITE_RESP", "REBOOT_RESP"})
+
+
+@dataclass(frozen=True)
+class ArmStatus:
+    """The latest STATUS frame, as the host received it."""
+
+    positions: tuple[int, int, int]  # present position ticks of shoulder, elbow, pen
+    moving: tuple[bool, bool, bool]
+    torque_on: bool
+    estop: bool
+    seq: int
+    received_s: float  # time.monotonic() at reception
+
+
+@dataclass(frozen=True)
+class ArmHeartbeat:
+    counter: int
+    state: cc.ArmState
+    status_word: int
+    seq_gaps: int
+    watchdog_timeout_ms: int
+    received_s: float
+
+
+def split_channel(channel: str, interface: str | None = None) -> tuple[str, str]:
+    """`'slcan:/dev/pts/3'` -> ('slcan', '/dev/pts/3'); an unprefixed path is slcan, a bare name virtual."""
+    for name in INTERFACES:
+        if channel.startswith(name + ":"):
+            prefixed, rest = name, channel[len(name) + 1:]
+            if interface is not None and interface != prefixed:
+                raise ValueError(f"CAN channel '{channel}' says {prefixed} but interface={interface!r}")
+            return prefixed, rest
+    if interface is None:
+        interface = "slcan" if "/" in channel else "virtual"
+    if interface not in INTERFACES:
+        raise ValueError(f"CAN interface {interface!r} is not supported; use one of {', '.join(INTERFACES)}")
+    if not channel:
+        raise ValueError("empty CAN channel; give e.g. 'virtual:cal0' or 'slcan:/dev/pts/3'")
+    return interface, channel
+
+
+class _Rx(can.Listener):
+    """Runs in python-can's Notifier thread; hands frames to the link."""
+
+    def __init__(self, link: CanLink) -> None:
+        self.link = link
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.link._on_frame(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        self.link._on_rx_error(exc)
+
+
+class CanLink(Link):
+    """The Link API over CAN. Options beyond Link's: interface, node, bitrate, baudrate, heartbeat_s, log_path."""
+
+    def __init__(self, channel: str, *, interface: str | None = None, node: int = cc.DEFAULT_NODE,
+                 bitrate: int = 1_000_000, baudrate: int | None = None,
+                 heartbeat_s: float = cc.HOST_HEARTBEAT_PERIOD_S, log_path: str | Path | None = None,
+                 **options) -> None:
+        super().__init__(channel, **options)
+        self.interface, self.can_channel = split_channel(channel, interface)
+        if not 1 <= node <= cc.MAX_NODE:
+            raise ValueError(f"CAN node id {node} out of range 1..{cc.MAX_NODE}")
+        if heartbeat_s < 0:
+            raise ValueError("heartbeat_s must be >= 0 (0 disables the host heartbeat)")
+        self.node = node
+        self.bitrate = bitrate
+        self.baudrate = baudrate
+        self.heartbeat_s = heartbeat_s
+        self.log_path = Path(log_path) if log_path else None
+        self._bus: can.BusABC | None = None
+        self._notifier: can.Notifier | None = None
+        self._logger: can.Listener | None = None
+        self._send_lock = threading.Lock()
+        self._cv = threading.Condition()
+        self._responses: deque[cc.CanFrame] = deque(maxlen=64)
+        self._errors: deque[cc.CanFrame] = deque(maxlen=256)  # every ERROR frame, for the caller to inspect
+        self._refused: deque[cc.CanFrame] = deque(maxlen=64)  # setpoint refusals not yet raised
+        self._status: ArmStatus | None = None
+        self._heartbeat: ArmHeartbeat | None = None
+        self._rx_error: Exception | None = None
+        self._bad_frames = 0
+        self._seq = 0
+        self._hb_stop = threading.Event()
+        self._hb_thread: threading.Thread | None = None
+        self.retries_used = 0
+        self.frames_sent = 0
+        self.frames_received = 0
+
+    # ---- transport -------------------------------------------------------------------------
+    @property
+    def is_open(self) -> bool:
+        return self._bus is not None
+
+    def open(self) -> None:
+        if self.is_open:
+            return
+        kwargs: dict = {"interface": self.interface, "channel": self.can_channel}
+        if self.interface == "slcan":
+            # python-can sleeps 2 s after opening the tty unless told otherwise, and never reads the
+            # adapter's replies to C / S8 / O; our adapters (and real ones) are ready at once.
+            kwargs.update(bitrate=self.bitrate, sleep_after_open=0)
+            if self.baudrate is not None and "@" not in self.can_channel:
+                kwargs["tty_baudrate"] = self.baudrate
+        else:
+            kwargs["receive_own_messages"] = False
+        try:
+            bus = can.Bus(**kwargs)
+        except (can.CanError, OSError, ValueError) as e:
+            raise PortError(f"cannot open CAN channel '{self.channel}' ({self.interface}): {e}; "
+                            "check the adapter path / URL and that no other program holds it") from None
+        self._bus = bus
+        self._rx_error = None
+        listeners: list[can.Listener] = [_Rx(self)]
+        if self.log_path is not None:
+            self.log_path.parent.mkdir(parents=True, exist_ok=True)
+            self._logger = can.Logger(self.log_path)
+            listeners.append(self._logger)
+        self._notifier = can.Notifier(bus, listeners, timeout=0.05)
+        if self.heartbeat_s > 0:
+            self._hb_stop.clear()
+            self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="can-host-heartbeat", daemon=True)
+            self._hb_thread.start()
+
+    def close(self) -> None:
+        if self._bus is None:
+            return
+        self._hb_stop.set()
+        if self._hb_thread is not None:
+            self._hb_thread.join(timeout=2)
+            self._hb_thread = None
+        try:
+            if self._notifier is not None:
+                self._notifier.stop(timeout=2)
+            if self._logger is not None:
+                self._logger.stop()
+        finally:
+            bus, self._bus, self._notifier, self._logger = self._bus, None, None, None
+            with contextlib.suppress(can.CanError, OSError):  # the adapter vanished; nothing left to close
+                bus.shutdown()
+
+    def _heartbeat_loop(self) -> None:
+        counter = 0
+        while not self._hb_stop.wait(self.heartbeat_s):
+            try:
+                self._send("HOST_HEARTBEAT", {"Counter": counter})
+            except LinkError:
+                return
+            counter = (counter + 1) % 256
+
+    def _send(self, name: str, signals: dict[str, int], node: int | None = None) -> None:
+        msg = cc.encode(name, signals, node=self.node if node is None else node)
+        with self._send_lock:
+            if self._bus is None:
+                raise PortError(f"CAN link '{self.channel}' is not open; call open() or use open_link()")
+            if self._rx_error is not None:
+                raise PortError(f"CAN link '{self.channel}' failed: {self._rx_error}; is the adapter still connected?")
+            try:
+                self._bus.send(msg, timeout=max(self.timeout_s, 0.5))
+            except (can.CanError, OSError) as e:
+                raise PortError(f"send on CAN '{self.channel}' failed: {e}; is the adapter still connected?") from None
+            self.frames_sent += 1
+            if self._logger is not None:
+                msg.timestamp, msg.is_rx, msg.channel = time.time(), False, self.can_channel
+                self._logger(msg)
+
+    # ---- receive (Notifier thread) ------------------------------------------------------------
+    def _on_frame(self, msg: can.Message) -> None:
+        try:
+            f = cc.decode(msg)
+        except cc.CanCodecError:
+            if cc.node_of(msg.arbitration_id) == self.node:
+                with self._cv:
+                    self._bad_frames += 1
+                    self._cv.notify_all()
+            return
+        if f.node != self.node or f.name not in cc.ARM_MESSAGES:
+            return  # another arm, or another host's request
+        now = time.monotonic()
+        s = f.signals
+        with self._cv:
+            self.frames_received += 1
+            if f.name in _RESPONSES:
+                self._responses.append(f)
+            elif f.name == "STATUS":
+                self._status = ArmStatus((s["ShoulderPos"], s["ElbowPos"], s["PenPos"]),
+                                         (bool(s["ShoulderMoving"]), bool(s["ElbowMoving"]), bool(s["PenMoving"])),
+                                         bool(s["TorqueOn"]), bool(s["EstopActive"]), s["SeqEcho"], now)
+            elif f.name == "DEVICE_HEARTBEAT":
+                self._heartbeat = ArmHeartbeat(s["Counter"], cc.ArmState(s["State"]), s["StatusWord"],
+                                               s["SeqGaps"], s["WatchdogTimeout"], now)
+            elif f.name == "ERROR":
+                self._errors.append(f)
+                if s["Kind"] in (cc.ErrorKind.SETPOINT_REFUSED, cc.ErrorKind.ESTOP_ACTIVE):
+                    self._refused.append(f)
+            self._cv.notify_all()
+
+    def _on_rx_error(self, exc: Exception) -> None:
+        with self._cv:
+            self._rx_error = exc
+            self._cv.notify_all()
+
+    def _wait_for(self, pick: Callable[[], object], timeout_s: float) -> object:
+        """Wait (holding nothing) until `pick()` under the lock returns something truthy."""
+        with self._cv:
+            got = self._cv.wait_for(lambda: pick() or self._rx_error is not None, timeout_s)
+            if self._rx_error is not None:
+                raise PortError(f"CAN link '{self.channel}' failed: {self._rx_error}; is the adapter still connected?")
+            return got
+
+    # ---- request / response ----------------------------------------------------------------
+    def _request(self, name: str, signals: dict[str, int], resp: str, key: dict[str, int], what: str) -> dict[str, int]:
+        """Send, wait for the matching response; retry with exponential backoff; raise typed errors."""
+        def match() -> cc.CanFrame | None:
+            for f in self._responses:
+                if f.name == resp and all(f.signals[k] == v for k, v in key.items()):
+                    self._responses.remove(f)
+                    return f
+            return None
+
+        with self._cv:
+            self._responses.clear()  # late answers to an earlier, timed-out request
+            bad_before = self._bad_frames
+        frame = None
+        for attempt in range(self.retries + 1):
+            if attempt:
+                self.retries_used += 1
+                time.sleep(self.backoff_s * (2 ** (attempt - 1)))
+            self._send(name, signals)
+            got = self._wait_for(match, self.timeout_s)
+            if got:
+                frame = got
+                break
+        if frame is None:
+            tries = self.retries + 1
+            if self._bad_frames > bad_before:
+                raise CorruptFrame(f"{what}: only malformed CAN frames from node {self.node} on '{self.channel}' "
+                                   f"after {tries} attempts; check the DBC version on both ends")
+            raise LinkTimeout(f"{what}: no {resp} from node {self.node} on '{self.channel}' after {tries} attempts "
+                              f"of {self.timeout_s:g} s; check power, node id, bitrate and the adapter")
+        assert isinstance(frame, cc.CanFrame)
+        err = frame.signals["Error"]
+        dev_id = frame.signals["ServoId"]
+        self.alerts[dev_id] = bool(err & 0x80)
+        if err & 0x7F:
+            raise DeviceStatusError(dev_id, err, what)
+        return frame.signals
+
+    def _read_chunk(self, dev_id: int, addr: int, size: int) -> bytes:
+        key = {"ServoId": dev_id, "Address": addr, "Size": size}
+        s = self._request("REG_READ_REQ", key, "REG_READ_RESP", key, f"read {size} bytes at {addr} from id {dev_id}")
+        return cc.bytes_le(s["Value"], size)
+
+    def _write_chunk(self, dev_id: int, addr: int, data: bytes) -> None:
+        key = {"ServoId": dev_id, "Address": addr, "Size": len(data)}
+        self._request("REG_WRITE_REQ", {**key, "Value": cc.value_le(data)}, "REG_WRITE_RESP", key,
+                      f"write {len(data)} bytes at {addr} to id {dev_id}")
+
+    # ---- Link API --------------------------------------------------------------------------
+    def ping(self, dev_id: int) -> int:
+        """Model number of `dev_id` (a REG_READ of address 0, 2 bytes)."""
+        return int.from_bytes(self.read(dev_id, 0, 2), "little")
+
+    def read(self, dev_id: int, addr: int, size: int) -> bytes:
+        _check_id(dev_id)
+        if size < 1:
+            raise ValueError(f"read size must be >= 1, got {size}")
+        out = bytearray()
+        for a in range(addr, addr + size, cc.REG_MAX_SIZE):
+            out += self._read_chunk(dev_id, a, min(cc.REG_MAX_SIZE, addr + size - a))
+        return bytes(out)
+
+    def write(self, dev_id: int, addr: int, data: bytes) -> None:
+        _check_id(dev_id)
+        data = bytes(data)
+        if not data:
+            raise ValueError("write needs at least one byte")
+        for a, chunk in _field_chunks(table_for(dev_id, self.bridge_id), addr, data):
+            self._write_chunk(dev_id, a, chunk)
+
+    def sync_write(self, addr: int, size: int, data: dict[int, bytes]) -> None:
+        for dev_id, d in data.items():
+            if len(d) != size:
+                raise ValueError(f"sync_write data for id {dev_id} has {len(d)} bytes, expected {size}")
+            self.write(dev_id, addr, d)
+
+    def sync_read(self, addr: int, size: int, ids: Iterable[int]) -> dict[int, bytes]:
+        return {i: self.read(i, addr, size) for i in ids}
+
+    def reboot(self, dev_id: int) -> None:
+        _check_id(dev_id)
+        self._request("REBOOT_REQ", {"ServoId": dev_id}, "REBOOT_RESP", {"ServoId": dev_id}, f"reboot id {dev_id}")
+
+    def send_setpoint(self, shoulder_ticks: int, elbow_ticks: int, pen_ticks: int, confirm: bool = False) -> int:
+        """One SETPOINT frame; returns its sequence number.
+
+        Raises DeviceStatusError first if the arm refused an earlier setpoint. With confirm=True,
+        waits for this setpoint's STATUS (or ERROR) and raises LinkTimeout if neither comes.
+        """
+        self.raise_refusals()
+        seq = self._seq
+        self._seq = (self._seq + 1) % cc.SEQ_MODULO
+        self._send("SETPOINT", {"ShoulderGoal": int(shoulder_ticks), "ElbowGoal": int(elbow_ticks),
+                                "PenGoal": int(pen_ticks), "Seq": seq})
+        if confirm:
+            self.await_setpoint(seq)
+        return seq
+
+    def send_pen(self, pen_ticks: int, confirm: bool = False) -> int:
+        """One PEN frame (goal of the pen servo only); returns its sequence number."""
+        self.raise_refusals()
+        seq = self._seq
+        self._seq = (self._seq + 1) % cc.SEQ_MODULO
+        self._send("PEN", {"PenGoal": int(pen_ticks), "Seq": seq})
+        if confirm:
+            self.await_setpoint(seq)
+        return seq
+
+    def await_setpoint(self, seq: int, timeout_s: float | None = None) -> ArmStatus:
+        """Wait until the arm answered setpoint `seq`: its STATUS, or raise its refusal."""
+        def answered() -> bool:
+            st = self._status
+            return (st is not None and st.seq == seq) or any(f.signals["Seq"] == seq for f in self._refused)
+
+        if not self._wait_for(answered, self.timeout_s if timeout_s is None else timeout_s):
+            raise LinkTimeout(f"setpoint {seq}: no STATUS or ERROR from node {self.node} on '{self.channel}' "
+                              f"within {self.timeout_s:g} s; is the arm powered and on this node id?")
+        self.raise_refusals()
+        assert self._status is not None
+        return self._status
+
+    def stream_setpoints(self, setpoints: Iterable[tuple[int, int, int]], period_s: float) -> int:
+        """Send triples on a fixed period; confirm the last one so a late refusal is not missed."""
+        n = super().stream_setpoints(setpoints, period_s)
+        if n:
+            self.await_setpoint((self._seq - 1) % cc.SEQ_MODULO)
+        return n
+
+    def raise_refusals(self) -> None:
+        """Raise DeviceStatusError for the oldest setpoint refusal not yet raised (and forget it)."""
+        with self._cv:
+            if not self._refused:
+                return
+            f = self._refused.popleft()
+        s = f.signals
+        kind = cc.ErrorKind(s["Kind"]).name
+        raise DeviceStatusError(s["ServoId"], s["ErrorBits"], f"setpoint seq {s['Seq']} ({kind})")
+
+    def estop(self) -> None:
+        """ESTOP (engage) to this node; confirmed by a STATUS with EstopActive, re-sent until then."""
+        self._estop_frame(engage=True)
+
+    def release_estop(self) -> None:
+        """ESTOP with Engage=0: clears the latch (torque stays off until the host enables it)."""
+        self._estop_frame(engage=False)
+
+    def _estop_frame(self, engage: bool) -> None:
+        sent = time.monotonic()
+
+        def confirmed() -> bool:
+            st = self._status
+            return st is not None and st.received_s >= sent and st.estop == engage
+
+        for attempt in range(self.retries + 1):
+            if attempt:
+                self.retries_used += 1
+                time.sleep(self.backoff_s * (2 ** (attempt - 1)))
+            self._send("ESTOP", {"Engage": int(engage)})
+            if self._wait_for(confirmed, self.timeout_s):
+                return
+        raise LinkTimeout(f"e-stop {'engage' if engage else 'release'}: node {self.node} on '{self.channel}' did "
+                          f"not confirm after {self.retries + 1} attempts; cut the arm's power")
+
+    # ---- what the arm reported ---------------------------------------------------------------
+    @property
+    def status(self) -> ArmStatus | None:
+        """The latest STATUS (None before the first)."""
+        return self._status
+
+    @property
+    def heartbeat(self) -> ArmHeartbeat | None:
+        """The latest DEVICE_HEARTBEAT (None before the first)."""
+        return self._heartbeat
+
+    def errors(self) -> list[cc.CanFrame]:
+        """Every ERROR frame received so far (up to the last 256), oldest first."""
+        with self._cv:
+            return list(self._errors)
+
+    def wait_heartbeat(self, timeout_s: float = 1.0) -> ArmHeartbeat:
+        """Wait for the next DEVICE_HEARTBEAT (the arm sends one every 100 ms)."""
+        before = self._heartbeat
+
+        def fresh() -> bool:
+            return self._heartbeat is not None and self._heartbeat is not before
+
+        if not self._wait_for(fresh, timeout_s):
+            raise LinkTimeout(f"no DEVICE_HEARTBEAT from node {self.node} on '{self.channel}' within {timeout_s:g} s "
+                              "(heartbeat period 100 ms); is the arm powered and on this node id?")
+        assert self._heartbeat is not None
+        return self._heartbeat
+
+
+def _check_id(dev_id: int) -> None:
+    if not 0 <= dev_id <= 252:
+        raise ValueError(f"device id {dev_id} out of range 0..252 (CAN register access has no broadcast)")
+
+
+def _field_chunks(table: ControlTable, addr: int, data: bytes) -> list[tuple[int, bytes]]:
+    """Split a write into <= 4-byte pieces that never cut a field (the device refuses partial fields)."""
+    end = addr + len(data)
+    pieces: list[tuple[int, int]] = []  # (address, width) per whole field, or per byte where no field fits
+    a = addr
+    while a < end:
+        f = table.field_at(a)
+        width = f.size if f is not None and f.address == a and f.end <= end else 1
+        for k in range(0, width, cc.REG_MAX_SIZE):  # wide ASCII fields go 4 bytes at a time
+            pieces.append((a + k, min(cc.REG_MAX_SIZE, width - k)))
+        a += width
+    out: list[tuple[int, bytes]] = []
+    for pa, w in pieces:
+        if out and out[-1][0] + len(out[-1][1]) == pa and len(out[-1][1]) + w <= cc.REG_MAX_SIZE:
+            start, chunk = out[-1]
+            out[-1] = (start, chunk + data[pa - addr:pa - addr + w])
+        else:
+            out.append((pa, data[pa - addr:pa - addr + w]))
+    return out
+
+
+__all__ = ["ArmHeartbeat", "ArmStatus", "CanLink", "StatusError", "split_channel"]
