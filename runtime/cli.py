@@ -1,24 +1,288 @@
-"""cal-runtime: write a digit on an arm over serial or CAN, closed loop through the camera."""
+"""cal-runtime: write a digit on an arm over serial or CAN, closed loop through the camera.
+
+  cal-runtime --port /dev/ttyUSB0 --digit 3                       # any pyserial URL
+  cal-runtime --can-interface slcan --can-channel /dev/ttyACM0@1000000 --digit 3
+  cal-runtime --digit 3 --preview --save out/                     # no hardware: the coverage renderer
+  cal-runtime --digit 3 --dry-run                                 # plan, IK, limits, time estimate
+  cal-runtime --port PORT --status | --home | --pen up | --estop
+
+Ctrl-C while writing: pen up, hold position, exit 130.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from firmware_proto.link import LinkError, open_link
+from firmware_proto.profile import ProfileError, load_profile
+from runtime import kinematics as K
+from runtime.arm import Arm, ArmError, DeviceInfo, device_info_from_profile
+from runtime.camera import CameraError, open_camera
+from runtime.digits import DIGITS
+from runtime.loop import Observation, SampleRecord, SimulatedExecutor, write_sample
+from runtime.outputs import ascii_canvas, save_sample
+from runtime.planner import DEFAULT_SPEED_MM_S, Planner
+from runtime.policy import DEFAULT_MODELS_DIR, ModelError, Policy, load_policy
+from runtime.vision import BoardVision, VisionError
+
+TYPED_ERRORS = (LinkError, ArmError, ModelError, CameraError, VisionError, K.KinematicsError, ProfileError)
+
+
+class UsageError(ValueError):
+    pass
+
+
+class ArmExecutor:
+    """The loop's executor on hardware: the arm streams and waits, the camera + vision observe."""
+
+    def __init__(self, arm: Arm, camera, vision: BoardVision) -> None:
+        self.arm, self.camera, self.vision = arm, camera, vision
+
+    def joints(self) -> np.ndarray:
+        return self.arm.joints()
+
+    def execute(self, motion) -> dict:
+        return self.arm.execute(motion)
+
+    def observe(self) -> Observation:
+        t0 = time.perf_counter()
+        frame = self.camera.grab()
+        t1 = time.perf_counter()
+        res = self.vision.process(frame)
+        t2 = time.perf_counter()
+        return Observation(res.image, res.board, {"timings": {"grab_s": t1 - t0, "vision_s": t2 - t1},
+                                                  "markers": list(res.markers_seen)})
+
+    def make_safe(self) -> None:
+        self.arm.make_safe()
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="cal-runtime", description=__doc__)
-    ap.add_subparsers(dest="cmd", metavar="COMMAND")
+    ap = argparse.ArgumentParser(prog="cal-runtime", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    link = ap.add_argument_group("link (one of)")
+    link.add_argument("--port", help="serial port or pyserial URL (/dev/ttyUSB0, /dev/pts/5, socket://host:port)")
+    link.add_argument("--baud", type=int, default=1_000_000, help="serial baud rate (default 1000000)")
+    link.add_argument("--can-interface", help="python-can interface (slcan, socketcan, virtual, ...)")
+    link.add_argument("--can-channel", help="python-can channel, e.g. /dev/ttyACM0@1000000 for slcan")
+    link.add_argument("--timeout", type=float, default=0.2, help="reply timeout per attempt, s (default 0.2)")
+    link.add_argument("--retries", type=int, default=3, help="retries before a device counts as silent (default 3)")
+    w = ap.add_argument_group("writing")
+    w.add_argument("--digit", type=int, choices=DIGITS, help="the digit to write (0-9)")
+    w.add_argument("--models", type=Path, default=DEFAULT_MODELS_DIR, help="directory with digit_D.onnx")
+    w.add_argument("--camera", help="camera: USB index (0) or URL (default: the endpoint the device reports)")
+    w.add_argument("--count", type=int, default=1, help="samples to write (default 1)")
+    w.add_argument("--seed", type=int, default=0, help="seed of sample 0; sample i uses seed + i (default 0)")
+    w.add_argument("--save", type=Path, help="write digitD_iii.png/_board.png/.json here (docs/outputs.md)")
+    w.add_argument("--speed", type=float, default=DEFAULT_SPEED_MM_S, help="pen speed along a segment, mm/s")
+    w.add_argument("--pace", choices=("auto", "realtime", "asap"), default="auto",
+                   help="stream setpoints every 10 ms (realtime) or back to back (asap: an emulator in fast mode); "
+                        "auto asks the device's clock")
+    w.add_argument("--dry-run", action="store_true", help="plan, IK and limit checks, time estimate; no motion")
+    w.add_argument("--preview", action="store_true", help="render what it would write, without hardware")
+    w.add_argument("--profile", help="device profile TOML for --dry-run/--preview without a device "
+                                     "(default: the shipped profile)")
+    w.add_argument("--no-home", action="store_true", help="do not return home after writing")
+    c = ap.add_argument_group("arm commands (instead of writing)")
+    c.add_argument("--status", action="store_true", help="print the device's status and exit")
+    c.add_argument("--home", action="store_true", help="pen up, move home, exit")
+    c.add_argument("--pen", choices=("up", "down"), help="set the pen up or down where it is, exit")
+    c.add_argument("--estop", action="store_true", help="latch the device's e-stop (torque off), exit")
+    c.add_argument("--clear-estop", action="store_true", help="clear a latched e-stop, exit")
     return ap
+
+
+def _has_link(a: argparse.Namespace) -> bool:
+    return bool(a.port or a.can_interface or a.can_channel)
+
+
+def _open_link(a: argparse.Namespace):
+    opts = {"timeout_s": a.timeout, "retries": a.retries}
+    if a.port and (a.can_interface or a.can_channel):
+        raise UsageError("give either --port or --can-interface/--can-channel, not both")
+    if a.port:
+        return open_link("serial", a.port, baudrate=a.baud, **opts)
+    if not (a.can_interface and a.can_channel):
+        raise UsageError("CAN needs both --can-interface and --can-channel")
+    return open_link("can", a.can_channel, interface=a.can_interface, **opts)
+
+
+def _detect_pace(arm: Arm) -> str:
+    """An emulator in fast mode does not advance its clock with the wall clock: compare the two."""
+    bid = arm.link.bridge_id
+    t0, w0 = int(arm.link.read_field(bid, "realtime_tick")), time.perf_counter()
+    time.sleep(0.08)
+    t1, w1 = int(arm.link.read_field(bid, "realtime_tick")), time.perf_counter()
+    dev_ms = (t1 - t0) % 32768
+    return "asap" if dev_ms < 0.25 * (w1 - w0) * 1000.0 else "realtime"
+
+
+def _log(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def _context(mode: str, info: DeviceInfo, pol: Policy, a: argparse.Namespace, extra: dict | None = None) -> dict:
+    return {"mode": mode, "model": {"path": str(pol.path), "fitness": pol.info.fitness, "versions": pol.info.versions},
+            "device": info.as_json(), "speed_mm_s": a.speed, **(extra or {})}
+
+
+def run_simulated(a: argparse.Namespace, pol: Policy) -> int:
+    if _has_link(a) and not a.profile:
+        # plan against the connected device's own geometry, but never move it
+        arm = Arm(_open_link(a))
+        try:
+            info = arm.connect()
+        finally:
+            arm.close()
+        source = f"device on {arm.link.channel}"
+    else:
+        prof = load_profile(a.profile)
+        info = device_info_from_profile(prof)
+        source = f"profile {prof.name} ({prof.source})"
+    why = K.box_fits(info.geom, info.box)
+    if why:
+        raise ArmError(why)
+    planner = Planner(info.geom, info.box, a.speed)
+    mode = "dry-run" if a.dry_run else "preview"
+    _log(f"{mode}: {source}, model {pol.path}")
+    ex = SimulatedExecutor(info.geom, info.pen, np.array(info.home_deg))
+    for i in range(a.count):
+        seed = a.seed + i
+        ex.reset(np.array(info.home_deg))
+        rec = SampleRecord(pol.digit, i, seed, pol.k)
+        t0 = time.perf_counter()
+        write_sample(pol, planner, ex, info.pen, np.random.default_rng(seed), rec)
+        gen = time.perf_counter() - t0
+        moves = [m for s in rec.steps for m in s.motions]
+        est = sum(m["duration_s"] for m in moves)
+        q1, q2 = zip(*[(m["target_deg"][0], m["target_deg"][1]) for m in moves], strict=True)
+        _log(f"sample {i} seed {seed}: {len(rec.steps)} points, {sum(m['setpoints'] for m in moves)} setpoints, "
+             f"all within limits (shoulder {min(q1):.1f}..{max(q1):.1f}, elbow {min(q2):.1f}..{max(q2):.1f} deg); "
+             f"motion estimate {est:.2f} s at {a.speed:g} mm/s; generated in {gen * 1000:.1f} ms")
+        for s in rec.steps:
+            x, y, z = s.point
+            _log(f"  Q{s.index + 1}: x={x:5.2f} y={y:5.2f} z={z:4.2f} {'ink' if s.pen_down else 'air'}")
+        if a.preview:
+            _log(ascii_canvas(rec.final.image))
+        if a.save:
+            paths = save_sample(a.save, rec, _context(mode, info, pol, a, {"motion_estimate_s": round(est, 4)}))
+            _log(f"  saved {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+def run_commands(a: argparse.Namespace, arm: Arm, planner: Planner) -> int:
+    if a.estop:
+        arm.estop()
+        _log("e-stop latched: torque off on all servos (clear with --clear-estop)")
+        return 0
+    if a.clear_estop:
+        arm.clear_estop()
+        _log("e-stop cleared (torque is still off; the next write turns it on)")
+        return 0
+    if a.status:
+        st = arm.status()
+        _log(f"status: {' '.join(st['flags']) or '-'}; faults: {'; '.join(st['faults']) or 'none'}")
+        for sid, s in st["servos"].items():
+            _log(f"  id {sid}: {s['present_deg']:8.2f} deg  moving={s['moving']} load={s['present_load']} "
+                 f"{s['present_input_voltage'] / 10:.1f} V {s['present_temperature']} C "
+                 f"hw_error=0x{int(s['hardware_error_status']):02X}")
+        return 0
+    arm.raise_on_fault()
+    arm.torque(True)
+    if a.home:
+        arm.home(planner)
+        _log("home")
+    if a.pen:
+        arm.pen(planner, up=a.pen == "up")
+        _log(f"pen {a.pen}")
+    return 0
+
+
+def run_arm(a: argparse.Namespace, pol: Policy | None) -> int:
+    link = _open_link(a)
+    arm = Arm(link)
+    try:
+        info = arm.connect()
+        _log(f"device: {info.profile_name} model 0x{info.model_number:04X} firmware {info.firmware_version} "
+             f"protocol {info.protocol_version} on {link.channel}")
+        arm.pace = _detect_pace(arm) if a.pace == "auto" else a.pace
+        planner = Planner(info.geom, info.box, a.speed)
+        if pol is None:
+            return run_commands(a, arm, planner)
+        arm.require_box_fits()
+        source = a.camera if a.camera is not None else info.camera_url
+        if not source:
+            raise CameraError("the device reports no camera endpoint; pass --camera (a USB index or URL)")
+        camera = open_camera(source)
+        vision = BoardVision(info.box)
+        vision.process(camera.grab())  # fail before moving if the camera or the markers are not there
+        st = arm.status()
+        if "ESTOP" in st["flags"]:
+            raise ArmError("the device's e-stop is latched; clear it with --clear-estop once the arm is safe")
+        arm.raise_on_fault(st)
+        arm.torque(True)
+        ex = ArmExecutor(arm, camera, vision)
+        ctx = {"link": {"channel": link.channel, "backend": type(link).__name__, "pace": arm.pace},
+               "camera": str(source)}
+        for i in range(a.count):
+            seed = a.seed + i
+            rec = SampleRecord(pol.digit, i, seed, pol.k)
+            sent0 = arm.setpoints_sent
+            try:
+                write_sample(pol, planner, ex, info.pen, np.random.default_rng(seed), rec)
+            finally:
+                if a.save:
+                    extra = {**ctx, "setpoints_sent": arm.setpoints_sent - sent0}
+                    paths = save_sample(a.save, rec, _context("arm", info, pol, a, extra))
+                    _log(f"sample {i}: saved {', '.join(str(p) for p in paths.values())}")
+            _log(f"sample {i} seed {seed}: {len(rec.steps)} points, {arm.setpoints_sent - sent0} setpoints, "
+                 f"{rec.wall_s:.2f} s")
+        ex.make_safe()
+        if not a.no_home:
+            arm.home(planner)
+        camera.close()
+        return 0
+    finally:
+        arm.close()
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
-    args = ap.parse_args(argv)
-    if args.cmd is None:
-        ap.print_help()
+    a = ap.parse_args(argv)
+    commands = a.status or a.home or a.pen or a.estop or a.clear_estop
+    try:
+        if a.count < 1:
+            raise UsageError("--count must be >= 1")
+        if a.speed <= 0:
+            raise UsageError("--speed must be > 0 mm/s")
+        if not commands and a.digit is None:
+            ap.print_usage(sys.stderr)
+            raise UsageError("pass --digit D (0-9), or an arm command (--status, --home, --pen, --estop)")
+        if commands and not _has_link(a):
+            raise UsageError("arm commands need a link: --port PORT or --can-interface IF --can-channel CH")
+        pol = None if commands else load_policy(a.models, a.digit)
+        if a.dry_run or a.preview:
+            if commands:
+                raise UsageError("--dry-run/--preview do not combine with arm commands")
+            return run_simulated(a, pol)
+        if not _has_link(a):
+            raise UsageError("no link: pass --port PORT or --can-interface IF --can-channel CH "
+                             "(or --preview / --dry-run to run without hardware)")
+        return run_arm(a, pol)
+    except KeyboardInterrupt:
+        print("interrupted: pen up, holding position", file=sys.stderr)
+        return 130
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
-    return args.func(args)
+    except TYPED_ERRORS as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -148,6 +148,14 @@ def paper_to_board(box: WritingBox, x, y) -> tuple[np.ndarray, np.ndarray]:
     return cx + (x - PAPER_SIZE / 2) * s, cy - (y - PAPER_SIZE / 2) * s
 
 
+def board_to_paper(box: WritingBox, bx, by) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised WritingBox.board_to_paper."""
+    s = box.mm_per_unit
+    cx, cy = box.center_mm
+    return (np.asarray(bx, dtype=np.float64) - cx) / s + PAPER_SIZE / 2, (cy - np.asarray(by, dtype=np.float64)) / s \
+        + PAPER_SIZE / 2
+
+
 def paper_to_joints(g: ArmGeometry, box: WritingBox, x, y, z) -> np.ndarray:
     """Paper points (x, y in 0..28, z in 0..5) -> checked joint degrees, shape [..., 3].
 
