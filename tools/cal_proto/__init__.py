@@ -1,25 +1,16 @@
-"""cal-proto: the servo-protocol debugging tool (decode, sniff, monitor, one-shot commands, replay)."""
+"""cal-proto: the servo-protocol debugging tool (decode, sniff, monitor, one-shot commands, replay).
+
+Modules: decode (frames -> plain words), sniff (pty man-in-the-middle), monitor (live table),
+commands (ping/scan/read/write/...), replay (resend a recorded host side), cli (argparse + main).
+"""
 
 from __future__ import annotations
 
-import argparse
 import sys
 
+from .cli import build_parser, main
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="cal-proto", description=__doc__)
-    ap.add_subparsers(dest="cmd", metavar="COMMAND")
-    return ap
-
-
-def main(argv: list[str] | None = None) -> int:
-    ap = build_parser()
-    args = ap.parse_args(argv)
-    if args.cmd is None:
-        ap.print_help()
-        return 2
-    return args.func(args)
-
+__all__ = ["build_parser", "main"]
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,0 +1,430 @@
+"""One-shot commands: ping, scan, read, write, torque, move, pen, estop, reboot, table.
+
+Each opens the link named by --port (serial, any pyserial URL) or --can-channel (CAN), does one
+thing, prints what happened in plain words and closes the link. Device refusals come back as
+`DeviceStatusError` and are turned into one line that names the status error and what to do.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import time
+from collections.abc import Iterable, Iterator
+
+from firmware_proto.control_table import (
+    DEFAULT_BRIDGE_ID,
+    SCALE_0_1,
+    SCALE_MILLI,
+    XL430_MODEL_NUMBER,
+    ControlTable,
+    Field,
+    deg_to_ticks,
+    ticks_to_deg,
+)
+from firmware_proto.link import DeviceStatusError, Link, LinkError, PortError, SerialLink, open_link, table_for
+from firmware_proto.packet import MAX_ID
+from firmware_proto.profile import Z_MAX
+
+from .decode import describe_bytes, format_value, id_label, status_error_text
+from .errors import ToolError
+
+SERVO_IDS = (1, 2, 3)
+ALL_IDS = (*SERVO_IDS, DEFAULT_BRIDGE_ID)
+JOINTS = ("shoulder", "elbow", "pen")
+SCAN_TIMEOUT_S = 0.02
+MOVE_SETTLE_S = 5.0
+PEN_DOWN_Z = 2.0  # brush height for `pen down` when --z is not given: halfway into the contact range
+
+
+# ------------------------------------------------------------------ link from arguments
+
+
+def link_target(args: argparse.Namespace) -> tuple[str, str, dict]:
+    """(backend, channel, options) from --port / --can-*; a missing or doubled choice is a usage error."""
+    port, chan = getattr(args, "port", None), getattr(args, "can_channel", None)
+    if port and chan:
+        raise ToolError("give either --port (serial) or --can-channel (CAN), not both")
+    if not port and not chan:
+        raise ToolError("no link: pass --port PORT (serial, e.g. /dev/pts/5) or --can-channel CHANNEL (CAN)")
+    if args.retries < 0:
+        raise ToolError(f"--retries must be >= 0, got {args.retries}")
+    opts: dict = {"timeout_s": args.timeout, "retries": args.retries}
+    if port:
+        return "serial", port, {**opts, "baudrate": args.baud}
+    opts["interface"] = args.can_interface
+    if args.can_bitrate:
+        opts["bitrate"] = args.can_bitrate
+    return "can", chan, opts
+
+
+@contextlib.contextmanager
+def connect(args: argparse.Namespace, **overrides) -> Iterator[Link]:
+    backend, channel, opts = link_target(args)
+    opts.update(overrides)
+    try:
+        link = open_link(backend, channel, **opts)
+    except TypeError as e:  # a backend that does not take one of our options
+        raise ToolError(f"the {backend} link does not accept these options ({e})") from None
+    try:
+        yield link
+    finally:
+        link.close()
+
+
+def refusal(e: DeviceStatusError, what: str, hint: str = "") -> ToolError:
+    """A device refusal spelled out: which id, which status error, and what to do."""
+    msg = f"{id_label(e.id)} refused {what}: {status_error_text(e.error)}"
+    return ToolError(msg + (f"; {hint}" if hint else ""))
+
+
+# ------------------------------------------------------------------ field helpers
+
+
+def _as_int(text: str) -> int | None:
+    try:
+        return int(text, 0)
+    except ValueError:
+        return None
+
+
+def resolve_field(link: Link, dev_id: int, spec: str, size: int | None) -> tuple[int, int, Field | None]:
+    """FIELD as a name (present_position) or an address (132, 0x84) -> (address, size, field or None)."""
+    table = table_for(dev_id, link.bridge_id)
+    addr = _as_int(spec)
+    if addr is None:
+        name = spec.strip().lower().replace("-", "_").replace(" ", "_")
+        if name not in table:
+            close = [n for n in table.by_name if name in n or n in name]
+            hint = f"did you mean {', '.join(close[:4])}?" if close else "`cal-proto table` lists every field"
+            raise ToolError(f"no field {spec!r} in the {table.name} table of {id_label(dev_id)}; {hint}")
+        f = table[name]
+        if size is not None and size != f.size:
+            raise ToolError(f"{f.name} is {f.size} bytes; drop --size or give --size {f.size}")
+        return f.address, f.size, f
+    if not 0 <= addr < table.size:
+        raise ToolError(f"address {addr} is outside the {table.name} table (0..{table.size - 1})")
+    f = table.field_at(addr)
+    if size is None:
+        if f is None or f.address != addr:
+            raise ToolError(f"address {addr} does not start a field; give --size N")
+        return addr, f.size, f
+    if size < 1 or addr + size > table.size:
+        raise ToolError(f"--size {size} at address {addr} runs outside the table (size {table.size})")
+    return addr, size, (f if f is not None and f.address == addr and f.size == size else None)
+
+
+def read_fields(link: Link, dev_id: int, names: Iterable[str]) -> dict[str, int | str]:
+    """Several fields of one id: one READ over their span on serial, one register read per field elsewhere."""
+    table = table_for(dev_id, link.bridge_id)
+    fields = [table[n] for n in names]
+    if isinstance(link, SerialLink):
+        lo = min(f.address for f in fields)
+        hi = max(f.end for f in fields)
+        mem = link.read(dev_id, lo, hi - lo)
+        return {f.name: f.decode(mem[f.address - lo:f.end - lo]) for f in fields}
+    return {f.name: link.read_field(dev_id, f.name) for f in fields}
+
+
+def read_table(link: Link, dev_id: int) -> tuple[ControlTable, dict[str, int | str]]:
+    table = table_for(dev_id, link.bridge_id)
+    if isinstance(link, SerialLink):
+        mem = link.read(dev_id, 0, table.size)
+        return table, {f.name: f.decode(mem[f.address:f.end]) for f in table.fields}
+    values: dict[str, int | str] = {}
+    for f in table.fields:
+        if f.ascii:  # a register frame moves at most 4 bytes: read the string in pieces
+            raw = b"".join(link.read(dev_id, a, min(4, f.end - a)) for a in range(f.address, f.end, 4))
+            values[f.name] = f.decode(raw)
+        else:
+            values[f.name] = link.read_field(dev_id, f.name)
+    return table, values
+
+
+def parse_ids(text: str, what: str = "--ids") -> list[int]:
+    """'1,2,3' / '0-252' / '1-3,200' -> ids."""
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            part = part.strip()
+            if not part:
+                continue
+            if "-" in part:
+                a, b = (int(x, 0) for x in part.split("-", 1))
+                out += range(a, b + 1)
+            else:
+                out.append(int(part, 0))
+    except ValueError:
+        raise ToolError(f"{what} {text!r}: write ids like 1,2,3 or 0-252") from None
+    bad = [i for i in out if not 0 <= i <= MAX_ID]
+    if bad or not out:
+        raise ToolError(f"{what} {text!r}: ids must be 0..{MAX_ID}")
+    return out
+
+
+def model_name(model: int) -> str:
+    if model == XL430_MODEL_NUMBER:
+        return "XL430-W250"
+    if model == 0x0CA1:
+        return "cal-robot bridge"
+    return "unknown model"
+
+
+# ------------------------------------------------------------------ commands
+
+
+def cmd_ping(args: argparse.Namespace) -> int:
+    ids = args.id or list(ALL_IDS)
+    failed = 0
+    with connect(args) as link:
+        for i in ids:
+            t0 = time.perf_counter()
+            try:
+                model = link.ping(i)
+            except DeviceStatusError as e:
+                print(f"{id_label(i)}: answered with error: {status_error_text(e.error)}")
+                failed += 1
+                continue
+            except PortError:
+                raise
+            except LinkError as e:
+                print(f"{id_label(i)}: no reply ({e})")
+                failed += 1
+                continue
+            ms = (time.perf_counter() - t0) * 1000
+            print(f"{id_label(i)}: model {model} ({model_name(model)}), round trip {ms:.2f} ms")
+    return 1 if failed else 0
+
+
+def _probe(link: Link, ids: list[int]) -> dict[int, int]:
+    found: dict[int, int] = {}
+    if isinstance(link, SerialLink) and len(ids) > 8:
+        found = {i: m for i, (m, _fw) in link.broadcast_ping(window_s=0.2).items() if i in ids}
+        return found
+    for i in ids:
+        try:
+            found[i] = link.ping(i)
+        except DeviceStatusError:
+            found[i] = -1
+        except PortError:
+            raise
+        except LinkError:
+            pass
+    return found
+
+
+def cmd_scan(args: argparse.Namespace) -> int:
+    ids = parse_ids(args.ids)
+    backend, _channel, _ = link_target(args)
+    if backend == "can":
+        if args.bauds:
+            raise ToolError("--bauds applies to serial links only; the CAN bitrate is --can-bitrate")
+        bauds: list[int | None] = [None]
+    else:
+        try:
+            bauds = [int(b, 0) for b in args.bauds.split(",")] if args.bauds else [args.baud]
+        except ValueError:
+            raise ToolError(f"--bauds {args.bauds!r}: write rates like 57600,115200,1000000") from None
+    total = 0
+    for baud in bauds:
+        over = {"timeout_s": min(args.timeout, SCAN_TIMEOUT_S), "retries": 0}
+        if baud is not None:
+            over["baudrate"] = baud
+        with connect(args, **over) as link:
+            found = _probe(link, ids)
+        where = f"at {baud} baud" if baud else "on CAN"
+        for i, m in sorted(found.items()):
+            what = f"model {m} ({model_name(m)})" if m >= 0 else "answers with a status error"
+            print(f"{where}: {id_label(i)}: {what}")
+        if not found:
+            print(f"{where}: no id answered")
+        total += len(found)
+    print(f"-- {total} found")
+    return 0 if total else 1
+
+
+def cmd_read(args: argparse.Namespace) -> int:
+    with connect(args) as link:
+        addr, size, f = resolve_field(link, args.id, args.field, args.size)
+        try:
+            data = link.read(args.id, addr, size)
+        except DeviceStatusError as e:
+            raise refusal(e, f"the read of {size} B at {addr}") from None
+    print(f"{id_label(args.id)}:")
+    for line in describe_bytes(args.id, addr, data):
+        print(line)
+    return 0
+
+
+def _parse_value(f: Field | None, text: str, size: int) -> bytes:
+    if f is not None and f.ascii:
+        return f.encode(text)
+    try:
+        v = int(text, 0)
+    except ValueError:
+        raise ToolError(f"value {text!r} is not an integer (decimal or 0x hex)") from None
+    if f is not None:
+        try:
+            return f.encode(v)
+        except OverflowError:
+            raise ToolError(f"{f.name}={v} does not fit its {f.size}-byte field ({f.range_text()})") from None
+    try:
+        return v.to_bytes(size, "little", signed=v < 0)
+    except OverflowError:
+        raise ToolError(f"{v} does not fit {size} bytes") from None
+
+
+def _write_hint(link: Link, dev_id: int, f: Field | None, e: DeviceStatusError) -> str:
+    if f is None:
+        return ""
+    if f.name == "goal_position" and e.code == 6:
+        try:
+            lo = read_fields(link, dev_id, ["min_position_limit", "max_position_limit"])
+            a, b = int(lo["min_position_limit"]), int(lo["max_position_limit"])
+            return (f"the device accepts {a}..{b} ticks ({ticks_to_deg(a):+.1f}..{ticks_to_deg(b):+.1f} deg); "
+                    "see min/max_position_limit")
+        except LinkError:
+            return "read min_position_limit / max_position_limit"
+    if e.code == 7:
+        return f"{f.name} is {f.access.value}" + ("; turn torque off first" if f.access.value == "RW-EEPROM" else "")
+    if e.code == 4:
+        return f"{f.name} accepts {f.range_text()}"
+    if e.code == 1 and f.name == "torque_enable":
+        return "the e-stop is latched; release it with `cal-proto write 200 estop 0`"
+    return ""
+
+
+def cmd_write(args: argparse.Namespace) -> int:
+    with connect(args) as link:
+        addr, size, f = resolve_field(link, args.id, args.field, args.size)
+        data = _parse_value(f, args.value, size)
+        what = f"{f.name} = {args.value}" if f else f"{size} B at {addr}"
+        try:
+            link.write(args.id, addr, data)
+        except DeviceStatusError as e:
+            raise refusal(e, f"the write {what}", _write_hint(link, args.id, f, e)) from None
+    print(f"{id_label(args.id)}: wrote")
+    for line in describe_bytes(args.id, addr, data):
+        print(line)
+    return 0
+
+
+def cmd_torque(args: argparse.Namespace) -> int:
+    ids = args.id or list(SERVO_IDS)
+    on = args.state == "on"
+    with connect(args) as link:
+        for i in ids:
+            try:
+                link.write_field(i, "torque_enable", int(on))
+            except DeviceStatusError as e:
+                f = link.field(i, "torque_enable")
+                raise refusal(e, f"torque {args.state}", _write_hint(link, i, f, e)) from None
+            print(f"{id_label(i)}: torque {args.state}")
+    return 0
+
+
+def _joint_id(link: Link, joint: str) -> tuple[str, int]:
+    """--joint as a name (shoulder/elbow/pen, id read from the bridge) or a servo id."""
+    try:
+        sid = int(joint, 0)
+    except ValueError:
+        name = joint.lower()
+        if name not in JOINTS:
+            raise ToolError(f"--joint {joint!r}: use shoulder, elbow, pen or a servo id") from None
+        return name, int(link.read_field(link.bridge_id, f"{name}_id"))
+    ids = read_fields(link, link.bridge_id, [f"{j}_id" for j in JOINTS])
+    for j in JOINTS:
+        if int(ids[f"{j}_id"]) == sid:
+            return j, sid
+    raise ToolError(f"--joint {sid}: the bridge names no joint with that id (ids {sorted(ids.values())})")
+
+
+def joint_limits(link: Link, joint: str, sid: int) -> tuple[float, float]:
+    """The tighter of the bridge's joint limits (0.1 deg) and the servo's position limits (ticks), in degrees."""
+    b = read_fields(link, link.bridge_id, [f"{joint}_min", f"{joint}_max"])
+    s = read_fields(link, sid, ["min_position_limit", "max_position_limit"])
+    lo = max(int(b[f"{joint}_min"]) / SCALE_0_1, ticks_to_deg(int(s["min_position_limit"])))
+    hi = min(int(b[f"{joint}_max"]) / SCALE_0_1, ticks_to_deg(int(s["max_position_limit"])))
+    return lo, hi
+
+
+def _goto(link: Link, joint: str, sid: int, deg: float, wait: bool) -> int:
+    lo, hi = joint_limits(link, joint, sid)
+    if not lo <= deg <= hi:
+        raise ToolError(f"{joint} {deg:+.1f} deg is outside the device's limits {lo:+.1f}..{hi:+.1f} deg; "
+                        "nothing was sent")
+    ticks = deg_to_ticks(deg)
+    if not int(link.read_field(sid, "torque_enable")):
+        print(f"note: torque is off on {id_label(sid)}, so it will not move (cal-proto torque on --id {sid})")
+    try:
+        link.write_field(sid, "goal_position", ticks)
+    except DeviceStatusError as e:
+        hint = _write_hint(link, sid, link.field(sid, "goal_position"), e)
+        raise refusal(e, f"goal_position {ticks}", hint) from None
+    print(f"{joint} (id {sid}): goal {deg:+.1f} deg = {ticks} ticks (limits {lo:+.1f}..{hi:+.1f} deg)")
+    if not wait:
+        return 0
+    deadline = time.monotonic() + MOVE_SETTLE_S
+    while True:
+        st = read_fields(link, sid, ["moving", "present_position"])
+        if not int(st["moving"]) or time.monotonic() > deadline:
+            break
+        time.sleep(0.01)
+    pos = int(st["present_position"])
+    state = "still moving" if int(st["moving"]) else "settled"
+    print(f"{joint}: {state} at {ticks_to_deg(pos):+.1f} deg ({pos} ticks), error {ticks_to_deg(pos) - deg:+.2f} deg")
+    return 0
+
+
+def cmd_move(args: argparse.Namespace) -> int:
+    with connect(args) as link:
+        joint, sid = _joint_id(link, args.joint)
+        return _goto(link, joint, sid, args.deg, wait=True)
+
+
+def cmd_pen(args: argparse.Namespace) -> int:
+    with connect(args) as link:
+        g = read_fields(link, link.bridge_id, ["pen_id", "pen_min", "pen_max", "pen_contact_z"])
+        contact = int(g["pen_contact_z"]) / SCALE_MILLI
+        z = Z_MAX if args.state == "up" else min(PEN_DOWN_Z, contact * 0.5)
+        lo, hi = int(g["pen_min"]) / SCALE_0_1, int(g["pen_max"]) / SCALE_0_1
+        deg = lo + z / Z_MAX * (hi - lo)
+        print(f"pen {args.state}: z = {z:g} (contact below z = {contact:g})")
+        return _goto(link, "pen", int(g["pen_id"]), deg, wait=True)
+
+
+def cmd_estop(args: argparse.Namespace) -> int:
+    with connect(args) as link:
+        link.estop()
+        sw = link.read_field(link.bridge_id, "status_word")
+    print(f"e-stop engaged; bridge status_word {format_value(link.field(link.bridge_id, 'status_word'), sw)}")
+    print("release: cal-proto write 200 estop 0, then cal-proto torque on")
+    return 0
+
+
+def cmd_reboot(args: argparse.Namespace) -> int:
+    with connect(args) as link:
+        i = args.id if args.id is not None else link.bridge_id
+        try:
+            link.reboot(i)
+        except DeviceStatusError as e:
+            raise refusal(e, "the reboot") from None
+        time.sleep(0.05)
+        model = link.ping(i)
+    print(f"{id_label(i)}: rebooted, answers ping again (model {model})")
+    return 0
+
+
+def cmd_table(args: argparse.Namespace) -> int:
+    ids = args.id or list(ALL_IDS)
+    with connect(args) as link:
+        for i in ids:
+            try:
+                table, values = read_table(link, i)
+            except DeviceStatusError as e:
+                raise refusal(e, "the table read") from None
+            print(f"== {id_label(i)}: {table.name} table")
+            print(f"{'addr':>4} {'size':>4} {'access':<9} {'name':<24} value")
+            for f in table.fields:
+                print(f"{f.address:>4} {f.size:>4} {f.access.value:<9} {f.name:<24} {format_value(f, values[f.name])}")
+    return 0

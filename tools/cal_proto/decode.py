@@ -1,0 +1,565 @@
+"""Frames -> plain words: Protocol 2.0 packets (fields by name, units, error bits, CRC verdict) and CAN frames.
+
+The production decoder (`firmware_proto.stream.StreamDecoder`) keeps only good packets and counts the
+rest. A debugging tool must show the rest too, in order and with their bytes, so `FrameScanner`
+delimits candidates itself (same resynchronisation rule: a header inside a candidate ends it) and
+lets `firmware_proto.packet.decode_frame` give the verdict on each one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+
+from firmware_proto import can_codec
+from firmware_proto.control_table import (
+    BRIDGE_TABLE,
+    DEFAULT_BRIDGE_ID,
+    DEFAULT_SERVO_IDS,
+    SERVO_TABLE,
+    ControlTable,
+    Field,
+    StatusWord,
+    ticks_to_deg,
+)
+from firmware_proto.packet import (
+    ALERT_BIT,
+    BROADCAST_ID,
+    HEADER,
+    MAX_LENGTH,
+    BulkRead,
+    BulkWrite,
+    FastSyncRead,
+    Packet,
+    PacketError,
+    Ping,
+    Read,
+    Status,
+    StatusError,
+    SyncRead,
+    SyncWrite,
+    UnknownInstruction,
+    Write,
+    crc16,
+    decode_frame,
+    valid_id,
+)
+
+from .errors import ToolError
+
+ID_NAMES = {v: k for k, v in DEFAULT_SERVO_IDS.items()} | {DEFAULT_BRIDGE_ID: "bridge", BROADCAST_ID: "broadcast"}
+
+STATUS_ERROR_TEXT = {
+    StatusError.RESULT_FAIL: "RESULT_FAIL: the device failed to process the instruction",
+    StatusError.INSTRUCTION: "INSTRUCTION: undefined instruction, or ACTION without REG_WRITE",
+    StatusError.CRC: "CRC: the device received the request with a bad CRC",
+    StatusError.DATA_RANGE: "DATA_RANGE: the value is outside the field's range",
+    StatusError.DATA_LENGTH: "DATA_LENGTH: fewer bytes than the field needs",
+    StatusError.DATA_LIMIT: "DATA_LIMIT: the value is beyond a limit (e.g. goal outside min/max_position_limit)",
+    StatusError.ACCESS: "ACCESS: read-only/undefined address, or EEPROM write while torque is on",
+}
+
+HW_ERROR_BITS = {0: "input voltage", 2: "overheating", 3: "motor encoder", 4: "electrical shock", 5: "overload"}
+MOVING_STATUS_BITS = {0: "in position", 1: "profile ongoing", 3: "following error"}
+POSITION_FIELDS = {"goal_position", "present_position", "min_position_limit", "max_position_limit",
+                   "position_trajectory"}
+
+
+def id_label(dev_id: int) -> str:
+    name = ID_NAMES.get(dev_id)
+    return f"id {dev_id} ({name})" if name else f"id {dev_id}"
+
+
+def table_for(dev_id: int) -> ControlTable:
+    return BRIDGE_TABLE if dev_id == DEFAULT_BRIDGE_ID else SERVO_TABLE
+
+
+def status_error_text(error: int) -> str:
+    """The status error byte spelled out ("ok" when zero)."""
+    code = error & 0x7F
+    parts = []
+    if code:
+        try:
+            parts.append(STATUS_ERROR_TEXT[StatusError(code)])
+        except ValueError:
+            parts.append(f"unknown error number {code}")
+    if error & ALERT_BIT:
+        parts.append("ALERT: hardware error, read hardware_error_status (address 70)")
+    return "; ".join(parts) if parts else "ok"
+
+
+def _bits(value: int, names: dict[int, str]) -> str:
+    on = [names.get(b, f"bit{b}") for b in range(16) if value >> b & 1]
+    return ", ".join(on) if on else "none"
+
+
+def format_value(f: Field, value: int | str) -> str:
+    """A field value with its unit, and degrees for positions (profile joint degrees, 0 deg = tick 2048)."""
+    if isinstance(value, str):
+        return repr(value)
+    unit = f.unit
+    if f.name in POSITION_FIELDS:
+        return f"{value} ticks = {ticks_to_deg(value):+.1f} deg"
+    if f.name == "hardware_error_status":
+        return f"0x{value:02X} ({_bits(value, HW_ERROR_BITS)})"
+    if f.name == "moving_status":
+        return f"0x{value:02X} ({_bits(value, MOVING_STATUS_BITS)})"
+    if f.name == "status_word":
+        on = [b.name for b in StatusWord if value & b]
+        return f"0x{value:04X} ({', '.join(on) if on else 'none'})"
+    if unit == "bits":
+        return f"0x{value:X}"
+    m = re.fullmatch(r"([0-9.]+) (.+)", unit)
+    if m and not re.search(r"[=:,]", unit):
+        scale = float(m.group(1))
+        if scale == 1:
+            return f"{value} {m.group(2)}"
+        return f"{value} x {m.group(1)} {m.group(2)} = {value * scale:.4g} {m.group(2)}"
+    return f"{value} ({unit})" if unit else str(value)
+
+
+def describe_bytes(dev_id: int, address: int, data: bytes) -> list[str]:
+    """Name every field that `data` (starting at `address` of `dev_id`'s table) covers."""
+    table = table_for(dev_id)
+    out: list[str] = []
+    a = address
+    end = address + len(data)
+    while a < end:
+        f = table.field_at(a)
+        if f is None:
+            out.append(f"  [{a}] 0x{data[a - address]:02X} (no field at address {a})")
+            a += 1
+            continue
+        if f.address == a and f.end <= end:
+            val = f.decode(data[a - address:f.end - address])
+            out.append(f"  {f.name} [{f.address}, {f.size} B] = {format_value(f, val)}")
+            a = f.end
+        else:
+            hi = min(f.end, end)
+            out.append(f"  [{a}..{hi - 1}] {data[a - address:hi - address].hex(' ')} (part of {f.name} "
+                       f"[{f.address}, {f.size} B])")
+            a = hi
+    return out
+
+
+def fields_named(dev_id: int, address: int, length: int) -> str:
+    table = table_for(dev_id)
+    names = []
+    for a in range(address, address + length):
+        f = table.field_at(a)
+        if f is not None and (not names or names[-1] != f.name):
+            names.append(f.name)
+    return ", ".join(names) if names else "no named field"
+
+
+@dataclass
+class Event:
+    """One thing seen on the wire: a packet, a corrupt candidate, garbage bytes, or a CAN frame."""
+
+    kind: str  # packet | bad_crc | bad_header | interrupted | malformed | garbage | truncated | can | slcan
+    raw: bytes
+    headline: str
+    details: list[str] = field(default_factory=list)
+    packet: Packet | None = None
+    can_msg: can.Message | None = None
+    direction: str | None = None  # "host" (host -> device) or "device"
+    t: float | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.kind in ("packet", "can", "slcan")
+
+    def text(self, with_hex: bool = True) -> str:
+        lines = [self.headline, *self.details]
+        if with_hex and self.raw:
+            lines.append(f"  bytes: {self.raw.hex(' ').upper()}")
+        return "\n".join(lines)
+
+
+def _header_may_start(buf: bytearray, start: int, stop: int) -> bool:
+    """Could a header begin at some k in [start, stop) whose bytes have not all arrived yet?"""
+    return any(HEADER.startswith(bytes(buf[k:])) for k in range(start, min(stop, len(buf))))
+
+
+class FrameScanner:
+    """Split a byte stream (any chunking) into candidates and garbage, in order, keeping every byte."""
+
+    def __init__(self) -> None:
+        self._buf = bytearray()
+
+    def feed(self, data: bytes, final: bool = False) -> list[tuple[str, bytes]]:
+        """-> ("frame", candidate) / ("garbage" | "bad_header" | "interrupted", bytes) items, in stream order."""
+        buf = self._buf
+        buf += data
+        out: list[tuple[str, bytes]] = []
+        pos = 0
+        while True:
+            i = buf.find(HEADER, pos)
+            if i < 0:
+                keep = len(buf) if final else max(pos, len(buf) - 3)  # a header may straddle two chunks
+                if keep > pos:
+                    out.append(("garbage", bytes(buf[pos:keep])))
+                pos = keep
+                break
+            if i > pos:
+                out.append(("garbage", bytes(buf[pos:i])))
+            pos = i
+            if len(buf) - i < 7:
+                break
+            length = buf[i + 5] | (buf[i + 6] << 8)
+            if not valid_id(buf[i + 4]) or length < 3 or length > MAX_LENGTH:
+                # Report the header only; what follows is rescanned (it may hold the next frame).
+                out.append(("bad_header", bytes(buf[i:i + 7])))
+                pos = i + 7
+                continue
+            end = i + 7 + length
+            j = buf.find(HEADER, i + 1, min(len(buf), end - 1))
+            if j >= 0:
+                out.append(("interrupted", bytes(buf[i:j])))
+                pos = j
+                continue
+            if len(buf) < end:
+                break
+            if crc16(memoryview(buf)[i:end - 2]) != (buf[end - 2] | buf[end - 1] << 8):
+                # A bad CRC may mean a short frame ran into the next one: a header overlapping our end wins.
+                j = buf.find(HEADER, i + 1, end + 3)
+                if 0 <= j < end:
+                    out.append(("interrupted", bytes(buf[i:j])))
+                    pos = j
+                    continue
+                if not final and len(buf) < end + 3 and _header_may_start(buf, max(i + 1, len(buf) - 3), end):
+                    break  # wait for the bytes that tell
+            out.append(("frame", bytes(buf[i:end])))
+            pos = end
+        del buf[:pos]
+        return out
+
+    def flush(self) -> list[tuple[str, bytes]]:
+        out = self.feed(b"", final=True)
+        rest = bytes(self._buf)
+        self._buf.clear()
+        if rest:
+            out.append(("truncated" if rest.startswith(HEADER) else "garbage", rest))
+        return out
+
+    @property
+    def pending(self) -> int:
+        return len(self._buf)
+
+
+class PacketDescriber:
+    """Turns packets into words; remembers what each id was asked so its STATUS reply gets field names."""
+
+    def __init__(self) -> None:
+        self._asked: dict[int, tuple[str, int, int]] = {}  # id -> ("read", addr, len) | ("ping", 0, 0)
+
+    def describe(self, pkt: Packet, crc: int) -> tuple[str, list[str]]:
+        verdict = f"CRC ok (0x{crc:04X})"
+        if isinstance(pkt, Status):
+            return self._status(pkt, verdict)
+        unknown = isinstance(pkt, UnknownInstruction)
+        name = f"instruction 0x{pkt.instruction:02X}" if unknown else pkt.INSTRUCTION.name
+        who = id_label(pkt.id)
+        details: list[str] = []
+        if isinstance(pkt, Ping):
+            head = f"PING {who}"
+            self._ask(pkt.id, ("ping", 0, 0))
+        elif isinstance(pkt, Read):
+            head = f"READ {who}: {pkt.length} B at {pkt.address} ({fields_named(pkt.id, pkt.address, pkt.length)})"
+            self._ask(pkt.id, ("read", pkt.address, pkt.length))
+        elif isinstance(pkt, Write):  # includes REG_WRITE
+            head = f"{name} {who}: {len(pkt.data)} B at {pkt.address}"
+            details = describe_bytes(pkt.id, pkt.address, pkt.data)
+        elif isinstance(pkt, SyncRead):  # includes FAST_SYNC_READ
+            ids = ", ".join(str(i) for i in pkt.ids)
+            head = f"{name} ids [{ids}]: {pkt.length} B at {pkt.address} " \
+                   f"({fields_named(pkt.ids[0] if pkt.ids else 1, pkt.address, pkt.length)})"
+            for i in pkt.ids:
+                self._asked[i] = ("read", pkt.address, pkt.length)
+            if isinstance(pkt, FastSyncRead):
+                details.append("  (fast sync read: one combined status reply)")
+        elif isinstance(pkt, SyncWrite):
+            head = f"SYNC_WRITE ids [{', '.join(str(i) for i in pkt.data)}]: {pkt.length} B at {pkt.address}"
+            for i, d in pkt.data.items():
+                details.append(f" {id_label(i)}:")
+                details += ["  " + s for s in describe_bytes(i, pkt.address, d)]
+        elif isinstance(pkt, BulkRead):
+            head = f"BULK_READ {len(pkt.items)} items"
+            for i, a, n in pkt.items:
+                details.append(f"  {id_label(i)}: {n} B at {a} ({fields_named(i, a, n)})")
+                self._asked[i] = ("read", a, n)
+        elif isinstance(pkt, BulkWrite):
+            head = f"BULK_WRITE {len(pkt.items)} items"
+            for i, a, d in pkt.items:
+                details.append(f" {id_label(i)}: {len(d)} B at {a}")
+                details += ["  " + s for s in describe_bytes(i, a, d)]
+        elif isinstance(pkt, UnknownInstruction):
+            head = f"{name} {who}: not understood ({pkt.reason}); params {pkt.raw_params.hex(' ') or 'none'}"
+        else:
+            head = f"{name} {who}"
+            if hasattr(pkt, "option"):
+                details.append(f"  option 0x{pkt.option:02X}")
+        return f"{head}  [{verdict}]", details
+
+    def _ask(self, dev_id: int, what: tuple[str, int, int]) -> None:
+        self._asked[dev_id] = what
+
+    def _status(self, pkt: Status, verdict: str) -> tuple[str, list[str]]:
+        err = status_error_text(pkt.error)
+        head = f"STATUS {id_label(pkt.id)}: {'ok' if pkt.error == 0 else f'error 0x{pkt.error:02X} {err}'}"
+        details: list[str] = []
+        asked = self._asked.pop(pkt.id, None)
+        if pkt.data:
+            if asked and asked[0] == "ping" and len(pkt.data) == 3:
+                details.append(f"  ping reply: model_number {pkt.data[0] | pkt.data[1] << 8}, firmware {pkt.data[2]}")
+            elif asked and asked[0] == "read" and len(pkt.data) == asked[2]:
+                details = describe_bytes(pkt.id, asked[1], pkt.data)
+            else:
+                details.append(f"  data {pkt.data.hex(' ')} ({len(pkt.data)} B; the request was not seen, "
+                               "so the fields are unknown)")
+                if len(pkt.data) == 3:
+                    details.append(f"  if this answers a PING: model_number {pkt.data[0] | pkt.data[1] << 8}, "
+                                   f"firmware {pkt.data[2]}")
+        return f"{head}  [{verdict}]", details
+
+
+class Decoder:
+    """Bytes -> Events for one or two directions sharing request context (sniff uses one per link)."""
+
+    def __init__(self) -> None:
+        self._scanners: dict[str | None, FrameScanner] = {}
+        self.describer = PacketDescriber()
+
+    def feed(self, data: bytes, direction: str | None = None, t: float | None = None) -> list[Event]:
+        sc = self._scanners.setdefault(direction, FrameScanner())
+        return [self._event(kind, raw, direction, t) for kind, raw in sc.feed(data)]
+
+    def flush(self, direction: str | None = None, t: float | None = None) -> list[Event]:
+        sc = self._scanners.get(direction)
+        return [self._event(kind, raw, direction, t) for kind, raw in sc.flush()] if sc else []
+
+    def pending(self, direction: str | None = None) -> int:
+        sc = self._scanners.get(direction)
+        return sc.pending if sc else 0
+
+    def _event(self, kind: str, raw: bytes, direction: str | None, t: float | None) -> Event:
+        ev = Event(kind, raw, "", direction=direction, t=t)
+        if kind == "garbage":
+            ev.headline = f"GARBAGE {len(raw)} B outside any frame"
+        elif kind == "bad_header":
+            length = raw[5] | raw[6] << 8
+            ev.headline = f"BAD HEADER: id {raw[4]}, length {length} (ids 0..252/254, length 3..{MAX_LENGTH})"
+        elif kind == "interrupted":
+            ev.headline = f"INTERRUPTED FRAME: {len(raw)} B, a new header began before it ended (bytes lost)"
+        elif kind == "truncated":
+            ev.headline = f"TRUNCATED FRAME: {len(raw)} B, the input ended inside it"
+        else:
+            try:
+                pkt = decode_frame(raw)
+            except PacketError as e:
+                msg = str(e)
+                ev.kind = "bad_crc" if msg.startswith("CRC") else "malformed"
+                label = "CRC BAD" if ev.kind == "bad_crc" else "MALFORMED"
+                ev.headline = f"{label}: {msg}; frame claims {id_label(raw[4])}" + (
+                    f", instruction 0x{raw[7]:02X}" if len(raw) > 7 else "")
+                return ev
+            ev.kind, ev.packet = "packet", pkt
+            ev.headline, ev.details = self.describer.describe(pkt, raw[-2] | raw[-1] << 8)
+        return ev
+
+
+# ------------------------------------------------------------------ CAN
+
+
+def parse_can_text(text: str) -> can.Message:
+    """candump-style `ID#DATA` (3 hex digits = 11-bit, 8 = 29-bit; `ID#R` remote) -> can.Message."""
+    m = re.fullmatch(r"\s*([0-9A-Fa-f]{1,8})#(R|r|[0-9A-Fa-f.]*)\s*", text)
+    if not m:
+        raise ToolError(f"CAN frame {text!r} is not ID#DATA (e.g. 601#020074); use hex digits")
+    ident, data = m.group(1), m.group(2).replace(".", "")
+    ext = len(ident) > 3
+    if data.lower() == "r":
+        return can.Message(arbitration_id=int(ident, 16), is_extended_id=ext, is_remote_frame=True)
+    if len(data) % 2 or len(data) > 16:
+        raise ToolError(f"CAN frame {text!r}: data must be 0..8 whole bytes of hex")
+    return can.Message(arbitration_id=int(ident, 16), is_extended_id=ext, data=bytes.fromhex(data))
+
+
+def can_text(msg: can.Message) -> str:
+    ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
+    return f"{ident}#{'R' if msg.is_remote_frame else bytes(msg.data).hex().upper()}"
+
+
+def _reg_detail(servo: int, address: int, size: int, value: int | None) -> str:
+    f = table_for(servo).field_at(address)
+    if f is None:
+        return f"address {address} (no field)"
+    where = f"{f.name} [{f.address}, {f.size} B]"
+    if value is None:
+        return where if f.address == address and f.size == size else f"{size} B at {address} (in {where})"
+    if f.address == address and f.size == size:
+        raw = can_codec.bytes_le(value, size)
+        return f"{where} = {format_value(f, f.decode(raw))}"
+    return f"{size} B at {address} (in {where}) = 0x{value:X}"
+
+
+def describe_can(msg: can.Message) -> Event:
+    """One CAN frame through our DBC: message name, signals, and field names for register access."""
+    try:
+        fr = can_codec.decode(msg)
+    except can_codec.CanCodecError as e:
+        return Event("malformed", bytes(msg.data), f"CAN {can_text(msg)}: {e}", can_msg=msg)
+    s = fr.signals
+    head = f"CAN {can_text(msg)} {fr.name} (node {fr.node})"
+    det: list[str] = []
+    if fr.name in ("SETPOINT", "PEN", "STATUS"):
+        for k, v in s.items():
+            det.append(f"  {k} = {v} ticks = {ticks_to_deg(v):+.1f} deg" if ("Goal" in k or k.endswith("Pos"))
+                       else f"  {k} = {v}")
+    elif fr.name in ("REG_READ_REQ", "REG_READ_RESP", "REG_WRITE_REQ", "REG_WRITE_RESP"):
+        value = s.get("Value") if fr.name in ("REG_READ_RESP", "REG_WRITE_REQ") else None
+        if fr.name == "REG_READ_RESP" and s.get("Error"):
+            value = None
+        det.append(f"  {id_label(s['ServoId'])}: {_reg_detail(s['ServoId'], s['Address'], s['Size'], value)}")
+        if "Error" in s:
+            det.append(f"  error: {status_error_text(s['Error'])}")
+    elif fr.name in ("REBOOT_REQ", "REBOOT_RESP"):
+        err = f", error: {status_error_text(s['Error'])}" if "Error" in s else ""
+        det.append(f"  {id_label(s['ServoId'])}{err}")
+    elif fr.name == "ERROR":
+        try:
+            kind = can_codec.ErrorKind(s["Kind"]).name
+        except ValueError:
+            kind = f"unknown kind {s['Kind']}"
+        det.append(f"  {kind} on {id_label(s['ServoId'])}, seq {s['Seq']}: {status_error_text(s['ErrorBits'])}")
+    elif fr.name == "DEVICE_HEARTBEAT":
+        try:
+            state = can_codec.ArmState(s["State"]).name
+        except ValueError:
+            state = f"unknown state {s['State']}"
+        sw = format_value(BRIDGE_TABLE["status_word"], s["StatusWord"])
+        det.append(f"  counter {s['Counter']}, state {state}, status_word {sw}, seq gaps {s['SeqGaps']}, "
+                   f"watchdog {s['WatchdogTimeout']} ms")
+    else:
+        det.append("  " + ", ".join(f"{k} = {v}" for k, v in s.items()))
+    return Event("can", bytes(msg.data), head, det, can_msg=msg)
+
+
+# ------------------------------------------------------------------ inputs
+
+
+_HEX_TOKEN = re.compile(r"(?:0x)?([0-9A-Fa-f]+)")
+
+
+def parse_hex(tokens: Iterable[str]) -> bytes:
+    """Hex text in any common spelling ('FF FF FD', 'FFFFFD', '0xFF,0xFF', 'ff:ff') -> bytes."""
+    out = bytearray()
+    for tok in tokens:
+        for part in re.split(r"[\s,:;]+", tok.strip()):
+            if not part:
+                continue
+            m = _HEX_TOKEN.fullmatch(part)
+            if not m:
+                raise ToolError(f"not hex: {part!r}; give bytes like 'FF FF FD 00' or 'FFFFFD00'")
+            digits = m.group(1)
+            if len(digits) % 2:
+                raise ToolError(f"odd number of hex digits in {part!r}; every byte needs two digits")
+            out += bytes.fromhex(digits)
+    return bytes(out)
+
+
+def decode_bytes(data: bytes) -> list[Event]:
+    dec = Decoder()
+    return dec.feed(data) + dec.flush()
+
+
+def _log_events(path: Path) -> Iterator[Event]:
+    """Replay a cal-proto sniff .jsonl log through fresh decoders (serial bytes or slcan lines)."""
+    from .sniff import SlcanDecoder
+
+    dec, sl = Decoder(), SlcanDecoder()
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            raise ToolError(f"{path}:{n}: not a JSON line; is this a cal-proto sniff log?") from None
+        if rec.get("type") != "bytes":
+            continue
+        raw = bytes.fromhex(rec["hex"])
+        d = rec.get("dir")
+        if rec.get("transport") == "slcan":
+            yield from sl.feed(raw, d, rec.get("t"))
+        else:
+            yield from dec.feed(raw, d, rec.get("t"))
+    for d in ("host", "device"):
+        yield from dec.flush(d)
+
+
+def _file_events(path_text: str) -> Iterator[Event]:
+    path = Path(path_text)
+    if not path.is_file():
+        raise ToolError(f"--file {path_text}: no such file")
+    suffix = path.suffix.lower()
+    if suffix in (".log", ".asc", ".blf"):
+        try:
+            msgs = list(can.LogReader(str(path)))
+        except Exception as e:  # python-can readers raise assorted types on bad files
+            raise ToolError(f"--file {path_text}: cannot read as a CAN {suffix} log ({e})") from None
+        for m in msgs:
+            ev = describe_can(m)
+            ev.t, ev.direction = m.timestamp, ("device" if m.is_rx else "host")
+            yield ev
+        return
+    if suffix == ".jsonl":
+        yield from _log_events(path)
+        return
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        yield from decode_bytes(path.read_bytes())  # a raw binary capture
+        return
+    lines = [ln.split("#", 1)[0] for ln in text.splitlines()]
+    yield from decode_bytes(parse_hex(lines))
+
+
+def print_events(events: Iterable[Event], out=None) -> tuple[int, int]:
+    """Print events; -> (good, bad) counts."""
+    out = out or sys.stdout
+    good = bad = 0
+    for ev in events:
+        prefix = ""
+        if ev.t is not None:
+            prefix += f"{ev.t:12.6f} "
+        if ev.direction:
+            prefix += "host->dev " if ev.direction == "host" else "dev->host "
+        out.write(prefix + ev.text().replace("\n", "\n" + " " * len(prefix)) + "\n")
+        if ev.ok:
+            good += 1
+        else:
+            bad += 1
+    return good, bad
+
+
+def cmd_decode(args: argparse.Namespace) -> int:
+    if not (args.hex or args.file or args.can):
+        raise ToolError("decode needs frames: HEX bytes, --file FILE or --can ID#DATA")
+    events: list[Event] = []
+    if args.hex:
+        events += decode_bytes(parse_hex(args.hex))
+    if args.can:
+        events += [describe_can(parse_can_text(t)) for t in args.can]
+    if args.file:
+        events += list(_file_events(args.file))
+    good, bad = print_events(events)
+    print(f"-- {good} good, {bad} bad")
+    return 0 if bad == 0 else 1
+

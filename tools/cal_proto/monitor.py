@@ -1,0 +1,4 @@
+"""stub"""
+
+def cmd_monitor(args):
+    raise NotImplementedError

@@ -1,0 +1,4 @@
+"""stub"""
+
+def cmd_replay(args):
+    raise NotImplementedError

@@ -1,0 +1,4 @@
+"""stub"""
+
+def cmd_sniff(args):
+    raise NotImplementedError
