@@ -55,6 +55,11 @@ class ArmGeometry:
             raise KinematicsError(f"elbow_branch must be 'right' or 'left', got {self.elbow_branch!r}")
         if self.upper_mm <= 0 or self.fore_mm <= 0:
             raise KinematicsError("link lengths must be positive")
+        for name, lim in (("shoulder", self.shoulder), ("elbow", self.elbow), ("pen", self.pen)):
+            lo, hi = TICK_CENTER + lim.min_deg * TICKS_PER_DEG, TICK_CENTER + lim.max_deg * TICKS_PER_DEG
+            if not (lim.min_deg < lim.max_deg and lo >= -0.5 and hi <= TICK_MAX + 0.5):
+                raise KinematicsError(f"{name} limits {lim.min_deg:g}..{lim.max_deg:g} deg are empty or outside the "
+                                      f"servo's tick range (-180..+179.9 deg)")
 
     @classmethod
     def from_profile(cls, p: DeviceProfile) -> ArmGeometry:
@@ -125,18 +130,22 @@ def deg_to_ticks(deg) -> np.ndarray:
 
 
 def check_limits(g: ArmGeometry, shoulder_deg, elbow_deg, pen_deg_) -> None:
-    """Raise JointLimitError naming the first joint/sample outside its limits or the tick range."""
+    """Raise JointLimitError naming the first joint/sample outside its limits (NaN counts as outside).
+
+    The limits themselves are inside the servo's tick range (checked in ArmGeometry), so a pose
+    within limits always encodes to valid ticks.
+    """
     for name, lim, q in (("shoulder", g.shoulder, shoulder_deg), ("elbow", g.elbow, elbow_deg),
                          ("pen", g.pen, pen_deg_)):
-        q = np.asarray(q, dtype=np.float64).ravel()
-        bad = (q < lim.min_deg) | (q > lim.max_deg) | ~np.isfinite(q)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
-            raise JointLimitError(f"{name} would need {q[i]:.2f} deg (limits {lim.min_deg:g}..{lim.max_deg:g})")
-        t = deg_to_ticks(q)
-        if (t < 0).any() or (t > TICK_MAX).any():
-            i = int(np.flatnonzero((t < 0) | (t > TICK_MAX))[0])
-            raise JointLimitError(f"{name} {q[i]:.2f} deg is outside the servo's tick range 0..{TICK_MAX}")
+        q = np.asarray(q, dtype=np.float64)
+        # fast path: two reductions; NaN propagates through min/max and fails both comparisons
+        lo, hi = q.min(), q.max()
+        if lo >= lim.min_deg and hi <= lim.max_deg:
+            continue
+        q = q.ravel()
+        bad = ~((q >= lim.min_deg) & (q <= lim.max_deg))
+        i = int(np.flatnonzero(bad)[0])
+        raise JointLimitError(f"{name} would need {q[i]:.2f} deg (limits {lim.min_deg:g}..{lim.max_deg:g})")
 
 
 def paper_to_board(box: WritingBox, x, y) -> tuple[np.ndarray, np.ndarray]:

@@ -11,6 +11,7 @@ cv2.INTER_AREA does for an integer factor).
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from firmware_proto.profile import Pen
@@ -77,9 +78,10 @@ class CoverageCanvas:
 
 
 def pool_coverage(mask: np.ndarray, ss: int) -> np.ndarray:
-    """Exact ss x ss box mean of a binary mask -> float32 coverage."""
+    """Exact ss x ss box mean of a binary mask -> float32 coverage (cv2.INTER_AREA at an integer factor
+    is exactly this mean, and much faster than a numpy reshape-mean)."""
     n = mask.shape[0] // ss
-    return mask.reshape(n, ss, n, ss).mean(axis=(1, 3), dtype=np.float32)
+    return cv2.resize(mask.view(np.uint8).astype(np.float32), (n, n), interpolation=cv2.INTER_AREA)
 
 
 def render_trajectory(points: np.ndarray, pen: Pen, supersample: int = SUPERSAMPLE) -> np.ndarray:

@@ -35,7 +35,7 @@ def test_paper_to_board_matches_profile_scalar_definition() -> None:
 
 def test_left_branch_also_round_trips_and_mirrors_the_elbow() -> None:
     left = dataclasses.replace(GEOM, elbow_branch="left", elbow=K.Limits(-150, 150),
-                               shoulder=K.Limits(-180, 180))
+                               shoulder=K.Limits(-180, 179.9))
     bx, by = np.array([10.0, -20.0]), np.array([120.0, 150.0])
     q1r, q2r = K.inverse(GEOM, bx, by)
     q1l, q2l = K.inverse(left, bx, by)
@@ -77,6 +77,16 @@ def test_pen_angle_is_linear_in_z_and_matches_profile() -> None:
         assert K.pen_deg(GEOM, z) == pytest.approx(PROFILE.pen_z_to_deg(z))
 
 
+def test_limits_outside_the_tick_range_are_refused_at_construction() -> None:
+    with pytest.raises(K.KinematicsError, match="tick range"):
+        dataclasses.replace(GEOM, shoulder=K.Limits(-10.0, 190.0))
+
+
+def test_nan_pose_is_refused() -> None:
+    with pytest.raises(K.JointLimitError, match="elbow"):
+        K.check_limits(GEOM, [40.0], [float("nan")], [10.0])
+
+
 def test_ticks_follow_contract() -> None:
     assert K.deg_to_ticks(0.0) == 2048
     assert K.deg_to_ticks(90.0) == 2048 + 1024
@@ -87,8 +97,8 @@ def test_ticks_follow_contract() -> None:
 @given(st.floats(-250, 250), st.floats(-250, 250), st.floats(-1, 6),
        st.sampled_from(["right", "left"]), st.floats(-60, 60), st.floats(20, 170))
 def test_property_a_returned_pose_is_always_within_limits(bx, by, z, branch, smin, span) -> None:
-    g = dataclasses.replace(GEOM, elbow_branch=branch, shoulder=K.Limits(smin, smin + span))
     try:
+        g = dataclasses.replace(GEOM, elbow_branch=branch, shoulder=K.Limits(smin, min(smin + span, 179.9)))
         q1, q2 = K.inverse(g, [bx], [by])
         qp = K.pen_deg(g, z)
         K.check_limits(g, q1, q2, qp)
