@@ -8,7 +8,10 @@ import sys
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="cal-train", description=__doc__)
-    ap.add_subparsers(dest="cmd", metavar="COMMAND")
+    sub = ap.add_subparsers(dest="cmd", metavar="COMMAND")
+    from trainer.data.cli import add_parser as add_data_parser
+
+    add_data_parser(sub)
     return ap
 
 
