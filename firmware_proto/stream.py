@@ -37,6 +37,7 @@ class StreamDecoder:
         self.errors: Counter[DecodeError] = Counter()
         self.garbage_bytes = 0
         self.frames = 0
+        self.frame_bytes = 0  # bytes of accepted frames; frame_bytes + garbage_bytes = all bytes fed (after flush)
         self._on_error = on_error
 
     @property
@@ -98,16 +99,19 @@ class StreamDecoder:
                 raw, body = body, unstuff(body)
                 if stuff(body) != raw:
                     self._err(DecodeError.BAD_STUFFING, buf[i:end])
+                    self._garbage(total)
                     pos = end
                     continue
             try:
                 pkt = parse_body(dev_id, body)
             except PacketError:
                 self._err(DecodeError.MALFORMED, buf[i:end])
+                self._garbage(total)
                 pos = end
                 continue
             out.append(pkt)
             self.frames += 1
+            self.frame_bytes += total
             pos = end
         if pos:
             del buf[:pos]

@@ -1,0 +1,149 @@
+"""Streaming decoder: random splitting, garbage, truncation, bit flips (hypothesis) and bounded memory.
+
+Case count: 4 properties x 300 examples = 1200 generated streams per run (tools/fuzz_proto.py runs
+the same generators for as long as asked).
+"""
+
+from __future__ import annotations
+
+import random
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from test_proto_packet import packets  # tests/ is on sys.path (pytest rootdir-less import)
+
+from firmware_proto import packet as P
+from firmware_proto.stream import DecodeError, StreamDecoder
+
+EXAMPLES = 300
+
+header_bits = st.one_of(
+    st.binary(max_size=12),
+    st.just(P.HEADER),
+    st.integers(1, 3).map(lambda k: P.HEADER[:k]),
+    # a fake header with a plausible id and any length: the classic swallow-the-next-frame trap
+    st.tuples(st.integers(0, 255), st.integers(0, 0xFFFF)).map(
+        lambda t: P.HEADER + bytes((t[0], t[1] & 0xFF, t[1] >> 8))),
+)
+garbage = st.lists(header_bits, max_size=6).map(b"".join)
+
+
+def split(data: bytes, cuts: list[int]) -> list[bytes]:
+    pts = sorted({c % (len(data) + 1) for c in cuts})
+    out, last = [], 0
+    for c in pts + [len(data)]:
+        out.append(data[last:c])
+        last = c
+    return out
+
+
+def decode_chunks(chunks: list[bytes]) -> tuple[list[P.Packet], StreamDecoder]:
+    dec = StreamDecoder()
+    got: list[P.Packet] = []
+    for c in chunks:
+        got += dec.feed(c)
+        assert dec.buffered <= 7 + P.MAX_LENGTH
+    return got, dec
+
+
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(st.lists(packets, min_size=1, max_size=6), st.lists(st.integers(0, 10_000), max_size=12))
+def test_random_splitting_yields_every_frame_in_order(pkts: list[P.Packet], cuts: list[int]) -> None:
+    wire = b"".join(P.encode(p) for p in pkts)
+    got, dec = decode_chunks(split(wire, cuts))
+    assert got == pkts
+    assert sum(dec.errors.values()) == 0
+
+
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(st.lists(st.tuples(garbage, packets), min_size=1, max_size=5), garbage,
+       st.lists(st.integers(0, 10_000), max_size=10))
+def test_every_valid_frame_after_garbage_is_found(items: list, tail: bytes, cuts: list[int]) -> None:
+    wire = b"".join(g + P.encode(p) for g, p in items) + tail
+    got, dec = decode_chunks(split(wire, cuts))
+    dec.flush()
+    assert got == [p for _, p in items]
+    assert dec.garbage_bytes + dec.frame_bytes == len(wire)
+
+
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(st.lists(packets, min_size=1, max_size=6), st.data())
+def test_bit_flipped_frames_never_accepted_and_neighbours_survive(pkts: list[P.Packet], data: st.DataObject) -> None:
+    frames = [bytearray(P.encode(p)) for p in pkts]
+    flipped = data.draw(st.sets(st.integers(0, len(frames) - 1)))
+    for k in flipped:
+        nbits = data.draw(st.integers(1, 3))
+        for _ in range(nbits):
+            bit = data.draw(st.integers(0, len(frames[k]) * 8 - 1))
+            frames[k][bit // 8] ^= 1 << (bit % 8)
+    cuts = data.draw(st.lists(st.integers(0, 10_000), max_size=8))
+    got, dec = decode_chunks(split(b"".join(bytes(f) for f in frames), cuts))
+    dec.flush()
+    intact = [p for k, p in enumerate(pkts) if k not in flipped or bytes(frames[k]) == P.encode(p)]
+    assert got == intact
+
+
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(st.binary(max_size=2000), st.lists(st.integers(0, 10_000), max_size=10))
+def test_pure_garbage_never_raises_and_is_counted(noise: bytes, cuts: list[int]) -> None:
+    got, dec = decode_chunks(split(noise, cuts))
+    dec.flush()
+    assert got == []  # random bytes essentially never hold a CRC-valid frame; none here
+    assert dec.garbage_bytes == len(noise) and dec.buffered == 0
+
+
+def test_truncated_frame_then_valid_frame() -> None:
+    a, b = P.encode(P.Write(1, 116, bytes(4))), P.encode(P.Ping(2))
+    dec = StreamDecoder()
+    assert dec.feed(a[:9] + b) == [P.Ping(2)]
+    assert dec.errors[DecodeError.INTERRUPTED] == 1
+
+
+def test_fake_header_with_huge_length_does_not_swallow_next_frame() -> None:
+    dec = StreamDecoder()
+    fake = P.HEADER + bytes((1, 0xFF, 0x03))  # announces 1023 bytes
+    assert dec.feed(fake + b"\x01\x02" + P.encode(P.Ping(1))) == [P.Ping(1)]
+    assert dec.errors[DecodeError.INTERRUPTED] == 1
+
+
+def test_wrong_crc_counted_and_next_frame_found() -> None:
+    bad = bytearray(P.encode(P.Read(1, 132, 4)))
+    bad[-1] ^= 0xFF
+    dec = StreamDecoder()
+    assert dec.feed(bytes(bad) + P.encode(P.Reboot(3))) == [P.Reboot(3)]
+    assert dec.errors[DecodeError.CRC] == 1
+
+
+def test_frame_whose_crc_spells_a_header_is_still_accepted() -> None:
+    # A body ending in FF FF with CRC low byte FD, high 00 puts FF FF FD 00 at offset total-4: legal.
+    # 16 free bits right before the CRC reach every CRC value, so this search always succeeds.
+    for k in range(65536):
+        data = k.to_bytes(2, "little") + b"\xff\xff"
+        head = P.HEADER + bytes((1, 9, 0, 0x03, 0, 0)) + data
+        if P.crc16(head) == 0x00FD:
+            break
+    wire = P.encode(P.Write(1, 0, data))
+    assert wire[-4:] == P.HEADER
+    assert StreamDecoder().feed(wire + P.encode(P.Ping(1))) == [P.Write(1, 0, data), P.Ping(1)]
+
+
+def test_endless_garbage_keeps_memory_bounded() -> None:
+    rng = random.Random(1)
+    dec = StreamDecoder()
+    peak = 0
+    for _ in range(300):
+        chunk = bytes(rng.randrange(256) for _ in range(1000))
+        if rng.random() < 0.3:  # sprinkle fake headers announcing the maximum length
+            chunk += P.HEADER + bytes((1, 0x00, 0x04))
+        dec.feed(chunk)
+        peak = max(peak, dec.buffered)
+    assert peak <= 7 + P.MAX_LENGTH
+    assert dec.garbage_bytes > 250_000
+    assert dec.feed(P.encode(P.Ping(9)) * 2) [-1:] == [P.Ping(9)]  # and it still decodes afterwards
+
+
+def test_stuffed_lengths_decode_to_unstuffed_data() -> None:
+    data = b"\xff\xff\xfd" * 5
+    wire = P.encode(P.Status(1, 0, data))
+    assert wire[5] | wire[6] << 8 == 2 + len(data) + 5 + 2  # error byte + instr + 5 stuffing bytes + CRC
+    assert StreamDecoder().feed(wire) == [P.Status(1, 0, data)]
