@@ -20,11 +20,11 @@ from runtime.digits import CANVAS
 
 RECT_PX = 280  # rectified box side: 10 px per paper unit
 PX_PER_UNIT = RECT_PX / PAPER_SIZE
-# Gap between a box corner and the nearest corner of its marker, in mm on the board.
-# The emulator's renderer uses marker_layout_mm() too (through firmware_proto? no: hil_sim may not import
-# runtime), so this constant and the layout below are the single written definition; docs/runtime.md says so.
-MARKER_GAP_MM = 2.0
-INK_FRACTION = 0.55  # a rectified pixel is ink if darker than this fraction of the board's white level
+# Gap between a box corner and the nearest corner of its marker, in mm on the board. 0: each marker
+# has one corner *on* its box corner (docs/hil.md; hil_sim/camera.py draws the same layout, and
+# tests/test_runtime_render_vision.py checks the two against each other through the virtual camera).
+MARKER_GAP_MM = 0.0
+INK_FRACTION = 0.65  # ink if darker than this fraction of the white level (tuned on the virtual camera, see docs)
 
 
 class VisionError(RuntimeError):
@@ -73,8 +73,11 @@ class BoardVision:
         name = box.marker_dict
         if not hasattr(cv2.aruco, name):
             raise VisionError(f"unknown ArUco dictionary {name!r} in the device's writing box")
-        self._detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name)),
-                                                 cv2.aruco.DetectorParameters())
+        params = cv2.aruco.DetectorParameters()
+        # sub-pixel corners: the markers are only ~15-20 px wide in a 640x480 webcam view, where the
+        # default pixel-contour corners sit about half a pixel inside the true ones
+        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        self._detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name)), params)
         self._targets = {mid: c * PX_PER_UNIT for mid, c in marker_layout_paper(box, gap_mm).items()}
         self.homography: np.ndarray | None = None
 

@@ -100,3 +100,42 @@ def test_blank_board_is_blank_and_hidden_markers_reuse_last_homography() -> None
     assert res.reused_homography and res.markers_seen == ()
     with pytest.raises(vision.VisionError, match="markers not found"):
         vision.BoardVision(BOX).process(blank)
+
+
+def _ink_on_whiteboard(traj: np.ndarray):
+    """hil_sim's whiteboard inked along the exact commanded segments (no arm dynamics)."""
+    from hil_sim.board import Whiteboard
+
+    wb = Whiteboard(PROFILE)
+    for i in range(1, len(traj)):
+        a, b, z = traj[i - 1, :2], traj[i, :2], traj[i, 2]
+        if PEN.width_px(z) > 0:
+            for t in np.linspace(0.0, 1.0, 400):
+                x, y = a + t * (b - a)
+                wb.sample(*BOX.paper_to_board(x, y), z)
+        wb.lift()
+    return wb
+
+
+def test_virtual_camera_frame_matches_renderer_and_marker_layout() -> None:
+    """The emulator's camera (perspective, distortion, blur, noise, JPEG) through our vision vs the renderer.
+
+    Measure: Pearson correlation of the two 28x28 images and soft IoU (sum min / sum max). Threshold:
+    corr >= 0.88 and IoU >= 0.65; marker corners within 0.6 paper units of our layout after the homography.
+    """
+    cam_mod = pytest.importorskip("hil_sim.camera")
+    wb = _ink_on_whiteboard(TRAJ)
+    cam = cam_mod.VirtualCamera(PROFILE, wb, seed=3)
+    frame = cv2.imdecode(np.frombuffer(cam.jpeg(cam.render(wb.snapshot())), np.uint8), cv2.IMREAD_COLOR)
+    bv = vision.BoardVision(BOX)
+    res = bv.process(frame)
+    assert res.markers_seen == (0, 1, 2, 3)
+    grey = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+    layout = vision.marker_layout_paper(BOX)
+    for mid, corners in bv.find_markers(grey).items():
+        mapped = cv2.perspectiveTransform(corners[None], bv.homography)[0] / vision.PX_PER_UNIT
+        assert np.abs(mapped - layout[mid]).max() < 0.6, (mid, mapped, layout[mid])
+    ref = render_trajectory(TRAJ, PEN)
+    corr = np.corrcoef(res.image.ravel(), ref.ravel())[0, 1]
+    iou = np.minimum(res.image, ref).sum() / np.maximum(res.image, ref).sum()
+    assert corr >= 0.88 and iou >= 0.65, (corr, iou)
