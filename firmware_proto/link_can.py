@@ -117,6 +117,7 @@ class CanLink(Link):
         self._notifier: can.Notifier | None = None
         self._logger: can.Listener | None = None
         self._send_lock = threading.Lock()
+        self._log_lock = threading.Lock()
         self._cv = threading.Condition()
         self._responses: deque[cc.CanFrame] = deque(maxlen=64)
         self._errors: deque[cc.CanFrame] = deque(maxlen=256)  # every ERROR frame, for the caller to inspect
@@ -126,6 +127,7 @@ class CanLink(Link):
         self._rx_error: Exception | None = None
         self._bad_frames = 0
         self._seq = 0
+        self._last_sent: tuple[int, float] | None = None  # (seq, monotonic send time) of the latest setpoint
         self._hb_stop = threading.Event()
         self._hb_thread: threading.Thread | None = None
         self.retries_used = 0
@@ -156,12 +158,10 @@ class CanLink(Link):
                             "check the adapter path / URL and that no other program holds it") from None
         self._bus = bus
         self._rx_error = None
-        listeners: list[can.Listener] = [_Rx(self)]
         if self.log_path is not None:
             self.log_path.parent.mkdir(parents=True, exist_ok=True)
             self._logger = can.Logger(self.log_path)
-            listeners.append(self._logger)
-        self._notifier = can.Notifier(bus, listeners, timeout=0.05)
+        self._notifier = can.Notifier(bus, [_Rx(self)], timeout=0.05)
         if self.heartbeat_s > 0:
             self._hb_stop.clear()
             self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="can-host-heartbeat", daemon=True)
@@ -178,7 +178,8 @@ class CanLink(Link):
             if self._notifier is not None:
                 self._notifier.stop(timeout=2)
             if self._logger is not None:
-                self._logger.stop()
+                with self._log_lock:
+                    self._logger.stop()
         finally:
             bus, self._bus, self._notifier, self._logger = self._bus, None, None, None
             with contextlib.suppress(can.CanError, OSError):  # the adapter vanished; nothing left to close
@@ -205,12 +206,18 @@ class CanLink(Link):
             except (can.CanError, OSError) as e:
                 raise PortError(f"send on CAN '{self.channel}' failed: {e}; is the adapter still connected?") from None
             self.frames_sent += 1
-            if self._logger is not None:
-                msg.timestamp, msg.is_rx, msg.channel = time.time(), False, self.can_channel
+            msg.timestamp, msg.is_rx, msg.channel = time.time(), False, self.can_channel
+            self._log(msg)
+
+    def _log(self, msg: can.Message) -> None:
+        # Both directions write one file: the send path and the Notifier thread share a lock.
+        if self._logger is not None:
+            with self._log_lock:
                 self._logger(msg)
 
     # ---- receive (Notifier thread) ------------------------------------------------------------
     def _on_frame(self, msg: can.Message) -> None:
+        self._log(msg)
         try:
             f = cc.decode(msg)
         except cc.CanCodecError:
@@ -342,30 +349,33 @@ class CanLink(Link):
         Raises DeviceStatusError first if the arm refused an earlier setpoint. With confirm=True,
         waits for this setpoint's STATUS (or ERROR) and raises LinkTimeout if neither comes.
         """
-        self.raise_refusals()
-        seq = self._seq
-        self._seq = (self._seq + 1) % cc.SEQ_MODULO
-        self._send("SETPOINT", {"ShoulderGoal": int(shoulder_ticks), "ElbowGoal": int(elbow_ticks),
-                                "PenGoal": int(pen_ticks), "Seq": seq})
-        if confirm:
-            self.await_setpoint(seq)
-        return seq
+        return self._setpoint_frame("SETPOINT", {"ShoulderGoal": int(shoulder_ticks), "ElbowGoal": int(elbow_ticks),
+                                                 "PenGoal": int(pen_ticks)}, confirm)
 
     def send_pen(self, pen_ticks: int, confirm: bool = False) -> int:
         """One PEN frame (goal of the pen servo only); returns its sequence number."""
+        return self._setpoint_frame("PEN", {"PenGoal": int(pen_ticks)}, confirm)
+
+    def _setpoint_frame(self, name: str, goals: dict[str, int], confirm: bool) -> int:
         self.raise_refusals()
         seq = self._seq
-        self._seq = (self._seq + 1) % cc.SEQ_MODULO
-        self._send("PEN", {"PenGoal": int(pen_ticks), "Seq": seq})
+        sent = time.monotonic()
+        self._send(name, {**goals, "Seq": seq})
+        self._seq = (seq + 1) % cc.SEQ_MODULO
+        self._last_sent = (seq, sent)
         if confirm:
-            self.await_setpoint(seq)
+            self.await_setpoint(seq, since_s=sent)
         return seq
 
-    def await_setpoint(self, seq: int, timeout_s: float | None = None) -> ArmStatus:
-        """Wait until the arm answered setpoint `seq`: its STATUS, or raise its refusal."""
+    def await_setpoint(self, seq: int, since_s: float | None = None, timeout_s: float | None = None) -> ArmStatus:
+        """Wait for the answer to setpoint `seq` (sent at monotonic `since_s`): its STATUS, or raise its refusal."""
+        if since_s is None:
+            since_s = self._last_sent[1] if self._last_sent and self._last_sent[0] == seq else 0.0
+
         def answered() -> bool:
             st = self._status
-            return (st is not None and st.seq == seq) or any(f.signals["Seq"] == seq for f in self._refused)
+            return (st is not None and st.seq == seq and st.received_s >= since_s) or any(
+                f.signals["Seq"] == seq for f in self._refused)
 
         if not self._wait_for(answered, self.timeout_s if timeout_s is None else timeout_s):
             raise LinkTimeout(f"setpoint {seq}: no STATUS or ERROR from node {self.node} on '{self.channel}' "

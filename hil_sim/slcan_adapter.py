@@ -342,6 +342,56 @@ class SlcanTcpServer(_Server):
         self._sock.close()
 
 
+class BusServer:
+    """Serve frames on any python-can bus (e.g. `virtual`, in-process) with the same callbacks, in a thread."""
+
+    def __init__(self, bus: can.BusABC, on_frame: OnFrame, tick: Tick | None = None, tick_period_s: float = 0.01,
+                 lock: threading.Lock | None = None) -> None:
+        self.bus = bus
+        self._on_frame = on_frame
+        self._tick = tick
+        self._period = tick_period_s
+        self._lock = lock or threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+
+    def _run(self) -> None:
+        next_tick = time.monotonic()
+        try:
+            while not self._stop.is_set():
+                msg = self.bus.recv(timeout=max(0.0, min(self._period, next_tick - time.monotonic())))
+                out: list[can.Message] = []
+                with self._lock:
+                    if msg is not None:
+                        out += self._on_frame(msg)
+                    if self._tick and time.monotonic() >= next_tick:
+                        out += self._tick(time.monotonic())
+                        next_tick = time.monotonic() + self._period
+                for m in out:
+                    self.bus.send(m)
+        except BaseException as e:  # surfaced by stop()
+            self.error = e
+
+    def start(self) -> BusServer:
+        self._thread = threading.Thread(target=self._run, name="can-bus-server", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        if self.error is not None:
+            raise RuntimeError(f"CAN bus server failed: {self.error}") from self.error
+
+    def __enter__(self) -> BusServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
 def main(argv: list[str] | None = None) -> int:
     """Serve the profile's control tables as an slcan USB-CAN adapter until SIGINT/SIGTERM."""
     from firmware_proto.can_device import CanDeviceAdapter
