@@ -113,13 +113,14 @@ def _open_link(a: argparse.Namespace):
 
 
 def _detect_pace(arm: Arm) -> str:
-    """An emulator in fast mode does not advance its clock with the wall clock: compare the two."""
+    """An emulator in fast mode does not advance its clock with the wall clock: compare the two over a
+    pause shorter than its idle grace (50 ms), after which even fast mode's clock follows the wall."""
     bid = arm.link.bridge_id
     t0, w0 = int(arm.link.read_field(bid, "realtime_tick")), time.perf_counter()
-    time.sleep(0.08)
+    time.sleep(0.03)
     t1, w1 = int(arm.link.read_field(bid, "realtime_tick")), time.perf_counter()
     dev_ms = (t1 - t0) % 32768
-    return "asap" if dev_ms < 0.25 * (w1 - w0) * 1000.0 else "realtime"
+    return "asap" if dev_ms < 0.5 * (w1 - w0) * 1000.0 else "realtime"
 
 
 def _log(msg: str) -> None:
