@@ -39,6 +39,9 @@ class MechParams:
     pen_lever_inertia: float = 2.0e-5  # kg.m^2, the pen lift's horn + brush carriage
     gear_friction_nm: tuple[float, float, float] = (0.015, 0.012, 0.002)  # Coulomb friction of each train
     brush_stiffness_nm_per_unit: float = 0.01  # board pushes the pen servo back when z < contact_z
+    # a return spring lifts the brush whenever the pen servo lets go (torque off, e-stop, watchdog):
+    # a limp arm must never draw
+    pen_return_spring_nm: float = 0.02
 
 
 def _rod_moment(mass: float, length: float, cog: float) -> float:
@@ -198,6 +201,7 @@ class ArmPhysics:
             (g.kp, g.kd, g.stall, 1.0 / g.wmax, g.deadband * 0.5) for g in self.gains)
         l1, l2 = self.profile.upper_mm, self.profile.fore_mm
         kb = self.mech.brush_stiffness_nm_per_unit
+        spring = self.mech.pen_return_spring_nm
         pen = self.profile.pen_joint
         pmin = math.radians(pen.min_deg)
         z_per_rad = 5.0 / math.radians(pen.max_deg - pen.min_deg)
@@ -245,7 +249,7 @@ class ArmPhysics:
                     t2 = (hi if hi < s2 else s2) if t2 > hi else ((lo if lo > -s2 else -s2) if t2 < lo else t2)
                 st(hrp, t2)
             if ap < contact:  # the brush touches: bristles push the pen lift up, and it may ink
-                st(hpl, kb * (contact - ap) * z_per_rad)
+                st(hpl, spring + kb * (contact - ap) * z_per_rad)
                 space_step(DT)
                 down = True
                 if on_tip is not None:
@@ -253,6 +257,7 @@ class ArmPhysics:
                     a12 = ga(hf)
                     on_tip(l1 * cos(a1) + l2 * cos(a12), l1 * sin(a1) + l2 * sin(a12), (ga(hpl) - pmin) * z_per_rad)
             else:
+                st(hpl, spring)
                 space_step(DT)
                 if down:
                     down = False

@@ -8,9 +8,8 @@ the whiteboard, the ArUco markers and the ink coverage. Then exposure, uneven li
 a side light), defocus blur and sensor noise, then JPEG.
 
 Markers (docs/hil.md): ids `box.marker_ids` = top-left, top-right, bottom-right, bottom-left,
-each an upright square of `box.marker_size_mm` placed diagonally outside its box corner so that
-one of its own corners *is* the box corner (TL marker: its bottom-right corner; TR: bottom-left;
-BR: top-left; BL: top-right).
+each an upright square of `box.marker_size_mm` placed diagonally outside its box corner, its
+nearest corner MARKER_GAP_MM from the box corner along both axes (runtime/vision.py's layout).
 """
 
 from __future__ import annotations
@@ -27,6 +26,10 @@ from firmware_proto.profile import DeviceProfile
 
 from .board import PX_PER_MM, Whiteboard
 
+# Gap between each box corner and the nearest corner of its marker (both axes). The host's vision
+# (runtime/vision.py MARKER_GAP_MM) uses the same number; hil_sim may not import runtime, so a test
+# checks that the two agree.
+MARKER_GAP_MM = 0.0
 TEXTURE_PX_PER_MM = 5.0  # half the ink raster's density: an exact 2x INTER_AREA
 BOARD_BGR = (226, 230, 232)  # a slightly warm whiteboard
 INK_BGR = (70, 35, 25)  # dark blue-black marker ink
@@ -125,13 +128,12 @@ class VirtualCamera:
         m_px = int(round(box.marker_size_mm * TEXTURE_PX_PER_MM))
         s = TEXTURE_PX_PER_MM
         corners = box.corners_mm()  # TL, TR, BR, BL
-        # the marker's offset from its box corner, in texture (col, row) directions
-        outward = ((-1, -1), (0, -1), (0, 0), (-1, 0))
-        for mid, (cx_mm, cy_mm), (oc, orow) in zip(box.marker_ids, corners, outward, strict=True):
-            col = (cx_mm - self.board.x0_mm) * s
-            row = (self.board.y_top_mm - cy_mm) * s
-            c0 = int(round(col)) + oc * m_px
-            r0 = int(round(row)) + orow * m_px
+        gap = int(round(MARKER_GAP_MM * s))
+        # where the marker's top-left sits relative to its box corner, in texture (col, row) px
+        offsets = ((-gap - m_px, -gap - m_px), (gap, -gap - m_px), (gap, gap), (-gap - m_px, gap))
+        for mid, (cx_mm, cy_mm), (oc, orow) in zip(box.marker_ids, corners, offsets, strict=True):
+            c0 = int(round((cx_mm - self.board.x0_mm) * s)) + oc
+            r0 = int(round((self.board.y_top_mm - cy_mm) * s)) + orow
             img = cv2.aruco.generateImageMarker(aruco, int(mid), m_px).astype(np.float32)
             shade = img[..., None] / 255.0
             bg[r0:r0 + m_px, c0:c0 + m_px] = shade * np.float32(BOARD_BGR) + (1 - shade) * 25.0

@@ -1,24 +1,90 @@
-"""cal-hil: the hardware-in-the-loop emulator of the servo arm, brush and camera."""
+"""cal-hil: the hardware-in-the-loop emulator of the servo arm, brush and camera.
+
+Prints one line per endpoint on stdout, flushed, then serves until SIGINT/SIGTERM:
+    serial: /dev/pts/N
+    can-slcan: /dev/pts/M
+    camera: http://127.0.0.1:PORT/snapshot.jpg
+    stream: http://127.0.0.1:PORT/stream.mjpg
+    ready
+"""
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
+
+from firmware_proto.profile import ProfileError
+
+from .faults import FAULTS, FaultError
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="cal-hil", description=__doc__)
-    ap.add_subparsers(dest="cmd", metavar="COMMAND")
+    ap = argparse.ArgumentParser(prog="cal-hil", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--profile", metavar="FILE", help="device profile TOML (default: the shipped hobby SCARA)")
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--realtime", dest="mode", action="store_const", const="realtime",
+                      help="pace the physics to the wall clock")
+    mode.add_argument("--fast", dest="mode", action="store_const", const="fast",
+                      help="simulated time moves only as the host observes it (default)")
+    ap.set_defaults(mode="fast")
+    ap.add_argument("--serial", choices=["pty", "none"], default="pty", help="serial transport (default: pty)")
+    ap.add_argument("--can", choices=["slcan", "none"], default="none", help="CAN transport (slcan on a pty)")
+    ap.add_argument("--camera-port", type=int, default=0, metavar="PORT",
+                    help="camera HTTP port on 127.0.0.1 (default: any free port)")
+    ap.add_argument("--no-camera", action="store_true", help="do not serve the camera")
+    ap.add_argument("--faults", metavar="SPEC", default="",
+                    help="comma-separated faults, e.g. corrupt=0.01,latency=5ms,stall=elbow@2.0s\nknown: "
+                         + ", ".join(FAULTS))
+    ap.add_argument("--seed", type=int, default=0, help="seed of every random stream (default 0)")
+    ap.add_argument("--record", metavar="DIR", help="at exit write board.png, tip_path.csv and writing.gif here")
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = build_parser()
-    args = ap.parse_args(argv)
-    if args.cmd is None:
-        ap.print_help()
+    args = build_parser().parse_args(argv)
+    from .emulator import Emulator
+
+    try:
+        emu = Emulator(args.profile, mode=args.mode, seed=args.seed, faults=args.faults,
+                       record_frames=bool(args.record))
+    except (ProfileError, FaultError) as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
-    return args.func(args)
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    rc = 0
+    try:
+        emu.start()
+        lines = []
+        if args.serial == "pty":
+            lines.append(f"serial: {emu.start_serial()}")
+        if args.can == "slcan":
+            lines.append(f"can-slcan: {emu.start_slcan()}")
+        if not args.no_camera:
+            url = emu.start_camera(args.camera_port)
+            lines.append(f"camera: {url}")
+            lines.append(f"stream: {emu.camera_server.stream_url}")
+        lines.append("ready")
+        for line in lines:
+            print(line, flush=True)
+        done.wait()
+    except OSError as e:
+        print(f"error: cannot start a transport: {e}", file=sys.stderr)
+        rc = 1
+    finally:
+        emu.close()
+    if args.record:
+        from .record import write_record
+
+        try:
+            write_record(emu, args.record)
+        except OSError as e:
+            print(f"error: cannot write the record to {args.record}: {e}", file=sys.stderr)
+            rc = 1
+    return rc
 
 
 if __name__ == "__main__":
