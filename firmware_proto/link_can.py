@@ -377,9 +377,22 @@ class CanLink(Link):
             return (st is not None and st.seq == seq and st.received_s >= since_s) or any(
                 f.signals["Seq"] == seq for f in self._refused)
 
-        if not self._wait_for(answered, self.timeout_s if timeout_s is None else timeout_s):
-            raise LinkTimeout(f"setpoint {seq}: no STATUS or ERROR from node {self.node} on '{self.channel}' "
-                              f"within {self.timeout_s:g} s; is the arm powered and on this node id?")
+        # Silence, not slowness, is a timeout: while STATUS frames keep coming (a backlog of streamed
+        # setpoints being worked through), keep waiting.
+        limit = self.timeout_s if timeout_s is None else timeout_s
+        while True:
+            before = self._status
+
+            def progress(before: ArmStatus | None = before) -> bool:
+                return answered() or self._status is not before
+
+            if not self._wait_for(progress, limit):
+                raise LinkTimeout(f"setpoint {seq}: no STATUS or ERROR from node {self.node} on '{self.channel}' "
+                                  f"within {limit:g} s; is the arm powered and on this node id?")
+            with self._cv:
+                done = answered()
+            if done:
+                break
         self.raise_refusals()
         assert self._status is not None
         return self._status
