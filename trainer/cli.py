@@ -12,6 +12,9 @@ def build_parser() -> argparse.ArgumentParser:
     from trainer.data.cli import add_parser as add_data_parser
 
     add_data_parser(sub)
+    from trainer.train_cli import add_parsers as add_train_parsers
+
+    add_train_parsers(sub)
     return ap
 
 

@@ -1,0 +1,82 @@
+"""Atomic checkpoints of a training run, with a config/version check on resume.
+
+All randomness of a run is derived statelessly from (seed, generation, stream) (see trainer/fit.py),
+so the generation number *is* the RNG state; the checkpoint holds it together with the swarm,
+velocities, fitness values, running mean, best particle and history. A resumed run therefore ends
+bit-for-bit where the uninterrupted run ends.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+CHECKPOINT_FORMAT = 1
+# Config fields that may differ between a checkpoint and the resuming run (they do not change results).
+RESUMABLE_CHANGES = ("generations", "checkpoint_every", "threads", "progress")
+
+
+class CheckpointError(Exception):
+    """A checkpoint cannot be used (other config or version, or damaged)."""
+
+
+def atomic_torch_save(obj: Any, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def comparable(config: dict) -> dict:
+    return {k: v for k, v in config.items() if k not in RESUMABLE_CHANGES}
+
+
+def save(path: Path, state: dict, config: dict, version: str) -> None:
+    atomic_torch_save({"format": CHECKPOINT_FORMAT, "version": version, "config": config, "state": state}, path)
+
+
+def load(path: Path, config: dict, version: str) -> dict:
+    """The state of the checkpoint at ``path``; CheckpointError if it belongs to another config/version."""
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise CheckpointError(f"no checkpoint at {path}; run without --resume to start a new run") from None
+    except Exception as e:  # a damaged file: torch raises various types
+        raise CheckpointError(f"checkpoint {path} is damaged ({type(e).__name__}); delete it and start again") from e
+    if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"checkpoint {path} has format {blob.get('format') if isinstance(blob, dict) else '?'}, "
+                              f"this trainer writes format {CHECKPOINT_FORMAT}; start a new run (other --out)")
+    if blob.get("version") != version:
+        raise CheckpointError(f"checkpoint {path} was written by trainer {blob.get('version')}, this is {version}; "
+                              f"start a new run (other --out) or use that version")
+    old, new = comparable(blob["config"]), comparable(config)
+    if old != new:
+        diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        shown = ", ".join(f"{k}: checkpoint {json.dumps(old.get(k))} vs now {json.dumps(new.get(k))}" for k in diff[:3])
+        raise CheckpointError(f"checkpoint {path} is from another config ({shown}); "
+                              f"resume with the same settings or use another --out")
+    return blob["state"]

@@ -1,0 +1,137 @@
+"""`cal-train export --onnx`: a trained run -> runtime/models/digit_D.onnx (docs/contracts.md, Model artifact).
+
+One GRU step, ``image[1,784], h[1,28] -> mean[1,3], h_out[1,28]``, opset pinned, weights inside the
+single file (legacy TorchScript exporter, no external data). Before writing, onnxruntime is checked
+against torch on random inputs; the file is written atomically.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from runtime.digits import T_SCALE
+
+from .fit import TRAINER_VERSION, run_dir
+from .gru import to_module
+
+OPSET = 17
+FORMAT_VERSION = "1"
+PARITY_ATOL = 1e-5
+
+
+class ExportError(Exception):
+    """A run cannot be exported (missing, incomplete, or the ONNX graph disagrees with torch)."""
+
+
+def _version(dist: str) -> str:
+    try:
+        return importlib_metadata.version(dist)
+    except importlib_metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def load_result(runs: Path, digit: int) -> dict:
+    path = run_dir(runs, digit) / "result.pt"
+    if not path.is_file():
+        raise ExportError(f"no finished run for digit {digit}: {path} is missing; run `cal-train fit --digit {digit} "
+                          f"--out {runs}` first")
+    try:
+        res = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:
+        raise ExportError(f"{path} is damaged ({type(e).__name__}); re-run the training") from e
+    if res.get("trainer_version") != TRAINER_VERSION:
+        raise ExportError(f"{path} was written by trainer {res.get('trainer_version')}, this is {TRAINER_VERSION}; "
+                          f"re-run the training")
+    return res
+
+
+def metadata(res: dict) -> dict[str, str]:
+    cfg, st = res["config"], res["stats"]
+    train_config = {**cfg, "chosen": res["chosen"], "fitness_best_ever_train": res["fitness_best_ever_train"],
+                    "generations_done": res["generations_done"], "elapsed_s": res["elapsed_s"],
+                    "kernels": res["kernels"], "fitness_is": "mean over validation draws, lower is better"}
+    return {
+        "format_version": FORMAT_VERSION,
+        "digit": str(cfg["digit"]),
+        "k": str(cfg["k"]),
+        "T": json.dumps(list(T_SCALE)),
+        "h0_mean": json.dumps(st["h0_mean"]),
+        "h0_std": json.dumps(st["h0_std"]),
+        "point_std": json.dumps(st["point_std"]),
+        "pen": json.dumps(res["pen"]),
+        "writer": json.dumps(res["writer"]),
+        "fitness": repr(float(res["fitness_validation"])),
+        "train_config": json.dumps(train_config),
+        "preset": str(cfg.get("preset", "paper")),
+        "versions": json.dumps({"cal-robot": _version("cal-robot"), "torch": torch.__version__,
+                                "onnx": _version("onnx"), "trainer": TRAINER_VERSION}),
+    }
+
+
+def to_onnx_bytes(particle: torch.Tensor, meta: dict[str, str]) -> bytes:
+    import onnx
+
+    model = to_module(particle).eval()
+    buf = io.BytesIO()
+    with torch.no_grad():
+        torch.onnx.export(model, (torch.zeros(1, 784), torch.zeros(1, 28)), buf, input_names=["image", "h"],
+                          output_names=["mean", "h_out"], opset_version=OPSET, dynamo=False)
+    proto = onnx.load_from_string(buf.getvalue())
+    del proto.metadata_props[:]
+    for key, value in meta.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+    onnx.checker.check_model(proto)
+    data = proto.SerializeToString()
+    check_parity(model, data)
+    return data
+
+
+def check_parity(model: torch.nn.Module, data: bytes, trials: int = 8, seed: int = 0) -> float:
+    """Max |onnxruntime - torch| over random inputs; ExportError above PARITY_ATOL."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    sess = ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
+    g = torch.Generator().manual_seed(seed)
+    worst = 0.0
+    for _ in range(trials):
+        img = torch.rand(1, 784, generator=g)
+        h = torch.randn(1, 28, generator=g)
+        with torch.no_grad():
+            m_t, h_t = model(img, h)
+        m_o, h_o = sess.run(["mean", "h_out"], {"image": img.numpy(), "h": h.numpy()})
+        worst = max(worst, float(np.abs(m_o - m_t.numpy()).max()), float(np.abs(h_o - h_t.numpy()).max()))
+    if worst > PARITY_ATOL:
+        raise ExportError(f"onnxruntime disagrees with torch by {worst:.2e} (> {PARITY_ATOL:.0e}); not writing")
+    return worst
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def export_digit(runs: Path, digit: int, out_dir: Path) -> Path:
+    res = load_result(Path(runs), digit)
+    data = to_onnx_bytes(res["particle"], metadata(res))
+    path = Path(out_dir) / f"digit_{digit}.onnx"
+    atomic_write(path, data)
+    return path

@@ -1,0 +1,270 @@
+"""`cal-train fit`: VAE pretraining, then CSO over the GRU generator's weights for one digit.
+
+Run directory (``<out>/digit_D/``): ``checkpoint.pt`` (atomic, every ``checkpoint_every``
+generations and at the end), ``result.pt`` (the chosen particle + everything export needs),
+``history.json``, ``fitness_curve.png`` (Fig. 11), ``writing_process.png`` (Fig. 9/10).
+
+Fair comparison under the stochastic fitness: every evaluation in generation t uses the same noise
+round (h0 draws, point draws, shape-target images; ``draws`` of each), drawn from (seed, t), and a
+particle's fitness is its mean over the draws. Pairs are compared on the stored fitness of each
+particle (winners are not re-evaluated unless ``reevaluate="all"``). At the end the best-ever particle
+and the 8 best of the final swarm are scored on ``validation_draws`` fresh draws; the lowest wins.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from runtime.digits import K_PER_DIGIT, T_SCALE
+
+from . import checkpoint as ckpt
+from . import native
+from .cso import CSO, SwarmState, stream_generator
+from .fitness import FitnessConfig, fitness
+from .gru import LAYOUT, PARAM_COUNT
+from .rollout import Noise, make_noise, rollout
+from .vae import VAEConfig, train_vae
+from .writer import Randomisation, WriterConfig
+
+TRAINER_VERSION = "1"
+VALIDATION_STREAM = 1_000_003
+
+
+class FitError(Exception):
+    """A bad training setting or input; the message says what to change."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    digit: int
+    particles: int = 300
+    generations: int = 2400
+    phi: float = 0.25
+    seed: int = 0
+    draws: int = 8  # noise draws per evaluation (common to all particles of a generation)
+    bound: float = 0.5  # positions of the GRU weights in [-bound, bound]
+    bound_fc: float = 0.5  # ... and of the output layer
+    reevaluate: str = "losers"
+    n_train: int = 200
+    data_seed: int = 0
+    label_seed: int = 0
+    validation_draws: int = 64
+    checkpoint_every: int = 100
+    threads: int = 2
+    progress: bool = True
+    preset: str = "paper"
+    fitness: FitnessConfig = field(default_factory=FitnessConfig)
+    vae: VAEConfig = field(default_factory=VAEConfig)
+    randomisation: Randomisation = field(default_factory=Randomisation)
+    supersample: int = 2
+
+    def __post_init__(self) -> None:
+        if self.digit not in range(10):
+            raise FitError(f"digit must be 0..9, got {self.digit}")
+        if self.particles < 2:
+            raise FitError(f"--particles must be >= 2, got {self.particles}")
+        if self.generations < 0:
+            raise FitError(f"--generations must be >= 0, got {self.generations}")
+        if not (math.isfinite(self.phi) and self.phi >= 0):
+            raise FitError(f"--phi must be a finite number >= 0, got {self.phi}")
+        if self.draws < 1 or self.validation_draws < 1:
+            raise FitError("--draws and validation draws must be >= 1")
+        if not (self.bound > 0 and self.bound_fc > 0):
+            raise FitError("--bound and --bound-fc must be > 0")
+        if self.checkpoint_every < 1:
+            raise FitError(f"--checkpoint-every must be >= 1, got {self.checkpoint_every}")
+        if self.threads < 1:
+            raise FitError(f"--threads must be >= 1, got {self.threads}")
+        if self.supersample < 1:
+            raise FitError(f"--supersample must be >= 1, got {self.supersample}")
+        if self.n_train < 2:
+            raise FitError(f"n_train must be >= 2, got {self.n_train}")
+
+    @property
+    def k(self) -> int:
+        return K_PER_DIGIT[self.digit]
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["k"] = self.k
+        return d
+
+
+def quick(cfg: TrainConfig) -> TrainConfig:
+    """The smoke-test preset: tiny swarm, few generations, a short VAE. Seconds, not minutes."""
+    return replace(cfg, particles=16, generations=12, draws=2, validation_draws=8, checkpoint_every=5, preset="quick",
+                   vae=replace(cfg.vae, epochs=3))
+
+
+def bounds(cfg: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    hi = torch.full((PARAM_COUNT,), cfg.bound)
+    hi[LAYOUT.w_fc[0]:] = cfg.bound_fc
+    return -hi, hi
+
+
+@dataclass
+class Problem:
+    """Everything the fitness of one digit needs (fixed for the whole run)."""
+
+    cfg: TrainConfig
+    writer: WriterConfig
+    targets: torch.Tensor  # [n_train, 784] training images (shape targets)
+    mean_target: torch.Tensor  # [784]
+    labels: torch.Tensor  # [5, k, 3]
+    h0_mean: torch.Tensor
+    h0_std: torch.Tensor
+    point_std: torch.Tensor
+    T: torch.Tensor
+
+    def noise(self, generation: int, stream: int = 2, draws: int | None = None) -> Noise:
+        g = stream_generator(self.cfg.seed, generation, stream)
+        return make_noise(g, draws or self.cfg.draws, self.cfg.k, self.targets.shape[0], self.writer)
+
+    def evaluate(self, X: torch.Tensor, idx: torch.Tensor, noise: Noise) -> torch.Tensor:
+        """Mean fitness over the noise draws of particles X[idx]: [len(idx)]."""
+        ro = rollout(X, idx, noise, self.h0_mean, self.h0_std, self.point_std, self.T, self.cfg.k, self.writer,
+                     threads=self.cfg.threads)
+        n, R = ro.traj.shape[:2]
+        if self.cfg.fitness.shape_target == "sample":
+            target = self.targets[noise.target_idx][None].expand(n, R, -1)
+        else:
+            target = self.mean_target[None, None].expand(n, R, -1)
+        f = fitness(ro.image.reshape(n * R, -1), target.reshape(n * R, -1), ro.traj.reshape(n * R, self.cfg.k, 3),
+                    self.labels, self.cfg.fitness)
+        return f.view(n, R).mean(1)
+
+
+def load_inputs(cfg: TrainConfig, data_dir: str | None) -> tuple[np.ndarray, np.ndarray]:
+    """(training images [n, 28, 28], labels [5, k, 3]) from the data layer."""
+    from trainer.data.labels import load_labels
+    from trainer.data.mnist import training_split
+
+    train, _ = training_split(cfg.digit, n=cfg.n_train, seed=cfg.data_seed, data_dir=data_dir)
+    labels = load_labels(cfg.digit, k=cfg.k, data_dir=data_dir, seed=cfg.label_seed)
+    return train, labels
+
+
+def make_problem(cfg: TrainConfig, train: np.ndarray, labels: np.ndarray, stats: dict) -> Problem:
+    lab = torch.as_tensor(np.asarray(labels, np.float32))
+    if tuple(lab.shape[1:]) != (cfg.k, 3):
+        raise FitError(f"labels of digit {cfg.digit} have shape {tuple(lab.shape)}, expected [5, {cfg.k}, 3]")
+    tr = torch.as_tensor(np.asarray(train, np.float32)).reshape(len(train), -1)
+    return Problem(cfg=cfg, writer=WriterConfig(supersample=cfg.supersample, randomisation=cfg.randomisation),
+                   targets=tr, mean_target=tr.mean(0), labels=lab,
+                   h0_mean=torch.tensor(stats["h0_mean"]), h0_std=torch.tensor(stats["h0_std"]),
+                   point_std=torch.tensor(stats["point_std"]), T=torch.tensor(T_SCALE))
+
+
+def run_dir(out: Path, digit: int) -> Path:
+    return Path(out) / f"digit_{digit}"
+
+
+def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None = None,
+        inputs: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+    """Train one digit into ``out/digit_D``; returns the result summary. ``inputs`` bypasses the data layer."""
+    torch.set_num_threads(cfg.threads)
+    rd = run_dir(out, cfg.digit)
+    cp_path = rd / "checkpoint.pt"
+    config = cfg.as_dict()
+    if not resume and cp_path.exists():
+        raise FitError(f"{rd} already holds a run; pass --resume to continue it or choose another --out")
+    train, labels = inputs if inputs is not None else load_inputs(cfg, data_dir)
+    t_start = time.perf_counter()
+    if resume:
+        try:
+            saved = ckpt.load(cp_path, config, TRAINER_VERSION)
+        except ckpt.CheckpointError as e:
+            raise FitError(str(e)) from None
+        stats, history = saved["stats"], saved["history"]
+        swarm = SwarmState.from_dict(saved["swarm"])
+        elapsed0 = saved.get("elapsed_s", 0.0)
+    else:
+        _, vs = train_vae(train, cfg.vae, seed=cfg.seed)
+        stats = vs.as_dict()
+        swarm, history, elapsed0 = None, {"best": [], "mean": [], "generation": []}, 0.0
+    prob = make_problem(cfg, train, labels, stats)
+    cso = CSO(*bounds(cfg), particles=cfg.particles, phi=cfg.phi, seed=cfg.seed,
+              evaluate=lambda X, idx, t: prob.evaluate(X, idx, prob.noise(t)), reevaluate=cfg.reevaluate,
+              threads=cfg.threads)
+    if swarm is None:
+        swarm = cso.init()
+        _record(history, swarm)
+
+    def save_checkpoint() -> None:
+        state = {"swarm": swarm.as_dict(), "stats": stats, "history": history,
+                 "elapsed_s": elapsed0 + time.perf_counter() - t_start}
+        ckpt.save(cp_path, state, config, TRAINER_VERSION)
+
+    bar = _progress(cfg, swarm.generation)
+    try:
+        while swarm.generation < cfg.generations:
+            cso.step(swarm)
+            _record(history, swarm)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(best=f"{swarm.best_f:.4f}", mean=f"{history['mean'][-1]:.4f}", refresh=False)
+            if swarm.generation % cfg.checkpoint_every == 0:
+                save_checkpoint()
+    finally:
+        if bar is not None:
+            bar.close()
+    save_checkpoint()
+    return finish(cfg, prob, swarm, stats, history, rd, elapsed0 + time.perf_counter() - t_start)
+
+
+def _record(history: dict, s: SwarmState) -> None:
+    history["generation"].append(s.generation)
+    history["best"].append(s.best_f)
+    history["mean"].append(float(s.fit.mean()))
+
+
+def _progress(cfg: TrainConfig, done: int):
+    if not cfg.progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=cfg.generations, initial=done, desc=f"digit {cfg.digit}", unit="gen", dynamic_ncols=True)
+
+
+def finish(cfg: TrainConfig, prob: Problem, swarm: SwarmState, stats: dict, history: dict, rd: Path,
+           elapsed_s: float) -> dict:
+    """Choose the particle on fresh validation draws, write result.pt, history and the two figures."""
+    top = torch.argsort(swarm.fit)[:8]
+    cands = torch.cat([swarm.best_x[None], swarm.X[top]])
+    val_noise = prob.noise(0, stream=VALIDATION_STREAM, draws=cfg.validation_draws)
+    val = prob.evaluate(cands, torch.arange(cands.shape[0]), val_noise).double()
+    j = int(torch.argmin(val))
+    chosen = cands[j].clone()
+    result = {
+        "trainer_version": TRAINER_VERSION,
+        "config": cfg.as_dict(),
+        "particle": chosen,
+        "chosen": "best-ever" if j == 0 else f"final-top-{j - 1}",
+        "fitness_validation": float(val[j]),
+        "fitness_best_ever_train": swarm.best_f,
+        "stats": stats,
+        "writer": prob.writer.as_metadata(),
+        "pen": {"contact_z": prob.writer.pen.contact_z, "width_at_contact_px": prob.writer.pen.width_at_contact_px,
+                "width_at_zero_px": prob.writer.pen.width_at_zero_px},
+        "generations_done": swarm.generation,
+        "elapsed_s": elapsed_s,
+        "kernels": "native" if native.available() else "torch",
+    }
+    ckpt.atomic_torch_save(result, rd / "result.pt")
+    summary = {k: v for k, v in result.items() if k not in ("particle", "stats")}
+    ckpt.atomic_write_text(rd / "history.json", json.dumps({"summary": summary, **history}))
+    try:
+        from .plots import plot_fitness_curve, plot_writing_process
+
+        plot_fitness_curve(history, rd / "fitness_curve.png", title=f"digit {cfg.digit}")
+        plot_writing_process(prob, chosen, rd / "writing_process.png")
+    except ImportError:  # matplotlib is optional for training itself
+        pass
+    return summary

@@ -1,0 +1,101 @@
+"""The fitness of the paper (Eq. 14) and its ablation (Eq. 20). Lower is better, as in the paper.
+
+Eq. 13: psi(p, q) = p.q / (|p| |q| + eta).
+Eq. 14: f = -alpha psi(P, P') - beta psi(Q, Q') + center_sign * gamma psi(M, M')
+Eq. 20: F' = -lam psi(P, P') - (1 - lam) psi(Q, Q')
+
+P' is the written image (28x28 flattened), P the shape target; Q' the generated trajectory (k x 3,
+paper units, flattened), Q a human label sequence; M, M' the same with their centroid subtracted.
+Choices (docs/training.md explains each):
+- ``center_sign`` -1 (default) rewards similarity of the centred trajectories, which is what the text
+  says the term is for; +1 is the sign as printed in Eq. 14.
+- ``label_combine``: how the five labels combine: "mean" (default) or "max" of the similarities.
+- ``shape_target``: which image P is: "sample" (default: one training image per noise draw, the
+  paper's "a numeral sample") or "mean" (the mean training image). The fit loop supplies it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+
+FITNESS_NAMES = ("eq14", "eq20")
+
+
+@dataclass(frozen=True)
+class FitnessConfig:
+    name: str = "eq14"
+    alpha: float = 0.2
+    beta: float = 0.5
+    gamma: float = 0.3
+    center_sign: float = -1.0
+    lam: float = 0.4
+    label_combine: str = "mean"
+    shape_target: str = "sample"
+    eta: float = 1e-8
+
+    def __post_init__(self) -> None:
+        if self.name not in FITNESS_NAMES:
+            raise ValueError(f"fitness must be one of {', '.join(FITNESS_NAMES)}, got {self.name!r}")
+        if self.center_sign not in (-1.0, 1.0):
+            raise ValueError(f"center_sign must be -1 (reward similarity) or +1 (as printed), got {self.center_sign}")
+        if self.label_combine not in ("mean", "max"):
+            raise ValueError(f"label_combine must be 'mean' or 'max', got {self.label_combine!r}")
+        if self.shape_target not in ("sample", "mean"):
+            raise ValueError(f"shape_target must be 'sample' or 'mean', got {self.shape_target!r}")
+        if not self.eta > 0:
+            raise ValueError(f"eta must be > 0, got {self.eta}")
+        if not 0.0 <= self.lam <= 1.0:
+            raise ValueError(f"lam must be in [0, 1], got {self.lam}")
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def cosine(a: torch.Tensor, b: torch.Tensor, eta: float) -> torch.Tensor:
+    """Eq. 13 over the last axis, broadcasting."""
+    return (a * b).sum(-1) / (a.norm(dim=-1) * b.norm(dim=-1) + eta)
+
+
+@dataclass
+class Similarities:
+    shape: torch.Tensor  # psi(P, P') [B]
+    sequence: torch.Tensor  # combined psi(Q, Q') [B]
+    centred: torch.Tensor  # combined psi(M, M') [B]
+
+
+def similarities(image: torch.Tensor, target: torch.Tensor, traj: torch.Tensor, labels: torch.Tensor,
+                 cfg: FitnessConfig) -> Similarities:
+    """image, target [B, 784]; traj [B, k, 3]; labels [L, k, 3] (paper units)."""
+    if labels.dim() != 3 or labels.shape[1:] != traj.shape[1:]:
+        raise ValueError(f"labels must be [L, {traj.shape[1]}, 3] to match the trajectory, got {tuple(labels.shape)}")
+    shape = cosine(image.flatten(1), target.flatten(1), cfg.eta)
+    q = traj.flatten(1)[:, None, :]  # [B, 1, 3k]
+    ql = labels.flatten(1)[None]  # [1, L, 3k]
+    m = (traj - traj.mean(1, keepdim=True)).flatten(1)[:, None, :]
+    ml = (labels - labels.mean(1, keepdim=True)).flatten(1)[None]
+    seq = cosine(q, ql, cfg.eta)
+    cen = cosine(m, ml, cfg.eta)
+    if cfg.label_combine == "mean":
+        seq, cen = seq.mean(1), cen.mean(1)
+    else:
+        seq, cen = seq.max(1).values, cen.max(1).values
+    return Similarities(shape, seq, cen)
+
+
+def eq14(s: Similarities, cfg: FitnessConfig) -> torch.Tensor:
+    return -cfg.alpha * s.shape - cfg.beta * s.sequence + cfg.center_sign * cfg.gamma * s.centred
+
+
+def eq20(s: Similarities, cfg: FitnessConfig) -> torch.Tensor:
+    return -cfg.lam * s.shape - (1.0 - cfg.lam) * s.sequence
+
+
+FITNESS_FUNCTIONS = {"eq14": eq14, "eq20": eq20}
+
+
+def fitness(image: torch.Tensor, target: torch.Tensor, traj: torch.Tensor, labels: torch.Tensor,
+            cfg: FitnessConfig) -> torch.Tensor:
+    """Fitness [B] (lower is better) of B written results against their targets and the labels."""
+    return FITNESS_FUNCTIONS[cfg.name](similarities(image, target, traj, labels, cfg), cfg)

@@ -1,0 +1,161 @@
+"""Build-on-first-use native kernels (trainer/kernels.c) with pure-torch fallbacks.
+
+The C kernels are compiled once per machine with the system compiler (``cc -O3 -march=native
+-fopenmp -ffp-contract=off``) into the cache directory, keyed by the source hash. If no compiler
+is available the torch implementations below are used (same random numbers, same results up to
+float summation order in the running mean; slower). ``CAL_TRAIN_NATIVE=0`` forces the fallback.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from functools import lru_cache
+from pathlib import Path
+
+import torch
+
+SOURCE = Path(__file__).with_name("kernels.c")
+FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fopenmp", "-shared", "-fPIC", "-std=c11"]
+MASK32 = 0xFFFFFFFF
+
+
+def _cache_dir() -> Path:
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "cal-robot" / "kernels"
+    base.mkdir(parents=True, exist_ok=True)
+    return base
+
+
+@lru_cache(maxsize=1)
+def load() -> ctypes.CDLL | None:
+    """The compiled kernel library, or None (fallback) if it cannot be built."""
+    if os.environ.get("CAL_TRAIN_NATIVE", "1") == "0":
+        return None
+    cc = shutil.which(os.environ.get("CC", "cc"))
+    if cc is None:
+        warnings.warn("no C compiler found; the trainer uses its (slower) torch kernels", stacklevel=2)
+        return None
+    src = SOURCE.read_bytes()
+    key = hashlib.sha256(src + " ".join(FLAGS).encode() + platform.machine().encode()
+                         + platform.node().encode()).hexdigest()[:16]
+    lib = _cache_dir() / f"cal_kernels_{key}.so"
+    if not lib.exists():
+        fd, tmp = tempfile.mkstemp(dir=lib.parent, suffix=".so")
+        os.close(fd)
+        try:
+            subprocess.run([cc, *FLAGS, "-o", tmp, str(SOURCE), "-lm"], check=True, capture_output=True, text=True)
+            os.replace(tmp, lib)
+        except (subprocess.CalledProcessError, OSError) as e:
+            Path(tmp).unlink(missing_ok=True)
+            msg = getattr(e, "stderr", "") or str(e)
+            warnings.warn(f"building trainer/kernels.c failed ({msg.strip()[:200]}); using torch kernels",
+                          stacklevel=2)
+            return None
+    dll = ctypes.CDLL(str(lib))
+    p, i64, f32, u32, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float, ctypes.c_uint32, ctypes.c_int
+    dll.cso_update.argtypes = [p, p, p, p, p, i64, i64, i64, f32, p, p, u32, u32, i32]
+    dll.cso_update.restype = None
+    dll.draw_project.argtypes = [p, p, p, p, i64, p, i64, i32, p, p, p, p, p, i32, i32]
+    dll.draw_project.restype = None
+    return dll
+
+
+def available() -> bool:
+    return load() is not None
+
+
+def _ptr(t: torch.Tensor) -> int:
+    return t.data_ptr()
+
+
+def fmix32(h: int) -> int:
+    h &= MASK32
+    h ^= h >> 16
+    h = (h * 0x85EBCA6B) & MASK32
+    h ^= h >> 13
+    h = (h * 0xC2B2AE35) & MASK32
+    h ^= h >> 16
+    return h
+
+
+def generation_keys(seed: int, generation: int) -> tuple[int, int]:
+    """The two 32-bit keys of the loser-update random numbers of one generation."""
+    k1 = fmix32((seed * 0x9E3779B9 + 0x632BE5AB) & MASK32)
+    k1 = fmix32(k1 ^ (generation & MASK32))
+    k2 = fmix32(k1 + 0x7F4A7C15 + ((seed >> 32) & MASK32))
+    return k1, k2
+
+
+def _fmix32_t(h: torch.Tensor) -> torch.Tensor:
+    h = h ^ (h >> 16)
+    h = (h * 0x85EBCA6B) & MASK32
+    h = h ^ (h >> 13)
+    h = (h * 0xC2B2AE35) & MASK32
+    return h ^ (h >> 16)
+
+
+def hash_uniform_torch(counter: torch.Tensor, k1: int, k2: int) -> torch.Tensor:
+    """The kernel's uniform(counter) in torch (int64 arithmetic masked to 32 bits)."""
+    h = _fmix32_t(counter ^ k1)
+    h = _fmix32_t((h + k2) & MASK32)
+    return (h >> 8).to(torch.float32) * (1.0 / 16777216.0)
+
+
+def cso_update(X: torch.Tensor, V: torch.Tensor, mean: torch.Tensor, losers: torch.Tensor, winners: torch.Tensor,
+               phi: float, lo: torch.Tensor, hi: torch.Tensor, keys: tuple[int, int], threads: int = 1,
+               native: bool | None = None) -> None:
+    """In place: the CSO loser update (Cheng & Jin) and the running mean of the swarm."""
+    lib = load() if native is not False else None
+    losers = losers.to(torch.int64).contiguous()
+    winners = winners.to(torch.int64).contiguous()
+    n, D = X.shape
+    if lib is not None:
+        for t in (X, V, mean, lo, hi):
+            assert t.dtype == torch.float32 and t.is_contiguous()
+        lib.cso_update(_ptr(X), _ptr(V), _ptr(mean), _ptr(losers), _ptr(winners), losers.numel(), D, n,
+                       float(phi), _ptr(lo), _ptr(hi), keys[0], keys[1], int(threads))
+        return
+    _cso_update_torch(X, V, mean, losers, winners, phi, lo, hi, keys)
+
+
+def _cso_update_torch(X, V, mean, losers, winners, phi, lo, hi, keys) -> None:
+    n, D = X.shape
+    k1, k2 = keys
+    d3 = torch.arange(D, dtype=torch.int64) * 3
+    total = torch.zeros(D, dtype=torch.float32)
+    phi32 = torch.tensor(phi, dtype=torch.float32)
+    for j in range(losers.numel()):  # one loser at a time keeps the memory small; same numbers as the kernel
+        ctr = (j * D * 3 + d3) & MASK32
+        r1 = hash_uniform_torch(ctr, k1, k2)
+        r2 = hash_uniform_torch(ctr + 1, k1, k2)
+        r3 = hash_uniform_torch(ctr + 2, k1, k2)
+        li, wi = int(losers[j]), int(winners[j])
+        x = X[li]
+        v = (r1 * V[li] + r2 * (X[wi] - x)) + (phi32 * r3) * (mean - x)
+        nx = torch.minimum(torch.maximum(x + v, lo), hi)
+        total += nx - x
+        V[li] = v
+        X[li] = nx
+    mean += total * (1.0 / n)
+
+
+def draw_project(sub: torch.Tensor, img: torch.Tensor, gi: torch.Tensor, swarm: torch.Tensor, owner: torch.Tensor,
+                 s: int, a: torch.Tensor, b: torch.Tensor, radius: torch.Tensor, project: bool,
+                 threads: int = 1) -> None:
+    """Native: ink a[i] -> b[i] (radius[i]) into sub/img and add W_ih @ (image change) into gi (in place)."""
+    lib = load()
+    assert lib is not None
+    ax, ay = a[:, 0].contiguous(), a[:, 1].contiguous()
+    bx, by = b[:, 0].contiguous(), b[:, 1].contiguous()
+    rad = radius.contiguous().float()
+    owner = owner.to(torch.int64).contiguous()
+    for t in (sub, img, gi, swarm):
+        assert t.dtype == torch.float32 and t.is_contiguous()
+    lib.draw_project(_ptr(sub), _ptr(img), _ptr(gi), _ptr(swarm), swarm.shape[1], _ptr(owner), img.shape[0], s,
+                     _ptr(ax), _ptr(ay), _ptr(bx), _ptr(by), _ptr(rad), int(project), int(threads))

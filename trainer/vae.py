@@ -1,0 +1,141 @@
+"""The VAE of the paper's Sec. III.B, and the noise statistics it hands to the GRU generator.
+
+Encoder: conv 10@5x5 (28->24) + ReLU -> maxpool 2 (->12) -> conv 20@5x5 (->8) + ReLU -> maxpool 2
+(->4) -> FC 320->100 + ReLU -> two heads of 28 (mean and log-variance; the paper's "covariance" is
+the diagonal, parameterised as a log-variance for a stable gradient). Decoder: FC 28->100 + ReLU,
+FC 100->784 + sigmoid. Loss (Eq. 8): sum of squared errors over the 784 pixels / (2m) + KL to N(0, I),
+both averaged over the m samples of a batch. Trained by Adam (backprop), seeded.
+
+What the generator takes from it (PAPER-NOTES items 3 and 5; docs/training.md):
+- h0 ~ N(h0_mean, h0_std^2): per digit. ``h0_mode="aggregate"`` (default) uses the moments of the
+  aggregate posterior over the digit's training samples (mean of mu; std = sqrt(mean sigma^2 + var mu));
+  ``"mean-posterior"`` uses mean of mu and mean of sigma. Scaled by ``h0_std_scale``.
+- point_std (3 numbers, 0..1 units before T): ``point_std_mode="vae-scaled"`` (default) is
+  ``point_std_scale`` times the mean encoder sigma (over samples and the 28 dims), the same for x, y, z;
+  ``"fixed"`` is ``point_std_scale`` itself.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+LATENT = 28
+
+
+class VAE(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(1, 10, 5)
+        self.conv2 = nn.Conv2d(10, 20, 5)
+        self.fc = nn.Linear(20 * 4 * 4, 100)
+        self.mu = nn.Linear(100, LATENT)
+        self.logvar = nn.Linear(100, LATENT)
+        self.dec1 = nn.Linear(LATENT, 100)
+        self.dec2 = nn.Linear(100, 784)
+
+    def encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x [B, 28, 28] or [B, 1, 28, 28] in 0..1 -> (mu [B, 28], logvar [B, 28])."""
+        if x.dim() == 3:
+            x = x[:, None]
+        x = torch.max_pool2d(torch.relu(self.conv1(x)), 2)
+        x = torch.max_pool2d(torch.relu(self.conv2(x)), 2)
+        x = torch.relu(self.fc(x.flatten(1)))
+        return self.mu(x), self.logvar(x)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.dec2(torch.relu(self.dec1(z)))).view(-1, 28, 28)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        mu, logvar = self.encode(x)
+        z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)  # Eq. 6
+        return self.decode(z), mu, logvar
+
+
+def vae_loss(x: torch.Tensor, y: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    """Eq. 8: sum_i ||x_i - y_i||^2 / (2m) + mean_i KL(N(mu_i, sigma_i^2) || N(0, I))."""
+    m = x.shape[0]
+    mse = ((x - y) ** 2).sum() / (2 * m)
+    kl = (-0.5 * (1 + logvar - mu ** 2 - logvar.exp()).sum(dim=1)).mean()
+    return mse + kl
+
+
+@dataclass(frozen=True)
+class VAEConfig:
+    epochs: int = 100
+    batch: int = 50
+    lr: float = 2e-3
+    h0_mode: str = "aggregate"  # "aggregate" | "mean-posterior"
+    h0_std_scale: float = 1.0
+    point_std_mode: str = "vae-scaled"  # "vae-scaled" | "fixed"
+    point_std_scale: float = 0.02
+
+    def __post_init__(self) -> None:
+        if self.h0_mode not in ("aggregate", "mean-posterior"):
+            raise ValueError(f"h0_mode must be 'aggregate' or 'mean-posterior', got {self.h0_mode!r}")
+        if self.point_std_mode not in ("vae-scaled", "fixed"):
+            raise ValueError(f"point_std_mode must be 'vae-scaled' or 'fixed', got {self.point_std_mode!r}")
+        if self.epochs < 1 or self.batch < 1 or not self.lr > 0:
+            raise ValueError("VAE epochs and batch must be >= 1 and lr > 0")
+        if not (self.h0_std_scale >= 0 and self.point_std_scale >= 0):
+            raise ValueError("h0_std_scale and point_std_scale must be >= 0")
+
+
+@dataclass
+class NoiseStats:
+    """What the generator needs from the VAE (all float lists, JSON-friendly)."""
+
+    h0_mean: list[float]
+    h0_std: list[float]
+    point_std: list[float]
+    mean_sigma: float
+    loss_curve: list[float]
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def train_vae(images: np.ndarray, cfg: VAEConfig, seed: int = 0) -> tuple[VAE, NoiseStats]:
+    """Train the VAE on ``images`` [n, 28, 28] in 0..1 (seeded) and derive the noise statistics."""
+    x = torch.as_tensor(np.asarray(images, dtype=np.float32))
+    if x.dim() != 3 or tuple(x.shape[1:]) != (28, 28):
+        raise ValueError(f"VAE images must be [n, 28, 28], got {tuple(x.shape)}")
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)  # parameter init
+    model = VAE()
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    n = x.shape[0]
+    curve: list[float] = []
+    for _ in range(cfg.epochs):
+        perm = torch.randperm(n, generator=gen)
+        total = 0.0
+        for i in range(0, n, cfg.batch):
+            xb = x[perm[i:i + cfg.batch]]
+            mu, logvar = model.encode(xb)
+            z = mu + torch.randn(mu.shape, generator=gen) * torch.exp(0.5 * logvar)
+            loss = vae_loss(xb, model.decode(z), mu, logvar)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * xb.shape[0]
+        curve.append(total / n)
+    return model, noise_stats(model, x, cfg, curve)
+
+
+def noise_stats(model: VAE, x: torch.Tensor, cfg: VAEConfig, curve: list[float]) -> NoiseStats:
+    with torch.no_grad():
+        mu, logvar = model.encode(x)
+    sigma = torch.exp(0.5 * logvar)
+    h0_mean = mu.mean(0)
+    if cfg.h0_mode == "aggregate":
+        h0_std = torch.sqrt((sigma ** 2).mean(0) + mu.var(0, unbiased=False))
+    else:
+        h0_std = sigma.mean(0)
+    h0_std = h0_std * cfg.h0_std_scale
+    mean_sigma = float(sigma.mean())
+    ps = cfg.point_std_scale * (mean_sigma if cfg.point_std_mode == "vae-scaled" else 1.0)
+    return NoiseStats(h0_mean=[float(v) for v in h0_mean], h0_std=[float(v) for v in h0_std],
+                      point_std=[ps, ps, ps], mean_sigma=mean_sigma, loss_curve=curve)
