@@ -17,6 +17,7 @@ Logger (`.log` = candump format, decodable with `python -m cantools decode`).
 from __future__ import annotations
 
 import contextlib
+import re
 import threading
 import time
 from collections import deque
@@ -113,6 +114,8 @@ class CanLink(Link):
         self.baudrate = baudrate
         self.heartbeat_s = heartbeat_s
         self.log_path = Path(log_path) if log_path else None
+        # candump logs name the interface with one token: the virtual bus name, or slcan0 for an adapter.
+        self.log_channel = "slcan0" if self.interface == "slcan" else re.sub(r"\W", "_", self.can_channel)
         self._bus: can.BusABC | None = None
         self._notifier: can.Notifier | None = None
         self._logger: can.Listener | None = None
@@ -201,17 +204,18 @@ class CanLink(Link):
                 raise PortError(f"CAN link '{self.channel}' is not open; call open() or use open_link()")
             if self._rx_error is not None:
                 raise PortError(f"CAN link '{self.channel}' failed: {self._rx_error}; is the adapter still connected?")
+            msg.timestamp, msg.is_rx = time.time(), False
+            self._log(msg)  # before sending, so the log keeps request-before-answer order
             try:
                 self._bus.send(msg, timeout=max(self.timeout_s, 0.5))
             except (can.CanError, OSError) as e:
                 raise PortError(f"send on CAN '{self.channel}' failed: {e}; is the adapter still connected?") from None
             self.frames_sent += 1
-            msg.timestamp, msg.is_rx, msg.channel = time.time(), False, self.can_channel
-            self._log(msg)
 
     def _log(self, msg: can.Message) -> None:
         # Both directions write one file: the send path and the Notifier thread share a lock.
         if self._logger is not None:
+            msg.channel = self.log_channel
             with self._log_lock:
                 self._logger(msg)
 
