@@ -28,7 +28,7 @@ from runtime.loop import Observation, SampleRecord, SimulatedExecutor, write_sam
 from runtime.outputs import ascii_canvas, save_sample
 from runtime.planner import DEFAULT_SPEED_MM_S, Planner
 from runtime.policy import DEFAULT_MODELS_DIR, ModelError, Policy, load_policy
-from runtime.vision import BoardVision, VisionError
+from runtime.vision import BoardVision, VisionError, to_canvas
 
 TYPED_ERRORS = (LinkError, ArmError, ModelError, CameraError, VisionError, K.KinematicsError, ProfileError)
 
@@ -42,6 +42,14 @@ class ArmExecutor:
 
     def __init__(self, arm: Arm, camera, vision: BoardVision) -> None:
         self.arm, self.camera, self.vision = arm, camera, vision
+        self.baseline: np.ndarray | None = None  # ink already in the box when the sample began
+
+    def begin_sample(self) -> float:
+        """Look at the box before writing. Ink already there (an unwiped board, the previous sample of
+        --count) is masked out of what the GRU sees; returns the inked fraction of the box."""
+        res = self.vision.process(self.camera.grab())
+        self.baseline = res.ink if res.ink.any() else None
+        return float(res.ink.mean())
 
     def joints(self) -> np.ndarray:
         return self.arm.joints()
@@ -54,8 +62,9 @@ class ArmExecutor:
         frame = self.camera.grab()
         t1 = time.perf_counter()
         res = self.vision.process(frame)
+        image = res.image if self.baseline is None else to_canvas(res.ink & ~self.baseline)
         t2 = time.perf_counter()
-        return Observation(res.image, res.board, {"timings": {"grab_s": t1 - t0, "vision_s": t2 - t1},
+        return Observation(image, res.board, {"timings": {"grab_s": t1 - t0, "vision_s": t2 - t1},
                                                   "markers": list(res.markers_seen)})
 
     def make_safe(self) -> None:
@@ -221,12 +230,10 @@ def run_arm(a: argparse.Namespace, pol: Policy | None) -> int:
             raise CameraError("the device reports no camera endpoint; pass --camera (a USB index or URL)")
         camera = open_camera(source)
         vision = BoardVision(info.box)
-        vision.process(camera.grab())  # fail before moving if the camera or the markers are not there
         st = arm.status()
         if "ESTOP" in st["flags"]:
             raise ArmError("the device's e-stop is latched; clear it with --clear-estop once the arm is safe")
         arm.raise_on_fault(st)
-        arm.torque(True)
         ex = ArmExecutor(arm, camera, vision)
         ctx = {"link": {"channel": link.channel, "backend": type(link).__name__, "pace": arm.pace},
                "camera": str(source)}
@@ -234,11 +241,18 @@ def run_arm(a: argparse.Namespace, pol: Policy | None) -> int:
             seed = a.seed + i
             rec = SampleRecord(pol.digit, i, seed, pol.k)
             sent0 = arm.setpoints_sent
+            # before torque on for the first sample: a missing camera or hidden markers stop us before any motion
+            baseline = ex.begin_sample()
+            if baseline > 0.002:
+                print(f"warning: the writing box is already {baseline:.1%} inked; that ink is masked out "
+                      "(wipe the board for a clean result)", file=sys.stderr)
+            if i == 0:
+                arm.torque(True)
             try:
                 write_sample(pol, planner, ex, info.pen, np.random.default_rng(seed), rec)
             finally:
                 if a.save:
-                    extra = {**ctx, "setpoints_sent": arm.setpoints_sent - sent0}
+                    extra = {**ctx, "setpoints_sent": arm.setpoints_sent - sent0, "baseline_ink": round(baseline, 5)}
                     paths = save_sample(a.save, rec, _context("arm", info, pol, a, extra))
                     _log(f"sample {i}: saved {', '.join(str(p) for p in paths.values())}")
             _log(f"sample {i} seed {seed}: {len(rec.steps)} points, {arm.setpoints_sent - sent0} setpoints, "

@@ -116,13 +116,19 @@ class BoardVision:
     def binarise(self, board: np.ndarray) -> np.ndarray:
         # The board's white level from its brightest pixels: robust to lighting, and an empty box
         # (all white) stays empty instead of being split in two by an adaptive threshold.
-        white = float(np.percentile(board, 95))
+        white = white_level(board)
         return board < self.ink_fraction * white
 
     def process(self, frame: np.ndarray) -> VisionResult:
         board, seen, reused = self.rectify(frame)
         ink = self.binarise(board)
         return VisionResult(to_canvas(ink), board, ink, seen, reused)
+
+
+def white_level(board: np.ndarray, q: float = 0.95) -> float:
+    """The q-quantile grey of a uint8 image from its histogram (np.percentile sorts: ~100x slower)."""
+    hist = np.bincount(board.ravel(), minlength=256)
+    return float(np.searchsorted(np.cumsum(hist), q * board.size))
 
 
 def to_canvas(ink: np.ndarray) -> np.ndarray:
