@@ -88,7 +88,7 @@ def test_move_refuses_outside_limits_and_sends_nothing(device, capsys):
     assert dev.packets_handled > before  # it read the limits ...
     rc, out, _ = run(capsys, "move", "--joint", "elbow", "--deg", "45", "--port", port)
     assert rc == 0 and dev.get(2, "goal_position") == deg_to_ticks(45)  # ... and a legal move goes through
-    assert "torque is off" in out
+    assert "turned it on for this move" in out and dev.get(2, "torque_enable") == 1
 
 
 def test_move_limits_come_from_the_device_not_the_profile(device, capsys):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Callable
 
@@ -82,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--log", help="write a log: .jsonl (replayable), or with --can also .log/.asc/.blf (python-can)")
     sp.add_argument("--duration", type=_positive_float, default=None, help="stop after this many seconds")
     sp.add_argument("--quiet", action="store_true", help="print only the summary (still logs)")
+    sp.add_argument("--hex", action="store_true", help="print the bytes of every frame (and slcan acks) too")
 
     sp = add("monitor", monitor.cmd_monitor, "live table of each servo and the bridge, like can.viewer")
     sp.add_argument("--once", action="store_true", help="print one snapshot and exit")
@@ -113,9 +115,11 @@ def build_parser() -> argparse.ArgumentParser:
     sp = add("move", commands.cmd_move, "move one joint to an angle, refusing targets outside the device's limits")
     sp.add_argument("--joint", required=True, help="shoulder, elbow, pen, or a servo id")
     sp.add_argument("--deg", required=True, type=float, help="joint angle in degrees (0 deg = tick 2048)")
+    sp.add_argument("--no-torque", action="store_true", help="do not turn torque on if it is off")
 
     sp = add("pen", commands.cmd_pen, "lift or lower the pen")
     sp.add_argument("state", choices=["up", "down"])
+    sp.add_argument("--no-torque", action="store_true", help="do not turn torque on if it is off")
 
     add("estop", commands.cmd_estop, "engage the emergency stop (torque off everywhere)")
 
@@ -128,6 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp = add("replay", replay.cmd_replay, "resend the host side of a sniff log with its timing")
     sp.add_argument("log", help="a cal-proto sniff .jsonl log (or, for CAN, .log/.asc/.blf)")
     sp.add_argument("--speed", type=_positive_float, default=1.0, help="time scale: 2 = twice as fast (default 1)")
+    sp.add_argument("--quiet", action="store_true", help="print only the summary")
     return ap
 
 
@@ -148,4 +153,6 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write("interrupted\n")
         return 130
     except BrokenPipeError:
+        # the reader went away (| head): say nothing more, and keep Python's exit flush from complaining
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_FAIL

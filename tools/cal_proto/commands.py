@@ -348,14 +348,23 @@ def joint_limits(link: Link, joint: str, sid: int) -> tuple[float, float]:
     return lo, hi
 
 
-def _goto(link: Link, joint: str, sid: int, deg: float, wait: bool) -> int:
+def _goto(link: Link, joint: str, sid: int, deg: float, wait: bool, torque: bool = True) -> int:
     lo, hi = joint_limits(link, joint, sid)
     if not lo <= deg <= hi:
         raise ToolError(f"{joint} {deg:+.1f} deg is outside the device's limits {lo:+.1f}..{hi:+.1f} deg; "
                         "nothing was sent")
     ticks = deg_to_ticks(deg)
     if not int(link.read_field(sid, "torque_enable")):
-        print(f"note: torque is off on {id_label(sid)}, so it will not move (cal-proto torque on --id {sid})")
+        # Usually the bridge watchdog: it drops torque once the host has been silent for watchdog_timeout.
+        if not torque:
+            print(f"note: torque is off on {id_label(sid)}, so it will not move (drop --no-torque)")
+        else:
+            try:
+                link.write_field(sid, "torque_enable", 1)
+            except DeviceStatusError as e:
+                hint = _write_hint(link, sid, link.field(sid, "torque_enable"), e)
+                raise refusal(e, "torque on (needed for the move)", hint) from None
+            print(f"torque was off on {id_label(sid)}; turned it on for this move")
     try:
         link.write_field(sid, "goal_position", ticks)
     except DeviceStatusError as e:
@@ -372,14 +381,15 @@ def _goto(link: Link, joint: str, sid: int, deg: float, wait: bool) -> int:
         time.sleep(0.01)
     pos = int(st["present_position"])
     state = "still moving" if int(st["moving"]) else "settled"
-    print(f"{joint}: {state} at {ticks_to_deg(pos):+.1f} deg ({pos} ticks), error {ticks_to_deg(pos) - deg:+.2f} deg")
+    off = ticks_to_deg(pos) - deg
+    print(f"{joint}: {state} at {ticks_to_deg(pos):+.1f} deg ({pos} ticks), {off:+.2f} deg off the goal")
     return 0
 
 
 def cmd_move(args: argparse.Namespace) -> int:
     with connect(args) as link:
         joint, sid = _joint_id(link, args.joint)
-        return _goto(link, joint, sid, args.deg, wait=True)
+        return _goto(link, joint, sid, args.deg, wait=True, torque=not args.no_torque)
 
 
 def cmd_pen(args: argparse.Namespace) -> int:
@@ -390,7 +400,7 @@ def cmd_pen(args: argparse.Namespace) -> int:
         lo, hi = int(g["pen_min"]) / SCALE_0_1, int(g["pen_max"]) / SCALE_0_1
         deg = lo + z / Z_MAX * (hi - lo)
         print(f"pen {args.state}: z = {z:g} (contact below z = {contact:g})")
-        return _goto(link, "pen", int(g["pen_id"]), deg, wait=True)
+        return _goto(link, "pen", int(g["pen_id"]), deg, wait=True, torque=not args.no_torque)
 
 
 def cmd_estop(args: argparse.Namespace) -> int:

@@ -452,6 +452,27 @@ def describe_can(msg: can.Message) -> Event:
     return Event("can", bytes(msg.data), head, det, can_msg=msg)
 
 
+class HeartbeatFilter:
+    """Says which heartbeats repeat the previous one (all signals but Counter equal), to keep live output short."""
+
+    def __init__(self) -> None:
+        self._last: dict[str, dict] = {}
+
+    def repeats(self, ev: Event) -> bool:
+        if ev.can_msg is None:
+            return False
+        try:
+            f = can_codec.decode(ev.can_msg)
+        except can_codec.CanCodecError:
+            return False
+        if not f.name.endswith("HEARTBEAT"):
+            return False
+        sig = {k: v for k, v in f.signals.items() if k != "Counter"}
+        same = self._last.get(f.name) == sig
+        self._last[f.name] = sig
+        return same
+
+
 # ------------------------------------------------------------------ inputs
 
 
@@ -514,9 +535,10 @@ def _file_events(path_text: str) -> Iterator[Event]:
             msgs = list(can.LogReader(str(path)))
         except Exception as e:  # python-can readers raise assorted types on bad files
             raise ToolError(f"--file {path_text}: cannot read as a CAN {suffix} log ({e})") from None
+        t0 = msgs[0].timestamp if msgs else 0.0
         for m in msgs:
             ev = describe_can(m)
-            ev.t, ev.direction = m.timestamp, ("device" if m.is_rx else "host")
+            ev.t, ev.direction = m.timestamp - t0, ("device" if m.is_rx else "host")
             yield ev
         return
     if suffix == ".jsonl":
@@ -531,7 +553,7 @@ def _file_events(path_text: str) -> Iterator[Event]:
     yield from decode_bytes(parse_hex(lines))
 
 
-def print_events(events: Iterable[Event], out=None) -> tuple[int, int]:
+def print_events(events: Iterable[Event], out=None, with_hex: bool = True) -> tuple[int, int]:
     """Print events; -> (good, bad) counts."""
     out = out or sys.stdout
     good = bad = 0
@@ -541,7 +563,7 @@ def print_events(events: Iterable[Event], out=None) -> tuple[int, int]:
             prefix += f"{ev.t:12.6f} "
         if ev.direction:
             prefix += "host->dev " if ev.direction == "host" else "dev->host "
-        out.write(prefix + ev.text().replace("\n", "\n" + " " * len(prefix)) + "\n")
+        out.write(prefix + ev.text(with_hex).replace("\n", "\n" + " " * len(prefix)) + "\n")
         if ev.ok:
             good += 1
         else:
