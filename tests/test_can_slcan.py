@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import can
 import pytest
 from hypothesis import given, settings
@@ -118,3 +120,19 @@ def test_real_python_can_slcan_backend_round_trips(server_cls):
         finally:
             bus.shutdown()
         assert srv.adapter.frames_from_host == 20
+
+
+def test_pty_serves_a_second_host_session_after_the_first_closed():
+    with SlcanPtyServer(_echo_plus_one) as srv:
+        for session in range(2):
+            bus = can.Bus(interface="slcan", channel=srv.channel, bitrate=1_000_000, sleep_after_open=0)
+            try:
+                bus.send(can.Message(arbitration_id=0x200, data=bytes([session]), is_extended_id=False))
+                reply = bus.recv(timeout=2.0)
+                assert reply is not None and reply.arbitration_id == 0x201 and bytes(reply.data) == bytes([session])
+            finally:
+                bus.shutdown()
+            deadline = time.monotonic() + 2.0
+            while srv.adapter.is_open and time.monotonic() < deadline:
+                time.sleep(0.005)
+            assert not srv.adapter.is_open  # python-can sends C at shutdown
