@@ -25,10 +25,11 @@ HW_ERROR_BITS = {0x01: "input voltage out of range (brownout?)", 0x04: "overheat
 STATUS_FAULTS = (StatusWord.ESTOP, StatusWord.WATCHDOG, StatusWord.HW_ERROR, StatusWord.LIMIT_REJECT)
 FAULT_TEXT = {StatusWord.ESTOP: "e-stop latched", StatusWord.WATCHDOG: "watchdog dropped torque (host went silent)",
               StatusWord.HW_ERROR: "servo hardware error", StatusWord.LIMIT_REJECT: "device rejected a goal position"}
-SERVO_STATUS_FIELDS = ("hardware_error_status", "moving", "present_load", "present_velocity", "present_position",
-                       "present_input_voltage", "present_temperature")
-_SPAN_LO = SERVO_TABLE["hardware_error_status"].address  # 70
-_SPAN_HI = SERVO_TABLE["present_temperature"].end  # 147
+SERVO_STATUS_FIELDS = ("torque_enable", "hardware_error_status", "moving", "present_load", "present_velocity",
+                       "present_position", "present_input_voltage", "present_temperature")
+# Two short spans rather than one 83-byte read: short replies survive a noisy line far more often.
+_SPANS = ((SERVO_TABLE["torque_enable"].address, SERVO_TABLE["hardware_error_status"].end),  # 64..71
+          (SERVO_TABLE["moving"].address, SERVO_TABLE["present_temperature"].end))  # 122..147
 
 
 class ArmError(RuntimeError):
@@ -148,6 +149,7 @@ class Arm:
         self.table: dict[str, int | str] = {}
         self._joints = np.zeros(3)
         self.setpoints_sent = 0
+        self.torque_expected = False  # we turned torque on: losing it is a fault
         self.commanded: list[tuple[int, int, int]] = []  # every setpoint we sent (for audits and --save)
 
     # ---- connection ------------------------------------------------------------------------------
@@ -155,13 +157,17 @@ class Arm:
         """Read the bridge table, gate on versions, learn geometry; reads the present joint angles."""
         bid = self.link.bridge_id
         self.link.ping(bid)
-        raw = self.link.read(bid, 0, BRIDGE_TABLE["profile_name"].end)
-        self.table = decode_bridge(raw)
+        self.table = decode_bridge(self.read_chunked(bid, 0, BRIDGE_TABLE["profile_name"].end))
         check_versions(self.table)
         self.info = device_info_from_table(self.table, bid)
         self.link.servo_ids = self.info.servo_ids
         self._joints = self.present_deg()
         return self.info
+
+    def read_chunked(self, dev_id: int, addr: int, size: int, chunk: int = 32) -> bytes:
+        """A long read as several short ones: on a noisy line a short exchange survives far more often
+        (each has its own retries), where one 190-byte reply would almost never arrive intact."""
+        return b"".join(self.link.read(dev_id, a, min(chunk, addr + size - a)) for a in range(addr, addr + size, chunk))
 
     def require_box_fits(self, box: WritingBox | None = None) -> None:
         info = self._info()
@@ -185,14 +191,14 @@ class Arm:
         """Bridge status word (decoded) and per servo: error bits, moving, load, position, voltage, temperature."""
         info = self._info()
         word = int(self.link.read_field(info.bridge_id, "status_word"))
-        got = self.link.sync_read(_SPAN_LO, _SPAN_HI - _SPAN_LO, info.servo_ids)
+        spans = [(lo, self.link.sync_read(lo, hi - lo, info.servo_ids)) for lo, hi in _SPANS]
         servos: dict[int, dict] = {}
         for sid in info.servo_ids:
-            raw = got[sid]
             s = {}
             for name in SERVO_STATUS_FIELDS:
                 f = SERVO_TABLE[name]
-                s[name] = f.decode(raw[f.address - _SPAN_LO:f.end - _SPAN_LO])
+                lo, got = next((lo, g) for (lo, g), (_, hi) in zip(spans, _SPANS, strict=True) if lo <= f.address < hi)
+                s[name] = f.decode(got[sid][f.address - lo:f.end - lo])
             s["present_deg"] = round(ticks_to_deg(int(s["present_position"])), 3)
             servos[sid] = s
         return {"status_word": word, "flags": [b.name for b in StatusWord if word & b],
@@ -208,6 +214,7 @@ class Arm:
     def torque(self, on: bool) -> None:
         for sid in self._info().servo_ids:
             self.link.write_field(sid, "torque_enable", 1 if on else 0)
+        self.torque_expected = on
 
     def clear_estop(self) -> None:
         self.link.write_field(self._info().bridge_id, "estop", 0)
@@ -216,8 +223,13 @@ class Arm:
         return self._joints
 
     def execute(self, motion: Motion) -> dict:
-        """Stream a planned motion, wait until the servos report it done, return the device status."""
+        """Stream a planned motion, wait until the servos report it done; faults raise DeviceFault.
+
+        Returns the light status (status word) after the move; `status()` gives the full picture."""
         rows = [(int(a), int(b), int(c)) for a, b, c in motion.ticks]
+        # The final setpoint goes twice: a setpoint has no reply, so a corrupted last one would
+        # otherwise leave the arm short of the target (the resend is idempotent).
+        rows.append(rows[-1])
         period = self.period_s if self.pace == "realtime" else 0.0
         self.link.stream_setpoints(rows, period)
         self.setpoints_sent += len(rows)
@@ -225,8 +237,23 @@ class Arm:
         self._joints = motion.joints_deg[-1].copy()
         return self.wait_done(motion.duration_s)
 
+    def check(self) -> int:
+        """Light fault check (one 2-byte read): raise DeviceFault with the full status on any fault bit,
+        or when torque went off behind our back (a brownout reboot or the watchdog)."""
+        word = int(self.link.read_field(self._info().bridge_id, "status_word"))
+        bad = any(word & b for b in STATUS_FAULTS) or (self.torque_expected and not word & StatusWord.TORQUE_ON)
+        if bad:
+            st = self.status()
+            faults = st["faults"] or []
+            if self.torque_expected and "TORQUE_ON" not in st["flags"]:
+                off = [sid for sid, sv in st["servos"].items() if not sv.get("torque_enable", 1)]
+                faults.append(f"torque is off on servo(s) {', '.join(off) or '?'} (device rebooted after a "
+                              "brownout, or the watchdog tripped)")
+            raise DeviceFault("device fault: " + "; ".join(faults), st)
+        return word
+
     def wait_done(self, expected_s: float = 0.0) -> dict:
-        """Poll the servos' moving flags until all are clear; faults raise DeviceFault."""
+        """Poll the servos' moving flags until all are clear, checking for faults while waiting."""
         f = SERVO_TABLE["moving"]
         ids = self._info().servo_ids
         deadline = time.perf_counter() + self.settle_timeout_s + expected_s
@@ -234,14 +261,14 @@ class Arm:
             got = self.link.sync_read(f.address, f.size, ids)
             if not any(got[i][0] for i in ids):
                 break
-            st = self.status()
-            self.raise_on_fault(st)
+            self.check()
             if time.perf_counter() > deadline:
                 raise MoveTimeout(f"servos still moving {self.settle_timeout_s:g} s after the move should have ended "
-                                  f"(stalled or blocked?): {st['servos']}")
+                                  f"(stalled or blocked?): {self.status()['servos']}")
             if self.pace == "realtime":
                 time.sleep(0.005)
-        return self.raise_on_fault()
+        word = self.check()
+        return {"status_word": word, "flags": [b.name for b in StatusWord if word & b]}
 
     def run(self, motions: list[Motion]) -> dict:
         st: dict = {}

@@ -57,6 +57,9 @@ class ArmExecutor:
     def execute(self, motion) -> dict:
         return self.arm.execute(motion)
 
+    def status(self) -> dict:
+        return self.arm.status()
+
     def observe(self) -> Observation:
         t0 = time.perf_counter()
         frame = self.camera.grab()
@@ -79,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     link.add_argument("--baud", type=int, default=1_000_000, help="serial baud rate (default 1000000)")
     link.add_argument("--can-interface", help="python-can interface (slcan, socketcan, virtual, ...)")
     link.add_argument("--can-channel", help="python-can channel, e.g. /dev/ttyACM0@1000000 for slcan")
-    link.add_argument("--timeout", type=float, default=0.2, help="reply timeout per attempt, s (default 0.2)")
+    link.add_argument("--timeout", type=float, default=0.05, help="reply timeout per attempt, s (default 0.05)")
     link.add_argument("--retries", type=int, default=3, help="retries before a device counts as silent (default 3)")
     w = ap.add_argument_group("writing")
     w.add_argument("--digit", type=int, choices=DIGITS, help="the digit to write (0-9)")

@@ -31,7 +31,9 @@ class Observation:
 class Executor(Protocol):
     def joints(self) -> np.ndarray: ...  # present (or last commanded) joint degrees [3]
 
-    def execute(self, motion: Motion) -> dict: ...  # stream, wait until done; returns device status
+    def execute(self, motion: Motion) -> dict: ...  # stream, wait until done; raises on a device fault
+
+    def status(self) -> dict: ...  # the full device status (recorded once per point)
 
     def observe(self) -> Observation: ...
 
@@ -90,9 +92,9 @@ def write_sample(policy: Policy, planner: Planner, executor: Executor, pen: Pen,
             t1 = time.perf_counter()
             motions = planner.step(prev, q, i, executor.joints(), current_paper)
             t2 = time.perf_counter()
-            status: dict = {}
             for m in motions:
-                status = executor.execute(m)
+                executor.execute(m)
+            status = executor.status()
             t3 = time.perf_counter()
             obs = executor.observe()
             t4 = time.perf_counter()
@@ -138,6 +140,9 @@ class SimulatedExecutor:
         self._joints = motion.joints_deg[-1].copy()
         self.setpoints += motion.setpoints
         self.motion_time_s += motion.duration_s
+        return {"simulated": True}
+
+    def status(self) -> dict:
         return {"simulated": True}
 
     def observe(self) -> Observation:
