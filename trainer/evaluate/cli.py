@@ -1,24 +1,166 @@
-"""cal-eval: measure writing quality (Tables I and II, recognisability, writing order)."""
+"""cal-eval: measure writing quality (Tables I and II, recognisability, writing order).
+
+    cal-eval --models runtime/models --out report [--samples 100] [--seed 0] [--through sim|hil]
+             [--digits 0 1 ...] [--runs DIR]
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from runtime.policy import ModelError, model_path
+
+
+class EvalError(Exception):
+    """A bad argument or missing input; the message names it and the remedy."""
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="cal-eval", description=__doc__)
-    ap.add_subparsers(dest="cmd", metavar="COMMAND")
+    ap = argparse.ArgumentParser(prog="cal-eval", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--models", type=Path, required=True, help="directory with digit_D.onnx files")
+    ap.add_argument("--out", type=Path, required=True, help="output directory (results.json, README.md, figures)")
+    ap.add_argument("--samples", type=int, default=100, help="samples per digit through the simulated writer")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--through", choices=("sim", "hil"), default="sim")
+    ap.add_argument("--hil-samples", type=int, default=9, help="samples per digit through the HIL loop")
+    ap.add_argument("--digits", type=int, nargs="+", default=None, help="digits to evaluate (default: all present)")
+    ap.add_argument("--runs", type=Path, default=None, help="training run directories (fitness curves, Fig. 11)")
+    ap.add_argument("--fig10-digit", type=int, default=2, help="digit of Fig. 10 (the paper uses 2)")
+    ap.add_argument("--gan-train-epochs", type=int, default=10)
+    ap.add_argument("--no-order", action="store_true", help="skip the writing-order metrics")
+    ap.add_argument("--no-figures", action="store_true")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads")
+    ap.add_argument("--title", default="", help="title line for README.md (e.g. an ablation name)")
     return ap
+
+
+def _digits(args: argparse.Namespace) -> list[int]:
+    if not args.models.is_dir():
+        raise EvalError(f"models directory {args.models} does not exist; pass --models DIR with digit_D.onnx files "
+                        "(make models rebuilds them)")
+    if args.digits is not None:
+        bad = [d for d in args.digits if not 0 <= d <= 9]
+        if bad:
+            raise EvalError(f"--digits must be 0..9, got {bad}")
+        return sorted(set(args.digits))
+    found = [d for d in range(10) if model_path(args.models, d).is_file()]
+    if not found:
+        raise EvalError(f"no digit_D.onnx in {args.models}; run `make models` or pass another --models")
+    return found
+
+
+def fitness_curves(runs: Path | None, digits: list[int]) -> dict[int, np.ndarray]:
+    """Mean-fitness curves from training run dirs: <runs>/digit_D/history.json (key mean_fitness)."""
+    out: dict[int, np.ndarray] = {}
+    if runs is None:
+        return out
+    for d in digits:
+        for cand in (runs / f"digit_{d}" / "history.json", runs / f"digit_{d}.history.json"):
+            if cand.is_file():
+                h = json.loads(cand.read_text())
+                key = next((k for k in ("mean_fitness", "mean", "fitness_mean") if k in h), None)
+                if key:
+                    out[d] = np.asarray(h[key], float)
+                break
+    return out
+
+
+def run(args: argparse.Namespace) -> dict:
+    import torch
+
+    from . import classifier as C
+    from . import evaluate as E
+    from . import figures, report, sampling
+
+    torch.set_num_threads(args.threads)
+    if args.samples < 2:
+        raise EvalError(f"--samples must be >= 2 (FID needs two samples), got {args.samples}")
+    digits = _digits(args)
+    t0 = time.time()
+    net, net200 = C.load_classifier(C.MAIN_WEIGHTS), C.load_classifier(C.PAPER200_WEIGHTS)
+    clf_info_path = C.WEIGHTS_DIR / "classifier_training.json"
+    clf_info = json.loads(clf_info_path.read_text()) if clf_info_path.is_file() else {}
+    written = {d: sampling.write_digit(args.models, d, args.samples, args.seed) for d in digits}
+    models = {}
+    for d in digits:
+        info = sampling.load_policy(args.models, d).info
+        raw = info.raw
+        models[str(d)] = {"fitness": info.fitness, "train_config": _maybe_json(raw.get("train_config")),
+                          "writer": _maybe_json(raw.get("writer"))}
+    res: dict = {"config": {
+        "command": "cal-eval " + " ".join(sys.argv[1:]) if args.command is None else args.command,
+        "models": str(args.models), "through": args.through, "samples": args.samples, "seed": args.seed,
+        "digits": digits, "eval_per_digit": E.splits.EVAL_PER_DIGIT, "eval_seed": E.splits.EVAL_SEED,
+        "classifier": {**clf_info.get("main", {}),
+                       "paper200_eval_accuracy": clf_info.get("paper200", {}).get("eval_accuracy")},
+        "ssim": dict(E.M.SSIM_PARAMS), "psnr_cap_db": E.M.PSNR_CAP_DB}, "models": models}
+    training = args.models / "training.json"
+    if training.is_file():
+        tj = json.loads(training.read_text())
+        res["training"] = tj
+        res["config"]["training_note"] = tj.get("note", "")
+    res["digits"] = {str(d): E.digit_metrics(written[d], net, net200, with_order=not args.no_order)
+                     for d in digits}
+    res["baseline"] = {str(d): E.real_baseline(d, net) for d in digits}
+    res["gan_train"] = E.gan_train({d: written[d].images for d in digits}, epochs=args.gan_train_epochs,
+                                   seed=args.seed)
+    args.out.mkdir(parents=True, exist_ok=True)
+    if not args.no_figures:
+        figures.grid(written, args.out / "fig8_grid.png", title=args.title)
+        figures.process(written, args.out / "fig9_process.png")
+        fd = args.fig10_digit if args.fig10_digit in written else digits[0]
+        figures.steps_of_one_digit(written[fd], args.out / f"fig10_steps_{fd}.png")
+        res["config"]["fig10"] = [f"fig10_steps_{fd}.png"]
+        curves = fitness_curves(args.runs, digits)
+        if curves:
+            figures.fitness_curves(curves, args.out / "fig11_fitness.png")
+            res["config"]["fig11"] = True
+    np.savez_compressed(args.out / "samples.npz", **{f"traj_{d}": written[d].traj for d in digits},
+                        **{f"images_{d}": written[d].images.astype(np.float16) for d in digits})
+    res["config"]["seconds"] = round(time.time() - t0, 1)
+    report.write_json(args.out / "results.json", res)
+    text = report.render_readme(res)
+    if args.title:
+        text = text.replace("# Writing quality report", f"# Writing quality report: {args.title}", 1)
+    report.atomic_write_text(args.out / "README.md", text)
+    return res
+
+
+def _maybe_json(s):
+    if not s:
+        return None
+    try:
+        return json.loads(s)
+    except (TypeError, json.JSONDecodeError):
+        return s
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     args = ap.parse_args(argv)
-    if args.cmd is None:
-        ap.print_help()
-        return 2
-    return args.func(args)
+    args.command = None if argv is None else "cal-eval " + " ".join(argv)
+    try:
+        if args.through == "hil":
+            raise EvalError("--through hil is not available yet (the HIL runtime loop is not wired into cal-eval); "
+                            "use --through sim")
+        res = run(args)
+    except (EvalError, ModelError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except FileNotFoundError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(json.dumps({d: {"recognisability": r["recognisability"],
+                          "human_direction": r.get("order", {}).get("human_direction")}
+                      for d, r in res["digits"].items()}))
+    print(f"wrote {args.out / 'README.md'} and {args.out / 'results.json'}")
+    return 0
 
 
 if __name__ == "__main__":

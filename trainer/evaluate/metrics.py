@@ -8,6 +8,8 @@ pairs, and ``nearest`` = for each written image the best value over the referenc
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 from scipy import linalg, ndimage
 from skimage.metrics import structural_similarity
@@ -29,7 +31,9 @@ def frechet_distance(feat_a: np.ndarray, feat_b: np.ndarray, eps: float = 1e-6) 
         raise ValueError("frechet_distance needs at least 2 samples per set")
     mu_a, mu_b = a.mean(0), b.mean(0)
     s_a, s_b = np.cov(a, rowvar=False), np.cov(b, rowvar=False)
-    covmean, _ = linalg.sqrtm(s_a @ s_b, disp=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # fewer samples than features: singular, handled below
+        covmean = linalg.sqrtm(s_a @ s_b)
     if not np.isfinite(covmean).all():
         off = np.eye(len(s_a)) * eps  # singular product (few samples): regularise as in the reference code
         covmean = linalg.sqrtm((s_a + off) @ (s_b + off))
@@ -40,11 +44,12 @@ def frechet_distance(feat_a: np.ndarray, feat_b: np.ndarray, eps: float = 1e-6) 
 
 def pairwise_mae(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """[n_a, n_b] mean absolute pixel difference."""
+    import torch
+
     fa, fb = _flat(a), _flat(b)
-    out = np.empty((len(fa), len(fb)))
-    for i in range(0, len(fa), 64):
-        out[i:i + 64] = np.abs(fa[i:i + 64, None, :] - fb[None]).mean(-1)
-    return out
+    with torch.no_grad():
+        d = torch.cdist(torch.from_numpy(fa), torch.from_numpy(fb), p=1.0)
+    return d.numpy() / fa.shape[1]
 
 
 def pairwise_mse(a: np.ndarray, b: np.ndarray) -> np.ndarray:

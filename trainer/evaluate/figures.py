@@ -1,0 +1,97 @@
+"""Figures of the report: Fig. 8 grid, Fig. 9 writing process, Fig. 10 step-by-step, Fig. 11 fitness."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .sampling import Written  # noqa: E402
+
+
+def _save(fig, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".png")
+    os.close(fd)
+    fig.savefig(tmp, dpi=80, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def grid(written: dict[int, Written], path: Path, per_digit: int = 9, title: str = "") -> None:
+    """Fig. 8: ``per_digit`` samples of each digit, one row per digit."""
+    digits = sorted(written)
+    fig, axes = plt.subplots(len(digits), per_digit, figsize=(per_digit * 0.8, len(digits) * 0.8), squeeze=False)
+    for r, d in enumerate(digits):
+        for c in range(per_digit):
+            ax = axes[r][c]
+            ax.axis("off")
+            if c < len(written[d].images):
+                ax.imshow(written[d].images[c], cmap="gray_r", vmin=0, vmax=1)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    _save(fig, path)
+
+
+def _draw_path(ax, traj: np.ndarray, contact_z: float, upto: int) -> None:
+    for i in range(1, upto + 1):
+        a, b = traj[i - 1], traj[i]
+        ink = b[2] < contact_z
+        ax.annotate("", xy=(b[0], b[1]), xytext=(a[0], a[1]),
+                    arrowprops={"arrowstyle": "->", "color": "red" if ink else "cyan", "lw": 0.8,
+                                "linestyle": "-" if ink else "--"})
+    ax.plot(traj[0, 0], traj[0, 1], "go", ms=3)
+
+
+def process(written: dict[int, Written], path: Path) -> None:
+    """Fig. 9: one sample per digit, the canvas after each step, with the segment order as arrows."""
+    digits = sorted(written)
+    k = max(w.traj.shape[1] for w in written.values())
+    fig, axes = plt.subplots(len(digits), k, figsize=(k * 0.9, len(digits) * 0.9), squeeze=False)
+    for r, d in enumerate(digits):
+        w = written[d]
+        for c in range(k):
+            ax = axes[r][c]
+            ax.axis("off")
+            if c < w.traj.shape[1]:
+                ax.imshow(w.frames[0, c], cmap="gray_r", vmin=0, vmax=1, extent=(0, 28, 28, 0))
+                _draw_path(ax, w.traj[0], w.contact_z, c)
+                ax.set_xlim(0, 28)
+                ax.set_ylim(28, 0)
+    _save(fig, path)
+
+
+def steps_of_one_digit(w: Written, path: Path, runs: int = 3) -> None:
+    """Fig. 10: three step-by-step writing processes of one digit (different noise draws)."""
+    k = w.traj.shape[1]
+    runs = min(runs, len(w.images))
+    fig, axes = plt.subplots(runs, k, figsize=(k * 1.1, runs * 1.1), squeeze=False)
+    for r in range(runs):
+        for c in range(k):
+            ax = axes[r][c]
+            ax.axis("off")
+            ax.imshow(w.frames[r, c], cmap="gray_r", vmin=0, vmax=1, extent=(0, 28, 28, 0))
+            _draw_path(ax, w.traj[r], w.contact_z, c)
+            ax.set_xlim(0, 28)
+            ax.set_ylim(28, 0)
+    fig.suptitle(f"digit {w.digit}: three writing processes (green = start, red = ink, cyan dashed = pen up)",
+                 fontsize=8)
+    _save(fig, path)
+
+
+def fitness_curves(curves: dict[int, np.ndarray], path: Path) -> None:
+    """Fig. 11: mean particle fitness per generation (and best, if recorded) for each digit."""
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for d, c in sorted(curves.items()):
+        c = np.asarray(c, float)
+        ax.plot(np.arange(len(c)), c, lw=0.9, label=str(d))
+    ax.set_xlabel("generation")
+    ax.set_ylabel("mean particle fitness (lower is better)")
+    ax.legend(fontsize=6, ncol=5)
+    _save(fig, path)

@@ -1,0 +1,170 @@
+"""report/README.md from a results JSON: the paper's tables with its numbers beside ours."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+from . import metrics as M
+from . import paper, splits
+
+METRIC_TITLES = {"fid": "FID (LeNet features; lower better)", "mae": "MAE (lower better)",
+                 "psnr": "PSNR dB (higher better)", "ssim": "SSIM (higher better)",
+                 "perloss": "PerLoss (LeNet conv-2 L1; lower better)"}
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def write_json(path: Path, obj: dict) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=1, sort_keys=False, default=_jsonable) + "\n")
+
+
+def _jsonable(o):
+    import numpy as np
+
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o))
+
+
+def f(x, nd: int = 3) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "n/a"
+    return f"{x:.{nd}f}"
+
+
+def pct(x) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.1f}%"
+
+
+def _metric(q: dict, name: str, how: str):
+    v = q[name]
+    return v if name == "fid" else v[how]
+
+
+def _better(a: float, b: float, higher: bool) -> bool:
+    return a > b if higher else a < b
+
+
+def table2(res: dict) -> list[str]:
+    lines = []
+    digs = sorted(int(d) for d in res["digits"])
+    for name, title in METRIC_TITLES.items():
+        hib = paper.HIGHER_IS_BETTER[name]
+        lines += [f"#### {title}", "",
+                  "| digit | paper GANCC | paper RL | paper Ours | ours, pairwise | ours, nearest "
+                  "| real MNIST (200 train imgs), pairwise |",
+                  "|---|---:|---:|---:|---:|---:|---:|"]
+        wins = 0
+        for d in digs:
+            g, rl, po = paper.TABLE2[name][d]
+            q = res["digits"][str(d)]["quality"]
+            ours = _metric(q, name, "pairwise")
+            near = "—" if name == "fid" else f(_metric(q, name, "nearest"), 4)
+            base = res.get("baseline", {}).get(str(d))
+            b = f(_metric(base["quality"], name, "pairwise"), 4) if base else "n/a"
+            win = _better(ours, po, hib)
+            wins += win
+            lines.append(f"| {d} | {f(g, 4)} | {f(rl, 4)} | {f(po, 4)} | {'**' if win else ''}{f(ours, 4)}"
+                         f"{'**' if win else ''} | {near} | {b} |")
+        lines += ["", f"Ours (pairwise) better than the paper's Ours on {wins} of {len(digs)} digits "
+                      "(bold). Definitions differ (see caveats).", ""]
+    return lines
+
+
+def table1(res: dict) -> list[str]:
+    lines = ["| digit | paper var Eq.20 | paper var Eq.14 | ours var | ours std | real var / std | "
+             "paper ent Eq.20 | paper ent Eq.14 | ours ent | real ent |", "|---|" + "---:|" * 9]
+    for d in sorted(int(x) for x in res["digits"]):
+        v20, v14, e20, e14 = paper.TABLE1[d]
+        dv = res["digits"][str(d)]["diversity"]
+        base = res.get("baseline", {}).get(str(d), {}).get("diversity")
+        rb = f"{f(base['variance'])} / {f(base['std'])}" if base else "n/a"
+        re_ = f(base["entropy"]) if base else "n/a"
+        lines.append(f"| {d} | {v20} | {v14} | {f(dv['variance'])} | {f(dv['std'])} | {rb} | {e20} | {e14} | "
+                     f"{f(dv['entropy'])} | {re_} |")
+    return lines
+
+
+def summary(res: dict) -> list[str]:
+    lines = ["| digit | samples | recognisability | read as | GAN-test | human direction | start error | "
+             "strokes (ours) | human mode (share) | stroke agreement | train fitness |",
+             "|---|" + "---:|" * 10]
+    for d in sorted(int(x) for x in res["digits"]):
+        r = res["digits"][str(d)]
+        o = r.get("order", {})
+        hist = ", ".join(f"{k}:{v}" for k, v in o.get("strokes_hist", {}).items())
+        read = ", ".join(f"{k}:{v}" for k, v in sorted(r["read_as"].items(), key=lambda kv: -kv[1])[:3])
+        fit = res.get("models", {}).get(str(d), {}).get("fitness")
+        lines.append(f"| {d} | {r['samples']} | {pct(r['recognisability'])} | {read} | {pct(r['gan_test'])} | "
+                     f"{pct(o.get('human_direction'))} | {f(o.get('start_error'), 2)} | {hist} | "
+                     f"{o.get('human_strokes_mode', 'n/a')} ({pct(o.get('human_strokes_mode_share'))}) | "
+                     f"{pct(o.get('stroke_agreement'))} | {f(fit, 3) if isinstance(fit, float) else 'n/a'} |")
+    return lines
+
+
+def render_readme(res: dict, extra_sections: list[str] | None = None) -> str:
+    cfg = res["config"]
+    clf = cfg.get("classifier", {})
+    gt = res.get("gan_train", {})
+    out = ["# Writing quality report", "",
+           f"Generated by `{cfg['command']}` (docs/evaluation.md). Models: `{cfg['models']}`; written through "
+           f"`{cfg['through']}`, {cfg['samples']} samples per digit, seed {cfg['seed']}. Every quality metric "
+           f"compares the written digits with that digit's {splits.EVAL_PER_DIGIT} held-out MNIST t10k evaluation "
+           "images (never the writer's 200 training images, never the classifier's training images).", ""]
+    if cfg.get("training_note"):
+        out += [f"**How the models were trained:** {cfg['training_note']}", ""]
+    out += ["## Summary: recognisability and writing order against real people", "",
+            f"Classifier: LeNet trained here on {clf.get('train_images', '?')} t10k images (the evaluation "
+            f"images excluded), accuracy on the {clf.get('eval_images', '?')} evaluation images "
+            f"**{pct(clf.get('eval_accuracy'))}**. GAN-test uses a second LeNet trained only on the paper's "
+            f"200 training images per digit ({pct(clf.get('paper200_eval_accuracy'))} on the evaluation images). "
+            "Writing order is measured against the 30 pen-digits training writers (UCI id 81); start error is "
+            "in units of the digit's size (longer side of its bounding box = 1).", ""]
+    out += summary(res)
+    out += ["", f"GAN-train (LeNet trained on the written digits, tested on the real evaluation images): "
+                f"**{pct(gt.get('accuracy'))}**"
+            + (f" over digits {gt.get('digits')}" if gt.get("digits") else f" ({gt.get('why', '')})"), ""]
+    out += ["## Table II: quality (paper's numbers beside ours)", "",
+            "Caveats: the paper's FID uses Inception features and its PerLoss a VGG16; no such weights exist "
+            "offline, so ours use the LeNet above (the numbers are not on the same scale). The paper does not "
+            "say how written and reference images are paired for MAE/PSNR/SSIM/PerLoss; *pairwise* is the mean "
+            "over all (written, reference) pairs, *nearest* the mean over written images of the best reference. "
+            f"SSIM: {M.SSIM_PARAMS} (scikit-image's structural_similarity; uniform window). PSNR per pair with "
+            f"data range 1, capped at {M.PSNR_CAP_DB:.0f} dB for identical images. The last column is what 200 "
+            "real MNIST images of the digit score against the same references.", ""]
+    out += table2(res)
+    out += ["## Table I: diversity", "",
+            "variance = mean over the 784 pixels of the per-pixel variance across the written set (values in "
+            "0..1); std = the same with the standard deviation; entropy = mean over pixels of the binary entropy "
+            "(bits) of the per-pixel mean ink. The paper does not define its variance and entropy; its values "
+            "cannot be compared one to one (real MNIST scores the 'real' column).", ""]
+    out += table1(res)
+    out += ["", "## Figures", "",
+            "Fig. 8 (9 samples per digit): ![grid](fig8_grid.png)", "",
+            "Fig. 9 (writing process; green dot = start, red arrows = inked segments in order, cyan dashed = pen "
+            "up): ![process](fig9_process.png)", ""]
+    for name in cfg.get("fig10", []):
+        out += [f"Fig. 10: ![steps]({name})", ""]
+    if cfg.get("fig11"):
+        out += ["Fig. 11 (mean particle fitness per generation): ![fitness](fig11_fitness.png)", ""]
+    else:
+        out += ["Fig. 11: no fitness curves found next to the models (pass --runs DIR).", ""]
+    if cfg.get("hil_grid"):
+        out += [f"Through the HIL loop: ![hil]({cfg['hil_grid']})", ""]
+    for sec in extra_sections or []:
+        out += [sec, ""]
+    return "\n".join(out) + "\n"
