@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import can
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from firmware_proto import can_codec as cc
 from firmware_proto.can_device import CanDeviceAdapter
@@ -323,3 +325,21 @@ def test_session_over_real_slcan(kind: str):
         link.estop()
         assert arm.device.estop_latched
         assert link.wait_heartbeat().state is cc.ArmState.ESTOP
+
+
+# ---- fuzz: no frame can make the arm side raise -------------------------------------------------------------
+
+_FUZZ_DEVICE = ControlTableDevice(load_profile())
+_FUZZ_ADAPTER = CanDeviceAdapter(_FUZZ_DEVICE)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(code=st.sampled_from(sorted({cc.function_code(m.frame_id) for m in cc.database().messages}) + [0x7F]),
+       node=st.integers(0, 15), data=st.binary(max_size=8), extended=st.booleans())
+def test_any_frame_gets_well_formed_replies_or_none(code, node, data, extended):
+    msg = can.Message(arbitration_id=code << 4 | node, data=data, is_extended_id=extended)
+    for reply in _FUZZ_ADAPTER.handle(msg):
+        f = cc.decode(reply)  # every reply is in the message set and for our node
+        assert f.name in cc.ARM_MESSAGES and f.node == _FUZZ_ADAPTER.node
+    for reply in _FUZZ_ADAPTER.poll(time.monotonic()):
+        assert cc.decode(reply).name in cc.ARM_MESSAGES

@@ -136,3 +136,15 @@ def test_pty_serves_a_second_host_session_after_the_first_closed():
             while srv.adapter.is_open and time.monotonic() < deadline:
                 time.sleep(0.005)
             assert not srv.adapter.is_open  # python-can sends C at shutdown
+
+
+@settings(max_examples=200, deadline=None)
+@given(junk=st.binary(max_size=300))
+def test_random_bytes_never_raise_and_the_next_frame_still_arrives(junk):
+    seen = []
+    a = SlcanAdapter(lambda m: seen.append(m) or [])
+    a.feed(junk)
+    a.feed(b"\rC\rO\r")  # end whatever line the junk left open; reach a known state
+    a.feed(b"t1232BEEF\r")
+    assert seen and seen[-1].arbitration_id == 0x123 and bytes(seen[-1].data) == b"\xbe\xef"
+    assert len(a._line) == 0
