@@ -5,30 +5,40 @@ from __future__ import annotations
 import numpy as np
 
 
+def _band_cells(m: int, band: int) -> tuple[list[tuple[int, int]], np.ndarray, np.ndarray]:
+    # Only cells inside the band are ever used; row-major order respects the DP's dependencies.
+    cells = [(a, b) for a in range(m) for b in range(max(0, a - band), min(m, a + band + 1))]
+    return cells, np.array([c[0] for c in cells]), np.array([c[1] for c in cells])
+
+
+def dtw_pairs(x: np.ndarray, y: np.ndarray, band: int = 4) -> np.ndarray:
+    """DTW distance of each pair (x[p], y[p]), sequences [p, m, f]; accumulated cost / m (a mean distance)."""
+    x = np.asarray(x, np.float32)
+    y = np.asarray(y, np.float32)
+    p, m, _ = x.shape
+    cells, ca, cb = _band_cells(m, band)
+    diff = x[:, ca, :] - y[:, cb, :]
+    cost = np.sqrt((diff * diff).sum(-1))  # [p, cells]
+    acc = np.full((p, m + 1, m + 1), np.inf, np.float32)
+    acc[:, 0, 0] = 0.0
+    for c, (a, b) in enumerate(cells):
+        best = np.minimum(np.minimum(acc[:, a, b + 1], acc[:, a + 1, b]), acc[:, a, b])
+        acc[:, a + 1, b + 1] = cost[:, c] + best
+    return acc[:, m, m].astype(np.float64) / m
+
+
 def dtw_matrix(seqs: np.ndarray, band: int = 4, chunk: int = 8192) -> np.ndarray:
     """Symmetric [n,n] DTW distances between sequences ``seqs`` [n, m, f] (Euclidean point cost).
 
-    Sakoe-Chiba band of half-width ``band``; the distance is the accumulated cost divided by m, so it
-    reads as a mean point distance in the units of the features. All pairs are warped at once, in chunks.
+    Sakoe-Chiba band of half-width ``band``; see ``dtw_pairs``. All pairs are warped at once, in chunks.
     """
     seqs = np.asarray(seqs, np.float32)
-    n, m, _ = seqs.shape
+    n = len(seqs)
     ii, jj = np.triu_indices(n, 1)
     out = np.zeros((n, n), np.float64)
-    # Only the cells inside the band are ever used; row-major order respects the DP's dependencies.
-    cells = [(a, b) for a in range(m) for b in range(max(0, a - band), min(m, a + band + 1))]
-    ca = np.array([c[0] for c in cells])
-    cb = np.array([c[1] for c in cells])
     for c0 in range(0, len(ii), chunk):
         i, j = ii[c0:c0 + chunk], jj[c0:c0 + chunk]
-        diff = seqs[i][:, ca, :] - seqs[j][:, cb, :]
-        cost = np.sqrt((diff * diff).sum(-1))  # [p, cells]
-        acc = np.full((len(i), m + 1, m + 1), np.inf, np.float32)
-        acc[:, 0, 0] = 0.0
-        for c, (a, b) in enumerate(cells):
-            best = np.minimum(np.minimum(acc[:, a, b + 1], acc[:, a + 1, b]), acc[:, a, b])
-            acc[:, a + 1, b + 1] = cost[:, c] + best
-        out[i, j] = out[j, i] = acc[:, m, m] / m
+        out[i, j] = out[j, i] = dtw_pairs(seqs[i], seqs[j], band)
     return out
 
 

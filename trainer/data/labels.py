@@ -9,8 +9,8 @@ Algorithm (docs/labels.md has the full description and the reasons):
    represents well (rms <= ``GOOD_RMS_PX``, estimated on a seeded subsample).
 3. In that group (seeded subsample of at most ``POOL``), DTW distances on arc-length resampled
    paths; keep the ``CORE_FRACTION`` nearest to the group medoid (the dominant way of writing it:
-   direction, start point), then k-medoids with 5 clusters. From each cluster take the most central
-   member whose k-vertex approximation is good.
+   direction, start point), then k-medoids with 5 clusters. From each cluster's most central
+   members take the one whose k-vertex polyline is closest (mean DTW) to the cluster.
 4. Reduce each to exactly k vertices (``polyline.reduce_to_k``, pen lifts forced), re-centre the
    rendered label on the MNIST centre of mass, and encode z: the first point and every point reached
    by an air move get ``z_up`` (>= contact_z, so that move leaves no ink), the others ``z_down``.
@@ -31,14 +31,14 @@ import numpy as np
 from firmware_proto.profile import Pen, load_profile
 from runtime.digits import K_PER_DIGIT, LABELS_PER_DIGIT, T_SCALE
 
-from .cluster import dtw_matrix, k_medoids
+from .cluster import dtw_matrix, dtw_pairs, k_medoids
 from .normalize import MNIST_COM, MNIST_STROKE_WIDTH_PX, normalize_strokes
-from .paths import atomic_write_bytes, cache_dir, resolve_data_dir
-from .pendigits import PenSample, load_pendigits
+from .paths import DataMissingError, atomic_write_bytes, cache_dir, resolve_data_dir
+from .pendigits import HOW_TO_GET_PENDIGITS, PenSample, load_pendigits
 from .polyline import arc_length, densify, reduce_to_k, resample_path
 from .render import centre_of_mass, render_points
 
-ALGO_VERSION = 1  # bump when the derivation changes, so stale caches are not reused
+ALGO_VERSION = 2  # bump when the derivation changes, so stale caches are not reused
 MAX_STEP_PX = 1.5
 DOT_FRACTION = 0.05  # strokes shorter than this fraction of the sample's size are taps, not strokes
 GOOD_RMS_PX = 0.8
@@ -98,6 +98,12 @@ def _try_reduce(strokes: list[np.ndarray], k: int) -> tuple[np.ndarray, np.ndarr
 def _dtw_features(strokes: list[np.ndarray]) -> np.ndarray:
     pts, ids = resample_path(strokes, DTW_POINTS)
     return np.column_stack([pts, ids * STROKE_GAP_PX])
+
+
+def _split_at_lifts(vertices: np.ndarray, in_air: np.ndarray) -> list[np.ndarray]:
+    """k vertices -> the pen-down polylines they draw (a new one starts at each air move)."""
+    starts = list(np.flatnonzero(in_air)) + [len(vertices)]
+    return [vertices[a:b] for a, b in zip(starts[:-1], starts[1:], strict=True)]
 
 
 def _encode(vertices: np.ndarray, in_air: np.ndarray, z_down: float, z_up: float, pen: Pen) -> np.ndarray:
@@ -171,18 +177,23 @@ def derive_labels(digit: int, k: int | None = None, data_dir: str | os.PathLike[
         members_c = np.flatnonzero(assign == c)
         centrality = core_dist[np.ix_(members_c, members_c)].sum(axis=1)
         ranked = members_c[np.argsort(centrality, kind="stable")][:CANDIDATES_PER_CLUSTER]
-        tried = []
+        # The label is the k-point version of a central member; keep the one whose k-point polyline
+        # is closest (mean DTW) to the whole cluster, so a good reduction beats a slightly more central
+        # sample that k points cannot represent.
+        member_feats = feats[core[members_c]]
+        best = None
         for local in ranked:
             sample_i = int(pool[core[local]])
             red = _try_reduce(prep(sample_i), k)
             if red is None:
                 continue
-            tried.append((red, sample_i))
-            if red[2] <= GOOD_RMS_PX:
-                break
-        if not tried:
+            path = _dtw_features(_split_at_lifts(red[0], red[1]))
+            score = float(dtw_pairs(np.repeat(path[None], len(member_feats), 0), member_feats, DTW_BAND).mean())
+            if best is None or score < best[0]:
+                best = (score, red, sample_i)
+        if best is None:
             raise ValueError(f"no sample of cluster {c} of digit {digit} reduces to k={k} points")
-        red, sample_i = min(tried, key=lambda t: t[0][2]) if tried[-1][0][2] > GOOD_RMS_PX else tried[-1]
+        _, red, sample_i = best
         labels.append(_encode(red[0], red[1], z_down, z_up, pen))
         writers.append(samples[sample_i].writer)
         indices.append(samples[sample_i].index)
@@ -193,6 +204,8 @@ def derive_labels(digit: int, k: int | None = None, data_dir: str | os.PathLike[
 
 def _cache_key(digit: int, k: int, seed: int, pen: Pen, data_dir: str | os.PathLike[str] | None) -> str:
     src = resolve_data_dir(data_dir) / "pendigits" / "pendigits-orig.tra"
+    if not src.is_file():
+        raise DataMissingError(f"missing pen-digits file {src}; {HOW_TO_GET_PENDIGITS}")
     st = src.stat()
     blob = json.dumps([ALGO_VERSION, digit, k, seed, pen.contact_z, pen.width_at_contact_px,
                        pen.width_at_zero_px, st.st_size, st.st_mtime_ns])

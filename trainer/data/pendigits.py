@@ -48,11 +48,28 @@ def _bad(path: Path, lineno: int, what: str) -> DataCorruptError:
     return DataCorruptError(f"pen-digits file {path} line {lineno}: {what}; re-obtain it: {HOW_TO_GET_PENDIGITS}")
 
 
+def _coords(path: Path, first_lineno: int, lines: list[str]) -> np.ndarray:
+    """'x y' lines -> float64 [n,2] in image orientation; names the first bad line on error."""
+    try:
+        a = np.array(" ".join(lines).split(), dtype=np.int64)
+        ok = a.size == 2 * len(lines)
+    except ValueError:
+        ok = False
+    if not ok:
+        for off, line in enumerate(lines):
+            parts = line.split()
+            if len(parts) != 2 or not all(p.lstrip("-").isdigit() for p in parts):
+                raise _bad(path, first_lineno + off, f"expected integer 'x y', got {line!r}")
+    a = a.reshape(-1, 2).astype(np.float64)
+    a[:, 1] = TABLET_SIZE - a[:, 1]
+    return a
+
+
 def _parse(path: Path, lines: Iterator[str]) -> list[PenSample]:
     samples: list[PenSample] = []
     label = writer = sample_no = -1
     strokes: list[np.ndarray] | None = None
-    pts: list[tuple[int, int]] | None = None
+    pts: list[str] | None = None
     lineno = 0
 
     def close_sample() -> None:
@@ -69,13 +86,7 @@ def _parse(path: Path, lines: Iterator[str]) -> list[PenSample]:
         if line[0] != ".":
             if pts is None:
                 raise _bad(path, lineno, "coordinates outside .PEN_DOWN/.PEN_UP")
-            parts = line.split()
-            if len(parts) != 2:
-                raise _bad(path, lineno, f"expected 'x y', got {line!r}")
-            try:
-                pts.append((int(parts[0]), int(parts[1])))
-            except ValueError:
-                raise _bad(path, lineno, f"expected integer 'x y', got {line!r}") from None
+            pts.append(line)  # converted in one go at .PEN_UP (much faster than per line)
             continue
         key = line.split(None, 1)[0]
         if key == ".SEGMENT":
@@ -103,8 +114,7 @@ def _parse(path: Path, lines: Iterator[str]) -> list[PenSample]:
                 raise _bad(path, lineno, ".PEN_UP without .PEN_DOWN")
             if not pts:
                 raise _bad(path, lineno, "empty stroke")
-            a = np.asarray(pts, dtype=np.float64)
-            a[:, 1] = TABLET_SIZE - a[:, 1]
+            a = _coords(path, lineno - len(pts), pts)
             strokes.append(a)
             pts = None
         elif key in (".DT", ".INCLUDE", ".LEXICON", ".HIERARCHY"):
