@@ -1,0 +1,172 @@
+"""cal-proto against the emulator (`cal-hil` as a subprocess): every subcommand over serial and over CAN (slcan),
+sniff with dynamixel-sdk and CanLink as the host programs, python-can logs, replay."""
+
+from __future__ import annotations
+
+import json
+import select
+import signal
+import subprocess
+import sys
+
+import can
+import cantools
+import pytest
+
+from firmware_proto.can_codec import DBC_NAME
+from firmware_proto.link import open_link
+from hil_sim.testing import HilProcess
+from tools.cal_proto import main
+
+pytestmark = pytest.mark.hil
+
+
+@pytest.fixture(scope="module")
+def emu():
+    with HilProcess.start("--can", "slcan", "--no-camera") as h:
+        yield h
+
+
+@pytest.fixture(params=["serial", "can"])
+def link_args(request, emu) -> list[str]:
+    return ["--port", emu.serial] if request.param == "serial" else ["--can-channel", emu.slcan_channel]
+
+
+def run(capsys, *argv: str) -> tuple[int, str, str]:
+    rc = main(list(argv))
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_ping_scan_table(link_args, capsys):
+    rc, out, _ = run(capsys, "ping", *link_args)
+    assert rc == 0 and out.count("model 1060 (XL430-W250)") == 3 and "cal-robot bridge" in out
+    rc, out, _ = run(capsys, "scan", "--ids", "1-5,200", *link_args)
+    assert rc == 0 and "-- 4 found" in out
+    rc, out, _ = run(capsys, "table", "--id", "200", *link_args)
+    assert rc == 0 and "camera_url" in out and "elbow_max                1500 x 0.1 deg = 150 deg" in out
+
+
+def test_move_reaches_the_goal_and_limits_are_refused(link_args, capsys):
+    rc, out, _ = run(capsys, "move", "--joint", "elbow", "--deg", "30", *link_args)
+    assert rc == 0 and "elbow: settled at" in out
+    rc, out, _ = run(capsys, "read", "2", "present_position", *link_args)
+    deg = float(out.split("ticks = ")[1].split(" deg")[0])
+    assert abs(deg - 30) < 2.0  # the emulated servo really went there (deadband + backlash allow ~1 deg)
+    rc, _, err = run(capsys, "move", "--joint", "elbow", "--deg", "-170", *link_args)
+    assert rc == 1 and "outside the device's limits" in err
+    rc, _, err = run(capsys, "write", "2", "goal_position", "4000", *link_args)
+    assert rc == 1 and "DATA_LIMIT" in err
+
+
+def test_monitor_once_shows_every_servo_and_the_bridge(link_args, capsys):
+    rc, out, _ = run(capsys, "monitor", "--once", *link_args)
+    assert rc == 0
+    rows = out.splitlines()
+    assert rows[1].split()[:3] == ["id", "joint", "torque"]
+    assert [r.split()[1] for r in rows[2:5]] == ["shoulder", "elbow", "pen"]
+    assert rows[5].startswith("bridge 200: status_word") and "READY" in rows[5]
+
+
+def test_pen_estop_reboot(link_args, capsys):
+    assert run(capsys, "pen", "up", *link_args)[0] == 0
+    rc, out, _ = run(capsys, "estop", *link_args)
+    assert rc == 0 and "ESTOP" in out
+    rc, out, _ = run(capsys, "monitor", "--once", *link_args)
+    assert "estop LATCHED" in out and out.count(" off ") >= 3
+    rc, out, _ = run(capsys, "reboot", *link_args)
+    assert rc == 0 and "rebooted" in out
+    rc, out, _ = run(capsys, "monitor", "--once", *link_args)
+    assert "estop off" in out
+
+
+class SniffProcess:
+    """`cal-proto sniff` as a subprocess; returns its output when stopped with SIGTERM (like Ctrl-C)."""
+
+    def __init__(self, *args: str) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "tools.cal_proto", "sniff", *args],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        r, _, _ = select.select([self.proc.stdout], [], [], 30)
+        first = self.proc.stdout.readline() if r else ""
+        if not first.startswith("host side: "):
+            self.proc.kill()
+            raise AssertionError(f"sniff did not start: {first!r} {self.proc.stderr.read()}")
+        self.host_path = first.split()[2]
+
+    def stop(self) -> tuple[int, str, str]:
+        self.proc.send_signal(signal.SIGTERM)
+        out, err = self.proc.communicate(timeout=10)
+        return self.proc.returncode, out, err
+
+
+def test_sniff_serial_with_dynamixel_sdk_as_the_host_then_replay(emu, tmp_path, capsys):
+    from dynamixel_sdk import COMM_SUCCESS, PacketHandler, PortHandler
+
+    log = tmp_path / "sdk.jsonl"
+    sn = SniffProcess("--host-side", str(tmp_path / "arm"), "--device", emu.serial, "--log", str(log))
+    try:
+        port = PortHandler(str(tmp_path / "arm"))  # through the symlink, as a user would
+        assert port.openPort() and port.setBaudRate(1_000_000)
+        ph = PacketHandler(2.0)
+        model, res, err = ph.ping(port, 2)
+        assert res == COMM_SUCCESS and model == 1060
+        res, err = ph.write1ByteTxRx(port, 2, 64, 1)
+        res, err = ph.write4ByteTxRx(port, 2, 116, 4000)  # beyond max_position_limit: the device refuses
+        assert res == COMM_SUCCESS and err == 6
+        pos, res, err = ph.read4ByteTxRx(port, 2, 132)
+        assert res == COMM_SUCCESS
+        port.closePort()
+    finally:
+        rc, out, err = sn.stop()
+    assert rc == 0, err
+    assert "PING id 2 (elbow)" in out and "ping reply: model_number 1060" in out
+    assert "WRITE id 2 (elbow): 4 B at 116" in out and "goal_position [116, 4 B] = 4000 ticks" in out
+    assert "STATUS id 2 (elbow): error 0x06 DATA_LIMIT" in out
+    assert f"present_position [132, 4 B] = {pos} ticks" in out
+    assert "-- 4 frames host->dev, 4 dev->host; 4 replies paired" in out
+    assert not (tmp_path / "arm").exists()  # the symlink goes with the sniffer
+    recs = [json.loads(ln) for ln in log.read_text().splitlines()]
+    assert recs[-1]["type"] == "summary" and recs[-1]["replies_paired"] == 4
+
+    rc, out, _ = run(capsys, "replay", str(log), "--port", emu.serial, "--speed", "4")
+    assert rc == 0
+    assert "the device sent 4 replies (recorded: 4)" in out and "match the recording: {0: 3, 6: 1}" in out
+
+
+@pytest.mark.parametrize("suffix", [".log", ".blf"])
+def test_sniff_can_writes_python_can_logs_that_decode_and_replay(emu, tmp_path, capsys, suffix):
+    log = tmp_path / f"bus{suffix}"
+    sn = SniffProcess("--can", "--host-side", str(tmp_path / "canarm"), "--device", emu.can_slcan,
+                      "--log", str(log))
+    try:
+        with open_link("can", f"{sn.host_path}@1000000", interface="slcan", timeout_s=0.5) as link:
+            assert link.read_field(1, "model_number") == 1060
+            link.write_field(3, "torque_enable", 0)
+    finally:
+        rc, out, err = sn.stop()
+    assert rc == 0, err
+    assert "REG_READ_REQ (node 1)" in out and "model_number [0, 2 B]" in out
+    assert "REG_WRITE_RESP" in out and "error: ok" in out
+    msgs = list(can.LogReader(str(log)))
+    db = _db()
+    names = [db.get_message_by_frame_id(m.arbitration_id).name for m in msgs]
+    assert "REG_READ_REQ" in names and "REG_READ_RESP" in names and "REG_WRITE_REQ" in names
+    assert {m.is_rx for m in msgs} == {True, False}  # both directions, marked
+
+    rc, out, _ = run(capsys, "decode", "--file", str(log))
+    assert rc == 0 and "present_position" not in out and "model_number" in out
+    rc, out, _ = run(capsys, "replay", str(log), "--can-channel", emu.slcan_channel, "--speed", "4")
+    assert rc == 0 and "match the recording" in out
+
+
+def _db():
+    from importlib import resources
+
+    return cantools.database.load_string(resources.files("firmware_proto").joinpath(DBC_NAME).read_text())
+
+
+def test_unplugged_can_and_serial_ports_are_one_line_errors(capsys, tmp_path):
+    for name, args in (("ttyUSB9", ["--port", str(tmp_path / "ttyUSB9")]),
+                       ("ttyACM9", ["--can-channel", f"{tmp_path / 'ttyACM9'}@1000000"])):
+        rc, _, err = run(capsys, "ping", *args)
+        assert rc == 1 and err.count("\n") == 1 and err.startswith("error: ") and name in err
