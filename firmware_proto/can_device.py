@@ -18,7 +18,7 @@ What the CAN wire adds (docs/protocol_can.md):
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 import can
 
@@ -40,16 +40,19 @@ class CanDeviceAdapter:
 
     `handle(msg)` takes one received can.Message and returns the reply frames; `poll(now_s)`
     returns the periodic frames due at `now_s` (any monotonic clock, seconds). The adapter never
-    runs the device's watchdog clock (`device.tick`): whoever owns the device's time does.
+    runs the device's watchdog clock (`device.tick`): whoever owns the device's time does, and
+    passes that time as `clock` so host requests are stamped with it (`device.feed(..., now_s)`).
     """
 
     def __init__(self, device: ControlTableDevice, node: int = cc.DEFAULT_NODE,
-                 heartbeat_period_s: float = cc.DEVICE_HEARTBEAT_PERIOD_S) -> None:
+                 heartbeat_period_s: float = cc.DEVICE_HEARTBEAT_PERIOD_S,
+                 clock: Callable[[], float] | None = None) -> None:
         if not 1 <= node <= cc.MAX_NODE:
             raise ValueError(f"CAN node id {node} out of range 1..{cc.MAX_NODE}")
         self.device = device
         self.node = node
         self.heartbeat_period_s = heartbeat_period_s
+        self.clock = clock  # the emulator's (simulated) time for feed(); None = the device's own clock
         self._decoder = StreamDecoder()
         self._last_seq: int | None = None
         self.seq_gaps = 0
@@ -71,7 +74,8 @@ class CanDeviceAdapter:
 
     # ---- host requests: packets through the device's own input -----------------------------
     def _transact(self, pkt: Packet) -> Status | None:
-        replies = [p for p in self._decoder.feed(self.device.feed(encode(pkt))) if isinstance(p, Status)]
+        now = None if self.clock is None else self.clock()
+        replies = [p for p in self._decoder.feed(self.device.feed(encode(pkt), now_s=now)) if isinstance(p, Status)]
         return replies[0] if replies else None
 
     def _write(self, dev_id: int, addr: int, data: bytes) -> int | None:

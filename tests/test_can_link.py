@@ -230,20 +230,25 @@ def test_host_heartbeat_thread_feeds_the_device(arm: Arm):
     assert arm.device.packets_handled >= 5  # only heartbeats were sent: each is a ping to the bridge
 
 
-def test_watchdog_trips_when_host_heartbeats_stop():
+@pytest.mark.parametrize("clock_owner", ["device", "adapter"])
+def test_watchdog_trips_when_host_heartbeats_stop(clock_owner: str):
     now = [100.0]
-    device = ControlTableDevice(load_profile(), clock=lambda: now[0])
-    adapter = CanDeviceAdapter(device)
+    if clock_owner == "device":  # the device's own clock
+        device = ControlTableDevice(load_profile(), clock=lambda: now[0])
+        adapter = CanDeviceAdapter(device)
+    else:  # the emulator's simulated time, handed to the adapter and to tick()
+        device = ControlTableDevice(load_profile())
+        adapter = CanDeviceAdapter(device, clock=lambda: now[0])
     for i in SERVOS:
         adapter.handle(cc.encode("REG_WRITE_REQ", {"ServoId": i, "Address": 64, "Size": 1, "Value": 1}))
     for _ in range(10):  # 1 s of heartbeats every 100 ms: the 500 ms watchdog never trips
         now[0] += cc.HOST_HEARTBEAT_PERIOD_S
         adapter.handle(cc.encode("HOST_HEARTBEAT", {"Counter": 0}))
-        device.tick()
+        device.tick(now[0])
     assert all(device.get(i, "torque_enable") for i in SERVOS)
     assert [f.name for f in map(cc.decode, adapter.poll(now[0]))] == ["DEVICE_HEARTBEAT"]
     now[0] += 0.6  # host silent longer than watchdog_timeout
-    device.tick()
+    device.tick(now[0])
     frames = [cc.decode(m) for m in adapter.poll(now[0])]
     assert [f.name for f in frames] == ["ERROR", "DEVICE_HEARTBEAT"]
     assert frames[0].signals["Kind"] == cc.ErrorKind.WATCHDOG
