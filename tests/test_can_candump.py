@@ -100,6 +100,7 @@ def test_slcan_adapter_subprocess_serves_the_profile(tmp_path: Path):
     assert proc.returncode == 0, proc.stderr.read()
 
 
+@pytest.mark.hil
 def test_slcan_adapter_cli_bad_profile_is_a_one_line_error(tmp_path: Path):
     r = subprocess.run([sys.executable, "-m", "hil_sim.slcan_adapter", "--profile", str(tmp_path / "nope.toml")],
                        cwd=REPO, capture_output=True, text=True, timeout=60)
