@@ -210,10 +210,13 @@ class ArmPhysics:
         cos, sin = math.cos, math.sin
         t0 = t1 = t2 = 0.0
         down = self._down
+        tip_due = False  # the previous step inked: report its tip with this step's fresh reads
         for _ in range(n):
             a1 = ga(hu)
             a12 = ga(hf)
             ap = ga(hpl)
+            if tip_due:
+                on_tip(l1 * cos(a1) + l2 * cos(a12), l1 * sin(a1) + l2 * sin(a12), (ap - pmin) * z_per_rad)
             if d0:
                 e = goal0 - a1
                 if -db0 < e < db0:
@@ -252,17 +255,18 @@ class ArmPhysics:
                 st(hpl, spring + kb * (contact - ap) * z_per_rad)
                 space_step(DT)
                 down = True
-                if on_tip is not None:
-                    a1 = ga(hu)
-                    a12 = ga(hf)
-                    on_tip(l1 * cos(a1) + l2 * cos(a12), l1 * sin(a1) + l2 * sin(a12), (ga(hpl) - pmin) * z_per_rad)
+                tip_due = on_tip is not None
             else:
                 st(hpl, spring)
                 space_step(DT)
+                tip_due = False
                 if down:
                     down = False
                     if on_lift is not None:
                         on_lift()
+        if tip_due:
+            a1, a12 = ga(hu), ga(hf)
+            on_tip(l1 * cos(a1) + l2 * cos(a12), l1 * sin(a1) + l2 * sin(a12), (ga(hpl) - pmin) * z_per_rad)
         self._down = down
         self.steps += n
         self.load[0] = t0 / s0 if d0 else 0.0
@@ -309,6 +313,23 @@ class ArmPhysics:
 
     def z(self) -> float:
         return self.profile.pen_deg_to_z(math.degrees(self.pen_lever.angle))
+
+    def joint_inertia(self, i: int) -> float:
+        """Moment of inertia (kg.m^2) joint i drives with the other joints held: the servo model's load.
+
+        Shoulder: the whole arm about the shoulder axis plus both rotors; elbow: the forearm about the
+        elbow plus its rotor; pen: lever plus rotor. (Rotors only rotate: they have no pivot.)
+        """
+        def about(body: pymunk.Body, axis: tuple[float, float]) -> float:
+            c = body.local_to_world(body.center_of_gravity)
+            return body.moment + body.mass * ((c.x - axis[0]) ** 2 + (c.y - axis[1]) ** 2)
+
+        if i == 0:
+            return about(self.upper, (0, 0)) + about(self.fore, (0, 0)) + self.rotor_s.moment + self.rotor_e.moment
+        if i == 1:
+            e = self.fore.position
+            return about(self.fore, (e.x, e.y)) + self.rotor_e.moment
+        return self.pen_lever.moment + self.rotor_p.moment
 
     def is_settled(self, tol_deg: float | None = None) -> bool:
         """All joints within their deadband (or tol) of the goal and nearly still."""

@@ -5,9 +5,9 @@ only while the brush is below its contact height, as anti-aliased round-capped s
 width `Pen.width_px(z) * mm_per_unit` mm. The raster holds ink coverage (uint8, 255 = fully
 inked); colours, paper texture and lighting are the camera's business.
 
-The tip is sampled every physics step but a segment is only emitted every MIN_STEP_PX of
-travel (or when the width changes), so the cost per inked step is one distance test; the
-chord error over 0.2 mm of path is far below a raster pixel.
+The tip is sampled every physics step; samples are merged into straight segments while the path
+stays within CHORD_TOL_PX (0.03 mm) of the chord, so the per-step cost is a few multiplications
+and the number of (costly) thick anti-aliased lines follows the path's curvature, not its length.
 """
 
 from __future__ import annotations
@@ -19,7 +19,9 @@ from firmware_proto.profile import PAPER_SIZE, DeviceProfile
 
 PX_PER_MM = 10.0
 MARGIN_MM = 22.0  # room for the corner markers (and their quiet zone) around the box
-MIN_STEP_PX = 2.0  # emit a segment after this much tip travel (0.2 mm)
+MIN_STEP_PX = 1.5  # samples closer than this to the segment start only extend it
+MAX_SEGMENT_PX = 40.0  # longest merged segment (4 mm)
+CHORD_TOL_PX = 0.3  # merge while the path stays this close to the chord (0.03 mm)
 _SHIFT = 4  # cv2 fixed-point fractional bits
 _ONE = 1 << _SHIFT
 
@@ -37,6 +39,12 @@ class Whiteboard:
         self.ink = np.zeros((self.size_px, self.size_px), np.uint8)
         self.mm_per_unit = box.mm_per_unit
         self._pen = profile.pen
+        pen = profile.pen
+        self._contact = pen.contact_z
+        self._inv_contact = 1.0 / pen.contact_z
+        scale = self.mm_per_unit * PX_PER_MM  # paper px -> raster px
+        self._w0 = pen.width_at_contact_px * scale
+        self._dw = (pen.width_at_zero_px - pen.width_at_contact_px) * scale
         self._pending: list[tuple[int, int, int, int, int]] = []
         self._last: tuple[float, float, int] | None = None  # last emitted point (px) and thickness
         self._tail: tuple[float, float] | None = None  # newest sample not yet emitted
@@ -58,14 +66,19 @@ class Whiteboard:
 
     # ---- inking --------------------------------------------------------------------------------
     def sample(self, x_mm: float, y_mm: float, z: float) -> None:
-        """One simulated tip sample with the brush at height z (called only while it touches)."""
-        w_units = self._pen.width_px(z)
-        if w_units <= 0.0:
+        """One simulated tip sample with the brush at height z (called only while it touches).
+
+        Consecutive samples are merged into one straight segment while the path stays within
+        CHORD_TOL_PX of the chord (and the width holds): a thick anti-aliased cv2.line costs about
+        the same whatever its length, so few long segments are what keeps inking cheap.
+        """
+        if z >= self._contact:
             self.lift()
             return
+        press = (self._contact - (z if z > 0.0 else 0.0)) * self._inv_contact
+        th = int(self._w0 + press * self._dw + 0.5) or 1
         c = (x_mm - self.x0_mm) * PX_PER_MM
         r = (self.y_top_mm - y_mm) * PX_PER_MM
-        th = max(1, int(round(w_units * self.mm_per_unit * PX_PER_MM)))
         self.inked_samples += 1
         if z > self.max_inked_z:
             self.max_inked_z = z
@@ -77,9 +90,22 @@ class Whiteboard:
             return
         lc, lr, lth = last
         dc, dr = c - lc, r - lr
-        if dc * dc + dr * dr < MIN_STEP_PX * MIN_STEP_PX and th == lth:
-            self._tail = (c, r)
+        d2 = dc * dc + dr * dr
+        if th == lth and d2 < MIN_STEP_PX * MIN_STEP_PX:
+            if self._tail is None:
+                self._tail = (c, r)
             return
+        tail = self._tail
+        if tail is not None and th == lth and d2 < MAX_SEGMENT_PX * MAX_SEGMENT_PX:
+            # distance of the previous sample from the chord last -> this sample
+            cross = (tail[0] - lc) * dr - (tail[1] - lr) * dc
+            if cross * cross <= CHORD_TOL_PX * CHORD_TOL_PX * d2:
+                self._tail = (c, r)
+                return
+        if tail is not None:  # close the segment at the previous sample, then carry on from there
+            tc, tr_ = tail
+            self._pending.append((int(lc * _ONE), int(lr * _ONE), int(tc * _ONE), int(tr_ * _ONE), lth))
+            lc, lr = tc, tr_
         self._pending.append((int(lc * _ONE), int(lr * _ONE), int(c * _ONE), int(r * _ONE), th))
         self._last = (c, r, th)
         self._tail = None

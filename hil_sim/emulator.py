@@ -38,8 +38,10 @@ from firmware_proto.can_device import CanDeviceAdapter
 from firmware_proto.control_table import StatusWord, deg_to_ticks, ticks_to_deg
 from firmware_proto.device import ControlTableDevice
 from firmware_proto.packet import (
+    HEADER,
     BulkRead,
     BulkWrite,
+    Instruction,
     Packet,
     Read,
     RegWrite,
@@ -62,9 +64,9 @@ SETPOINT_PERIOD_S = 0.010  # one stream period of motion per setpoint (fast mode
 TRANSACTION_S = 0.001  # any other host request costs one control tick (fast mode)
 POLL_ADVANCE_MAX_S = 0.100  # a `moving` poll runs the physics at most this far (fast mode)
 IDLE_GRACE_S = 0.050  # wall-clock host silence after which fast mode's clock runs at wall speed
-CHUNK_STEPS = 5  # physics steps between bookkeeping passes (thermal, faults, watchdog, path)
+CHUNK_STEPS = 10  # physics steps between bookkeeping passes (thermal, faults, watchdog, path)
 WATCHDOG_CHECK_S = 0.010
-PATH_PERIOD_S = 0.005  # tip path sample period for the recorder / checker
+PATH_PERIOD_S = 0.010  # tip path sample period for the recorder / checker
 GOAL_ADDRESS = 116
 MOVING_ADDRESS = 122
 STATUS_WORD_ADDRESS = 180
@@ -154,6 +156,7 @@ class Emulator:
         self._frozen_jpeg: bytes | None = None
         self._camera_url = ""
         self._last_host_wall = time.monotonic()
+        self._last_host_sim = 0.0
         self._next_watchdog = 0.0
         self._next_path = 0.0
         self._threads: list[threading.Thread] = []
@@ -174,6 +177,7 @@ class Emulator:
         dev.on_watchdog = self._on_watchdog
         self.device = dev
         self.can = CanDeviceAdapter(dev)
+        self._watchdog_ms = float(self.profile.watchdog_timeout_ms)
         for i, role in enumerate(self._roles):
             sid = dev.id_of(role)
             self.arm.goal_deg[i] = ticks_to_deg(int(dev.get(sid, "goal_position")))
@@ -217,6 +221,9 @@ class Emulator:
             self.arm.goal_deg[i] = ticks_to_deg(int(self.device.get(dev_id, "goal_position")))
 
     def _on_write(self, dev_id: int, name: str, value: int | str) -> None:
+        if name == "watchdog_timeout" and dev_id == self.device.bridge_id:
+            self._watchdog_ms = float(value) if int(value) else float("inf")
+            return
         i = self._index(dev_id)
         if i is None:
             return
@@ -326,7 +333,9 @@ class Emulator:
             self._power_on()
         if t >= self._next_watchdog:
             self._next_watchdog = t + WATCHDOG_CHECK_S
-            self.device.tick(t)
+            # the device's own watchdog decides; only ask it once the host has been quiet long enough
+            if (t - self._last_host_sim) * 1000.0 > self._watchdog_ms:
+                self.device.tick(t)
         if t >= self._next_path:
             self._next_path = t + PATH_PERIOD_S
             self._sample_path()
@@ -388,49 +397,54 @@ class Emulator:
 
         Transport faults apply here (so every transport and the in-process API see them alike):
         byte corruption and drops both ways, lost replies, reply latency (a wall-clock sleep).
+        A chunk that is exactly one frame (the usual request/response case) goes to the device
+        as it is; anything else is split into packets first, so the clock can act between them.
         """
         data = self.faults.mangle(data)
         out = bytearray()
         with self.lock:
             self._last_host_wall = time.monotonic()
-            pkts = self._decoder.feed(data)
-            for p in pkts:
-                if isinstance(p, Status):
-                    continue
-                reply = self._packet(p)
-                if reply and self.faults.reply_dropped():
-                    continue
-                out += reply
+            kind = _peek_frame(data, self.device.bridge_id) if not self._decoder.buffered else None
+            if kind is not None:
+                out += self._host_packet(kind, data)
+            else:
+                for p in self._decoder.feed(data):
+                    if not isinstance(p, Status):
+                        out += self._host_packet(_classify(p, self.device.bridge_id), encode(p))
         if out:
             delay = self.faults.delay_s()
             if delay > 0:
                 time.sleep(delay)
         return self.faults.mangle(bytes(out))
 
-    def _packet(self, p: Packet) -> bytes:
+    def _host_packet(self, kind: tuple[frozenset[int], bool, bool], frame: bytes) -> bytes:
+        """One host packet: the clock rule of the mode, then the device answers at that instant."""
+        goal_ids, reads_moving, is_read = kind
         self.events.packets += 1
         if self.mode == "realtime":
             self._catch_up()
-        goal_ids = _goal_ids(p)
-        if self.mode == "fast":
+        else:
             if self._pending_setpoint and (not goal_ids or goal_ids & self._pending_setpoint):
                 self._close_setpoint()
             if not goal_ids:
-                if _reads_moving(p, self.device.bridge_id) and self.any_moving():
+                if reads_moving and self.any_moving():
                     self.settle(POLL_ADVANCE_MAX_S)
                 else:
                     self._advance_steps(int(round(TRANSACTION_S / DT)))
         if self.time_s < self._silent_until:
             return b""  # rebooting after a brownout: nobody answers
-        if isinstance(p, Read | SyncRead | BulkRead):
+        if is_read:
             self._publish()
-        reply = self.device.feed(encode(p), now_s=self.time_s)
+        self._last_host_sim = self.time_s
+        reply = self.device.feed(frame, now_s=self.time_s)
         if goal_ids:
             self.events.setpoints += 1
             if self.mode == "fast":
                 self._pending_setpoint |= goal_ids
                 if len(self._pending_setpoint) >= 3:
                     self._close_setpoint()
+        if reply and self.faults.reply_dropped():
+            return b""
         return reply
 
     def _close_setpoint(self) -> None:
@@ -457,6 +471,7 @@ class Emulator:
             if self.time_s < self._silent_until:
                 return []
             self._publish()
+            self._last_host_sim = self.time_s
             replies = self.can.handle(msg)
             if setpoint:
                 self.events.setpoints += 1
@@ -619,32 +634,69 @@ class Emulator:
 
 
 # ---- packet classification -----------------------------------------------------------------------
+_NONE: frozenset[int] = frozenset()
+_READS = (Read, SyncRead, BulkRead)
+
+
 def _covers(addr: int, size: int, target: int) -> bool:
     return addr <= target < addr + size
 
 
-def _goal_ids(p: Packet) -> set[int]:
-    """Servo ids whose goal position this packet writes (empty for anything else)."""
+def _moving_addr(dev_id: int, bridge_id: int) -> int:
+    return STATUS_WORD_ADDRESS if dev_id == bridge_id else MOVING_ADDRESS
+
+
+def _classify(p: Packet, bridge_id: int) -> tuple[frozenset[int], bool, bool]:
+    """(servo ids whose goal it writes, reads a moving flag / the status word, is a read)."""
     if isinstance(p, SyncWrite):
-        return set(p.data) if _covers(p.address, p.length, GOAL_ADDRESS) else set()
+        return (frozenset(p.data) if _covers(p.address, p.length, GOAL_ADDRESS) else _NONE), False, False
     if isinstance(p, Write) and not isinstance(p, RegWrite):
-        return {p.id} if _covers(p.address, len(p.data), GOAL_ADDRESS) else set()
+        return (frozenset((p.id,)) if _covers(p.address, len(p.data), GOAL_ADDRESS) else _NONE), False, False
     if isinstance(p, BulkWrite):
-        return {i for i, a, d in p.items if _covers(a, len(d), GOAL_ADDRESS)}
-    return set()
-
-
-def _reads_moving(p: Packet, bridge_id: int) -> bool:
-    """A read that includes a servo's `moving` byte or the bridge's status word."""
+        return frozenset(i for i, a, d in p.items if _covers(a, len(d), GOAL_ADDRESS)), False, False
     if isinstance(p, SyncRead):
-        return _covers(p.address, p.length, MOVING_ADDRESS)
+        return _NONE, _covers(p.address, p.length, MOVING_ADDRESS), True
     if isinstance(p, BulkRead):
-        return any(_covers(a, n, STATUS_WORD_ADDRESS if i == bridge_id else MOVING_ADDRESS) for i, a, n in p.items)
+        return _NONE, any(_covers(a, n, _moving_addr(i, bridge_id)) for i, a, n in p.items), True
     if isinstance(p, Read):
-        return _covers(p.address, p.length, STATUS_WORD_ADDRESS if p.id == bridge_id else MOVING_ADDRESS)
-    return False
+        return _NONE, _covers(p.address, p.length, _moving_addr(p.id, bridge_id)), True
+    return _NONE, False, False
 
 
+def _peek_frame(data: bytes, bridge_id: int) -> tuple[frozenset[int], bool, bool] | None:
+    """Classify a chunk that is exactly one unstuffed instruction frame from its bytes; else None.
+
+    Only the clock rule looks at this; the device still decodes and checks the frame itself.
+    """
+    n = len(data)
+    if n < 10 or data[:4] != HEADER or 7 + (data[5] | data[6] << 8) != n or b"\xff\xff\xfd" in data[7:-2]:
+        return None
+    dev_id, ins, prm = data[4], data[7], data[8:-2]
+
+    def u16(k: int) -> int:
+        return prm[k] | prm[k + 1] << 8
+
+    if ins == _I_WRITE:
+        return (frozenset((dev_id,)) if len(prm) > 2 and _covers(u16(0), len(prm) - 2, GOAL_ADDRESS) else _NONE,
+                False, False)
+    if ins == _I_SYNC_WRITE and len(prm) >= 4:
+        addr, size = u16(0), u16(2)
+        if not _covers(addr, size, GOAL_ADDRESS):
+            return _NONE, False, False
+        return frozenset(prm[4::size + 1]), False, False
+    if ins == _I_READ and len(prm) == 4:
+        return _NONE, _covers(u16(0), u16(2), _moving_addr(dev_id, bridge_id)), True
+    if ins in (_I_SYNC_READ, _I_FAST_SYNC_READ) and len(prm) >= 4:
+        return _NONE, _covers(u16(0), u16(2), MOVING_ADDRESS), True
+    if ins in (_I_BULK_READ, _I_BULK_WRITE, _I_REG_WRITE):
+        return None  # rare: take the decoding path
+    return _NONE, False, False
+
+
+_I_READ, _I_WRITE, _I_REG_WRITE = int(Instruction.READ), int(Instruction.WRITE), int(Instruction.REG_WRITE)
+_I_SYNC_READ, _I_SYNC_WRITE = int(Instruction.SYNC_READ), int(Instruction.SYNC_WRITE)
+_I_FAST_SYNC_READ, _I_BULK_READ, _I_BULK_WRITE = (int(Instruction.FAST_SYNC_READ), int(Instruction.BULK_READ),
+                                                  int(Instruction.BULK_WRITE))
 _CAN_SETPOINT_CODES = frozenset(cc.function_code(cc.arbitration_id(n)) for n in ("SETPOINT", "PEN"))
 _CAN_READ_CODE = cc.function_code(cc.arbitration_id("REG_READ_REQ"))
 
