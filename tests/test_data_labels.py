@@ -54,11 +54,11 @@ def test_fives_have_a_pen_lift_before_the_bar() -> None:
 
 
 def test_deterministic_for_a_seed() -> None:
-    a = derive_labels(3, seed=0)
-    b = derive_labels(3, seed=0)
+    a = derive_labels(7, seed=0)
+    b = derive_labels(7, seed=0)
     np.testing.assert_array_equal(a.points, b.points)
-    np.testing.assert_array_equal(a.points, load_labels(3, seed=0))
-    c = derive_labels(3, seed=1)
+    np.testing.assert_array_equal(a.points, load_labels(7, seed=0))
+    c = derive_labels(7, seed=1)
     assert not np.array_equal(a.points, c.points)
 
 

@@ -34,9 +34,10 @@ def plot_labels(labels: np.ndarray, background: np.ndarray, out: str | os.PathLi
         for i in range(1, len(q)):
             a, b = q[i - 1, :2], q[i, :2]
             up = q[i, 2] >= contact_z
+            # Inked moves solid in the label's colour; air moves (pen up) dashed black.
             ax.annotate("", xy=b, xytext=a, arrowprops={
-                "arrowstyle": "-|>", "color": colour, "lw": 1.0 if up else 2.0,
-                "linestyle": (0, (3, 2)) if up else "-", "alpha": 0.7 if up else 1.0, "shrinkA": 0, "shrinkB": 0})
+                "arrowstyle": "-|>", "color": "black" if up else colour, "lw": 1.3 if up else 2.0,
+                "linestyle": (0, (2, 2)) if up else "-", "shrinkA": 0, "shrinkB": 0})
         ax.scatter(q[:, 0], q[:, 1], s=14, color=colour, zorder=3)
         for i, (x, y, _) in enumerate(q):
             ax.text(x + 0.5, y - 0.5, str(i + 1), color="black", fontsize=8, zorder=4,
