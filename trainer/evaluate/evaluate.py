@@ -59,7 +59,7 @@ def real_baseline(digit: int, net: C.LeNet, weights_path=C.MAIN_WEIGHTS) -> dict
     from trainer.data.paths import atomic_write_bytes, cache_dir
 
     key = hashlib.sha256(Path(weights_path).read_bytes()).hexdigest()[:16]
-    tag = f"{key}-{splits.EVAL_PER_DIGIT}-{splits.EVAL_SEED}-{splits.WRITER_SPLIT_SEED}-{digit}"
+    tag = f"v2-{key}-{splits.EVAL_PER_DIGIT}-{splits.EVAL_SEED}-{splits.WRITER_SPLIT_SEED}-{digit}"
     cache = cache_dir() / f"eval_real_baseline_{tag}.json"
     if cache.is_file():
         return json.loads(cache.read_text())

@@ -107,12 +107,14 @@ def summarise_pairs(m: np.ndarray, higher_is_better: bool) -> dict[str, float]:
     return {"pairwise": float(m.mean()), "nearest": float(best.mean())}
 
 
-def diversity(images: np.ndarray) -> dict[str, float]:
+def diversity(images: np.ndarray, ink_threshold: float = 0.5) -> dict[str, float]:
     """Table I. variance = mean over pixels of the per-pixel variance across the set (values 0..1);
     std = mean over pixels of the per-pixel standard deviation; entropy = mean over pixels of the
-    binary entropy (bits) of the per-pixel mean ink p_j = mean_i x_ij (0 if every image agrees)."""
+    binary entropy (bits) of p_j, the fraction of images in which pixel j is ink (value >= 0.5):
+    0 where every image agrees, 1 bit where half of them ink it."""
     x = _flat(images)
-    p = np.clip(x.mean(0), 1e-12, 1 - 1e-12)
-    h = -(p * np.log2(p) + (1 - p) * np.log2(1 - p))
-    h[(x.mean(0) <= 1e-12) | (x.mean(0) >= 1 - 1e-12)] = 0.0
+    p = (x >= ink_threshold).mean(0)
+    q = np.clip(p, 1e-300, 1.0)
+    r = np.clip(1 - p, 1e-300, 1.0)
+    h = -(p * np.log2(q) + (1 - p) * np.log2(r))
     return {"variance": float(x.var(0).mean()), "std": float(x.std(0).mean()), "entropy": float(h.mean())}

@@ -150,8 +150,8 @@ def render_readme(res: dict, extra_sections: list[str] | None = None) -> str:
     out += ["## Table I: diversity", "",
             "variance = mean over the 784 pixels of the per-pixel variance across the written set (values in "
             "0..1); std = the same with the standard deviation; entropy = mean over pixels of the binary entropy "
-            "(bits) of the per-pixel mean ink. The paper does not define its variance and entropy; its values "
-            "cannot be compared one to one (real MNIST scores the 'real' column).", ""]
+            "(bits) of the fraction of images inking that pixel (value >= 0.5). The paper does not define its "
+            "variance and entropy; its values cannot be compared one to one (real MNIST scores the 'real' column).", ""]
     out += table1(res)
     out += ["", "## Figures", "",
             "Fig. 8 (9 samples per digit): ![grid](fig8_grid.png)", "",
