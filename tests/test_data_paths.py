@@ -71,3 +71,12 @@ def test_cli_draws_a_png(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
     out = tmp_path / "d7.png"
     assert cli.main(["data", "--digit", "7", "--out", str(out)]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
+
+
+def test_data_layer_does_not_import_torch() -> None:
+    import subprocess
+    import sys
+
+    code = ("import sys, trainer.data.labels, trainer.data.mnist, trainer.data.strokes_mnist, trainer.data.cli; "
+            "sys.exit(1 if 'torch' in sys.modules else 0)")
+    assert subprocess.run([sys.executable, "-c", code], timeout=60).returncode == 0
