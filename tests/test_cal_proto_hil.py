@@ -4,6 +4,7 @@ sniff with dynamixel-sdk and CanLink as the host programs, python-can logs, repl
 from __future__ import annotations
 
 import json
+import re
 import select
 import signal
 import subprocess
@@ -170,3 +171,51 @@ def test_unplugged_can_and_serial_ports_are_one_line_errors(capsys, tmp_path):
                        ("ttyACM9", ["--can-channel", f"{tmp_path / 'ttyACM9'}@1000000"])):
         rc, _, err = run(capsys, "ping", *args)
         assert rc == 1 and err.count("\n") == 1 and err.startswith("error: ") and name in err
+
+
+def _canvas(url: str):
+    """The camera's view of the writing box as the runtime sees it: 28x28 ink coverage (runtime/vision.py)."""
+    import urllib.request
+
+    import cv2
+    import numpy as np
+
+    from firmware_proto.profile import load_profile
+    from runtime.vision import BoardVision
+
+    with urllib.request.urlopen(url, timeout=10) as r:
+        frame = cv2.imdecode(np.frombuffer(r.read(), np.uint8), cv2.IMREAD_COLOR)
+    return BoardVision(load_profile().box).process(frame).image
+
+
+@pytest.mark.slow
+def test_sniff_between_cal_runtime_and_cal_hil_then_replay_reproduces_the_drawing(hil_factory, tmp_path, capsys):
+    import numpy as np
+
+    first = hil_factory()
+    log = tmp_path / "digit1.jsonl"
+    sn = SniffProcess("--host-side", str(tmp_path / "arm"), "--device", first.serial, "--log", str(log), "--quiet")
+    try:
+        rt = subprocess.run([sys.executable, "-m", "runtime.cli", "--port", str(tmp_path / "arm"), "--digit", "1"],
+                            capture_output=True, text=True, timeout=120)
+    finally:
+        rc, out, err = sn.stop()
+    assert rt.returncode == 0, rt.stderr  # the digit completes through the sniffer
+    assert "sample 0" in rt.stdout
+    assert rc == 0, err
+    summary = json.loads(log.read_text().splitlines()[-1])
+    assert summary["type"] == "summary" and summary["unanswered"] == 0 and summary["crc_errors"] == 0
+    assert summary["replies_paired"] > 10 and summary["frames_host_to_device"] > summary["replies_paired"]
+    frames = [json.loads(ln) for ln in log.read_text().splitlines() if '"type":"frame"' in ln]
+    assert any(f["text"].startswith("SYNC_WRITE ids [1, 2, 3]: 4 B at 116") for f in frames)  # the setpoints
+    drawn = _canvas(first.camera)
+
+    second = hil_factory()  # a fresh arm in the same start state: the recorded host side alone redraws the digit
+    rc, out, _ = run(capsys, "replay", str(log), "--port", second.serial, "--quiet")
+    assert rc == 0 and "match the recording" in out
+    m = re.search(r"the device sent (\d+) replies \(recorded: (\d+)\)", out)
+    assert m and m.group(1) == m.group(2)
+    redrawn = _canvas(second.camera)
+    assert drawn.sum() > 5  # the first run left a digit's worth of ink (in 28x28 pixels)
+    cos = float((drawn * redrawn).sum() / np.sqrt((drawn**2).sum() * (redrawn**2).sum()))
+    assert cos > 0.8, f"replay drew something else: cosine {cos:.3f}"  # the recorded host side redraws the digit

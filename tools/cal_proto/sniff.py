@@ -290,24 +290,23 @@ class Sniffer:
             try:
                 data = self.host.read(0.05)
                 if data:
+                    # queued before forwarding, so a reply can never be queued ahead of its request
+                    self._q.put(("host", time.monotonic() - self.t0, data))
                     self.device.write(data)
             except (OSError, serial.SerialException) as e:
                 self._fail(f"forwarding host -> device failed: {e}")
                 return
-            if data:
-                self._q.put(("host", time.monotonic() - self.t0, data))
 
     def _device_to_host(self) -> None:
         while not self._stop.is_set():
             try:
                 data = self.device.read(max(1, self.device.in_waiting))
                 if data:
+                    self._q.put(("device", time.monotonic() - self.t0, data))
                     self.host.write(data)
             except (OSError, serial.SerialException, TypeError) as e:
                 self._fail(f"the device port went away ({e}); was the emulator stopped or the cable pulled?")
                 return
-            if data:
-                self._q.put(("device", time.monotonic() - self.t0, data))
 
     def _fail(self, why: str) -> None:
         if not self._stop.is_set():
