@@ -8,6 +8,11 @@ Resynchronisation rules (why no valid frame is lost behind garbage):
   length cannot swallow the frames after it;
 - memory is bounded: with no header pending only the last 3 bytes are kept; a pending
   candidate never exceeds 7 + MAX_LENGTH bytes.
+Limits of any CRC-16 framing: garbage that happens to form a header, a length and a matching CRC
+(odds 2^-16 per complete fake candidate) is accepted as a frame, and so is a frame whose length
+field was damaged if the bytes now in the CRC position match by chance (2^-16). Every 1-3 bit error
+elsewhere in a frame is always caught (poly 0x8005 = (x+1)(x^15+x+1): odd weights and any 2-bit
+error within 32767 bits).
 """
 
 from __future__ import annotations
@@ -32,8 +37,12 @@ class DecodeError(StrEnum):
 class StreamDecoder:
     """Feed bytes with `feed(chunk)`; get the packets completed by that chunk."""
 
-    def __init__(self, on_error: Callable[[DecodeError, bytes], None] | None = None) -> None:
+    def __init__(self, on_error: Callable[[DecodeError, bytes], None] | None = None,
+                 on_frame: Callable[[Packet, int, int], None] | None = None) -> None:
+        """on_error(kind, bytes); on_frame(packet, stream offset of its first byte, frame length)."""
         self._buf = bytearray()
+        self._base = 0  # stream offset of _buf[0]
+        self._on_frame = on_frame
         self.errors: Counter[DecodeError] = Counter()
         self.garbage_bytes = 0
         self.frames = 0
@@ -112,9 +121,12 @@ class StreamDecoder:
             out.append(pkt)
             self.frames += 1
             self.frame_bytes += total
+            if self._on_frame is not None:
+                self._on_frame(pkt, self._base + i, total)
             pos = end
         if pos:
             del buf[:pos]
+            self._base += pos
         return out
 
     def flush(self) -> None:
@@ -122,6 +134,7 @@ class StreamDecoder:
         if self._buf.startswith(HEADER):
             self._err(DecodeError.TRUNCATED, self._buf)
         self._garbage(len(self._buf))
+        self._base += len(self._buf)
         self._buf.clear()
 
     def iter_packets(self, chunks: Iterator[bytes]) -> Iterator[Packet]:
@@ -129,4 +142,5 @@ class StreamDecoder:
             yield from self.feed(c)
 
     def reset(self) -> None:
+        self._base += len(self._buf)
         self._buf.clear()

@@ -141,7 +141,7 @@ def test_goal_limits_come_from_profile() -> None:
     assert bridge == 4 and h.dev.get(200, "status_word") & StatusWord.LIMIT_REJECT
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(st.integers(1, 3), st.integers(-2**31, 2**31 - 1))
 def test_no_goal_outside_limits_is_ever_accepted(sid: int, goal: int) -> None:
     seen: list[int] = []

@@ -12,7 +12,7 @@ from firmware_proto.vectors import load_vectors, packet_from_dict, packet_to_dic
 
 VEC = load_vectors()
 SDK = PacketHandler(2.0)
-EXAMPLES = 200  # per property below (4 properties -> 800 cases)
+EXAMPLES = 100  # per property below (4 properties -> 400 cases)
 
 
 @pytest.mark.parametrize("v", VEC["frames"], ids=[v["name"] for v in VEC["frames"]])

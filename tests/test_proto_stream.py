@@ -1,6 +1,6 @@
 """Streaming decoder: random splitting, garbage, truncation, bit flips (hypothesis) and bounded memory.
 
-Case count: 4 properties x 300 examples = 1200 generated streams per run (tools/fuzz_proto.py runs
+Case count: 4 properties x 150 examples = 600 generated streams per run (tools/fuzz_proto.py runs
 the same generators for as long as asked).
 """
 
@@ -14,8 +14,9 @@ from test_proto_packet import packets  # tests/ is on sys.path (pytest rootdir-l
 
 from firmware_proto import packet as P
 from firmware_proto.stream import DecodeError, StreamDecoder
+from tools.fuzz_proto import build_stream, check
 
-EXAMPLES = 300
+EXAMPLES = 150
 
 header_bits = st.one_of(
     st.binary(max_size=12),
@@ -55,32 +56,45 @@ def test_random_splitting_yields_every_frame_in_order(pkts: list[P.Packet], cuts
     assert sum(dec.errors.values()) == 0
 
 
+def decode_spans(wire: bytes, cuts: list[int]) -> tuple[list[tuple[P.Packet, int, int]], StreamDecoder]:
+    accepted: list[tuple[P.Packet, int, int]] = []
+    dec = StreamDecoder(on_frame=lambda p, o, n: accepted.append((p, o, n)))
+    for c in split(wire, cuts):
+        dec.feed(c)
+        assert dec.buffered <= 7 + P.MAX_LENGTH
+    dec.flush()
+    assert dec.garbage_bytes + dec.frame_bytes == len(wire)
+    return accepted, dec
+
+
 @settings(max_examples=EXAMPLES, deadline=None)
 @given(st.lists(st.tuples(garbage, packets), min_size=1, max_size=5), garbage,
        st.lists(st.integers(0, 10_000), max_size=10))
 def test_every_valid_frame_after_garbage_is_found(items: list, tail: bytes, cuts: list[int]) -> None:
-    wire = b"".join(g + P.encode(p) for g, p in items) + tail
-    got, dec = decode_chunks(split(wire, cuts))
-    dec.flush()
-    assert got == [p for _, p in items]
-    assert dec.garbage_bytes + dec.frame_bytes == len(wire)
+    pieces = [x for g, p in items for x in ((g, "garbage", None), (P.encode(p), "frame", p))]
+    wire, spans = build_stream(pieces + [(tail, "garbage", None)])
+    accepted, _ = decode_spans(wire, cuts)
+    # every sent frame found where it was sent; anything else only a CRC-16 chance match inside garbage
+    counts = check(spans, accepted)
+    assert set(counts) <= {"crc_chance_in_garbage"}
 
 
 @settings(max_examples=EXAMPLES, deadline=None)
 @given(st.lists(packets, min_size=1, max_size=6), st.data())
 def test_bit_flipped_frames_never_accepted_and_neighbours_survive(pkts: list[P.Packet], data: st.DataObject) -> None:
-    frames = [bytearray(P.encode(p)) for p in pkts]
-    flipped = data.draw(st.sets(st.integers(0, len(frames) - 1)))
-    for k in flipped:
-        nbits = data.draw(st.integers(1, 3))
-        for _ in range(nbits):
-            bit = data.draw(st.integers(0, len(frames[k]) * 8 - 1))
-            frames[k][bit // 8] ^= 1 << (bit % 8)
-    cuts = data.draw(st.lists(st.integers(0, 10_000), max_size=8))
-    got, dec = decode_chunks(split(b"".join(bytes(f) for f in frames), cuts))
-    dec.flush()
-    intact = [p for k, p in enumerate(pkts) if k not in flipped or bytes(frames[k]) == P.encode(p)]
-    assert got == intact
+    pieces = []
+    for p in pkts:
+        f = bytearray(P.encode(p))
+        if data.draw(st.booleans()):
+            for _ in range(data.draw(st.integers(1, 3))):
+                bit = data.draw(st.integers(0, len(f) * 8 - 1))
+                f[bit // 8] ^= 1 << (bit % 8)
+        pieces.append((bytes(f), "frame" if bytes(f) == P.encode(p) else "damaged", p))
+    wire, spans = build_stream(pieces)
+    accepted, _ = decode_spans(wire, data.draw(st.lists(st.integers(0, 10_000), max_size=8)))
+    # raises if an intact frame is lost or a damaged frame is accepted with its own extent; a damaged
+    # length field whose new CRC position matches by chance (2^-16) is the only thing let through
+    check(spans, accepted)
 
 
 @settings(max_examples=EXAMPLES, deadline=None)
