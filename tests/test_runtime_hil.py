@@ -1,0 +1,291 @@
+"""End to end: cal-runtime writes digits on `cal-hil` (a real subprocess on real ptys) over serial and CAN.
+
+Each test starts its own emulator (a fresh, empty whiteboard) through `hil_factory` (ours: it
+reads cal-hil's endpoint lines in a thread, see Hil). Most runs call `runtime.cli.main` in this
+process (the emulator is still a separate process behind a pty); the CAN runs and the Ctrl-C run
+start `cal-runtime` as a subprocess in which importing torch fails.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from firmware_proto.control_table import ticks_to_deg
+from firmware_proto.link import open_link
+from firmware_proto.profile import load_profile
+from runtime import cli
+from runtime.digits import K_PER_DIGIT
+from runtime.render import render_trajectory
+
+pytestmark = pytest.mark.hil
+
+ROOT = Path(__file__).resolve().parents[1]
+PROFILE = load_profile()
+SHIPPED = ROOT / "runtime" / "models"
+BLOCK_TORCH = """
+import sys
+class _Block:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in ("torch", "trainer", "hil_sim"):
+            raise ImportError(f"{name} is blocked: the runtime must not import it")
+        return None
+sys.meta_path.insert(0, _Block())
+"""
+
+
+class Hil:
+    """A running `cal-hil` subprocess and the endpoints it printed (serial, can-slcan, camera)."""
+
+    def __init__(self, *args: str, timeout_s: float = 60.0) -> None:
+        self.args = args
+        self.proc = subprocess.Popen([sys.executable, "-m", "hil_sim.cli", *args], stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, text=True)
+        self.endpoints: dict[str, str] = {}
+        lines: queue.Queue[str | None] = queue.Queue()
+
+        def pump() -> None:  # a thread: readline() on the pipe cannot be combined with select() safely
+            for line in self.proc.stdout:
+                lines.put(line.strip())
+            lines.put(None)
+
+        threading.Thread(target=pump, daemon=True).start()
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                line = lines.get(timeout=max(0.01, deadline - time.monotonic()))
+            except queue.Empty:
+                self.stop()
+                raise RuntimeError(f"cal-hil {' '.join(args)}: no 'ready' within {timeout_s:g} s") from None
+            if line is None:
+                err = self.proc.stderr.read()
+                self.stop()
+                raise RuntimeError(f"cal-hil {' '.join(args)} exited early: {err.strip()}")
+            if line == "ready":
+                break
+            key, sep, value = line.partition(": ")
+            if sep:
+                self.endpoints[key] = value
+
+    serial = property(lambda self: self.endpoints.get("serial"))
+    camera = property(lambda self: self.endpoints.get("camera"))
+    slcan_channel = property(lambda self: f"{self.endpoints['can-slcan']}@1000000")
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.proc.stderr.close()
+        return self.proc.returncode
+
+
+@pytest.fixture
+def hil_factory():
+    started: list[Hil] = []
+
+    def start(*args: str) -> Hil:
+        started.append(Hil(*args))
+        return started[-1]
+
+    yield start
+    codes = [h.stop() for h in started]
+    assert all(c == 0 for c in codes), f"cal-hil exit codes {codes}"
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory) -> Path:
+    """The shipped (or trainer --quick) models when all ten exist, else real ONNX test models."""
+    if all((SHIPPED / f"digit_{d}.onnx").exists() for d in range(10)):
+        return SHIPPED
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_runtime_policy import write_step_model
+
+    d = tmp_path_factory.mktemp("models")
+    for digit in range(10):
+        write_step_model(d / f"digit_{digit}.onnx", digit, seed=digit)
+    return d
+
+
+def check_outputs(out: Path, digit: int, sample: int = 0, complete: bool = True) -> dict:
+    stem = out / f"digit{digit}_{sample:03d}"
+    doc = json.loads(stem.with_suffix(".json").read_text())
+    assert doc["complete"] is complete, doc["error"]
+    assert doc["mode"] == "arm" and doc["digit"] == digit
+    if complete:
+        assert len(doc["points"]) == K_PER_DIGIT[digit] == len(doc["pen_down"]) == len(doc["device_status"])
+        img = cv2.imread(str(stem) + ".png", cv2.IMREAD_GRAYSCALE)
+        board = cv2.imread(str(stem) + "_board.png", cv2.IMREAD_GRAYSCALE)
+        assert img.shape == (28, 28) and board.shape == (280, 280)
+        for st in doc["device_status"]:
+            assert "TORQUE_ON" in st["flags"] and not st["faults"]
+    assert_commands_within_limits(doc)
+    return doc
+
+
+def assert_commands_within_limits(doc: dict) -> None:
+    """Every setpoint the host streamed, converted back to degrees, is inside the device's limits."""
+    lim = doc["device"]["limits_deg"]
+    ticks = np.array([t for jc in doc["joint_commands"] for m in jc["moves"] for t in m["ticks"]]).reshape(-1, 3)
+    for j, name in enumerate(("shoulder", "elbow", "pen")):
+        deg = np.array([ticks_to_deg(int(t)) for t in ticks[:, j]])
+        tol = 360.0 / 4096  # one tick of rounding
+        assert (deg >= lim[name][0] - tol).all() and (deg <= lim[name][1] + tol).all(), name
+
+
+def device_counters(port: str, **opts) -> dict:
+    with open_link("serial", port, timeout_s=0.05, retries=8, **opts) as link:
+        return {"rejected": int(link.read_field(200, "setpoints_rejected")),
+                "accepted": int(link.read_field(200, "setpoints_accepted")),
+                "pen_deg": ticks_to_deg(int(link.read_field(3, "present_position"))),
+                "status_word": int(link.read_field(200, "status_word"))}
+
+
+@pytest.mark.parametrize("digit", range(10))
+def test_every_digit_over_serial(hil_factory, models: Path, tmp_path: Path, digit: int) -> None:
+    h = hil_factory("--fast", "--serial", "pty", "--seed", str(digit))
+    rc = cli.main(["--port", h.serial, "--digit", str(digit), "--models", str(models), "--seed", str(digit),
+                   "--save", str(tmp_path)])
+    assert rc == 0
+    doc = check_outputs(tmp_path, digit)
+    assert doc["link"]["pace"] == "asap" and doc["camera"] == h.camera
+    c = device_counters(h.serial)
+    assert c["rejected"] == 0 and c["accepted"] >= doc["setpoints_sent"]
+
+
+def test_hil_camera_path_agrees_with_renderer(hil_factory, models: Path, tmp_path: Path) -> None:
+    """The same trajectory through arm dynamics + camera + vision vs the coverage renderer.
+
+    Measure: Pearson correlation of the two 28x28 images (and soft IoU = sum min / sum max).
+    Threshold: corr >= 0.85 and IoU >= 0.6 for each of three digits.
+    """
+    scores = []
+    for digit in (0, 3, 8):
+        h = hil_factory("--fast", "--serial", "pty")  # a clean board for each
+        out = tmp_path / str(digit)
+        assert cli.main(["--port", h.serial, "--digit", str(digit), "--models", str(models), "--save", str(out),
+                         "--no-home"]) == 0
+        doc = check_outputs(out, digit)
+        cam = cv2.imread(str(out / f"digit{digit}_000.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0
+        ref = render_trajectory(np.array(doc["points"]), PROFILE.pen)
+        if ref.sum() < 5.0:
+            continue  # (almost) no ink: nothing to compare
+        corr = float(np.corrcoef(cam.ravel(), ref.ravel())[0, 1])
+        iou = float(np.minimum(cam, ref).sum() / np.maximum(cam, ref).sum())
+        scores.append((digit, corr, iou))
+    assert scores, "no digit left ink"
+    for _digit, corr, iou in scores:
+        assert corr >= 0.85 and iou >= 0.6, scores
+
+
+def run_runtime_subprocess(args: list[str], tmp_path: Path, **kw) -> subprocess.Popen:
+    (tmp_path / "sitecustomize.py").write_text(BLOCK_TORCH)
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}:{ROOT}"}
+    probe = ("import sys, runtime.cli as c\nrc = c.main(sys.argv[1:])\n"
+             "assert 'torch' not in sys.modules\nsys.exit(rc)\n")
+    return subprocess.Popen([sys.executable, "-c", probe, *args], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, **kw)
+
+
+@pytest.mark.parametrize("digit", [1, 7])
+def test_digits_over_can_slcan_without_torch(hil_factory, models: Path, tmp_path: Path, digit: int) -> None:
+    h = hil_factory("--fast", "--serial", "none", "--can", "slcan")
+    p = run_runtime_subprocess(["--can-interface", "slcan", "--can-channel", h.slcan_channel, "--digit", str(digit),
+                                "--models", str(models), "--save", str(tmp_path)], tmp_path)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 0, err
+    doc = check_outputs(tmp_path, digit)
+    assert doc["link"]["backend"] == "CanLink"
+
+
+def test_noisy_link_completes_with_no_command_outside_limits(hil_factory, models: Path, tmp_path: Path) -> None:
+    """Byte corruption and byte drops both ways: retries and the resent final setpoint carry the run."""
+    h = hil_factory("--fast", "--serial", "pty", "--faults", "corrupt=0.002,drop_bytes=0.002", "--seed", "5")
+    rc = cli.main(["--port", h.serial, "--digit", "8", "--models", str(models), "--save", str(tmp_path),
+                   "--retries", "10"])
+    assert rc == 0
+    check_outputs(tmp_path, 8)
+    c = device_counters(h.serial)
+    assert c["rejected"] == 0  # the device never saw (and refused) a goal outside its limits
+
+
+@pytest.mark.parametrize("fault, expect", [
+    ("overload=elbow@1.2s", "servo 2: overload"),
+    ("brownout=@1.2s", "brownout"),
+])
+def test_fault_mid_digit_leaves_arm_safe_and_saves_partial(hil_factory, models: Path, tmp_path: Path, capsys,
+                                                           fault: str, expect: str) -> None:
+    h = hil_factory("--fast", "--serial", "pty", "--faults", fault)
+    rc = cli.main(["--port", h.serial, "--digit", "8", "--models", str(models), "--save", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert rc == 1
+    lines = [ln for ln in err.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and expect in lines[0], err
+    doc = check_outputs(tmp_path, 8, complete=False)
+    assert doc["error"] and expect in "error: " + doc["error"]
+    if fault.startswith("overload"):
+        # the pen servo still has torque: make_safe lifted it
+        assert device_counters(h.serial)["pen_deg"] > PROFILE.pen_z_to_deg(PROFILE.pen.contact_z)
+
+
+def test_estop_from_a_second_host_mid_digit(hil_factory, models: Path, tmp_path: Path, capsys) -> None:
+    """An e-stop latched over CAN while the runtime writes over serial: it stops with a clear error."""
+    h = hil_factory("--fast", "--serial", "pty", "--can", "slcan")
+    done = threading.Event()
+
+    def press() -> None:
+        time.sleep(0.6)
+        with open_link("can", h.slcan_channel, interface="slcan", timeout_s=0.1, retries=5) as link:
+            link.estop()
+        done.set()
+
+    t = threading.Thread(target=press)
+    t.start()
+    rc = cli.main(["--port", h.serial, "--digit", "5", "--models", str(models), "--save", str(tmp_path),
+                   "--speed", "20"])
+    t.join(timeout=10)
+    err = capsys.readouterr().err
+    assert done.is_set()
+    assert rc == 1 and "e-stop latched" in err, err
+    check_outputs(tmp_path, 5, complete=False)
+
+
+def test_ctrl_c_mid_digit_lifts_pen_and_exits_130(hil_factory, models: Path, tmp_path: Path) -> None:
+    """SIGINT while the pen is on the board (watched over CAN from a second host): pen up, partial output, 130."""
+    h = hil_factory("--fast", "--serial", "pty", "--can", "slcan")
+    p = run_runtime_subprocess(["--port", h.serial, "--digit", "0", "--models", str(models), "--save",
+                                str(tmp_path), "--pace", "realtime", "--speed", "20"], tmp_path)
+    contact_deg = PROFILE.pen_z_to_deg(PROFILE.pen.contact_z)
+    pen_down_seen = False
+    with open_link("can", h.slcan_channel, interface="slcan", timeout_s=0.1, retries=5) as watch:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and p.poll() is None:
+            if ticks_to_deg(int(watch.read_field(3, "present_position"))) < contact_deg:
+                pen_down_seen = True
+                break
+            time.sleep(0.02)
+        assert pen_down_seen, "the arm never put the pen down"
+        time.sleep(0.3)  # mid-stroke
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+        pen_after = ticks_to_deg(int(watch.read_field(3, "present_position")))
+    assert p.returncode == 130, err
+    assert "interrupted: pen up, holding position" in err
+    doc = json.loads((tmp_path / "digit0_000.json").read_text())
+    assert doc["complete"] is False and 0 < len(doc["points"]) < K_PER_DIGIT[0]
+    assert_commands_within_limits(doc)
+    assert pen_after > contact_deg
