@@ -1,4 +1,4 @@
-"""``cal-train data``: draw the five labels of a digit over its mean MNIST image."""
+"""cal-train data: draw the five labels of a digit over its mean MNIST image."""
 
 from __future__ import annotations
 

@@ -16,7 +16,8 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DATASET_DIRS = ("mnist", "pendigits", "mnist-stroke-sequences")
 ENV_VAR = "CAL_DATA_DIR"
-HOW_TO_OBTAIN = "see docs/data.md (sources: ../shared/data/README.md)"
+HOW_TO_OBTAIN = ("it should hold mnist/, pendigits/ and mnist-stroke-sequences/; docs/data.md lists the sources "
+                 "(MNIST, UCI pen-digits id 81, de Jong stroke sequences)")
 
 
 class DataError(Exception):
@@ -63,15 +64,6 @@ def resolve_data_dir(data_dir: str | os.PathLike[str] | None = None) -> Path:
     tried = ", ".join(str(p) for p in _candidates())
     raise DataMissingError(f"no data directory found (tried {tried}); pass --data-dir or set ${ENV_VAR}; "
                            f"{HOW_TO_OBTAIN}")
-
-
-def data_file(rel: str, data_dir: str | os.PathLike[str] | None = None, how: str = HOW_TO_OBTAIN) -> Path:
-    """Path of ``rel`` inside the data directory; DataMissingError naming it and how to get it if absent."""
-    root = resolve_data_dir(data_dir)
-    p = root / rel
-    if not p.is_file():
-        raise DataMissingError(f"missing data file {p}; {how}")
-    return p
 
 
 def _writable_dir(p: Path) -> bool:
