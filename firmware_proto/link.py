@@ -236,15 +236,15 @@ class SerialLink(Link):
 
         ser = self._port()
         got: dict[int, Status] = {}
-        while len(got) < len(want):
-            left = deadline - time.perf_counter()
-            if left <= 0:
-                break
-            ser.timeout = left
+        # Every status is >= 11 bytes, so asking for 11 per id first never waits past a short (error)
+        # reply; the port timeout is fixed at open (pyserial reconfigures the tty on every timeout change).
+        n = 11 * len(want)
+        while len(got) < len(want) and time.perf_counter() < deadline:
             try:
-                chunk = ser.read(max(1, ser.in_waiting))
+                chunk = ser.read(max(n, ser.in_waiting))
             except (serial.SerialException, OSError) as e:
                 raise PortError(f"read from '{self.channel}' failed: {e}; is the device still connected?") from None
+            n = 1
             for p in self._dec.feed(chunk):
                 if isinstance(p, Status) and p.id in want and p.id not in got:
                     got[p.id] = p

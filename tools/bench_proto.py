@@ -1,0 +1,220 @@
+"""Benchmark firmware_proto against dynamixel-sdk's own packet handler, in the same run.
+
+    python tools/bench_proto.py [--seconds 2] [--rounds 3]
+
+1. codec: encode a setpoint (SYNC WRITE of goal position to ids 1, 2, 3) + decode a status packet
+   (4-byte read reply), frames/s. dynamixel-sdk does the same with syncWriteTxOnly / rxPacket on an
+   in-memory port, so no I/O is timed on either side.
+2. round trips over a pty opened at 1 Mbaud: one setpoint SYNC WRITE + one SYNC READ of the three
+   present positions, answered by ControlTableDevice in a separate process (so neither client shares
+   a GIL with the device). Ours: SerialLink; theirs: GroupSyncWrite + GroupSyncRead.
+The phases alternate ours/theirs for --rounds rounds; the medians are compared. A pty does not pace
+bytes, so the 1 Mbaud wire bound of the same exchange is printed beside the measured rate.
+Last line: ratio_vs_sdk=X, the geometric mean of the codec and round-trip ratios (higher is better).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+
+from firmware_proto import packet as P
+from firmware_proto.stream import StreamDecoder
+
+SETPOINT = (2100, 2200, 2500)
+BAUD = 1_000_000
+
+
+class MemPort:
+    """Enough of dynamixel-sdk's PortHandler for its packet handler to encode into / decode from memory."""
+
+    def __init__(self) -> None:
+        self.is_using = False
+        self.rx = b""
+        self.pos = 0
+        self.baudrate = BAUD
+
+    def clearPort(self) -> None:  # noqa: N802 - dynamixel-sdk's names
+        pass
+
+    def writePort(self, packet: list[int]) -> int:  # noqa: N802
+        return len(packet)
+
+    def readPort(self, n: int) -> list[int] | bytes:  # noqa: N802
+        out = self.rx[self.pos:self.pos + n]
+        self.pos += len(out)
+        return out
+
+    def isPacketTimeout(self) -> bool:  # noqa: N802
+        return False
+
+    def setPacketTimeout(self, n: int) -> None:  # noqa: N802
+        pass
+
+
+def rate(fn: Callable[[], None], seconds: float) -> float:
+    n = 0
+    t0 = time.perf_counter()
+    end = t0 + seconds
+    while True:
+        for _ in range(50):
+            fn()
+        n += 50
+        t = time.perf_counter()
+        if t >= end:
+            return n / (t - t0)
+
+
+def codec_ours() -> Callable[[], None]:
+    status = P.encode(P.Status(1, 0, (2048).to_bytes(4, "little")))
+    dec = StreamDecoder()
+    goal = SETPOINT
+
+    def step() -> None:
+        P.encode(P.SyncWrite(116, 4, {1: goal[0].to_bytes(4, "little"), 2: goal[1].to_bytes(4, "little"),
+                                      3: goal[2].to_bytes(4, "little")}))
+        (pkt,) = dec.feed(status)
+        assert pkt.data
+
+    return step
+
+
+def codec_sdk() -> Callable[[], None]:
+    from dynamixel_sdk import COMM_SUCCESS, PacketHandler
+
+    ph = PacketHandler(2.0)
+    port = MemPort()
+    status = P.encode(P.Status(1, 0, (2048).to_bytes(4, "little")))
+    port.rx = status
+
+    def step() -> None:
+        param = []
+        for i, g in zip((1, 2, 3), SETPOINT, strict=True):
+            param += [i, *g.to_bytes(4, "little")]
+        ph.syncWriteTxOnly(port, 116, 4, param, len(param))
+        port.pos = 0
+        pkt, res = ph.rxPacket(port, False)
+        assert res == COMM_SUCCESS and pkt
+
+    return step
+
+
+def rt_ours(port_path: str) -> tuple[Callable[[], None], Callable[[], None]]:
+    from firmware_proto.link import open_link
+
+    link = open_link("serial", port_path, baudrate=BAUD, timeout_s=0.5)
+
+    def step() -> None:
+        link.send_setpoint(*SETPOINT)
+        got = link.sync_read(132, 4, (1, 2, 3))
+        assert len(got) == 3
+
+    return step, link.close
+
+
+def rt_sdk(port_path: str) -> tuple[Callable[[], None], Callable[[], None]]:
+    from dynamixel_sdk import COMM_SUCCESS, GroupSyncRead, GroupSyncWrite, PacketHandler, PortHandler
+
+    port = PortHandler(port_path)
+    if not (port.openPort() and port.setBaudRate(BAUD)):
+        raise RuntimeError(f"dynamixel-sdk could not open {port_path}")
+    ph = PacketHandler(2.0)
+    sw = GroupSyncWrite(port, ph, 116, 4)
+    sr = GroupSyncRead(port, ph, 132, 4)
+    for i, g in zip((1, 2, 3), SETPOINT, strict=True):
+        sw.addParam(i, list(g.to_bytes(4, "little")))
+        sr.addParam(i)
+
+    def step() -> None:
+        assert sw.txPacket() == COMM_SUCCESS
+        assert sr.txRxPacket() == COMM_SUCCESS
+
+    return step, port.closePort
+
+
+def wire_bound_rt_per_s() -> float:
+    """Round trips/s the bytes of one exchange allow at 1 Mbaud (10 bits per byte), ignoring latency."""
+    sw = P.encode(P.SyncWrite(116, 4, {i: bytes(4) for i in (1, 2, 3)}))
+    sr = P.encode(P.SyncRead(132, 4, (1, 2, 3)))
+    replies = 3 * len(P.encode(P.Status(1, 0, bytes(4))))
+    return BAUD / 10 / (len(sw) + len(sr) + replies)
+
+
+def serve() -> int:
+    """Child mode: serve ControlTableDevice on a pty, print its path, run until stdin closes."""
+    from firmware_proto.device import ControlTableDevice
+    from firmware_proto.profile import load_profile
+    from firmware_proto.pty_serve import PtyServer
+
+    dev = ControlTableDevice(load_profile())
+    with PtyServer(dev.feed) as srv:
+        print(srv.port, flush=True)
+        sys.stdin.read()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=2.0, help="seconds per timed phase (default 2)")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating ours/sdk rounds (default 3)")
+    ap.add_argument("--serve", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.serve:
+        return serve()
+    if args.seconds <= 0 or args.rounds < 1:
+        print("error: --seconds must be > 0 and --rounds >= 1", file=sys.stderr)
+        return 2
+    try:
+        import dynamixel_sdk  # noqa: F401
+    except ImportError:
+        print("error: dynamixel-sdk is not installed; pip install dynamixel-sdk (a dev dependency)", file=sys.stderr)
+        return 2
+
+    ours_c, sdk_c = [], []
+    f_ours, f_sdk = codec_ours(), codec_sdk()
+    for _ in range(args.rounds):
+        ours_c.append(rate(f_ours, args.seconds / 2))
+        sdk_c.append(rate(f_sdk, args.seconds / 2))
+    oc, sc = statistics.median(ours_c), statistics.median(sdk_c)
+    print(f"codec  encode+decode frames/s: ours {oc:,.0f}  dynamixel-sdk {sc:,.0f}  ratio {oc / sc:.2f}")
+
+    child = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--serve"], stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        port_path = child.stdout.readline().strip()
+        if not port_path:
+            print("error: the pty device process did not start", file=sys.stderr)
+            return 1
+        ours_r, sdk_r = [], []
+        step_o, close_o = rt_ours(port_path)
+        try:
+            for _ in range(args.rounds):  # alternate so machine-load drift hits both sides alike
+                ours_r.append(rate(step_o, args.seconds))
+                close_o()
+                step_s, close_s = rt_sdk(port_path)
+                sdk_r.append(rate(step_s, args.seconds))
+                close_s()
+                step_o, close_o = rt_ours(port_path)
+        finally:
+            close_o()
+    finally:
+        child.stdin.close()
+        try:
+            child.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            child.kill()
+    orr, srr = statistics.median(ours_r), statistics.median(sdk_r)
+    print(f"pty    setpoint round trips/s:  ours {orr:,.0f}  dynamixel-sdk {srr:,.0f}  ratio {orr / srr:.2f}  "
+          f"(1 Mbaud wire bound {wire_bound_rt_per_s():,.0f}/s; a pty is not paced)")
+    ratio = ((oc / sc) * (orr / srr)) ** 0.5
+    print(f"ratio_vs_sdk={ratio:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
