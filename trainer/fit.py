@@ -131,14 +131,11 @@ class Problem:
         """Mean fitness over the noise draws of particles X[idx]: [len(idx)]."""
         ro = rollout(X, idx, noise, self.h0_mean, self.h0_std, self.point_std, self.T, self.cfg.k, self.writer,
                      threads=self.cfg.threads)
-        n, R = ro.traj.shape[:2]
         if self.cfg.fitness.shape_target == "sample":
-            target = self.targets[noise.target_idx][None].expand(n, R, -1)
+            target = self.targets[noise.target_idx][None]  # [1, R, 784]: draw r's target, shared by all particles
         else:
-            target = self.mean_target[None, None].expand(n, R, -1)
-        f = fitness(ro.image.reshape(n * R, -1), target.reshape(n * R, -1), ro.traj.reshape(n * R, self.cfg.k, 3),
-                    self.labels, self.cfg.fitness)
-        return f.view(n, R).mean(1)
+            target = self.mean_target[None, None]
+        return fitness(ro.image, target, ro.traj, self.labels, self.cfg.fitness).mean(1)
 
 
 def load_inputs(cfg: TrainConfig, data_dir: str | None) -> tuple[np.ndarray, np.ndarray]:

@@ -60,27 +60,30 @@ def cosine(a: torch.Tensor, b: torch.Tensor, eta: float) -> torch.Tensor:
 
 @dataclass
 class Similarities:
-    shape: torch.Tensor  # psi(P, P') [B]
-    sequence: torch.Tensor  # combined psi(Q, Q') [B]
-    centred: torch.Tensor  # combined psi(M, M') [B]
+    shape: torch.Tensor  # psi(P, P') [...]
+    sequence: torch.Tensor  # combined psi(Q, Q') [...]
+    centred: torch.Tensor  # combined psi(M, M') [...]
 
 
 def similarities(image: torch.Tensor, target: torch.Tensor, traj: torch.Tensor, labels: torch.Tensor,
                  cfg: FitnessConfig) -> Similarities:
-    """image, target [B, 784]; traj [B, k, 3]; labels [L, k, 3] (paper units)."""
-    if labels.dim() != 3 or labels.shape[1:] != traj.shape[1:]:
-        raise ValueError(f"labels must be [L, {traj.shape[1]}, 3] to match the trajectory, got {tuple(labels.shape)}")
-    shape = cosine(image.flatten(1), target.flatten(1), cfg.eta)
-    q = traj.flatten(1)[:, None, :]  # [B, 1, 3k]
-    ql = labels.flatten(1)[None]  # [1, L, 3k]
-    m = (traj - traj.mean(1, keepdim=True)).flatten(1)[:, None, :]
-    ml = (labels - labels.mean(1, keepdim=True)).flatten(1)[None]
-    seq = cosine(q, ql, cfg.eta)
+    """image [..., 784] and target (broadcastable to it); traj [..., k, 3]; labels [L, k, 3] (paper units)."""
+    if labels.dim() != 3 or labels.shape[1:] != traj.shape[-2:]:
+        raise ValueError(f"labels must be [L, {traj.shape[-2]}, 3] to match the trajectory, got {tuple(labels.shape)}")
+    # psi(P, P') with the norms taken on the un-broadcast tensors (the target is shared by many images)
+    dot = (image * target).sum(-1)
+    shape = dot / (image.norm(dim=-1) * target.norm(dim=-1) + cfg.eta)
+    lead = traj.shape[:-2]
+    q = traj.reshape(*lead, 1, -1)  # [..., 1, 3k]
+    ql = labels.reshape(labels.shape[0], -1)  # [L, 3k]
+    m = (traj - traj.mean(-2, keepdim=True)).reshape(*lead, 1, -1)
+    ml = (labels - labels.mean(1, keepdim=True)).reshape(labels.shape[0], -1)
+    seq = cosine(q, ql, cfg.eta)  # [..., L]
     cen = cosine(m, ml, cfg.eta)
     if cfg.label_combine == "mean":
-        seq, cen = seq.mean(1), cen.mean(1)
+        seq, cen = seq.mean(-1), cen.mean(-1)
     else:
-        seq, cen = seq.max(1).values, cen.max(1).values
+        seq, cen = seq.max(-1).values, cen.max(-1).values
     return Similarities(shape, seq, cen)
 
 
@@ -97,5 +100,5 @@ FITNESS_FUNCTIONS = {"eq14": eq14, "eq20": eq20}
 
 def fitness(image: torch.Tensor, target: torch.Tensor, traj: torch.Tensor, labels: torch.Tensor,
             cfg: FitnessConfig) -> torch.Tensor:
-    """Fitness [B] (lower is better) of B written results against their targets and the labels."""
+    """Fitness [...] (lower is better) of written results against their targets and the labels."""
     return FITNESS_FUNCTIONS[cfg.name](similarities(image, target, traj, labels, cfg), cfg)

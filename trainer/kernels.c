@@ -2,13 +2,14 @@
  *
  * cso_update: the CSO loser update fused with its random numbers, so the 3 * losers * D uniforms of a
  *   generation are never written to memory. The random numbers are a counter-based hash of
- *   (generation key, loser slot, dimension, component), identical to trainer.native.hash_uniform_torch,
+ *   (generation key, loser slot, dimension), identical to trainer.native.loser_uniforms_torch,
  *   so the torch fallback reproduces this kernel bit for bit (compiled with -ffp-contract=off).
- * draw_project: ink one capsule per trajectory into its sub-pixel canvas (bounding box only), update
- *   the 28x28 image, and add W_ih @ (image change) to the trajectory's input projection gi.
+ * rollout_fused: the whole batched rollout (GRU step, point sampling, capsule ink, incremental input
+ *   projection) per trajectory in thread-local memory; trainer/rollout.py holds the torch reference.
  */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 
 static inline uint32_t fmix32(uint32_t h) {
     h ^= h >> 16;
@@ -19,10 +20,12 @@ static inline uint32_t fmix32(uint32_t h) {
     return h;
 }
 
-static inline float uniform(uint32_t counter, uint32_t k1, uint32_t k2) {
-    uint32_t h = fmix32(fmix32(counter ^ k1) + k2);
-    return (float)(h >> 8) * (1.0f / 16777216.0f);
+/* One 32-bit hash of a counter under the generation's keys (murmur3 finaliser after a keyed odd multiply). */
+static inline uint32_t hash32(uint32_t counter, uint32_t k1, uint32_t k2) {
+    return fmix32((counter ^ k1) * 0x9E3779B9u + k2);
 }
+
+#define U21 (1.0f / 2097152.0f)
 
 #define CHUNK 2048
 
@@ -43,10 +46,14 @@ void cso_update(float *X, float *V, float *mean, const int64_t *losers, const in
             float *xl = X + losers[j] * D;
             float *vl = V + losers[j] * D;
             const float *xw = X + winners[j] * D;
-            uint32_t base = (uint32_t)(j * D) * 3u;
+            uint32_t base = (uint32_t)(j * D) * 2u;
             for (int64_t d = d0; d < d1; d++) {
-                uint32_t ctr = base + (uint32_t)d * 3u;
-                float r1 = uniform(ctr, k1, k2), r2 = uniform(ctr + 1u, k1, k2), r3 = uniform(ctr + 2u, k1, k2);
+                /* two hashes give 64 random bits -> three 21-bit uniforms r1, r2, r3 in [0, 1) */
+                uint32_t ctr = base + (uint32_t)d * 2u;
+                uint32_t h1 = hash32(ctr, k1, k2), h2 = hash32(ctr + 1u, k1, k2);
+                float r1 = (float)(h1 >> 11) * U21;
+                float r2 = (float)(((h1 & 0x7FFu) << 10) | (h2 >> 22)) * U21;
+                float r3 = (float)((h2 >> 1) & 0x1FFFFFu) * U21;
                 float x = xl[d];
                 float a = r1 * vl[d];
                 float b = r2 * (xw[d] - x);
@@ -63,72 +70,155 @@ void cso_update(float *X, float *V, float *mean, const int64_t *losers, const in
     }
 }
 
-/* B trajectories; sub [B, 28s, 28s], img [B, 784]; gi [B, 84]; W_ih of trajectory b at
- * swarm + owner[b] * D (pixel-major [784, 84]). Segment (ax, ay) -> (bx, by), radius r (0 = no ink). */
-void draw_project(float *sub, float *img, float *gi, const float *swarm, int64_t D, const int64_t *owner,
-                  int64_t B, int s, const float *ax, const float *ay, const float *bx, const float *by,
-                  const float *r, int project, int threads) {
+/* Ink one capsule (x0, y0) -> (x1, y1), radius rad, into one trajectory's sub-pixel canvas sb [28s x 28s]
+ * (bounding box and per-row line band only), refresh its 28x28 image ib there, and when gi is not NULL add
+ * W_ih @ (image change) to gi (wih: pixel-major [784, 84]). */
+static void draw_capsule(float *sb, float *ib, int s, float x0, float y0, float x1, float y1, float rad, float *gi,
+                         const float *wih) {
+    if (!(rad > 0.0f)) return;
     const int W = 28 * s;
     const float inv_s = 1.0f / (float)s, inv_ss = 1.0f / (float)(s * s);
-#pragma omp parallel for schedule(dynamic, 16) num_threads(threads)
-    for (int64_t b = 0; b < B; b++) {
-        float rad = r[b];
-        if (!(rad > 0.0f)) continue;
-        float x0 = ax[b], y0 = ay[b], x1 = bx[b], y1 = by[b];
-        float dx = x1 - x0, dy = y1 - y0;
-        float l2 = dx * dx + dy * dy;
-        float inv_l2 = 1.0f / (l2 > 1e-12f ? l2 : 1e-12f);
-        float reach = rad + inv_s;  /* coverage is 0 beyond rad + 1/(2s) */
-        int c0 = (int)floorf(fminf(x0, x1) - reach), c1 = (int)floorf(fmaxf(x0, x1) + reach);
-        int r0 = (int)floorf(fminf(y0, y1) - reach), r1 = (int)floorf(fmaxf(y0, y1) + reach);
-        if (c0 < 0) c0 = 0;
-        if (r0 < 0) r0 = 0;
-        if (c1 > 27) c1 = 27;
-        if (r1 > 27) r1 = 27;
-        if (c0 > c1 || r0 > r1) continue;
-        float *sb = sub + b * (int64_t)W * W;
-        float len = sqrtf(l2);
-        for (int sy = r0 * s; sy < (r1 + 1) * s; sy++) {
-            float py = ((float)sy + 0.5f) * inv_s - y0;
-            /* only sub-pixels within `reach` of the segment's line can be inked: |px*dy - py*dx| <= reach*len */
-            int sx0 = c0 * s, sx1 = (c1 + 1) * s;
-            if (fabsf(dy) > 1e-6f) {
-                float ua = (py * dx - reach * len) / dy, ub = (py * dx + reach * len) / dy;
-                float lo_x = fminf(ua, ub) + x0, hi_x = fmaxf(ua, ub) + x0;
-                int a0 = (int)floorf(lo_x * (float)s - 1.0f), a1 = (int)ceilf(hi_x * (float)s + 1.0f);
-                if (a0 > sx0) sx0 = a0;
-                if (a1 < sx1) sx1 = a1;
-            }
-            for (int sx = sx0; sx < sx1; sx++) {
-                float px = ((float)sx + 0.5f) * inv_s - x0;
-                float t = (px * dx + py * dy) * inv_l2;
-                t = t < 0.0f ? 0.0f : (t > 1.0f ? 1.0f : t);
-                float ex = px - t * dx, ey = py - t * dy;
-                float d = sqrtf(ex * ex + ey * ey);
-                float cov = (rad - d) * (float)s + 0.5f;
-                cov = cov < 0.0f ? 0.0f : (cov > 1.0f ? 1.0f : cov);
-                float *p = sb + (int64_t)sy * W + sx;
-                if (cov > *p) *p = cov;
-            }
+    float dx = x1 - x0, dy = y1 - y0;
+    float l2 = dx * dx + dy * dy;
+    float inv_l2 = 1.0f / (l2 > 1e-12f ? l2 : 1e-12f);
+    float reach = rad + inv_s; /* coverage is 0 beyond rad + 1/(2s) */
+    int c0 = (int)floorf(fminf(x0, x1) - reach), c1 = (int)floorf(fmaxf(x0, x1) + reach);
+    int r0 = (int)floorf(fminf(y0, y1) - reach), r1 = (int)floorf(fmaxf(y0, y1) + reach);
+    if (c0 < 0) c0 = 0;
+    if (r0 < 0) r0 = 0;
+    if (c1 > 27) c1 = 27;
+    if (r1 > 27) r1 = 27;
+    if (c0 > c1 || r0 > r1) return;
+    float len = sqrtf(l2);
+    int band_lo[28], band_hi[28]; /* per paper row: the sub-pixel column range that was touched */
+    for (int row = r0; row <= r1; row++) {
+        band_lo[row] = (c1 + 1) * s;
+        band_hi[row] = c0 * s;
+    }
+    for (int sy = r0 * s; sy < (r1 + 1) * s; sy++) {
+        float py = ((float)sy + 0.5f) * inv_s - y0;
+        /* only sub-pixels within `reach` of the segment's line can be inked: |px*dy - py*dx| <= reach*len */
+        int sx0 = c0 * s, sx1 = (c1 + 1) * s;
+        if (fabsf(dy) > 1e-6f) {
+            float ua = (py * dx - reach * len) / dy, ub = (py * dx + reach * len) / dy;
+            float lo_x = fminf(ua, ub) + x0, hi_x = fmaxf(ua, ub) + x0;
+            int a0 = (int)floorf(lo_x * (float)s - 1.0f), a1 = (int)ceilf(hi_x * (float)s + 1.0f);
+            if (a0 > sx0) sx0 = a0;
+            if (a1 < sx1) sx1 = a1;
         }
-        float *ib = img + b * 784;
-        float *g = gi + b * 84;
-        const float *w = swarm + owner[b] * D;
-        for (int row = r0; row <= r1; row++) {
-            for (int col = c0; col <= c1; col++) {
-                float acc = 0.0f;
-                for (int j = 0; j < s; j++)
-                    for (int i = 0; i < s; i++) acc += sb[(int64_t)(row * s + j) * W + col * s + i];
-                float nv = acc * inv_ss;
-                float delta = nv - ib[row * 28 + col];
-                if (delta != 0.0f) {
-                    ib[row * 28 + col] = nv;
-                    if (project) {
-                        const float *wr = w + (int64_t)(row * 28 + col) * 84;
-                        for (int q = 0; q < 84; q++) g[q] += wr[q] * delta;
-                    }
+        if (sx0 >= sx1) continue;
+        if (sx0 < band_lo[sy / s]) band_lo[sy / s] = sx0;
+        if (sx1 > band_hi[sy / s]) band_hi[sy / s] = sx1;
+        float *line = sb + (int64_t)sy * W;
+        const float fs = (float)s, pyd = py * dy;
+        for (int sx = sx0; sx < sx1; sx++) { /* branch-free so that the compiler vectorises it */
+            float px = ((float)sx + 0.5f) * inv_s - x0;
+            float t = (px * dx + pyd) * inv_l2;
+            t = t < 0.0f ? 0.0f : t;
+            t = t > 1.0f ? 1.0f : t;
+            float ex = px - t * dx, ey = py - t * dy;
+            float d = sqrtf(ex * ex + ey * ey);
+            float cov = (rad - d) * fs + 0.5f;
+            cov = cov < 0.0f ? 0.0f : cov;
+            cov = cov > 1.0f ? 1.0f : cov;
+            float old = line[sx];
+            line[sx] = cov > old ? cov : old;
+        }
+    }
+    for (int row = r0; row <= r1; row++) {
+        int cc0 = band_lo[row] / s, cc1 = (band_hi[row] - 1) / s;
+        for (int col = cc0; col <= cc1; col++) {
+            float acc = 0.0f;
+            for (int j = 0; j < s; j++)
+                for (int i = 0; i < s; i++) acc += sb[(int64_t)(row * s + j) * W + col * s + i];
+            float nv = acc * inv_ss;
+            float delta = nv - ib[row * 28 + col];
+            if (delta != 0.0f) {
+                ib[row * 28 + col] = nv;
+                if (gi) {
+                    const float *wr = wih + (int64_t)(row * 28 + col) * 84;
+                    for (int q = 0; q < 84; q++) gi[q] += wr[q] * delta;
                 }
             }
         }
+    }
+}
+
+/* Offsets inside a particle (trainer/gru.py, Layout). */
+#define O_WHH 65856
+#define O_BIH 68208
+#define O_BHH 68292
+#define O_WFC 68376
+#define O_BFC 68460
+
+static inline float sigm(float x) { return 1.0f / (1.0f + expf(-x)); }
+/* tanh via one expf (glibc's tanhf goes through expm1f, 3x slower); abs. error ~1e-7 */
+static inline float tanh_fast(float x) { return 2.0f / (1.0f + expf(-2.0f * x)) - 1.0f; }
+
+/* The whole rollout of n particles x R noise draws (b = p * R + r) in one call: GRU step, point
+ * sampling, capsule ink and the incremental input projection, per trajectory in thread-local memory.
+ * h0 [R, 28] (already h0_mean + h0_std * eps), point_eps [R, k, 3], width_scale [R] or NULL,
+ * jitter [R, k, 2] or NULL. Outputs traj [B, k, 3], img [B, 784], frames [B, k, 784] or NULL. */
+void rollout_fused(const float *swarm, int64_t D, const int64_t *idx, int64_t n, int R, int k, const float *h0,
+                   const float *point_eps, const float *point_std, const float *T, const float *width_scale,
+                   const float *jitter, float contact_z, float w_contact, float w_zero, int s, float *traj,
+                   float *img, float *frames, int threads) {
+    const int64_t B = n * (int64_t)R;
+    const int W = 28 * s;
+#pragma omp parallel num_threads(threads)
+    {
+        float *sub = (float *)malloc(sizeof(float) * (size_t)W * W);
+#pragma omp for schedule(dynamic, 8)
+        for (int64_t b = 0; b < B; b++) {
+            int64_t p = b / R;
+            int r = (int)(b % R);
+            const float *w = swarm + idx[p] * D;
+            const float *whh = w + O_WHH, *bih = w + O_BIH, *bhh = w + O_BHH, *wfc = w + O_WFC, *bfc = w + O_BFC;
+            float gi[84], gh[84], h[28];
+            float *ib = img + b * 784;
+            for (int q = 0; q < 84; q++) gi[q] = bih[q];
+            for (int j = 0; j < 28; j++) h[j] = h0[r * 28 + j];
+            for (int q = 0; q < 784; q++) ib[q] = 0.0f;
+            for (int q = 0; q < W * W; q++) sub[q] = 0.0f;
+            float prev_x = 0.0f, prev_y = 0.0f;
+            for (int i = 0; i < k; i++) {
+                for (int q = 0; q < 84; q++) gh[q] = bhh[q];
+                for (int j = 0; j < 28; j++) {
+                    const float hj = h[j], *row = whh + j * 84;
+                    for (int q = 0; q < 84; q++) gh[q] += hj * row[q];
+                }
+                for (int j = 0; j < 28; j++) {
+                    float rg = sigm(gi[j] + gh[j]);
+                    float zg = sigm(gi[28 + j] + gh[28 + j]);
+                    float c = tanh_fast(gi[56 + j] + rg * gh[56 + j]);
+                    h[j] = c + zg * (h[j] - c);
+                }
+                float q3[3];
+                for (int m = 0; m < 3; m++) {
+                    float a = bfc[m];
+                    for (int j = 0; j < 28; j++) a += h[j] * wfc[j * 3 + m];
+                    float u = sigm(a) + point_std[m] * point_eps[((int64_t)r * k + i) * 3 + m];
+                    u = u < 0.0f ? 0.0f : (u > 1.0f ? 1.0f : u);
+                    q3[m] = T[m] * u;
+                    traj[(b * k + i) * 3 + m] = q3[m];
+                }
+                float x = q3[0], y = q3[1];
+                if (jitter) {
+                    x += jitter[((int64_t)r * k + i) * 2];
+                    y += jitter[((int64_t)r * k + i) * 2 + 1];
+                }
+                if (i > 0 && q3[2] < contact_z) {
+                    float z = q3[2] < 0.0f ? 0.0f : q3[2];
+                    float wid = w_contact + (contact_z - z) / contact_z * (w_zero - w_contact);
+                    if (width_scale) wid *= width_scale[r];
+                    draw_capsule(sub, ib, s, prev_x, prev_y, x, y, 0.5f * wid, i < k - 1 ? gi : (float *)0, w);
+                }
+                prev_x = x;
+                prev_y = y;
+                if (frames)
+                    for (int q = 0; q < 784; q++) frames[(b * k + i) * 784 + q] = ib[q];
+            }
+        }
+        free(sub);
     }
 }

@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 
 SOURCE = Path(__file__).with_name("kernels.c")
-FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fopenmp", "-shared", "-fPIC", "-std=c11"]
+FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fopenmp", "-shared", "-fPIC", "-std=c11"]
 MASK32 = 0xFFFFFFFF
 
 
@@ -61,8 +61,8 @@ def load() -> ctypes.CDLL | None:
     p, i64, f32, u32, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float, ctypes.c_uint32, ctypes.c_int
     dll.cso_update.argtypes = [p, p, p, p, p, i64, i64, i64, f32, p, p, u32, u32, i32]
     dll.cso_update.restype = None
-    dll.draw_project.argtypes = [p, p, p, p, i64, p, i64, i32, p, p, p, p, p, i32, i32]
-    dll.draw_project.restype = None
+    dll.rollout_fused.argtypes = [p, i64, p, i64, i32, i32, p, p, p, p, p, p, f32, f32, f32, i32, p, p, p, i32]
+    dll.rollout_fused.restype = None
     return dll
 
 
@@ -100,11 +100,23 @@ def _fmix32_t(h: torch.Tensor) -> torch.Tensor:
     return h ^ (h >> 16)
 
 
-def hash_uniform_torch(counter: torch.Tensor, k1: int, k2: int) -> torch.Tensor:
-    """The kernel's uniform(counter) in torch (int64 arithmetic masked to 32 bits)."""
-    h = _fmix32_t(counter ^ k1)
-    h = _fmix32_t((h + k2) & MASK32)
-    return (h >> 8).to(torch.float32) * (1.0 / 16777216.0)
+def hash32_torch(counter: torch.Tensor, k1: int, k2: int) -> torch.Tensor:
+    """The kernel's hash32(counter) in torch (int64 arithmetic masked to 32 bits)."""
+    return _fmix32_t((((counter ^ k1) * 0x9E3779B9) + k2) & MASK32)
+
+
+U21 = 1.0 / 2097152.0
+
+
+def loser_uniforms_torch(j: int, D: int, k1: int, k2: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """r1, r2, r3 [D] of loser slot j, exactly as the kernel draws them (three 21-bit uniforms per dimension)."""
+    ctr = (j * D * 2 + torch.arange(D, dtype=torch.int64) * 2) & MASK32
+    h1 = hash32_torch(ctr, k1, k2)
+    h2 = hash32_torch((ctr + 1) & MASK32, k1, k2)
+    r1 = (h1 >> 11).to(torch.float32) * U21
+    r2 = (((h1 & 0x7FF) << 10) | (h2 >> 22)).to(torch.float32) * U21
+    r3 = ((h2 >> 1) & 0x1FFFFF).to(torch.float32) * U21
+    return r1, r2, r3
 
 
 def cso_update(X: torch.Tensor, V: torch.Tensor, mean: torch.Tensor, losers: torch.Tensor, winners: torch.Tensor,
@@ -127,14 +139,10 @@ def cso_update(X: torch.Tensor, V: torch.Tensor, mean: torch.Tensor, losers: tor
 def _cso_update_torch(X, V, mean, losers, winners, phi, lo, hi, keys) -> None:
     n, D = X.shape
     k1, k2 = keys
-    d3 = torch.arange(D, dtype=torch.int64) * 3
     total = torch.zeros(D, dtype=torch.float32)
     phi32 = torch.tensor(phi, dtype=torch.float32)
     for j in range(losers.numel()):  # one loser at a time keeps the memory small; same numbers as the kernel
-        ctr = (j * D * 3 + d3) & MASK32
-        r1 = hash_uniform_torch(ctr, k1, k2)
-        r2 = hash_uniform_torch(ctr + 1, k1, k2)
-        r3 = hash_uniform_torch(ctr + 2, k1, k2)
+        r1, r2, r3 = loser_uniforms_torch(j, D, k1, k2)
         li, wi = int(losers[j]), int(winners[j])
         x = X[li]
         v = (r1 * V[li] + r2 * (X[wi] - x)) + (phi32 * r3) * (mean - x)
@@ -145,17 +153,31 @@ def _cso_update_torch(X, V, mean, losers, winners, phi, lo, hi, keys) -> None:
     mean += total * (1.0 / n)
 
 
-def draw_project(sub: torch.Tensor, img: torch.Tensor, gi: torch.Tensor, swarm: torch.Tensor, owner: torch.Tensor,
-                 s: int, a: torch.Tensor, b: torch.Tensor, radius: torch.Tensor, project: bool,
-                 threads: int = 1) -> None:
-    """Native: ink a[i] -> b[i] (radius[i]) into sub/img and add W_ih @ (image change) into gi (in place)."""
+def rollout_fused(swarm: torch.Tensor, idx: torch.Tensor, h0: torch.Tensor, point_eps: torch.Tensor,
+                  point_std: torch.Tensor, T: torch.Tensor, width_scale: torch.Tensor | None,
+                  jitter: torch.Tensor | None, pen, supersample: int, record: bool,
+                  threads: int = 1) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Native rollout of swarm[idx] x R draws: (traj [B, k, 3], image [B, 784], frames [B, k, 784] or None)."""
+    from .gru import LAYOUT, PARAM_COUNT
+
     lib = load()
-    assert lib is not None
-    ax, ay = a[:, 0].contiguous(), a[:, 1].contiguous()
-    bx, by = b[:, 0].contiguous(), b[:, 1].contiguous()
-    rad = radius.contiguous().float()
-    owner = owner.to(torch.int64).contiguous()
-    for t in (sub, img, gi, swarm):
-        assert t.dtype == torch.float32 and t.is_contiguous()
-    lib.draw_project(_ptr(sub), _ptr(img), _ptr(gi), _ptr(swarm), swarm.shape[1], _ptr(owner), img.shape[0], s,
-                     _ptr(ax), _ptr(ay), _ptr(bx), _ptr(by), _ptr(rad), int(project), int(threads))
+    assert lib is not None and PARAM_COUNT == 68463 and LAYOUT.w_hh[0] == 65856 and LAYOUT.b_fc[0] == 68460
+    assert swarm.dtype == torch.float32 and swarm.is_contiguous() and swarm.shape[1] == PARAM_COUNT
+    idx = idx.to(torch.int64).contiguous()
+    R, k = point_eps.shape[0], point_eps.shape[1]
+    B = idx.numel() * R
+    h0 = h0.float().contiguous()
+    point_eps = point_eps.float().contiguous()
+    point_std = point_std.float().contiguous()
+    T = T.float().contiguous()
+    ws = None if width_scale is None else width_scale.float().contiguous()
+    jt = None if jitter is None else jitter.float().contiguous()
+    traj = torch.empty(B, k, 3)
+    img = torch.empty(B, 784)
+    frames = torch.empty(B, k, 784) if record else None
+    lib.rollout_fused(_ptr(swarm), swarm.shape[1], _ptr(idx), idx.numel(), R, k, _ptr(h0), _ptr(point_eps),
+                      _ptr(point_std), _ptr(T), None if ws is None else _ptr(ws), None if jt is None else _ptr(jt),
+                      float(pen.contact_z), float(pen.width_at_contact_px), float(pen.width_at_zero_px),
+                      int(supersample), _ptr(traj), _ptr(img), None if frames is None else _ptr(frames),
+                      int(threads))
+    return traj, img, frames

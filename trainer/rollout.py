@@ -23,7 +23,7 @@ from runtime.digits import HIDDEN
 
 from . import native
 from .gru import GATES, INPUT, LAYOUT, PARAM_COUNT
-from .writer import BatchCanvas, WriterConfig, blur, width_px
+from .writer import BatchCanvas, WriterConfig, blur
 
 
 @dataclass
@@ -86,15 +86,29 @@ def rollout(swarm: torch.Tensor, idx: torch.Tensor | None, noise: Noise, h0_mean
         rnd = writer.randomisation
         use_native = native.available() and rnd.blur_sigma_px == 0 and rnd.pixel_noise == 0
     with torch.no_grad():
-        return _rollout(swarm, idx, noise, h0_mean, h0_std, point_std, T, k, writer, record,
-                        threads if use_native else 0)
+        if use_native:
+            return _rollout_native(swarm, idx, noise, h0_mean, h0_std, point_std, T, k, writer, record, threads)
+        return _rollout(swarm, idx, noise, h0_mean, h0_std, point_std, T, k, writer, record)
 
 
-def _rollout(swarm, idx, noise, h0_mean, h0_std, point_std, T, k, writer, record, native_threads):
+def _rollout_native(swarm, idx, noise, h0_mean, h0_std, point_std, T, k, writer, record, threads) -> Rollout:
     if swarm.dim() != 2 or swarm.shape[1] != PARAM_COUNT:
         raise ValueError(f"swarm must be [N, {PARAM_COUNT}], got {tuple(swarm.shape)}")
-    if native_threads and not (swarm.is_contiguous() and swarm.dtype == torch.float32):
-        swarm = swarm.float().contiguous()
+    if idx is None:
+        idx = torch.arange(swarm.shape[0])
+    n, R = idx.numel(), noise.draws
+    if noise.point_eps.shape[1] != k:
+        raise ValueError(f"noise has {noise.point_eps.shape[1]} steps, the digit has k={k}")
+    traj, img, frames = native.rollout_fused(
+        swarm.float().contiguous(), idx, h0_mean + h0_std * noise.h0_eps, noise.point_eps, point_std, T,
+        noise.width_scale, noise.point_jitter, writer.pen, writer.supersample, record, threads)
+    return Rollout(traj=traj.view(n, R, k, 3), image=img.view(n, R, INPUT),
+                   frames=None if frames is None else frames.view(n, R, k, INPUT))
+
+
+def _rollout(swarm, idx, noise, h0_mean, h0_std, point_std, T, k, writer, record) -> Rollout:
+    if swarm.dim() != 2 or swarm.shape[1] != PARAM_COUNT:
+        raise ValueError(f"swarm must be [N, {PARAM_COUNT}], got {tuple(swarm.shape)}")
     if idx is None:
         idx = torch.arange(swarm.shape[0])
     n, R = idx.numel(), noise.draws
@@ -136,13 +150,7 @@ def _rollout(swarm, idx, noise, h0_mean, h0_std, point_std, T, k, writer, record
         if noise.point_jitter is not None:
             drawn = drawn.clone()
             drawn[:, :2] += noise.point_jitter[:, i].repeat(n, 1)
-        if prev_drawn is not None and native_threads:  # step 1 only places the brush
-            radius = 0.5 * width_px(drawn[:, 2], writer.pen)
-            if canvas.width_scale is not None:
-                radius = radius * canvas.width_scale
-            native.draw_project(canvas.sub, obs, gi, swarm, owner, writer.supersample, prev_drawn, drawn, radius,
-                                project=i < k - 1, threads=native_threads)
-        elif prev_drawn is not None:
+        if prev_drawn is not None:  # step 1 only places the brush
             new_obs = _observe(canvas.draw(prev_drawn, drawn), writer, noise, n)
             if i < k - 1:  # the last image feeds no further step
                 _add_projection(gi, new_obs - obs, w_ih, owner)
