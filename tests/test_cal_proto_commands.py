@@ -164,3 +164,22 @@ def test_usage_errors_exit_2(capsys):
             main(argv)
         assert e.value.code == 2
         assert capsys.readouterr().err.count("\n") == 1
+
+
+def test_check_finds_a_servo_limit_narrower_than_the_bridge_and_its_fix_works(device, capsys):
+    dev, port = device
+    rc, out, _ = run(capsys, "check", "--port", port)
+    assert rc == 0 and "-- 0 problem(s)" in out
+    dev.set_internal(2, "max_position_limit", deg_to_ticks(74.9))  # a servo configured for another arm
+    rc, out, _ = run(capsys, "check", "--port", port)
+    assert rc == 1
+    problem = [ln for ln in out.splitlines() if ln.startswith("PROBLEM  elbow (id 2)")]
+    assert len(problem) == 1 and "DATA_LIMIT" in problem[0]
+    fix = problem[0].split("Fix: ")[1].split("; ")
+    want = deg_to_ticks(dev.profile.elbow.max_deg)
+    assert fix == ["cal-proto torque off --id 2", f"cal-proto write 2 max_position_limit {want}"]
+    for cmd in fix:  # the advice, run as printed, repairs it
+        assert main(cmd.split()[1:] + ["--port", port]) == 0
+    capsys.readouterr()
+    rc, out, _ = run(capsys, "check", "--port", port)
+    assert rc == 0 and dev.get(2, "max_position_limit") == want

@@ -57,7 +57,7 @@ def _link_options() -> argparse.ArgumentParser:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import commands, decode, monitor, replay, sniff
+    from . import check, commands, decode, monitor, replay, sniff
 
     ap = _Parser(prog="cal-proto", description="cal-proto: the servo-protocol debugging tool "
                  "(decode, sniff, monitor, one-shot commands, replay).")
@@ -128,6 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = add("table", commands.cmd_table, "dump the control table of an id with names, units and values")
     sp.add_argument("--id", type=_int_auto, action="append", help="id (repeat; default 1 2 3 200)")
+
+    add("check", check.cmd_check, "look for misconfigurations that make commands fail silently (limits, faults)")
 
     sp = add("replay", replay.cmd_replay, "resend the host side of a sniff log with its timing")
     sp.add_argument("log", help="a cal-proto sniff .jsonl log (or, for CAN, .log/.asc/.blf)")

@@ -134,8 +134,12 @@ def describe_bytes(dev_id: int, address: int, data: bytes) -> list[str]:
     while a < end:
         f = table.field_at(a)
         if f is None:
-            out.append(f"  [{a}] 0x{data[a - address]:02X} (no field at address {a})")
-            a += 1
+            b = a
+            while b < end and table.field_at(b) is None:
+                b += 1
+            where = f"[{a}]" if b == a + 1 else f"[{a}..{b - 1}]"
+            out.append(f"  {where} {data[a - address:b - address].hex(' ')} (no field)")
+            a = b
             continue
         if f.address == a and f.end <= end:
             val = f.decode(data[a - address:f.end - address])
@@ -143,8 +147,9 @@ def describe_bytes(dev_id: int, address: int, data: bytes) -> list[str]:
             a = f.end
         else:
             hi = min(f.end, end)
-            out.append(f"  [{a}..{hi - 1}] {data[a - address:hi - address].hex(' ')} (part of {f.name} "
-                       f"[{f.address}, {f.size} B])")
+            chunk = data[a - address:hi - address]
+            shown = repr(chunk.split(b"\x00", 1)[0].decode("ascii", "replace")) if f.ascii else chunk.hex(" ")
+            out.append(f"  [{a}..{hi - 1}] {shown} (part of {f.name} [{f.address}, {f.size} B])")
             a = hi
     return out
 
@@ -156,7 +161,11 @@ def fields_named(dev_id: int, address: int, length: int) -> str:
         f = table.field_at(a)
         if f is not None and (not names or names[-1] != f.name):
             names.append(f.name)
-    return ", ".join(names) if names else "no named field"
+    if not names:
+        return "no named field"
+    if len(names) > 4:  # a block read: the ends and a count say enough on one line
+        return f"{names[0]} .. {names[-1]}, {len(names)} fields"
+    return ", ".join(names)
 
 
 @dataclass

@@ -37,6 +37,7 @@ from .ports import HostPty, open_serial
 
 LOG_VERSION = 1
 IDLE_FLUSH_S = 0.1  # a partial frame that sees no new byte for this long is reported as truncated
+RETRY_WINDOW_S = 0.5  # the same request resent unanswered within this is a retry; later, a new request
 CAN_LOG_SUFFIXES = (".log", ".asc", ".blf")
 SLCAN_COMMANDS = {"O": "open channel", "C": "close channel", "L": "open listen-only", "V": "version?",
                   "N": "serial number?", "F": "status flags?", "Z": "timestamps on/off", "S": "set bitrate",
@@ -196,7 +197,7 @@ class Tracker:
             notes = []
             for key in self.request_keys(ev):
                 old = self.pending.get(key)
-                if old is not None and old[1] == ev.raw:
+                if old is not None and old[1] == ev.raw and ev.t - old[0] <= RETRY_WINDOW_S:
                     self.retries += 1
                     self.pending[key] = (ev.t, ev.raw, old[2] + 1)
                     notes.append(f"RETRY #{old[2]} (no reply after {1000 * (ev.t - old[0]):.1f} ms)")
