@@ -323,3 +323,25 @@ def bridge_table(profile: DeviceProfile) -> ControlTable:
         ch[f"{key}_max"] = d(j.max_deg, SCALE_0_1)
         ch[f"{key}_home"] = d(j.home_deg, SCALE_0_1)
     return BRIDGE_TABLE.with_ranges(**ch)
+
+
+def markdown_table(table: ControlTable) -> str:
+    """The table as the Markdown docs/protocol.md embeds (a test keeps the two identical)."""
+    rows = ["| Addr | Size | Name | Access | Unit | Range | Default | Notes |",
+            "|---:|---:|---|---|---|---|---|---|"]
+    for f in table.fields:
+        default = f'"{f.default}"' if f.ascii else str(f.default)
+        signed = "signed; " if f.signed else ""
+        rows.append(f"| {f.address} | {f.size} | `{f.name}` | {f.access.value} | {f.unit} | {f.range_text()} | "
+                    f"{default} | {signed}{f.doc} |")
+    return "\n".join(rows)
+
+
+def markdown_joint_limits(profile: DeviceProfile) -> str:
+    """Per-joint goal-position limits of a profile (the ranges of addresses 48, 52 and 116)."""
+    rows = ["| Joint | Id | Min deg | Max deg | Home deg | min_position_limit | max_position_limit |",
+            "|---|---:|---:|---:|---:|---:|---:|"]
+    for j in profile.joints:
+        lo, hi = joint_tick_limits(j)
+        rows.append(f"| {j.name} | {j.id} | {j.min_deg:g} | {j.max_deg:g} | {j.home_deg:g} | {lo} | {hi} |")
+    return "\n".join(rows)
