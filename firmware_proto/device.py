@@ -143,7 +143,11 @@ class ControlTableDevice:
     def set_internal(self, dev_id: int, name: str, value: int | str) -> None:
         """Write a measured/internal value (present_*, moving, camera_url, status bits...) bypassing access rules."""
         u = self.unit(dev_id)
-        u.put(u.table[name], value)
+        f = u.table[name]
+        try:
+            u.put(f, value)
+        except (OverflowError, ValueError) as e:
+            raise ValueError(f"set_internal: {name}={value!r} does not fit its {f.size}-byte field ({e})") from None
 
     @property
     def estop_latched(self) -> bool:
@@ -215,6 +219,8 @@ class ControlTableDevice:
                 if i in self.units:
                     self._try_write(i, a, d)
             return b""
+        if isinstance(p, FactoryReset) and p.id == BROADCAST_ID and p.option == 0xFF:
+            return b""  # as on X-series firmware: a broadcast "reset all" is ignored
         targets = self.ids if p.id == BROADCAST_ID else ((p.id,) if p.id in self.units else ())
         out = bytearray()
         for i in targets:
@@ -291,7 +297,7 @@ class ControlTableDevice:
     def _fast_sync_read(self, p: FastSyncRead) -> bytes:
         # One status packet from the broadcast id: per device error, id, data, then a CRC over the packet
         # so far (the last device's CRC is the packet CRC). Not byte-stuffed, as dynamixel-sdk reads it.
-        ids = [i for i in p.ids if i in self.units]
+        ids = list(dict.fromkeys(i for i in p.ids if i in self.units))  # each device answers once
         if not ids:
             return b""
         length = 1 + len(ids) * (p.length + 4)

@@ -328,8 +328,12 @@ class SerialLink(Link):
         """One SYNC WRITE of goal_position (4 bytes) to the three servo ids; no reply on the bus."""
         s, e, p = self.servo_ids
         enc = GOAL_POSITION.encode
-        self._send(SyncWrite(GOAL_POSITION.address, 4,
-                             {s: enc(shoulder_ticks), e: enc(elbow_ticks), p: enc(pen_ticks)}))
+        try:
+            data = {s: enc(shoulder_ticks), e: enc(elbow_ticks), p: enc(pen_ticks)}
+        except (OverflowError, TypeError, ValueError) as err:
+            raise ValueError(f"setpoint ({shoulder_ticks}, {elbow_ticks}, {pen_ticks}) is not three int32 "
+                             f"tick values: {err}") from None
+        self._send(SyncWrite(GOAL_POSITION.address, 4, data))
 
     def reboot(self, dev_id: int) -> None:
         self._request(Reboot(dev_id), [dev_id], f"reboot id {dev_id}")

@@ -256,6 +256,11 @@ def test_reboot_and_factory_reset() -> None:
     assert h.one(P.FactoryReset(1, 0xFF)).code == 0
     assert h.dev.get(1, "return_delay_time") == 0 and h.dev.get(1, "id") == 1
     assert h.one(P.FactoryReset(1, 0x07)).code == P.StatusError.DATA_RANGE
+    h.one(P.Write(2, 9, b"\x20"))
+    assert h(P.FactoryReset(P.BROADCAST_ID, 0xFF)) == []  # broadcast "reset all" is ignored
+    assert h.dev.get(2, "return_delay_time") == 0x20
+    assert h(P.FactoryReset(P.BROADCAST_ID, 0x02)) == []
+    assert h.dev.get(2, "return_delay_time") == 0
 
 
 def test_id_change_takes_effect_after_reply() -> None:
