@@ -37,11 +37,16 @@ class MechParams:
     tip_kg: float = 0.020  # pen holder + SG90 pen lift at the forearm's end
     rotor_inertia: tuple[float, float, float] = (2.5e-4, 2.5e-4, 2.0e-5)  # reflected gear inertia, kg.m^2
     pen_lever_inertia: float = 2.0e-5  # kg.m^2, the pen lift's horn + brush carriage
-    gear_friction_nm: tuple[float, float, float] = (0.015, 0.012, 0.002)  # Coulomb friction of each train
+    # Coulomb friction of each gear train: an unpowered hobby servo is stiff to turn by hand (a few % of
+    # stall at the output, felt as ~3 % by its own motor), which also stops a coasting arm after an e-stop
+    gear_friction_nm: tuple[float, float, float] = (0.03, 0.025, 0.006)
+    bearing_friction_nm: float = 0.005  # the output shaft's own bearing: stops it flopping inside the backlash
     brush_stiffness_nm_per_unit: float = 0.01  # board pushes the pen servo back when z < contact_z
     # a return spring lifts the brush whenever the pen servo lets go (torque off, e-stop, watchdog):
     # a limp arm must never draw
     pen_return_spring_nm: float = 0.02
+    # ... through a damped slide, so a released brush rises at ~10 rad/s instead of slamming the stop
+    pen_damping_nms: float = 0.002
 
 
 def _rod_moment(mass: float, length: float, cog: float) -> float:
@@ -130,13 +135,15 @@ class ArmPhysics:
         i2 = _rod_moment(m.fore_link_kg, l2, c2) + m.tip_kg * (l2 - c2) ** 2
 
         q1, q2 = math.radians(p.shoulder.home_deg), math.radians(p.elbow.home_deg)
+        # chipmunk rotates a body about its centre of gravity, so set the angle first, then the origin
         up = self.upper = pymunk.Body(m1, i1)
         up.center_of_gravity = (c1, 0.0)
         up.angle = q1
+        up.position = (0.0, 0.0)
         fo = self.fore = pymunk.Body(m2, i2)
         fo.center_of_gravity = (c2, 0.0)
-        fo.position = (l1 * math.cos(q1), l1 * math.sin(q1))
         fo.angle = q1 + q2
+        fo.position = (l1 * math.cos(q1), l1 * math.sin(q1))
         # rotors: small discs on the joint axes carrying the gear train's reflected inertia
         ri = m.rotor_inertia
         rs = self.rotor_s = pymunk.Body(0.01, ri[0])
@@ -167,11 +174,22 @@ class ArmPhysics:
             pymunk.RotaryLimitJoint(re, fo, -g[1].backlash / 2, g[1].backlash / 2),
             pymunk.RotaryLimitJoint(rp, pl, -g[2].backlash / 2, g[2].backlash / 2),
             # end stops at the joint limits (the shoulder's against the base, the elbow's against the upper arm)
-            pymunk.RotaryLimitJoint(static, up, g[0].lo, g[0].hi),
-            pymunk.RotaryLimitJoint(up, fo, g[1].lo, g[1].hi),
-            pymunk.RotaryLimitJoint(static, pl, g[2].lo, g[2].hi),
         ]
-        for housing, rotor, f in ((static, rs, fr[0]), (up, re, fr[1]), (static, rp, fr[2])):
+        stops = [pymunk.RotaryLimitJoint(static, up, g[0].lo, g[0].hi),
+                 pymunk.RotaryLimitJoint(up, fo, g[1].lo, g[1].hi),
+                 pymunk.RotaryLimitJoint(static, pl, g[2].lo, g[2].hi),
+                 # the pen lift rests on its upper stop whenever the pen is up; stopping its rotor too
+                 # keeps the solver from letting the servo push the lever through the stop
+                 pymunk.RotaryLimitJoint(static, rp, g[2].lo - g[2].backlash / 2, g[2].hi + g[2].backlash / 2)]
+        for stop in stops:
+            # end stops are hard: correct any penetration within a few steps (chipmunk's default is soft)
+            stop.error_bias = 1e-9
+        # (chipmunk only acts once a limit is crossed, so a joint hitting a stop at speed pokes past it
+        # by up to one step of travel, speed x 1 ms; the emulator reports the pot reading at the stop)
+        cons += stops
+        bf = m.bearing_friction_nm
+        for housing, rotor, f in ((static, rs, fr[0]), (up, re, fr[1]), (static, rp, fr[2]),
+                                  (static, up, bf), (up, fo, bf)):  # gear trains, then the output bearings
             fm = pymunk.SimpleMotor(housing, rotor, 0.0)
             fm.max_force = f
             cons.append(fm)
@@ -202,6 +220,7 @@ class ArmPhysics:
         l1, l2 = self.profile.upper_mm, self.profile.fore_mm
         kb = self.mech.brush_stiffness_nm_per_unit
         spring = self.mech.pen_return_spring_nm
+        damp = self.mech.pen_damping_nms
         pen = self.profile.pen_joint
         pmin = math.radians(pen.min_deg)
         z_per_rad = 5.0 / math.radians(pen.max_deg - pen.min_deg)
@@ -240,24 +259,25 @@ class ArmPhysics:
                     t1 = (hi if hi < s1 else s1) if t1 > hi else ((lo if lo > -s1 else -s1) if t1 < lo else t1)
                 st(hre, t1)
                 st(hu, -t1)  # the elbow servo's housing sits on the upper arm
+            wp = gw(hpl)
             if d2:
                 e = goal2 - ap
                 if -db2 < e < db2:
                     t2 = 0.0
                 else:
-                    w = gw(hpl)
+                    w = wp
                     t2 = kp2 * e - kd2 * w
                     hi = s2 * (1.0 - w * iw2)
                     lo = -s2 * (1.0 + w * iw2)
                     t2 = (hi if hi < s2 else s2) if t2 > hi else ((lo if lo > -s2 else -s2) if t2 < lo else t2)
                 st(hrp, t2)
             if ap < contact:  # the brush touches: bristles push the pen lift up, and it may ink
-                st(hpl, spring + kb * (contact - ap) * z_per_rad)
+                st(hpl, spring - damp * wp + kb * (contact - ap) * z_per_rad)
                 space_step(DT)
                 down = True
                 tip_due = on_tip is not None
             else:
-                st(hpl, spring)
+                st(hpl, spring - damp * wp)
                 space_step(DT)
                 tip_due = False
                 if down:

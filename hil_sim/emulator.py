@@ -62,7 +62,7 @@ from .faults import Brownout, CameraFreeze, FaultSet, Overheat, Overload, Stall
 MODES = ("fast", "realtime")
 SETPOINT_PERIOD_S = 0.010  # one stream period of motion per setpoint (fast mode)
 TRANSACTION_S = 0.001  # any other host request costs one control tick (fast mode)
-POLL_ADVANCE_MAX_S = 0.100  # a `moving` poll runs the physics at most this far (fast mode)
+POLL_ADVANCE_MAX_S = 0.050  # a `moving` poll runs the physics at most this far (fast mode; keeps replies prompt)
 IDLE_GRACE_S = 0.050  # wall-clock host silence after which fast mode's clock runs at wall speed
 CHUNK_STEPS = 10  # physics steps between bookkeeping passes (thermal, faults, watchdog, path)
 WATCHDOG_CHECK_S = 0.010
@@ -148,6 +148,8 @@ class Emulator:
         self._next_frame_s = 0.0
         self._last_frame_samples = -1
         self._roles = ("shoulder", "elbow", "pen")
+        self._tick_lo = [deg_to_ticks(j.min_deg) for j in self.profile.joints]
+        self._tick_hi = [deg_to_ticks(j.max_deg) for j in self.profile.joints]
         self._decoder = StreamDecoder()
         self._pending_setpoint: set[int] = set()
         self._timed = list(self.faults.timed)
@@ -260,7 +262,8 @@ class Emulator:
             j = self.profile.joints[i]
             in_pos = abs(self.arm.goal_deg[i] - ang[i]) <= j.servo.deadband_deg + j.servo.backlash_deg + 0.2
             put = dev.set_internal
-            put(sid, "present_position", deg_to_ticks(ang[i]))
+            # the pot reads the end stop, not the solver's one-step overshoot past it (hil_sim/arm.py)
+            put(sid, "present_position", min(max(deg_to_ticks(ang[i]), self._tick_lo[i]), self._tick_hi[i]))
             put(sid, "present_velocity", int(round(vel[i] / 6.0 / 0.229)))
             put(sid, "present_load", max(-1000, min(1000, int(round(load[i] * 1000)))))
             put(sid, "present_pwm", max(-885, min(885, int(round(load[i] * 885)))))

@@ -17,6 +17,7 @@ context manager: `with HilProcess.start("--can", "slcan") as h: ...`.
 
 from __future__ import annotations
 
+import os
 import select
 import signal
 import subprocess
@@ -55,30 +56,32 @@ class HilProcess:
     @classmethod
     def start(cls, *args: str, timeout_s: float = STARTUP_TIMEOUT_S) -> HilProcess:
         cmd = [sys.executable, "-m", "hil_sim.cli", *args]
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1)
+        # unbuffered bytes + os.read: a buffered reader could swallow lines that select() then never reports
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, bufsize=0)
         endpoints: dict[str, str] = {}
         deadline = time.monotonic() + timeout_s
+        buf = b""
         try:
-            while True:
+            while b"ready\n" not in buf:
                 left = deadline - time.monotonic()
                 if left <= 0:
                     raise HilStartError(f"cal-hil {' '.join(args)}: no 'ready' within {timeout_s:.0f} s")
                 r, _, _ = select.select([proc.stdout], [], [], left)
                 if not r:
                     continue
-                line = proc.stdout.readline()
-                if not line:
-                    err = proc.stderr.read() if proc.poll() is not None else ""
-                    raise HilStartError(f"cal-hil {' '.join(args)} exited early: {err.strip()}")
-                line = line.strip()
-                if line == "ready":
-                    break
-                key, sep, value = line.partition(": ")
-                if sep:
-                    endpoints[key] = value
+                chunk = os.read(proc.stdout.fileno(), 4096)
+                if not chunk:
+                    proc.wait(timeout=5)
+                    err = proc.stderr.read().decode(errors="replace").strip()
+                    raise HilStartError(f"cal-hil {' '.join(args)} exited early ({proc.returncode}): {err}")
+                buf += chunk
         except BaseException:
             _terminate(proc)
             raise
+        for line in buf.decode().splitlines():
+            key, sep, value = line.strip().partition(": ")
+            if sep:
+                endpoints[key] = value
         return cls(proc, endpoints, tuple(args))
 
     def stop(self, timeout_s: float = 5.0) -> int:
