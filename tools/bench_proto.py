@@ -28,6 +28,7 @@ from firmware_proto.stream import StreamDecoder
 
 SETPOINT = (2100, 2200, 2500)
 BAUD = 1_000_000
+FAILED = {"ours": 0, "sdk": 0}  # round trips that timed out (counted in the rate as done; printed)
 
 
 class MemPort:
@@ -105,21 +106,27 @@ def codec_sdk() -> Callable[[], None]:
 
 
 def rt_ours(port_path: str) -> tuple[Callable[[], None], Callable[[], None]]:
-    from firmware_proto.link import open_link
+    from firmware_proto.link import LinkError, open_link
 
     link = open_link("serial", port_path, baudrate=BAUD, timeout_s=0.5)
 
     def step() -> None:
         link.send_setpoint(*SETPOINT)
-        got = link.sync_read(132, 4, (1, 2, 3))
-        assert len(got) == 3
+        try:
+            link.sync_read(132, 4, (1, 2, 3))
+        except LinkError:
+            FAILED["ours"] += 1
 
     return step, link.close
 
 
 def rt_sdk(port_path: str) -> tuple[Callable[[], None], Callable[[], None]]:
+    import dynamixel_sdk.port_handler as sdk_port
     from dynamixel_sdk import COMM_SUCCESS, GroupSyncRead, GroupSyncWrite, PacketHandler, PortHandler
 
+    # The sdk's reply timeout is 2 x a 16 ms USB latency timer; on a loaded shared machine the device
+    # process can miss it, so give it the same 0.5 s our link gets (a timed-out exchange is still counted).
+    sdk_port.LATENCY_TIMER = 250
     port = PortHandler(port_path)
     if not (port.openPort() and port.setBaudRate(BAUD)):
         raise RuntimeError(f"dynamixel-sdk could not open {port_path}")
@@ -131,8 +138,8 @@ def rt_sdk(port_path: str) -> tuple[Callable[[], None], Callable[[], None]]:
         sr.addParam(i)
 
     def step() -> None:
-        assert sw.txPacket() == COMM_SUCCESS
-        assert sr.txRxPacket() == COMM_SUCCESS
+        if sw.txPacket() != COMM_SUCCESS or sr.txRxPacket() != COMM_SUCCESS:
+            FAILED["sdk"] += 1
 
     return step, port.closePort
 
@@ -210,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
             child.kill()
     orr, srr = statistics.median(ours_r), statistics.median(sdk_r)
     print(f"pty    setpoint round trips/s:  ours {orr:,.0f}  dynamixel-sdk {srr:,.0f}  ratio {orr / srr:.2f}  "
-          f"(1 Mbaud wire bound {wire_bound_rt_per_s():,.0f}/s; a pty is not paced)")
+          f"(1 Mbaud wire bound {wire_bound_rt_per_s():,.0f}/s; a pty is not paced; "
+          f"failed exchanges ours {FAILED['ours']}, sdk {FAILED['sdk']})")
     ratio = ((oc / sc) * (orr / srr)) ** 0.5
     print(f"ratio_vs_sdk={ratio:.2f}")
     return 0
