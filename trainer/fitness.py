@@ -34,6 +34,10 @@ class FitnessConfig:
     label_combine: str = "mean"
     shape_target: str = "sample"
     eta: float = 1e-8
+    # Options beyond the paper (issue 7); the defaults are the paper's setting.
+    shape_blur_px: float = 0.0  # Gaussian blur sigma of P and P' before psi(P, P'): signal before strokes overlap
+    seq_metric: str = "cosine"  # "cosine" (Eq. 13) or "distance": exp(-mean_i |Q_i - Q'_i|^2 / (2 sigma^2))
+    seq_sigma_px: float = 4.0  # sigma of the "distance" similarity, in paper px (z scaled by 28/5)
 
     def __post_init__(self) -> None:
         if self.name not in FITNESS_NAMES:
@@ -46,6 +50,10 @@ class FitnessConfig:
             raise ValueError(f"shape_target must be 'sample' or 'mean', got {self.shape_target!r}")
         if not self.eta > 0:
             raise ValueError(f"eta must be > 0, got {self.eta}")
+        if self.seq_metric not in ("cosine", "distance"):
+            raise ValueError(f"seq_metric must be 'cosine' or 'distance', got {self.seq_metric!r}")
+        if not (self.shape_blur_px >= 0 and self.seq_sigma_px > 0):
+            raise ValueError("shape_blur_px must be >= 0 and seq_sigma_px > 0")
         if not 0.0 <= self.lam <= 1.0:
             raise ValueError(f"lam must be in [0, 1], got {self.lam}")
 
@@ -71,6 +79,8 @@ def similarities(image: torch.Tensor, target: torch.Tensor, traj: torch.Tensor, 
     if labels.dim() != 3 or labels.shape[1:] != traj.shape[-2:]:
         raise ValueError(f"labels must be [L, {traj.shape[-2]}, 3] to match the trajectory, got {tuple(labels.shape)}")
     # psi(P, P') with the norms taken on the un-broadcast tensors (the target is shared by many images)
+    if cfg.shape_blur_px > 0:
+        image, target = _blurred(image, cfg.shape_blur_px), _blurred(target, cfg.shape_blur_px)
     dot = (image * target).sum(-1)
     shape = dot / (image.norm(dim=-1) * target.norm(dim=-1) + cfg.eta)
     lead = traj.shape[:-2]
@@ -78,13 +88,35 @@ def similarities(image: torch.Tensor, target: torch.Tensor, traj: torch.Tensor, 
     ql = labels.reshape(labels.shape[0], -1)  # [L, 3k]
     m = (traj - traj.mean(-2, keepdim=True)).reshape(*lead, 1, -1)
     ml = (labels - labels.mean(1, keepdim=True)).reshape(labels.shape[0], -1)
-    seq = cosine(q, ql, cfg.eta)  # [..., L]
-    cen = cosine(m, ml, cfg.eta)
+    if cfg.seq_metric == "distance":
+        seq = _distance_similarity(traj, labels, cfg.seq_sigma_px)
+        cen = _distance_similarity(traj - traj.mean(-2, keepdim=True), labels - labels.mean(1, keepdim=True),
+                                   cfg.seq_sigma_px)
+    else:
+        seq = cosine(q, ql, cfg.eta)  # [..., L]
+        cen = cosine(m, ml, cfg.eta)
     if cfg.label_combine == "mean":
         seq, cen = seq.mean(-1), cen.mean(-1)
     else:
         seq, cen = seq.max(-1).values, cen.max(-1).values
     return Similarities(shape, seq, cen)
+
+
+_PX_PER_UNIT = torch.tensor([1.0, 1.0, 28.0 / 5.0])  # z (0..5) on the scale of x, y (0..28)
+
+
+def _distance_similarity(traj: torch.Tensor, labels: torch.Tensor, sigma_px: float) -> torch.Tensor:
+    """exp(-mean_i |Q_i - Q'_i|^2 / (2 sigma^2)) per label: [..., L]. Unlike the uncentred cosine of
+    all-positive coordinates (~0.98 for almost anything) it is not saturated and not scale-invariant."""
+    d = (traj[..., None, :, :] - labels) * _PX_PER_UNIT.to(traj)  # [..., L, k, 3]
+    return torch.exp(-(d * d).sum(-1).mean(-1) / (2 * sigma_px * sigma_px))
+
+
+def _blurred(img: torch.Tensor, sigma: float) -> torch.Tensor:
+    from .writer import blur
+
+    lead = img.shape[:-1]
+    return blur(img.reshape(-1, 28, 28), sigma).reshape(*lead, 784)
 
 
 def eq14(s: Similarities, cfg: FitnessConfig) -> torch.Tensor:
