@@ -148,6 +148,7 @@ def test_sniff_can_writes_python_can_logs_that_decode_and_replay(emu, tmp_path, 
     assert rc == 0, err
     assert "REG_READ_REQ (node 1)" in out and "model_number [0, 2 B]" in out
     assert "REG_WRITE_RESP" in out and "error: ok" in out
+    assert "0 CRC errors, 0 other corrupt, 0 garbage bytes" in out  # slcan commands and acks are not corruption
     msgs = list(can.LogReader(str(log)))
     db = _db()
     names = [db.get_message_by_frame_id(m.arbitration_id).name for m in msgs]

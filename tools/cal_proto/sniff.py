@@ -356,8 +356,9 @@ class Sniffer:
     def _emit(self, events: list[Event]) -> None:
         for ev in events:
             d = ev.direction or "host"
-            if ev.packet is not None or ev.can_msg is not None:
-                self.counts[d] += 1
+            if ev.ok:
+                if ev.packet is not None or ev.can_msg is not None:  # not slcan commands and acks
+                    self.counts[d] += 1
             elif ev.kind == "garbage":
                 self.bad["garbage_bytes"] += len(ev.raw)
             elif ev.kind == "bad_crc":
