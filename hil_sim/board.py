@@ -48,6 +48,8 @@ class Whiteboard:
         self._pending: list[tuple[int, int, int, int, int]] = []
         self._last: tuple[float, float, int] | None = None  # last emitted point (px) and thickness
         self._tail: tuple[float, float] | None = None  # newest sample not yet emitted
+        self._dir: tuple[float, float] | None = None  # unit direction of the open segment
+        self._along = 0.0  # furthest progress along it
         self.inked_samples = 0
         self.max_inked_z = -1.0  # highest brush height at which ink was laid (checker invariant)
 
@@ -68,9 +70,10 @@ class Whiteboard:
     def sample(self, x_mm: float, y_mm: float, z: float) -> None:
         """One simulated tip sample with the brush at height z (called only while it touches).
 
-        Consecutive samples are merged into one straight segment while the path stays within
-        CHORD_TOL_PX of the chord (and the width holds): a thick anti-aliased cv2.line costs about
-        the same whatever its length, so few long segments are what keeps inking cheap.
+        Consecutive samples are merged into one straight segment while every one of them stays within
+        CHORD_TOL_PX of the segment's line and moves forward along it (and the width holds): a thick
+        anti-aliased cv2.line costs about the same whatever its length, so few long segments are what
+        keeps inking cheap, and checking each sample against the same line bounds the error.
         """
         if z >= self._contact:
             self.lift()
@@ -87,21 +90,30 @@ class Whiteboard:
             self._pending.append((int(c * _ONE), int(r * _ONE), int(c * _ONE), int(r * _ONE), th))
             self._last = (c, r, th)
             self._tail = None
+            self._dir = None
             return
         lc, lr, lth = last
         dc, dr = c - lc, r - lr
-        d2 = dc * dc + dr * dr
-        if th == lth and d2 < MIN_STEP_PX * MIN_STEP_PX:
-            if self._tail is None:
-                self._tail = (c, r)
-            return
-        tail = self._tail
-        if tail is not None and th == lth and d2 < MAX_SEGMENT_PX * MAX_SEGMENT_PX:
-            # distance of the previous sample from the chord last -> this sample
-            cross = (tail[0] - lc) * dr - (tail[1] - lr) * dc
-            if cross * cross <= CHORD_TOL_PX * CHORD_TOL_PX * d2:
+        if th == lth:
+            u = self._dir
+            if u is None:
+                d2 = dc * dc + dr * dr
+                if d2 < MIN_STEP_PX * MIN_STEP_PX:
+                    self._tail = (c, r)
+                    return
+                d = d2 ** 0.5
+                self._dir = (dc / d, dr / d)
+                self._along = d
                 self._tail = (c, r)
                 return
+            along = dc * u[0] + dr * u[1]
+            off = dc * u[1] - dr * u[0]
+            if -CHORD_TOL_PX <= off <= CHORD_TOL_PX and self._along - CHORD_TOL_PX <= along <= MAX_SEGMENT_PX:
+                if along > self._along:
+                    self._along = along
+                self._tail = (c, r)
+                return
+        tail = self._tail
         if tail is not None:  # close the segment at the previous sample, then carry on from there
             tc, tr_ = tail
             self._pending.append((int(lc * _ONE), int(lr * _ONE), int(tc * _ONE), int(tr_ * _ONE), lth))
@@ -109,6 +121,7 @@ class Whiteboard:
         self._pending.append((int(lc * _ONE), int(lr * _ONE), int(c * _ONE), int(r * _ONE), th))
         self._last = (c, r, th)
         self._tail = None
+        self._dir = None
         if len(self._pending) > 512:
             self.flush()
 
@@ -130,6 +143,7 @@ class Whiteboard:
             pend.append((int(lc * _ONE), int(lr * _ONE), int(c * _ONE), int(r * _ONE), lth))
             self._last = (c, r, lth)
             self._tail = None
+            self._dir = None
         ink = self.ink
         for c0, r0, c1, r1, th in pend:
             # colour 255 alpha-blends monotonically: overlapping strokes only ever add coverage
