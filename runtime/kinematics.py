@@ -177,6 +177,82 @@ def paper_to_joints(g: ArmGeometry, box: WritingBox, x, y, z) -> np.ndarray:
     return np.stack([q1, q2, qp], axis=-1)
 
 
+_DEG = 180.0 / math.pi
+
+
+def line_to_joints(g: ArmGeometry, box: WritingBox, p0: tuple[float, float], p1: tuple[float, float],
+                   f: np.ndarray, pen_deg_: float) -> np.ndarray:
+    """Checked joint degrees [n, 3] of the points p0 + f * (p1 - p0), f in [0, 1] (paper units), pen fixed.
+
+    The same closed form as `inverse` + `check_limits`, fused for one straight segment, because the
+    per-step host overhead is dominated by numpy's per-call cost on these ~30-element arrays
+    (tools/bench_runtime.py). Reach and elbow limits are checked exactly with scalars: along a line
+    the squared distance to the shoulder is a convex quadratic, so its extremes are an endpoint or the
+    foot of the perpendicular, and the elbow angle is monotone in that distance. The shoulder angle
+    has no such structure and is checked on every waypoint.
+    """
+    s = box.mm_per_unit
+    cx, cy = box.center_mm
+    half = PAPER_SIZE / 2
+    l1, l2 = g.upper_mm, g.fore_mm
+    ax, ay = cx + (p0[0] - half) * s, cy - (p0[1] - half) * s
+    dx, dy = (p1[0] - p0[0]) * s, -(p1[1] - p0[1]) * s
+    dd = dx * dx + dy * dy
+    fs = min(max(-(ax * dx + ay * dy) / dd, 0.0), 1.0) if dd > 0 else 0.0
+    r2s = [(ax + u * dx) ** 2 + (ay + u * dy) ** 2 for u in (0.0, 1.0, fs)]
+    k2, k0 = 1.0 / (2.0 * l1 * l2), (l1 * l1 + l2 * l2) / (2.0 * l1 * l2)
+    c_lo, c_hi = min(r2s) * k2 - k0, max(r2s) * k2 - k0
+    if c_lo < -1.0 - _REACH_TOL_MM or c_hi > 1.0 + _REACH_TOL_MM:
+        u = np.array([0.0, 1.0, fs])
+        inverse(g, ax + u * dx, ay + u * dy)  # raises UnreachableError naming the point
+    sign = g.branch_sign
+    for c in (c_lo, c_hi):  # elbow extremes (monotone in r)
+        e = sign * math.degrees(math.acos(min(max(c, -1.0), 1.0)))
+        if not g.elbow.min_deg <= e <= g.elbow.max_deg:
+            raise JointLimitError(f"elbow would need {e:.2f} deg (limits {g.elbow.min_deg:g}..{g.elbow.max_deg:g})")
+    if not g.pen.min_deg <= pen_deg_ <= g.pen.max_deg:
+        raise JointLimitError(f"pen would need {pen_deg_:.2f} deg (limits {g.pen.min_deg:g}..{g.pen.max_deg:g})")
+    # Law of cosines on r = |P|: q2 = +-acos(c2), q1 = atan2(P) -+ acos((r^2 + l1^2 - l2^2) / (2 l1 r)).
+    # P as one complex array: one multiply-add gives both coordinates, abs() gives r.
+    P = f * complex(dx, dy)
+    P += complex(ax, ay)
+    r = np.abs(P)
+    out = np.empty((3, len(f)))
+    r2 = r * r
+    c2 = np.multiply(r2, k2, out=out[1])
+    c2 -= k0
+    near = c_lo < -1.0 + 1e-9 or c_hi > 1.0 - 1e-9
+    if near:
+        np.clip(c2, -1.0, 1.0, out=c2)
+    np.arccos(c2, out=c2)
+    r2 += l1 * l1 - l2 * l2
+    r2 /= r
+    r2 *= 1.0 / (2.0 * l1)
+    if near:
+        np.clip(r2, -1.0, 1.0, out=r2)
+    beta = np.arccos(r2, out=r2)
+    q1 = np.arctan2(P.imag, P.real, out=out[0])
+    if sign > 0:
+        q1 -= beta
+    else:
+        q1 += beta
+        out[1] *= -1.0
+    out[:2] *= _DEG
+    out[2] = pen_deg_
+    sh = out[0]
+    lo, hi = sh.min(), sh.max()
+    s_lo = g.shoulder.min_deg
+    if lo < s_lo or hi >= s_lo + 360.0:  # wrap into [min, min + 360) as `inverse` does
+        sh -= s_lo
+        sh %= 360.0
+        sh += s_lo
+        lo, hi = sh.min(), sh.max()
+    if not (lo >= g.shoulder.min_deg and hi <= g.shoulder.max_deg):  # also catches NaN
+        check_limits(g, sh, out[1], out[2])
+        raise JointLimitError("shoulder angle is not finite")
+    return out.T
+
+
 def box_fits(g: ArmGeometry, box: WritingBox, samples: int = 29) -> str | None:
     """None if every point of the writing box (edges and a grid inside) has a pose within limits;
     otherwise the reason it does not fit. Joint limits are not convex in board space, so a grid

@@ -133,7 +133,7 @@ class SimulatedExecutor:
         return self._joints
 
     def execute(self, motion: Motion) -> dict:
-        end = motion.paper[-1]
+        end = motion.end
         if motion.kind == "segment" and self._paper is not None:
             self.canvas.add_segment(self._paper[:2], end[:2], float(end[2]))
         self._paper = end.copy()

@@ -9,7 +9,8 @@ with the arm still at a safe pose.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -24,28 +25,52 @@ PEN_SPEED_DEG_S = 300.0  # what we allow the pen-lift servo (SG90: ~600 deg/s un
 PEN_UP_Z = Z_MAX
 
 
-@dataclass(frozen=True)
+@dataclass
 class Motion:
     """What the executor streams for one move; every row is already IK'd and inside the limits."""
 
     kind: str  # "pen" (pen height change in place), "place" (pen-up move to Q_1), "segment" (inked/air line)
     point_index: int  # index of the trajectory point this move ends at (0-based)
-    paper: np.ndarray  # [n, 3] waypoints in paper units (x, y, z)
     joints_deg: np.ndarray  # [n, 3] shoulder, elbow, pen degrees
     ticks: np.ndarray  # [n, 3] int servo ticks
     duration_s: float
+    end: np.ndarray  # [3] paper point (x, y, z) the move ends at
+    _paper: np.ndarray | Callable[[], np.ndarray] = field(repr=False, default=None)
+
+    @property
+    def paper(self) -> np.ndarray:
+        """[n, 3] waypoints in paper units (computed on first use: the loop itself only needs `end`)."""
+        if callable(self._paper):
+            self._paper = self._paper()
+        return self._paper
 
     @property
     def setpoints(self) -> int:
         return len(self.ticks)
 
 
+_GRIDS: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _grid(period: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sample times j * period (j = 1..) and their squares, cached: most of a profile is a slice of them."""
+    t, t2 = _GRIDS.get(period, (None, None))
+    if t is None or len(t) < n:
+        m = max(n, 1024)
+        t = np.arange(1, m + 1, dtype=np.float64) * period
+        t2 = t * t
+        _GRIDS[period] = (t, t2)
+    return t, t2
+
+
 def trapezoid(length: float, v_max: float, a_max: float, period: float = STREAM_PERIOD_S) -> np.ndarray:
     """Arc-length fractions (0, 1] sampled every `period` along a trapezoid (or triangle) speed profile.
 
-    The last sample is exactly 1.0, so the final setpoint is the target itself.
+    Samples sit exactly one stream period apart and the last one is the target itself (1.0), so the
+    arm is never asked to move faster than planned: a profile is stretched to whole periods, not
+    squeezed into them.
     """
-    if length <= 0.0:
+    if length <= 1e-9:  # nothing to move (and 1 / length would overflow)
         return np.ones(1)
     if length >= v_max * v_max / a_max:
         t_acc = v_max / a_max
@@ -56,12 +81,23 @@ def trapezoid(length: float, v_max: float, a_max: float, period: float = STREAM_
         t_tot = 2 * t_acc
         v_top = a_max * t_acc
     n = max(1, math.ceil(t_tot / period - 1e-9))
-    t = np.arange(1, n + 1, dtype=np.float64) * (t_tot / n)
-    s = np.where(t < t_acc, 0.5 * a_max * t * t,
-                 np.where(t <= t_tot - t_acc, 0.5 * a_max * t_acc * t_acc + v_top * (t - t_acc),
-                          length - 0.5 * a_max * (t_tot - t) ** 2))
-    s[-1] = length
-    return s / length
+    t, t2 = _grid(period, n)
+    # sample j (time (j+1) * period) is accelerating while t <= t_acc, cruising while t <= t_tot - t_acc
+    i1 = min(n - 1, int(t_acc / period + 1e-12))
+    i2 = max(i1, min(n - 1, int((t_tot - t_acc) / period + 1e-12)))
+    s = np.empty(n)
+    k = 0.5 * a_max / length
+    np.multiply(t2[:i1], k, out=s[:i1])
+    if i2 > i1:
+        np.multiply(t[i1:i2], v_top / length, out=s[i1:i2])
+        s[i1:i2] += (0.5 * a_max * t_acc * t_acc - v_top * t_acc) / length
+    if n - 1 > i2:
+        d = np.subtract(t_tot, t[i2:n - 1], out=s[i2:n - 1])
+        d *= d
+        d *= -k
+        d += 1.0
+    s[-1] = 1.0
+    return s
 
 
 class Planner:
@@ -72,20 +108,39 @@ class Planner:
         self.geom, self.box = geom, box
         self.speed, self.accel, self.period = speed_mm_s, accel_mm_s2, period_s
 
-    def _motion(self, kind: str, idx: int, paper: np.ndarray, joints: np.ndarray) -> Motion:
-        return Motion(kind, idx, paper, joints, K.deg_to_ticks(joints), len(joints) * self.period)
+    def _motion(self, kind: str, idx: int, paper, joints: np.ndarray, end: np.ndarray | None = None) -> Motion:
+        ticks = joints * K.TICKS_PER_DEG
+        ticks += K.TICK_CENTER
+        if end is None:
+            end = paper[-1].copy()
+        return Motion(kind, idx, joints, np.rint(ticks, out=ticks).astype(np.int64), len(joints) * self.period, end,
+                      paper)
 
     def pen_move(self, at_joints: np.ndarray, at_paper: np.ndarray, z: float, idx: int) -> Motion:
-        """Change the pen height in place: a short joint ramp of the pen servo only."""
-        target = float(K.pen_deg(self.geom, z))
+        """Change the pen height in place: a short ramp of the pen servo only. The shoulder and elbow
+        keep their (already checked) angles, and a ramp between two in-limit pen angles stays in limits,
+        so only the target needs checking."""
+        g = self.geom.pen
+        target = g.min_deg + min(max(z, 0.0), Z_MAX) / Z_MAX * (g.max_deg - g.min_deg)
+        if not g.min_deg <= target <= g.max_deg:
+            raise K.JointLimitError(f"pen would need {target:.2f} deg (limits {g.min_deg:g}..{g.max_deg:g})")
         start = float(at_joints[2])
         n = max(1, math.ceil(abs(target - start) / (PEN_SPEED_DEG_S * self.period)))
-        f = np.arange(1, n + 1) / n
-        joints = np.repeat(at_joints[None, :2], n, axis=0)
-        joints = np.column_stack([joints, start + f * (target - start)])
-        K.check_limits(self.geom, joints[:, 0], joints[:, 1], joints[:, 2])
-        paper = np.column_stack([np.repeat(at_paper[None, :2], n, axis=0), np.full(n, z)])
-        return self._motion("pen", idx, paper, joints)
+        j0, j1 = float(at_joints[0]), float(at_joints[1])
+        end = np.array((float(at_paper[0]), float(at_paper[1]), z))
+        kt, c = K.TICKS_PER_DEG, K.TICK_CENTER
+        if n == 1:  # the common case inside a digit: a small height change, one setpoint
+            return Motion("pen", idx, np.array(((j0, j1, target),)),
+                          np.array(((round(c + j0 * kt), round(c + j1 * kt), round(c + target * kt)),), np.int64),
+                          self.period, end, lambda: end[None, :].copy())
+        joints = np.empty((n, 3))
+        joints[:, 0] = j0
+        joints[:, 1] = j1
+        t, _ = _grid(1.0, n)
+        np.multiply(t[:n], (target - start) / n, out=joints[:, 2])
+        joints[:, 2] += start
+        joints[-1, 2] = target
+        return self._motion("pen", idx, lambda: np.tile(end, (n, 1)), joints, end)
 
     def joint_move(self, from_joints: np.ndarray, target: np.ndarray, idx: int, kind: str = "joint") -> Motion:
         """Move interpolated in joint space with the pen held at the target's pen angle. A joint-space line
@@ -112,14 +167,17 @@ class Planner:
 
     def segment(self, p0: np.ndarray, p1: np.ndarray, idx: int) -> Motion:
         """Cartesian-straight line p0 -> p1 at height p1.z (paper units), every waypoint IK'd and checked."""
-        mm = self.box.mm_per_unit
-        length_mm = math.hypot(p1[0] - p0[0], p1[1] - p0[1]) * mm
+        x0, y0, x1, y1, z = float(p0[0]), float(p0[1]), float(p1[0]), float(p1[1]), float(p1[2])
+        length_mm = math.hypot(x1 - x0, y1 - y0) * self.box.mm_per_unit
         f = trapezoid(length_mm, self.speed, self.accel, self.period)
-        x = p0[0] + f * (p1[0] - p0[0])
-        y = p0[1] + f * (p1[1] - p0[1])
-        joints = K.paper_to_joints(self.geom, self.box, x, y, float(p1[2]))
-        paper = np.column_stack([x, y, np.full(len(f), float(p1[2]))])
-        return self._motion("segment", idx, paper, joints)
+        g = self.geom.pen
+        pen = g.min_deg + min(max(z, 0.0), Z_MAX) / Z_MAX * (g.max_deg - g.min_deg)
+        joints = K.line_to_joints(self.geom, self.box, (x0, y0), (x1, y1), f, pen)
+
+        def paper() -> np.ndarray:
+            return np.column_stack([x0 + f * (x1 - x0), y0 + f * (y1 - y0), np.full(len(f), z)])
+
+        return self._motion("segment", idx, paper, joints, np.array((x1, y1, z)))
 
     def step(self, prev_point: np.ndarray | None, point: np.ndarray, idx: int, current_joints: np.ndarray,
              current_paper: np.ndarray | None) -> list[Motion]:
@@ -136,6 +194,7 @@ class Planner:
         return [pen, self.segment(prev_point, point, idx)]
 
 
-def clip_to_box(q: np.ndarray) -> np.ndarray:
+def clip_to_box(q) -> tuple[float, float, float]:
     """Keep a sampled point inside the paper box (x, y in 0..28, z in 0..5)."""
-    return np.array([min(max(q[0], 0.0), 28.0), min(max(q[1], 0.0), 28.0), min(max(q[2], 0.0), Z_MAX)])
+    x, y, z = q
+    return (min(max(float(x), 0.0), 28.0), min(max(float(y), 0.0), 28.0), min(max(float(z), 0.0), Z_MAX))

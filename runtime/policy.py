@@ -112,6 +112,8 @@ class Policy:
         self._check_io()
         self._T = np.asarray(self.info.T, dtype=np.float64)
         self._ps = self.info.point_std.astype(np.float64)
+        self._ps_list = self._ps.tolist()
+        self._T_list = self._T.tolist()
         self._h0m = self.info.h0_mean
         self._h0s = self.info.h0_std
         self._outputs = ["mean", "h_out"]
@@ -141,10 +143,12 @@ class Policy:
         mean, h_out = self.session.run(self._outputs, {"image": x, "h": h})
         return mean[0], h_out
 
-    def sample_point(self, mean: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def sample_point(self, mean: np.ndarray, rng: np.random.Generator) -> tuple[float, float, float]:
         """Q = T * clip(N(mean, point_std), 0, 1) in paper units (x, y in 0..28, z in 0..5)."""
-        u = mean + self._ps * rng.standard_normal(3)
-        return self._T * np.clip(u, 0.0, 1.0)
+        n = rng.standard_normal(3).tolist()  # three scalars: Python floats beat numpy's per-call overhead
+        m, ps, T = mean.tolist(), self._ps_list, self._T_list
+        return (T[0] * min(max(m[0] + ps[0] * n[0], 0.0), 1.0), T[1] * min(max(m[1] + ps[1] * n[1], 0.0), 1.0),
+                T[2] * min(max(m[2] + ps[2] * n[2], 0.0), 1.0))
 
 
 def load_policy(models_dir: str | Path, digit: int) -> Policy:

@@ -1,0 +1,194 @@
+"""Runtime benchmarks, as ratios against baselines measured in the same run (issue 6, "Performance").
+
+1. Per-step host overhead (sampling + clip + IK + planning of one step) vs a bare
+   `InferenceSession.run` of the same model: goal <= 2x.
+2. Trajectory generation of a whole digit without arm motion (ONNX + sampling + planning + the
+   coverage renderer as W(.)) vs the paper's 0.57 s: goal <= 1/100.
+3. Setpoints per second streamed back to back to `cal-hil --fast`, over a pty (serial, 1 Mbaud
+   configured; a pty does not pace bytes, so the 1 Mbaud wire bound is printed beside it) and over
+   slcan on a pty; each count is confirmed by the device's setpoints_accepted counter. Goal >= 1 kHz serial.
+
+Last line: `overhead_ratio=X generation_vs_paper=Y serial_setpoints_per_s=Z`.
+Run: `python -m tools.bench_runtime [--models DIR] [--quick]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from firmware_proto.link import open_link
+from firmware_proto.profile import load_profile
+from runtime.arm import device_info_from_profile
+from runtime.digits import DIGITS
+from runtime.loop import SampleRecord, SimulatedExecutor, write_sample
+from runtime.planner import Planner, clip_to_box
+from runtime.policy import DEFAULT_MODELS_DIR, load_policy
+
+PAPER_GENERATION_S = 0.57
+SYNC_WRITE_FRAME_BYTES = 29  # SYNC WRITE of 4-byte goal positions to 3 ids, Protocol 2.0 (no stuffing)
+
+
+def bench_step_overhead(models: Path, reps: int) -> tuple[float, float]:
+    """(bare run us, host overhead us): medians over every step of `reps` rollouts of each digit.
+
+    Measured inside real rollouts (the renderer standing in for the camera), each step timing the
+    bare `InferenceSession.run` on that step's inputs and then the host work of the same step:
+    sampling, clip to the box, planning (IK + limit checks of every waypoint, ticks). Interleaving
+    the two keeps them under the same machine load.
+    """
+    info = device_info_from_profile(load_profile())
+    planner = Planner(info.geom, info.box)
+    home = np.array(info.home_deg)
+    outs = ["mean", "h_out"]
+    bare, host = [], []
+    clock = time.perf_counter
+    for d in DIGITS:
+        pol = load_policy(models, d)
+        sess = pol.session
+        ex = SimulatedExecutor(info.geom, info.pen, home)
+        for r in range(reps):
+            rng = np.random.default_rng(r)
+            ex.reset(home)
+            h = pol.initial_hidden(rng)
+            img = np.zeros((1, 784), np.float32)
+            prev = None
+            for i in range(pol.k):
+                feeds = {"image": img, "h": h}
+                t0 = clock()
+                mean, h = sess.run(outs, feeds)
+                t1 = clock()
+                q = clip_to_box(pol.sample_point(mean[0], rng))
+                motions = planner.step(prev, q, i, ex.joints(), prev)
+                t2 = clock()
+                for m in motions:
+                    ex.execute(m)
+                img = ex.observe().image.reshape(1, 784)
+                prev = q
+                if r:  # the first rollout of a model warms its caches
+                    bare.append(t1 - t0)
+                    host.append(t2 - t1)
+    return float(np.median(bare) * 1e6), float(np.median(host) * 1e6)
+
+
+def bench_generation(models: Path, reps: int) -> dict[int, float]:
+    """Median seconds to generate each digit's whole trajectory with the renderer as the camera."""
+    info = device_info_from_profile(load_profile())
+    planner = Planner(info.geom, info.box)
+    home = np.array(info.home_deg)
+    out = {}
+    for d in DIGITS:
+        pol = load_policy(models, d)
+        ex = SimulatedExecutor(info.geom, info.pen, home)
+        ts = []
+        for r in range(reps + 1):
+            ex.reset(home)
+            t0 = time.perf_counter()
+            write_sample(pol, planner, ex, info.pen, np.random.default_rng(r), SampleRecord(d, 0, r, pol.k))
+            ts.append(time.perf_counter() - t0)
+        out[d] = float(np.median(ts[1:]))  # the first run warms caches
+    return out
+
+
+class _Hil:
+    """A `cal-hil` subprocess; endpoint lines are read by a thread (readline and select do not mix)."""
+
+    def __init__(self, *args: str) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "hil_sim.cli", "--fast", *args], stdout=subprocess.PIPE,
+                                     stderr=subprocess.DEVNULL, text=True)
+        q: queue.Queue[str | None] = queue.Queue()
+        threading.Thread(target=lambda: ([q.put(ln.strip()) for ln in self.proc.stdout], q.put(None)),
+                         daemon=True).start()
+        self.endpoints: dict[str, str] = {}
+        while True:
+            line = q.get(timeout=60)
+            if line is None:
+                raise RuntimeError("cal-hil exited before 'ready'")
+            if line == "ready":
+                break
+            k, _, v = line.partition(": ")
+            self.endpoints[k] = v
+
+    def stop(self) -> None:
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def _setpoints(n: int) -> list[tuple[int, int, int]]:
+    """A small circle in the middle of the box, in ticks (every one inside the joint limits)."""
+    info = device_info_from_profile(load_profile())
+    from runtime.kinematics import deg_to_ticks, paper_to_joints
+
+    t = np.linspace(0, 2 * np.pi, n)
+    q = paper_to_joints(info.geom, info.box, 14 + 4 * np.cos(t), 14 + 4 * np.sin(t), 2.0)
+    return [tuple(int(v) for v in row) for row in deg_to_ticks(q)]
+
+
+def bench_stream(backend: str, n: int) -> float:
+    """Setpoints/s to cal-hil --fast, confirmed by the device's accepted-setpoint counter."""
+    hil = _Hil("--serial", "pty" if backend == "serial" else "none", "--can", "slcan" if backend == "can" else "none",
+               "--no-camera")
+    try:
+        if backend == "serial":
+            link = open_link("serial", hil.endpoints["serial"], timeout_s=0.5)
+        else:
+            link = open_link("can", hil.endpoints["can-slcan"] + "@1000000", interface="slcan", timeout_s=0.5)
+        with link:
+            for sid in (1, 2, 3):
+                link.write_field(sid, "torque_enable", 1)
+            rows = _setpoints(n)
+            before = int(link.read_field(200, "setpoints_accepted"))
+            t0 = time.perf_counter()
+            link.stream_setpoints(rows, 0.0)
+            after = int(link.read_field(200, "setpoints_accepted"))  # a round trip: everything before it is in
+            dt = time.perf_counter() - t0
+        accepted = (after - before) // 3 if backend == "serial" else after - before
+        if accepted < n:
+            print(f"  warning: {backend}: device accepted {accepted} of {n} setpoints", file=sys.stderr)
+        return accepted / dt
+    finally:
+        hil.stop()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="bench_runtime", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--models", type=Path, default=DEFAULT_MODELS_DIR)
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions")
+    a = ap.parse_args(argv)
+    bare, host = bench_step_overhead(a.models, 6 if a.quick else 40)
+    ratio = host / bare
+    print(f"per step: bare InferenceSession.run {bare:.1f} us, host overhead (sample + IK + plan) {host:.1f} us "
+          f"-> ratio {ratio:.2f} (goal <= 2)")
+    gen = bench_generation(a.models, 5 if a.quick else 20)
+    worst = max(gen.values())
+    med = float(np.median(list(gen.values())))
+    print("generation per digit (ms): " + " ".join(f"{d}:{t * 1000:.2f}" for d, t in gen.items()))
+    print(f"generation: median {med * 1000:.2f} ms, worst {worst * 1000:.2f} ms vs paper {PAPER_GENERATION_S} s "
+          f"-> {worst / PAPER_GENERATION_S:.4f} (goal <= 0.01)")
+    ns = 1000 if a.quick else 4000
+    ser = bench_stream("serial", ns)
+    wire = 1_000_000 / (10 * SYNC_WRITE_FRAME_BYTES)
+    print(f"serial (pty, cal-hil --fast): {ser:.0f} setpoints/s; a real 1 Mbaud wire carries at most {wire:.0f}/s "
+          f"({SYNC_WRITE_FRAME_BYTES}-byte SYNC WRITE, 8N1) (goal >= 1000)")
+    can_rate = bench_stream("can", ns // 4)
+    print(f"can (slcan on a pty, cal-hil --fast): {can_rate:.0f} setpoints/s")
+    print(f"overhead_ratio={ratio:.3f} generation_vs_paper={worst / PAPER_GENERATION_S:.5f} "
+          f"serial_setpoints_per_s={ser:.0f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
