@@ -140,7 +140,9 @@ def _log(msg: str) -> None:
 
 
 def _context(mode: str, info: DeviceInfo, pol: Policy, a: argparse.Namespace, extra: dict | None = None) -> dict:
-    return {"mode": mode, "model": {"path": str(pol.path), "fitness": pol.info.fitness, "versions": pol.info.versions},
+    model = {"path": str(pol.path), "fitness": pol.info.fitness, "versions": pol.info.versions,
+             "preset": pol.info.raw.get("preset")}
+    return {"mode": mode, "model": model,
             "device": info.as_json(), "speed_mm_s": a.speed, **(extra or {})}
 
 
