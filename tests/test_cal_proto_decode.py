@@ -96,6 +96,23 @@ def test_alert_bit_and_bridge_status_word_spelled_out(capsys):
     assert "status_word [180, 2 B] = 0x0049 (READY, ESTOP, LIMIT_REJECT)" in out
 
 
+def test_fast_sync_read_reply_is_split_per_device():
+    from firmware_proto.device import ControlTableDevice
+    from firmware_proto.packet import FastSyncRead
+    from firmware_proto.profile import load_profile
+
+    dev = ControlTableDevice(load_profile())
+    for i, ticks in ((1, 1000), (2, 2000), (3, 3000)):
+        dev.set_internal(i, "present_position", ticks)
+    req = encode(FastSyncRead(132, 4, (1, 2, 3)))
+    events = decode_bytes(req + dev.feed(req))  # the device's real combined reply
+    assert [e.kind for e in events] == ["packet", "packet"]
+    text = events[1].text()
+    assert events[1].headline.startswith("STATUS (fast sync read) 3 devices, 4 B at 132")
+    for i, ticks in ((1, 1000), (2, 2000), (3, 3000)):
+        assert f"id {i} " in text and f"present_position [132, 4 B] = {ticks} ticks" in text
+
+
 def test_dynamixel_sdk_write_decodes_to_the_field_it_meant():
     """dynamixel-sdk (the independent peer) writes goal position 2560 to id 2 over a real pty; we decode its bytes."""
     from dynamixel_sdk import PacketHandler, PortHandler

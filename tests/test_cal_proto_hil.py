@@ -134,7 +134,7 @@ def test_sniff_serial_with_dynamixel_sdk_as_the_host_then_replay(emu, tmp_path, 
     assert "the device sent 4 replies (recorded: 4)" in out and "match the recording: {0: 3, 6: 1}" in out
 
 
-@pytest.mark.parametrize("suffix", [".log", ".blf"])
+@pytest.mark.parametrize("suffix", [".log", ".blf", ".jsonl"])
 def test_sniff_can_writes_python_can_logs_that_decode_and_replay(emu, tmp_path, capsys, suffix):
     log = tmp_path / f"bus{suffix}"
     sn = SniffProcess("--can", "--host-side", str(tmp_path / "canarm"), "--device", emu.can_slcan,
@@ -149,6 +149,12 @@ def test_sniff_can_writes_python_can_logs_that_decode_and_replay(emu, tmp_path, 
     assert "REG_READ_REQ (node 1)" in out and "model_number [0, 2 B]" in out
     assert "REG_WRITE_RESP" in out and "error: ok" in out
     assert "0 CRC errors, 0 other corrupt, 0 garbage bytes" in out  # slcan commands and acks are not corruption
+    if suffix == ".jsonl":  # raw slcan bytes: replayed into the adapter's port as they were
+        rc, out, _ = run(capsys, "decode", "--file", str(log))
+        assert rc == 0 and "REG_READ_RESP" in out and "model_number [0, 2 B] = 1060" in out
+        rc, out, _ = run(capsys, "replay", str(log), "--port", emu.can_slcan, "--speed", "4")
+        assert rc == 0 and "match the recording" in out and "the device sent 2 replies (recorded: 2)" in out
+        return
     msgs = list(can.LogReader(str(log)))
     db = _db()
     names = [db.get_message_by_frame_id(m.arbitration_id).name for m in msgs]

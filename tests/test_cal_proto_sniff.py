@@ -153,3 +153,23 @@ def test_replay_rejects_what_is_not_a_sniff_log(tmp_path, capsys):
     assert "not a cal-proto sniff record" in capsys.readouterr().err
     assert main(["replay", str(tmp_path / "none.jsonl"), "--port", "loop://"]) == 1
     assert "no such log" in capsys.readouterr().err
+
+
+def test_monitor_live_redraws_until_interrupted(device):
+    """Live mode in a subprocess: several tables, then SIGINT ends it cleanly (exit 0)."""
+    import signal
+    import subprocess
+    import sys
+
+    dev, srv = device
+    p = subprocess.Popen([sys.executable, "-m", "tools.cal_proto", "monitor", "--port", srv.port,
+                          "--interval", "0.05"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines = []
+    while sum(1 for ln in lines if ln.startswith("bridge 200:")) < 3:
+        line = p.stdout.readline()
+        assert line, p.stderr.read()
+        lines.append(line)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=10)
+    assert p.returncode == 0, err
+    assert sum(1 for ln in lines if ln.startswith("cal-proto monitor")) >= 3

@@ -51,6 +51,7 @@ def _link_options() -> argparse.ArgumentParser:
     g.add_argument("--can-interface", default="slcan", help="python-can interface for --can-channel (default slcan)")
     g.add_argument("--can-channel", help="CAN channel, e.g. /dev/pts/6@1000000 for slcan")
     g.add_argument("--can-bitrate", type=_int_auto, default=None, help="CAN bitrate (default: the adapter's)")
+    g.add_argument("--can-node", type=_int_auto, default=1, help="CAN node id of the arm, 1..15 (default 1)")
     g.add_argument("--timeout", type=_positive_float, default=0.1, help="reply timeout per try, s (default 0.1)")
     g.add_argument("--retries", type=_int_auto, default=2, help="retries after a silent/corrupt reply (default 2)")
     return p

@@ -53,6 +53,9 @@ def link_target(args: argparse.Namespace) -> tuple[str, str, dict]:
     if port:
         return "serial", port, {**opts, "baudrate": args.baud}
     opts["interface"] = args.can_interface
+    if not 1 <= args.can_node <= 15:
+        raise ToolError(f"--can-node {args.can_node}: CAN node ids are 1..15")
+    opts["node"] = args.can_node
     if args.can_bitrate:
         opts["bitrate"] = args.can_bitrate
     return "can", chan, opts

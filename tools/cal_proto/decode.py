@@ -268,6 +268,7 @@ class PacketDescriber:
 
     def __init__(self) -> None:
         self._asked: dict[int, tuple[str, int, int]] = {}  # id -> ("read", addr, len) | ("ping", 0, 0)
+        self._fast: tuple[int, int, tuple[int, ...]] | None = None  # the pending FAST_SYNC_READ
 
     def describe(self, pkt: Packet, crc: int) -> tuple[str, list[str]]:
         verdict = f"CRC ok (0x{crc:04X})"
@@ -290,10 +291,12 @@ class PacketDescriber:
             ids = ", ".join(str(i) for i in pkt.ids)
             head = f"{name} ids [{ids}]: {pkt.length} B at {pkt.address} " \
                    f"({fields_named(pkt.ids[0] if pkt.ids else 1, pkt.address, pkt.length)})"
-            for i in pkt.ids:
-                self._asked[i] = ("read", pkt.address, pkt.length)
             if isinstance(pkt, FastSyncRead):
-                details.append("  (fast sync read: one combined status reply)")
+                self._fast = (pkt.address, pkt.length, tuple(pkt.ids))
+                details.append("  (fast sync read: one combined status reply from the broadcast id)")
+            else:
+                for i in pkt.ids:
+                    self._asked[i] = ("read", pkt.address, pkt.length)
         elif isinstance(pkt, SyncWrite):
             head = f"SYNC_WRITE ids [{', '.join(str(i) for i in pkt.data)}]: {pkt.length} B at {pkt.address}"
             for i, d in pkt.data.items():
@@ -320,7 +323,26 @@ class PacketDescriber:
     def _ask(self, dev_id: int, what: tuple[str, int, int]) -> None:
         self._asked[dev_id] = what
 
+    def _fast_status(self, pkt: Status, verdict: str) -> tuple[str, list[str]]:
+        """FAST_SYNC_READ reply: error, id, data per device, with a CRC between devices (the last is the frame's)."""
+        addr, n, ids = self._fast
+        self._fast = None
+        blob = bytes((pkt.error,)) + pkt.data
+        step = n + 4  # error + id + data + crc
+        details: list[str] = []
+        for k, _want in enumerate(ids):
+            part = blob[k * step:k * step + 2 + n]
+            if len(part) < 2 + n:
+                details.append(f"  {len(blob) - k * step} B left, too short for the next device")
+                break
+            err, dev_id, data = part[0], part[1], part[2:]
+            details.append(f" {id_label(dev_id)}: {status_error_text(err)}")
+            details += ["  " + ln for ln in describe_bytes(dev_id, addr, data)]
+        return f"STATUS (fast sync read) {len(ids)} devices, {n} B at {addr}  [{verdict}]", details
+
     def _status(self, pkt: Status, verdict: str) -> tuple[str, list[str]]:
+        if pkt.id == BROADCAST_ID and self._fast is not None:
+            return self._fast_status(pkt, verdict)
         err = status_error_text(pkt.error)
         head = f"STATUS {id_label(pkt.id)}: {'ok' if pkt.error == 0 else f'error 0x{pkt.error:02X} {err}'}"
         details: list[str] = []

@@ -29,7 +29,7 @@ from typing import TextIO
 import can
 import serial
 
-from firmware_proto.packet import BROADCAST_ID, BulkRead, BulkWrite, Status, SyncRead, SyncWrite
+from firmware_proto.packet import BROADCAST_ID, BulkRead, BulkWrite, FastSyncRead, Status, SyncRead, SyncWrite
 
 from .decode import Decoder, Event, HeartbeatFilter, describe_can
 from .errors import ToolError
@@ -128,6 +128,8 @@ def serial_request_keys(ev: Event) -> list[tuple]:
     p = ev.packet
     if p is None or isinstance(p, (Status, SyncWrite, BulkWrite)):
         return []
+    if isinstance(p, FastSyncRead):
+        return [("id", BROADCAST_ID)]  # one combined reply from the broadcast id
     if isinstance(p, SyncRead):
         return [("id", i) for i in p.ids]
     if isinstance(p, BulkRead):
