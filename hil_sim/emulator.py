@@ -14,7 +14,8 @@ Time (docs/hil.md, "Time in the emulator"):
   writes goal positions) is SETPOINT_PERIOD_S of motion, a poll of `moving` (or of the bridge
   status word) while the arm moves runs the physics until it settles (at most POLL_ADVANCE_MAX_S
   per poll), any other request costs TRANSACTION_S, and when the host says nothing for
-  IDLE_GRACE_S of wall time the clock runs at wall speed (so the watchdog fires as on hardware).
+  IDLE_GRACE_S of wall time the clock runs at wall speed (so the watchdog fires as on hardware);
+  before the host's first packet nobody is watching and the clock stands still.
 Nothing ever moves time backwards.
 
 Host entry points (all thread-safe, one lock): `feed(bytes) -> bytes` (the serial byte stream),
@@ -158,6 +159,7 @@ class Emulator:
         self._frozen_jpeg: bytes | None = None
         self._camera_url = ""
         self._last_host_wall = time.monotonic()
+        self._host_seen = False  # fast mode's idle clock starts with the host's first packet
         self._last_host_sim = 0.0
         self._next_watchdog = 0.0
         self._next_path = 0.0
@@ -386,7 +388,7 @@ class Emulator:
             self._hw_fault(f.joint, HW_OVERLOAD)
             self.events.overloads += 1
         elif isinstance(f, Overheat):
-            self.servos[f.joint].heater_w = 80.0  # ~40 K/s: past the 72 degC limit about 1.2 s later
+            self.servos[f.joint].heater_w = 160.0  # ~80 K/s: past the 72 degC limit about 0.6 s later
         elif isinstance(f, Brownout):
             self._brownout_at = self.time_s
             for s in self.servos:
@@ -407,6 +409,7 @@ class Emulator:
         out = bytearray()
         with self.lock:
             self._last_host_wall = time.monotonic()
+            self._host_seen = True
             kind = _peek_frame(data, self.device.bridge_id) if not self._decoder.buffered else None
             if kind is not None:
                 out += self._host_packet(kind, data)
@@ -461,6 +464,7 @@ class Emulator:
             return []
         with self.lock:
             self._last_host_wall = time.monotonic()
+            self._host_seen = True
             self.events.packets += 1
             if self.mode == "realtime":
                 self._catch_up()
@@ -553,7 +557,7 @@ class Emulator:
         while not self._stop.wait(0.010):
             now = time.monotonic()
             with self.lock:
-                if now - self._last_host_wall > IDLE_GRACE_S:
+                if self._host_seen and now - self._last_host_wall > IDLE_GRACE_S:
                     self._advance_steps(int(round((now - last) / DT)))
             last = now
 
