@@ -226,3 +226,20 @@ def test_sniff_between_cal_runtime_and_cal_hil_then_replay_reproduces_the_drawin
     assert drawn.sum() > 5  # the first run left a digit's worth of ink (in 28x28 pixels)
     cos = float((drawn * redrawn).sum() / np.sqrt((drawn**2).sum() * (redrawn**2).sum()))
     assert cos > 0.8, f"replay drew something else: cosine {cos:.3f}"  # the recorded host side redraws the digit
+
+
+def test_torque_and_check(link_args, capsys):
+    assert run(capsys, "reboot", *link_args)[0] == 0  # zero the bridge's counters and latched bits
+    rc, out, _ = run(capsys, "check", *link_args)
+    assert rc == 0 and "-- 0 problem(s)" in out and out.count("servo limits cover the bridge's") == 3
+    # the bridge watchdog would drop torque between two commands on a slow machine: off while probing
+    assert run(capsys, "write", "200", "watchdog_timeout", "0", *link_args)[0] == 0
+    try:
+        rc, out, _ = run(capsys, "torque", "on", *link_args)
+        assert rc == 0 and out.count("torque on") == 3
+        rc, out, _ = run(capsys, "monitor", "--once", *link_args)
+        assert [r.split()[2] for r in out.splitlines()[2:5]] == ["on", "on", "on"]
+        rc, out, _ = run(capsys, "torque", "off", *link_args)
+        assert rc == 0 and out.count("torque off") == 3
+    finally:
+        run(capsys, "write", "200", "watchdog_timeout", "500", *link_args)
