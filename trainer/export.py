@@ -11,6 +11,7 @@ import io
 import json
 import os
 import tempfile
+import warnings
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 
@@ -81,7 +82,9 @@ def to_onnx_bytes(particle: torch.Tensor, meta: dict[str, str]) -> bytes:
 
     model = to_module(particle).eval()
     buf = io.BytesIO()
-    with torch.no_grad():
+    with torch.no_grad(), warnings.catch_warnings():
+        # the legacy exporter is deprecated but writes one self-contained file with a plain GRU graph
+        warnings.simplefilter("ignore", DeprecationWarning)
         torch.onnx.export(model, (torch.zeros(1, 784), torch.zeros(1, 28)), buf, input_names=["image", "h"],
                           output_names=["mean", "h_out"], opset_version=OPSET, dynamo=False)
     proto = onnx.load_from_string(buf.getvalue())

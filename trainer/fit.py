@@ -56,8 +56,8 @@ class TrainConfig:
     data_seed: int = 0
     label_seed: int = 0
     validation_draws: int = 64
-    checkpoint_every: int = 100
-    threads: int = 2
+    checkpoint_every: int = 200
+    threads: int = 1
     progress: bool = True
     preset: str = "paper"
     fitness: FitnessConfig = field(default_factory=FitnessConfig)

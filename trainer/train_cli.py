@@ -69,8 +69,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bound", type=f, help="position bound of the GRU weights, +-B (default 0.5)")
     p.add_argument("--bound-fc", type=f, help="position bound of the output layer, +-B (default 0.5)")
     p.add_argument("--reevaluate", choices=("losers", "all"), help="who is evaluated each generation (default losers)")
-    p.add_argument("--threads", type=i, help="CPU threads for torch and the kernels (default 2)")
-    p.add_argument("--checkpoint-every", type=i, help="generations between checkpoints (default 100)")
+    p.add_argument("--threads", type=i, help="CPU threads (default 1; results do not depend on it)")
+    p.add_argument("--checkpoint-every", type=i, help="generations between checkpoints (default 200)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--fitness", choices=FITNESS_NAMES, help="eq14 (paper) or eq20 (ablation without the centre term)")
     p.add_argument("--center-sign", choices=("reward", "printed"),

@@ -182,8 +182,22 @@ def reference_render(points: np.ndarray, pen: Pen | None = None, samples: int = 
             segs.append((p[i - 1, 0], p[i - 1, 1], p[i, 0], p[i, 1], w / 2))
     out = np.zeros((CANVAS, CANVAS), np.float32)
     off = (np.arange(samples) + 0.5) / samples
+    def dist(px: float, py: float, seg) -> float:
+        ax, ay, bx, by, _ = seg
+        dx, dy = bx - ax, by - ay
+        t = min(max(((px - ax) * dx + (py - ay) * dy) / max(dx * dx + dy * dy, 1e-12), 0.0), 1.0)
+        return math.hypot(px - ax - t * dx, py - ay - t * dy)
+
+    half_diag = math.sqrt(0.5)
     for row in range(CANVAS):
         for col in range(CANVAS):
+            cx, cy = col + 0.5, row + 0.5
+            margins = [dist(cx, cy, sg) - sg[4] for sg in segs]
+            if not margins or min(margins) > half_diag:  # the whole pixel is outside every capsule
+                continue
+            if min(margins) < -half_diag:  # the whole pixel is inside one capsule
+                out[row, col] = 1.0
+                continue
             sx, sy = np.meshgrid(col + off, row + off)
             inside = np.zeros_like(sx, dtype=bool)
             for ax, ay, bx, by, r in segs:
