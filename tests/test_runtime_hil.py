@@ -247,16 +247,22 @@ def test_estop_from_a_second_host_mid_digit(hil_factory, models: Path, tmp_path:
     h = hil_factory("--fast", "--serial", "pty", "--can", "slcan")
     done = threading.Event()
 
-    def press() -> None:
-        time.sleep(0.6)
+    def press() -> None:  # watch the pen over CAN; latch the e-stop once it is on the board
+        contact_deg = PROFILE.pen_z_to_deg(PROFILE.pen.contact_z)
         with open_link("can", h.slcan_channel, interface="slcan", timeout_s=0.1, retries=5) as link:
-            link.estop()
-        done.set()
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline:
+                if ticks_to_deg(int(link.read_field(3, "present_position"))) < contact_deg:
+                    time.sleep(0.2)
+                    link.estop()
+                    done.set()
+                    return
+                time.sleep(0.02)
 
     t = threading.Thread(target=press)
     t.start()
     rc = cli.main(["--port", h.serial, "--digit", "5", "--models", str(models), "--save", str(tmp_path),
-                   "--speed", "20"])
+                   "--speed", "20", "--pace", "realtime"])
     t.join(timeout=10)
     err = capsys.readouterr().err
     assert done.is_set()
