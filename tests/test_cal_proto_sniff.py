@@ -146,6 +146,22 @@ def test_replay_resends_the_host_side_and_compares_replies(device, tmp_path, cap
     assert "match the recording: {6: 1, 0: 1}" in out
 
 
+def test_replay_to_a_silent_port_fails_with_one_line(device, tmp_path, capsys):
+    dev, srv = device
+    log = tmp_path / "ping.jsonl"
+    rs = RunningSniffer(srv.port, log)
+    try:
+        host = serial.Serial(rs.host.path, timeout=0.5)
+        assert len(_exchange(host, encode(Ping(1)), 14)) == 14
+        host.close()
+    finally:
+        rs.stop()
+    with PtyServer(lambda b: b"") as silent:
+        assert main(["replay", str(log), "--port", silent.port, "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "the device sent no replies" in err
+
+
 def test_replay_rejects_what_is_not_a_sniff_log(tmp_path, capsys):
     bad = tmp_path / "x.jsonl"
     bad.write_text("hello\n")

@@ -243,6 +243,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     err_now, err_was = _error_replies(got), _error_replies(recorded)
     print(f"-- replayed {what} at speed x{args.speed:g}; the device sent {now_n} replies (recorded: {was_n}); "
           f"{sum(1 for e in got if not e.ok and e.kind != 'slcan')} corrupt")
+    if was_n and not now_n:
+        raise ToolError(f"replay: the device sent no replies to {what} (the recording had {was_n}); "
+                        "is the port the arm, and is it powered?")
     if err_now != err_was:
         print(f"-- replies differ from the recording: status error numbers now {dict(err_now)}, "
               f"recorded {dict(err_was)}")
