@@ -183,3 +183,16 @@ def test_check_finds_a_servo_limit_narrower_than_the_bridge_and_its_fix_works(de
     capsys.readouterr()
     rc, out, _ = run(capsys, "check", "--port", port)
     assert rc == 0 and dev.get(2, "max_position_limit") == want
+
+
+def test_any_pyserial_url_works_and_a_spy_log_decodes(device, capsys, tmp_path):
+    """pyserial's spy:// wraps the port and hexdumps both directions; decode reads that log back."""
+    dev, port = device
+    dev.set_internal(1, "present_position", 1234)
+    spy = tmp_path / "spy.txt"
+    rc, out, _ = run(capsys, "read", "1", "present_position", "--port", f"spy://{port}?file={spy}")
+    assert rc == 0 and "= 1234 ticks" in out
+    rc, out, _ = run(capsys, "decode", "--file", str(spy))
+    assert rc == 0
+    assert "host->dev READ id 1 (shoulder): 4 B at 132 (present_position)" in out
+    assert "present_position [132, 4 B] = 1234 ticks" in out and "-- 2 good, 0 bad" in out

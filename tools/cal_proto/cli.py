@@ -72,7 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = add("decode", decode.cmd_decode, "decode frames given as hex, a file, or CAN id#data", with_link=False)
     sp.add_argument("hex", nargs="*", help="frame bytes in hex (spaces, commas, 0x prefixes all fine)")
-    sp.add_argument("--file", help="a text file of hex frames, a cal-proto sniff .jsonl log, or a CAN .log/.asc/.blf")
+    sp.add_argument("--file", help="hex text, a raw capture, a pyserial spy:// log, a sniff .jsonl log, "
+                    "or a CAN .log/.asc/.blf")
     sp.add_argument("--can", action="append", default=[], metavar="ID#DATA", help="CAN frame, e.g. 601#020074 (repeat)")
 
     sp = add("sniff", sniff.cmd_sniff, "man-in-the-middle: a pty for the host, forwarded to the device, frames printed",

@@ -556,6 +556,23 @@ def _log_events(path: Path) -> Iterator[Event]:
         yield from dec.flush(d)
 
 
+_SPY_LINE = re.compile(r"^(\d+\.\d+) (TX|RX)\s+[0-9A-F]{4}  (.*)$")
+
+
+def _spy_events(lines: list[str]) -> Iterator[Event]:
+    """A pyserial spy:// hexdump log (`--port spy:///dev/ttyUSB0?file=log.txt`): TX = host -> device."""
+    dec = Decoder()
+    for line in lines:
+        m = _SPY_LINE.match(line)
+        if not m:
+            continue  # control lines (BAUD, Q-RX, ...)
+        hex_area = m.group(3)[:49]  # 16 bytes as "XX " with a gap after 8; the ASCII column follows
+        yield from dec.feed(bytes.fromhex("".join(hex_area.split())), "host" if m.group(2) == "TX" else "device",
+                            float(m.group(1)))
+    for d in ("host", "device"):
+        yield from dec.flush(d)
+
+
 def _file_events(path_text: str) -> Iterator[Event]:
     path = Path(path_text)
     if not path.is_file():
@@ -579,6 +596,9 @@ def _file_events(path_text: str) -> Iterator[Event]:
         text = path.read_text()
     except UnicodeDecodeError:
         yield from decode_bytes(path.read_bytes())  # a raw binary capture
+        return
+    if any(_SPY_LINE.match(ln) for ln in text.splitlines()[:50]):
+        yield from _spy_events(text.splitlines())
         return
     lines = [ln.split("#", 1)[0] for ln in text.splitlines()]
     yield from decode_bytes(parse_hex(lines))
