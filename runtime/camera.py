@@ -61,20 +61,29 @@ class SnapshotCamera(Camera):
 
 
 class CaptureCamera(Camera):
-    """cv2.VideoCapture on a USB index or a stream URL."""
+    """cv2.VideoCapture on a USB index or a stream URL.
 
-    def __init__(self, source: int | str, flush: int = 4) -> None:
+    VideoCapture hands out the oldest queued frame. Before each read we grab (and discard) until a
+    grab has to *wait* for the device: the frame that ends the wait was exposed after we asked."""
+
+    WAITED_S = 0.012  # a grab that blocked this long waited for a new frame (buffered ones return in ~1 ms)
+
+    def __init__(self, source: int | str, max_flush: int = 12) -> None:
         self.source = source
-        self.flush = flush
+        self.max_flush = max_flush
         self.cap = cv2.VideoCapture(source)
         if not self.cap.isOpened():
             raise CameraError(f"cannot open camera {source!r}; check --camera (a USB index like 0 or a URL)")
         self.cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
 
     def grab(self) -> np.ndarray:
-        for _ in range(self.flush):  # discard buffered frames so the one we decode is current
-            self.cap.grab()
-        ok, frame = self.cap.read()
+        for _ in range(self.max_flush):
+            t0 = time.perf_counter()
+            if not self.cap.grab():
+                raise CameraError(f"camera {self.source!r} returned no frame")
+            if time.perf_counter() - t0 >= self.WAITED_S:
+                break
+        ok, frame = self.cap.retrieve()
         if not ok or frame is None:
             raise CameraError(f"camera {self.source!r} returned no frame")
         return frame

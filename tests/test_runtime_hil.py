@@ -192,6 +192,20 @@ def test_hil_camera_path_agrees_with_renderer(hil_factory, models: Path, tmp_pat
         assert corr >= 0.85 and iou >= 0.6, scores
 
 
+def test_mjpeg_stream_camera_through_videocapture(hil_factory, models: Path, tmp_path: Path) -> None:
+    """--camera pointing at the emulator's MJPEG stream: the cv2.VideoCapture path, fresh frames only."""
+    h = hil_factory("--fast", "--serial", "pty")
+    stream = h.endpoints["stream"]
+    assert cli.main(["--port", h.serial, "--digit", "3", "--models", str(models), "--camera", stream,
+                     "--save", str(tmp_path)]) == 0
+    doc = check_outputs(tmp_path, 3)
+    assert doc["camera"] == stream
+    cam = cv2.imread(str(tmp_path / "digit3_000.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0
+    ref = render_trajectory(np.array(doc["points"]), PROFILE.pen)
+    if ref.sum() > 5.0:  # a stale frame would miss the last strokes and lose this agreement
+        assert np.corrcoef(cam.ravel(), ref.ravel())[0, 1] >= 0.85
+
+
 def run_runtime_subprocess(args: list[str], tmp_path: Path, **kw) -> subprocess.Popen:
     (tmp_path / "sitecustomize.py").write_text(BLOCK_TORCH)
     env = {**os.environ, "PYTHONPATH": f"{tmp_path}:{ROOT}"}
