@@ -92,7 +92,7 @@ def test_alert_bit_and_bridge_status_word_spelled_out(capsys):
     frames = encode(Read(200, 180, 2)) + encode(Status(200, 0x80, (0x0049).to_bytes(2, "little")))
     rc, out, _ = run(capsys, "decode", frames.hex())
     assert rc == 0
-    assert "ALERT: hardware error" in out
+    assert "ALERT: the device flags a fault" in out
     assert "status_word [180, 2 B] = 0x0049 (READY, ESTOP, LIMIT_REJECT)" in out
 
 

@@ -91,11 +91,12 @@ def status_error_text(error: int) -> str:
         except ValueError:
             parts.append(f"unknown error number {code}")
     if error & ALERT_BIT:
-        parts.append("ALERT: hardware error, read hardware_error_status (address 70)")
+        parts.append("ALERT: the device flags a fault (a servo: read hardware_error_status, 70; "
+                     "the bridge: e-stop or watchdog, read status_word, 180)")
     return "; ".join(parts) if parts else "ok"
 
 
-def _bits(value: int, names: dict[int, str]) -> str:
+def bit_names(value: int, names: dict[int, str]) -> str:
     on = [names.get(b, f"bit{b}") for b in range(16) if value >> b & 1]
     return ", ".join(on) if on else "none"
 
@@ -108,9 +109,9 @@ def format_value(f: Field, value: int | str) -> str:
     if f.name in POSITION_FIELDS:
         return f"{value} ticks = {ticks_to_deg(value):+.1f} deg"
     if f.name == "hardware_error_status":
-        return f"0x{value:02X} ({_bits(value, HW_ERROR_BITS)})"
+        return f"0x{value:02X} ({bit_names(value, HW_ERROR_BITS)})"
     if f.name == "moving_status":
-        return f"0x{value:02X} ({_bits(value, MOVING_STATUS_BITS)})"
+        return f"0x{value:02X} ({bit_names(value, MOVING_STATUS_BITS)})"
     if f.name == "status_word":
         on = [b.name for b in StatusWord if value & b]
         return f"0x{value:04X} ({', '.join(on) if on else 'none'})"
