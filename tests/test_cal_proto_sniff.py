@@ -171,6 +171,7 @@ def test_replay_rejects_what_is_not_a_sniff_log(tmp_path, capsys):
     assert "no such log" in capsys.readouterr().err
 
 
+@pytest.mark.hil
 def test_monitor_live_redraws_until_interrupted(device):
     """Live mode in a subprocess: several tables, then SIGINT ends it cleanly (exit 0)."""
     import signal
