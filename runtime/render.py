@@ -35,9 +35,13 @@ class CoverageCanvas:
         self.mask = np.zeros((n, n), dtype=bool)
         # Sample centres in paper units, shared by every segment.
         self._c = (np.arange(n, dtype=np.float64) + 0.5) / supersample
+        self._image = np.zeros((size, size), np.float32)
+        self._dirty: list[int] | None = None  # [r0, r1, c0, c1] in paper pixels not yet pooled
 
     def clear(self) -> None:
         self.mask[:] = False
+        self._image[:] = 0.0
+        self._dirty = None
 
     def add_segment(self, p0: tuple[float, float], p1: tuple[float, float], z: float) -> None:
         """Ink the capsule from p0 to p1 (paper units) drawn at brush height z (no ink if pen up)."""
@@ -67,21 +71,31 @@ class CoverageCanvas:
         else:
             ex, ey = px, py
         self.mask[r0:r1, c0:c1] |= ex * ex + ey * ey <= radius * radius
+        pr0, pr1, pc0, pc1 = r0 // ss, -(-r1 // ss), c0 // ss, -(-c1 // ss)
+        d = self._dirty
+        self._dirty = [pr0, pr1, pc0, pc1] if d is None else [min(d[0], pr0), max(d[1], pr1), min(d[2], pc0),
+                                                              max(d[3], pc1)]
 
     def board_image(self) -> np.ndarray:
         """The 280x280 binary view as uint8 (255 = ink), the renderer's analogue of the rectified camera view."""
         return self.mask.astype(np.uint8) * 255
 
     def image(self) -> np.ndarray:
-        """28x28 float32 in [0, 1], 1 = ink (fraction of each paper pixel covered)."""
-        return pool_coverage(self.mask, self.ss)
+        """28x28 float32 in [0, 1], 1 = ink (fraction of each paper pixel covered). A copy; only the
+        pixels a segment touched since the last call are pooled again."""
+        if self._dirty is not None:
+            r0, r1, c0, c1 = self._dirty
+            ss = self.ss
+            self._image[r0:r1, c0:c1] = pool_coverage(self.mask[r0 * ss:r1 * ss, c0 * ss:c1 * ss], ss)
+            self._dirty = None
+        return self._image.copy()
 
 
 def pool_coverage(mask: np.ndarray, ss: int) -> np.ndarray:
     """Exact ss x ss box mean of a binary mask -> float32 coverage (cv2.INTER_AREA at an integer factor
     is exactly this mean, and much faster than a numpy reshape-mean)."""
-    n = mask.shape[0] // ss
-    return cv2.resize(mask.view(np.uint8).astype(np.float32), (n, n), interpolation=cv2.INTER_AREA)
+    rows, cols = mask.shape[0] // ss, mask.shape[1] // ss
+    return cv2.resize(mask.view(np.uint8).astype(np.float32), (cols, rows), interpolation=cv2.INTER_AREA)
 
 
 def render_trajectory(points: np.ndarray, pen: Pen, supersample: int = SUPERSAMPLE) -> np.ndarray:

@@ -139,3 +139,14 @@ def test_virtual_camera_frame_matches_renderer_and_marker_layout() -> None:
     corr = np.corrcoef(res.image.ravel(), ref.ravel())[0, 1]
     iou = np.minimum(res.image, ref).sum() / np.maximum(res.image, ref).sum()
     assert corr >= 0.88 and iou >= 0.65, (corr, iou)
+
+
+def test_incremental_image_equals_full_pooling() -> None:
+    from runtime.render import pool_coverage
+
+    c = CoverageCanvas(PEN)
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        a, b = rng.uniform(-2, 30, 2), rng.uniform(-2, 30, 2)
+        c.add_segment(a, b, rng.uniform(0, 4))
+        assert np.array_equal(c.image(), pool_coverage(c.mask, 10))
