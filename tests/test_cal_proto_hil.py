@@ -203,8 +203,9 @@ def test_sniff_between_cal_runtime_and_cal_hil_then_replay_reproduces_the_drawin
     log = tmp_path / "digit1.jsonl"
     sn = SniffProcess("--host-side", str(tmp_path / "arm"), "--device", first.serial, "--log", str(log), "--quiet")
     try:
-        rt = subprocess.run([sys.executable, "-m", "runtime.cli", "--port", str(tmp_path / "arm"), "--digit", "1"],
-                            capture_output=True, text=True, timeout=120)
+        # a roomier reply timeout than the default: the machine is shared, and the test is about the sniffer
+        rt = subprocess.run([sys.executable, "-m", "runtime.cli", "--port", str(tmp_path / "arm"), "--digit", "1",
+                             "--timeout", "0.3"], capture_output=True, text=True, timeout=120)
     finally:
         rc, out, err = sn.stop()
     assert rt.returncode == 0, rt.stderr  # the digit completes through the sniffer
@@ -225,6 +226,7 @@ def test_sniff_between_cal_runtime_and_cal_hil_then_replay_reproduces_the_drawin
     redrawn = _canvas(second.camera)
     assert drawn.sum() > 5  # the first run left a digit's worth of ink (in 28x28 pixels)
     cos = float((drawn * redrawn).sum() / np.sqrt((drawn**2).sum() * (redrawn**2).sum()))
+    print(f"ink {drawn.sum():.1f} px, replay cosine {cos:.3f}")
     assert cos > 0.8, f"replay drew something else: cosine {cos:.3f}"  # the recorded host side redraws the digit
 
 
