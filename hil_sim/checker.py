@@ -107,9 +107,10 @@ def check_emulator(emu: Emulator, actions: int = 200, seed: int = 0) -> CheckRep
             v.append(f"{what}: ink appeared without the brush touching (z {w.pen_z} -> {z:.2f})")
         w.ink = ink
         w.inked_samples = emu.board.inked_samples
-        # no motion with torque off (all three off: nothing powered can back-drive a joint)
+        # no motion with torque off (all three off, as the device tells the host: nothing powered can
+        # back-drive a joint)
         ang = emu.joint_deg()
-        all_off = not any(emu.arm.torque_on)
+        all_off = all(host.read_field(sid, "torque_enable") == 0 for sid in host.servo_ids)
         for i in range(3):
             if not all_off:
                 w.off_since[i] = w.off_angle[i] = None
