@@ -8,7 +8,10 @@
    paper's 0.57 s: goal <= 1/100.
 3. Setpoints per second streamed back to back to `cal-hil --fast`, over a pty (serial, 1 Mbaud
    configured; a pty does not pace bytes, so the 1 Mbaud wire bound is printed beside it) and over
-   slcan on a pty; each count is confirmed by the device's setpoints_accepted counter. Goal >= 1 kHz serial.
+   slcan on a pty; each count is confirmed by the device's setpoints_accepted counter. In fast mode
+   every setpoint also runs 10 ms of physics in the emulator, so the serial rate is repeated against
+   the protocol device alone (firmware_proto's ControlTableDevice on a pty). Goal >= 1 kHz serial
+   (the number in the last line is the one against cal-hil).
 
 Last line: `overhead_ratio=X generation_vs_paper=Y serial_setpoints_per_s=Z`.
 Run: `python -m tools.bench_runtime [--models DIR] [--quick]`.
@@ -130,6 +133,36 @@ class _Hil:
             self.proc.wait()
 
 
+_DEVICE_ONLY = """
+import signal, sys, threading
+from firmware_proto.device import ControlTableDevice
+from firmware_proto.profile import load_profile
+from firmware_proto.pty_serve import PtyServer
+srv = PtyServer(ControlTableDevice(load_profile()).feed).start()
+print("serial: " + srv.port, flush=True)
+print("ready", flush=True)
+stop = threading.Event()
+signal.signal(signal.SIGTERM, lambda *a: stop.set())
+stop.wait()
+srv.stop()
+"""
+
+
+class _DeviceOnly(_Hil):
+    """The protocol state machine alone on a pty (no physics): what the link itself carries."""
+
+    def __init__(self) -> None:  # noqa: D107 - same line protocol as _Hil
+        self.proc = subprocess.Popen([sys.executable, "-c", _DEVICE_ONLY], stdout=subprocess.PIPE,
+                                     stderr=subprocess.DEVNULL, text=True)
+        self.endpoints = {}
+        for line in self.proc.stdout:
+            line = line.strip()
+            if line == "ready":
+                break
+            k, _, v = line.partition(": ")
+            self.endpoints[k] = v
+
+
 def _setpoints(n: int) -> list[tuple[int, int, int]]:
     """A small circle in the middle of the box, in ticks (every one inside the joint limits)."""
     info = device_info_from_profile(load_profile())
@@ -140,10 +173,13 @@ def _setpoints(n: int) -> list[tuple[int, int, int]]:
     return [tuple(int(v) for v in row) for row in deg_to_ticks(q)]
 
 
-def bench_stream(backend: str, n: int) -> float:
-    """Setpoints/s to cal-hil --fast, confirmed by the device's accepted-setpoint counter."""
-    hil = _Hil("--serial", "pty" if backend == "serial" else "none", "--can", "slcan" if backend == "can" else "none",
-               "--no-camera")
+def bench_stream(backend: str, n: int, device_only: bool = False) -> float:
+    """Setpoints/s to cal-hil --fast (or the bare protocol device), confirmed by its accepted-setpoint counter."""
+    if device_only:
+        hil = _DeviceOnly()
+    else:
+        hil = _Hil("--serial", "pty" if backend == "serial" else "none", "--can",
+                   "slcan" if backend == "can" else "none", "--no-camera")
     try:
         if backend == "serial":
             link = open_link("serial", hil.endpoints["serial"], timeout_s=0.5)
@@ -187,6 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     wire = 1_000_000 / (10 * SYNC_WRITE_FRAME_BYTES)
     print(f"serial (pty, cal-hil --fast): {ser:.0f} setpoints/s; a real 1 Mbaud wire carries at most {wire:.0f}/s "
           f"({SYNC_WRITE_FRAME_BYTES}-byte SYNC WRITE, 8N1) (goal >= 1000)")
+    bare_dev = bench_stream("serial", ns, device_only=True)
+    print(f"serial (pty, protocol device only, no physics): {bare_dev:.0f} setpoints/s")
     can_rate = bench_stream("can", ns // 4)
     print(f"can (slcan on a pty, cal-hil --fast): {can_rate:.0f} setpoints/s")
     print(f"overhead_ratio={ratio:.3f} generation_vs_paper={gen / PAPER_GENERATION_S:.5f} "
