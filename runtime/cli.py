@@ -267,6 +267,10 @@ def run_arm(a: argparse.Namespace, pol: Policy | None) -> int:
             arm.home(planner)
         camera.close()
         return 0
+    except BaseException:
+        if arm.torque_expected:  # an error or Ctrl-C outside a sample (e.g. while homing): same safe stop
+            arm.make_safe()
+        raise
     finally:
         arm.close()
 

@@ -177,3 +177,45 @@ def test_runtime_path_runs_with_torch_onnx_trainer_blocked(models: Path, tmp_pat
     assert (tmp_path / "out" / "digit5_000.json").exists()
     chk = subprocess.run([sys.executable, "-c", "import torch"], env=env, capture_output=True, text=True)
     assert chk.returncode != 0 and "blocked" in chk.stderr
+
+
+def test_busy_port_is_refused(models: Path, capsys) -> None:
+    import serial
+
+    srv = serve()
+    try:
+        holder = serial.Serial(srv.port, exclusive=True)
+        try:
+            rc, _, err = run(["--digit", "3", "--models", str(models), "--port", srv.port], capsys)
+        finally:
+            holder.close()
+    finally:
+        srv.stop()
+    assert rc == 1 and "cannot open serial port" in err and "busy" in err
+
+
+def test_unreachable_point_mid_digit_stops_safely_with_partial_record(models: Path) -> None:
+    """A box that does not fit (the fit check bypassed): the first waypoint out of reach raises before it
+    is sent, the executor is made safe, and the record keeps the steps done and the error."""
+    from runtime import kinematics as K
+    from runtime.loop import SampleRecord, SimulatedExecutor, write_sample
+    from runtime.planner import Planner
+    from runtime.policy import load_policy
+
+    geom = K.ArmGeometry.from_profile(PROFILE)
+    box = dataclasses.replace(PROFILE.box, center_mm=(0.0, 180.0), size_mm=56.0)  # top rows beyond 200 mm
+    pol = load_policy(models, 8)
+    home = np.array([PROFILE.shoulder.home_deg, PROFILE.elbow.home_deg, PROFILE.pen_joint.home_deg])
+    hit = None
+    for seed in range(40):
+        ex = SimulatedExecutor(geom, PROFILE.pen, home)
+        rec = SampleRecord(8, 0, seed, pol.k)
+        try:
+            write_sample(pol, Planner(geom, box), ex, PROFILE.pen, np.random.default_rng(seed), rec)
+        except K.KinematicsError as e:
+            hit = (rec, ex, e)
+            break
+    assert hit is not None, "no sampled trajectory reached the unreachable rows"
+    rec, ex, e = hit
+    assert rec.error == str(e) and len(rec.steps) < pol.k
+    assert ex.joints()[2] == pytest.approx(PROFILE.pen_joint.max_deg)  # pen up after the refusal

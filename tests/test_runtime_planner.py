@@ -67,3 +67,22 @@ def test_step_semantics_place_pen_up_then_pen_then_line() -> None:
     assert np.allclose(pen.joints_deg[:, :2], first[-1].joints_deg[-1, :2])  # pen changes in place
     assert pen.joints_deg[-1, 2] == pytest.approx(float(K.pen_deg(GEOM, 1.5)))
     assert np.allclose(seg.joints_deg[:, 2], K.pen_deg(GEOM, 1.5))
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(st.floats(0, 28), st.floats(0, 28), st.floats(0, 5)), min_size=2, max_size=9),
+       st.floats(5.0, 300.0))
+def test_property_every_streamed_setpoint_is_within_the_joint_limits(points, speed) -> None:
+    """Whatever the GRU samples inside the box, no setpoint of any planned motion leaves the limits."""
+    pl = Planner(GEOM, BOX, speed_mm_s=speed)
+    joints = np.array([PROFILE.shoulder.home_deg, PROFILE.elbow.home_deg, PROFILE.pen_joint.home_deg])
+    prev = None
+    lims = [(j.min_deg, j.max_deg) for j in PROFILE.joints]
+    tick_lims = [tuple(K.deg_to_ticks([lo, hi])) for lo, hi in lims]
+    for i, q in enumerate(points):
+        for m in pl.step(prev, q, i, joints, prev):
+            for j, (lo, hi) in enumerate(lims):
+                assert (m.joints_deg[:, j] >= lo).all() and (m.joints_deg[:, j] <= hi).all()
+                assert (m.ticks[:, j] >= tick_lims[j][0]).all() and (m.ticks[:, j] <= tick_lims[j][1]).all()
+            joints = m.joints_deg[-1]
+        prev = q
