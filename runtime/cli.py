@@ -139,6 +139,17 @@ def _log(msg: str) -> None:
     print(msg, flush=True)
 
 
+def _warn_pen_mismatch(pol: Policy, info: DeviceInfo) -> None:
+    """The model learnt stroke widths from its writer's pen; a different brush changes what it sees."""
+    mp = pol.info.pen or {}
+    dev = {"contact_z": info.pen.contact_z, "width_at_contact_px": info.pen.width_at_contact_px,
+           "width_at_zero_px": info.pen.width_at_zero_px}
+    off = [k for k, v in dev.items() if k in mp and abs(float(mp[k]) - v) > 1e-3]
+    if off:
+        print(f"warning: the model was trained with pen {', '.join(f'{k}={mp[k]}' for k in off)}; the device's pen has "
+              f"{', '.join(f'{k}={dev[k]}' for k in off)} (strokes will look different to the model)", file=sys.stderr)
+
+
 def _context(mode: str, info: DeviceInfo, pol: Policy, a: argparse.Namespace, extra: dict | None = None) -> dict:
     model = {"path": str(pol.path), "fitness": pol.info.fitness, "versions": pol.info.versions,
              "preset": pol.info.raw.get("preset")}
@@ -162,6 +173,7 @@ def run_simulated(a: argparse.Namespace, pol: Policy) -> int:
     why = K.box_fits(info.geom, info.box)
     if why:
         raise ArmError(why)
+    _warn_pen_mismatch(pol, info)
     planner = Planner(info.geom, info.box, a.speed)
     mode = "dry-run" if a.dry_run else "preview"
     _log(f"{mode}: {source}, model {pol.path}")
@@ -230,6 +242,7 @@ def run_arm(a: argparse.Namespace, pol: Policy | None) -> int:
         if pol is None:
             return run_commands(a, arm, planner)
         arm.require_box_fits()
+        _warn_pen_mismatch(pol, info)
         source = a.camera if a.camera is not None else info.camera_url
         if not source:
             raise CameraError("the device reports no camera endpoint; pass --camera (a USB index or URL)")
