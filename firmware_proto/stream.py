@@ -6,7 +6,9 @@ Resynchronisation rules (why no valid frame is lost behind garbage):
 - while a candidate waits for its announced length, a second header inside it (anywhere a
   stuffed body cannot hold one) ends the candidate at once, so a garbage header with a huge
   length cannot swallow the frames after it;
-- memory is bounded: with no header pending only the last 3 bytes are kept; a pending
+- after a CRC-valid frame the search restarts 4 bytes before its end, so even garbage that
+  passes the CRC by chance cannot hide a real frame whose header overlaps its tail;
+- memory is bounded: with no header pending only the last 3-4 bytes are kept; a pending
   candidate never exceeds 7 + MAX_LENGTH bytes.
 Limits of any CRC-16 framing: garbage that happens to form a header, a length and a matching CRC
 (odds 2^-16 per complete fake candidate) is accepted as a frame, and so is a frame whose length
@@ -42,6 +44,7 @@ class StreamDecoder:
         """on_error(kind, bytes); on_frame(packet, stream offset of its first byte, frame length)."""
         self._buf = bytearray()
         self._base = 0  # stream offset of _buf[0]
+        self._acc = 0  # _buf[:_acc] belongs to the last CRC-valid frame (kept: a header may overlap its tail)
         self._on_frame = on_frame
         self.errors: Counter[DecodeError] = Counter()
         self.garbage_bytes = 0
@@ -58,25 +61,28 @@ class StreamDecoder:
         if self._on_error is not None:
             self._on_error(kind, bytes(data))
 
-    def _garbage(self, n: int) -> None:
-        if n > 0:
-            self.garbage_bytes += n
-            self.errors[DecodeError.GARBAGE] += n
-
     def feed(self, data: bytes | bytearray | memoryview) -> list[Packet]:
         buf = self._buf
         buf += data
         out: list[Packet] = []
-        pos = 0
+        pos = 0  # where the next header search starts
+        acc = self._acc  # buf[:acc] is already accounted (it ended a CRC-valid frame)
         n = len(buf)
+
+        def skip_to(new: int) -> None:  # buf[pos:new] is garbage, minus what is already accounted
+            g = new - max(pos, acc)
+            if g > 0:
+                self.garbage_bytes += g
+                self.errors[DecodeError.GARBAGE] += g
+
         while True:
             i = buf.find(HEADER, pos)
             if i < 0:
                 keep = max(pos, n - 3)  # a header may be split across chunks
-                self._garbage(keep - pos)
+                skip_to(keep)
                 pos = keep
                 break
-            self._garbage(i - pos)
+            skip_to(i)
             pos = i
             if n - i < 7:
                 break
@@ -84,7 +90,7 @@ class StreamDecoder:
             length = buf[i + 5] | (buf[i + 6] << 8)
             if not valid_id(dev_id) or length < 3 or length > MAX_LENGTH:
                 self._err(DecodeError.BAD_HEADER, buf[i:i + 7])
-                self._garbage(1)
+                skip_to(i + 1)
                 pos = i + 1
                 continue
             total = 7 + length
@@ -92,7 +98,7 @@ class StreamDecoder:
             j = buf.find(HEADER, i + 1, min(n, i + total - 1))
             if j >= 0:
                 self._err(DecodeError.INTERRUPTED, buf[i:j])
-                self._garbage(j - i)
+                skip_to(j)
                 pos = j
                 continue
             if n - i < total:
@@ -100,42 +106,55 @@ class StreamDecoder:
             end = i + total
             if crc16(memoryview(buf)[i:end - 2]) != (buf[end - 2] | (buf[end - 1] << 8)):
                 self._err(DecodeError.CRC, buf[i:end])
-                self._garbage(1)
+                skip_to(i + 1)
                 pos = i + 1
                 continue
-            body = bytes(buf[i + 7:end - 2])
-            if b"\xff\xff\xfd" in body:
-                raw, body = body, unstuff(body)
-                if stuff(body) != raw:
-                    self._err(DecodeError.BAD_STUFFING, buf[i:end])
-                    self._garbage(total)
-                    pos = end
-                    continue
-            try:
-                pkt = parse_body(dev_id, body)
-            except PacketError:
-                self._err(DecodeError.MALFORMED, buf[i:end])
-                self._garbage(total)
-                pos = end
-                continue
-            out.append(pkt)
-            self.frames += 1
-            self.frame_bytes += total
-            if self._on_frame is not None:
-                self._on_frame(pkt, self._base + i, total)
-            pos = end
+            # CRC-valid. The next search restarts 4 bytes before the end: if this "frame" was garbage that
+            # matched by chance and overlaps the start of a real frame, that frame is still found.
+            pkt = self._parse(dev_id, buf, i, end)
+            if pkt is None:
+                skip_to(end)
+            else:
+                out.append(pkt)
+                self.frames += 1
+                self.frame_bytes += end - max(i, acc)
+                if self._on_frame is not None:
+                    self._on_frame(pkt, self._base + i, total)
+            acc = end
+            pos = end - 4
         if pos:
             del buf[:pos]
             self._base += pos
+            acc = max(0, acc - pos)
+        self._acc = acc
         return out
 
+    def _parse(self, dev_id: int, buf: bytearray, i: int, end: int) -> Packet | None:
+        body = bytes(buf[i + 7:end - 2])
+        if b"\xff\xff\xfd" in body:
+            raw, body = body, unstuff(body)
+            if stuff(body) != raw:
+                self._err(DecodeError.BAD_STUFFING, buf[i:end])
+                return None
+        try:
+            return parse_body(dev_id, body)
+        except PacketError:
+            self._err(DecodeError.MALFORMED, buf[i:end])
+            return None
+
     def flush(self) -> None:
-        """End of stream: whatever is buffered is a truncated frame or garbage."""
-        if self._buf.startswith(HEADER):
-            self._err(DecodeError.TRUNCATED, self._buf)
-        self._garbage(len(self._buf))
-        self._base += len(self._buf)
-        self._buf.clear()
+        """End of stream: whatever is buffered past the last frame is a truncated frame or garbage."""
+        buf = self._buf
+        k = buf.find(HEADER)
+        if k >= 0 and k + 4 > self._acc:
+            self._err(DecodeError.TRUNCATED, buf[k:])
+        g = len(buf) - self._acc
+        if g > 0:
+            self.garbage_bytes += g
+            self.errors[DecodeError.GARBAGE] += g
+        self._base += len(buf)
+        buf.clear()
+        self._acc = 0
 
     def iter_packets(self, chunks: Iterator[bytes]) -> Iterator[Packet]:
         for c in chunks:
@@ -144,3 +163,4 @@ class StreamDecoder:
     def reset(self) -> None:
         self._base += len(self._buf)
         self._buf.clear()
+        self._acc = 0

@@ -141,6 +141,21 @@ def test_frame_whose_crc_spells_a_header_is_still_accepted() -> None:
     assert StreamDecoder().feed(wire + P.encode(P.Ping(1))) == [P.Write(1, 0, data), P.Ping(1)]
 
 
+def test_chance_crc_match_in_garbage_cannot_hide_the_next_frame() -> None:
+    # Build garbage that looks like a 13-byte frame whose last (CRC high) byte is the real frame's first FF
+    # and whose CRC matches: the chance match is accepted, and the real frame must still come out.
+    real = P.encode(P.Ping(2))
+    for k in range(65536):
+        head = P.HEADER + bytes((3, 6, 0, 0x7F)) + k.to_bytes(2, "little") + b"\x00"
+        crc = P.crc16(head)
+        if crc >> 8 == 0xFF:
+            break
+    fake = head + bytes((crc & 0xFF,))  # its CRC high byte is supplied by the real frame
+    got = StreamDecoder().feed(fake + real)
+    assert got[-1] == P.Ping(2)
+    assert isinstance(got[0], P.UnknownInstruction) and got[0].id == 3
+
+
 def test_endless_garbage_keeps_memory_bounded() -> None:
     rng = random.Random(1)
     dec = StreamDecoder()

@@ -104,9 +104,9 @@ def build_stream(pieces: list[tuple[bytes, str, P.Packet | None]]) -> tuple[byte
 
 
 def check(spans: list[Span], accepted: list[tuple[P.Packet, int, int]]) -> Counter:
-    """Raise AssertionError unless every intact frame was accepted exactly where it was sent and every
-    other accepted frame is a CRC-16 chance match: inside garbage, or over a damaged frame with a
-    different extent (its length field was hit). A damaged frame accepted with its own extent fails."""
+    """Raise AssertionError unless every intact frame was accepted exactly where it was sent and no
+    damaged frame was accepted with its own extent. Anything else accepted is a CRC-16 chance match
+    (garbage forming a frame, or a damaged length field); those are counted and returned."""
     got = {(o, o + n): p for p, o, n in accepted}
     counts: Counter = Counter()
     for a, b, kind, p in spans:
@@ -114,14 +114,15 @@ def check(spans: list[Span], accepted: list[tuple[P.Packet, int, int]]) -> Count
             raise AssertionError(f"intact frame {p!r} at {a}..{b} was not decoded")
     for (o, e), p in got.items():
         hit = [s for s in spans if s[0] < e and o < s[1]]
-        if any(s[2] == "frame" for s in hit):
-            raise AssertionError(f"accepted {p!r} at {o}..{e} overlaps an intact frame")
         if any(s[2] == "damaged" and (s[0], s[1]) == (o, e) for s in hit):
             raise AssertionError(f"a damaged frame at {o}..{e} was accepted as {p!r}")
-        if all(s[2] == "garbage" for s in hit):
+        kinds = {s[2] for s in hit}
+        if kinds == {"garbage"}:
             counts["crc_chance_in_garbage"] += 1
-        else:
+        elif "damaged" in kinds:
             counts["crc_chance_damaged_length"] += 1
+        else:
+            counts["crc_chance_over_frame_edge"] += 1  # garbage frame ending inside a real frame's header
     return counts
 
 
