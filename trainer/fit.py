@@ -64,6 +64,10 @@ class TrainConfig:
     vae: VAEConfig = field(default_factory=VAEConfig)
     randomisation: Randomisation = field(default_factory=Randomisation)
     supersample: int = 2
+    # Beyond the paper (issue 7): "uniform" = the paper's start; "labels" = trainer/seed_labels.py
+    init: str = "uniform"
+    init_spread: float = 0.05
+    init_fraction: float = 1.0
 
     def __post_init__(self) -> None:
         if self.digit not in range(10):
@@ -86,6 +90,8 @@ class TrainConfig:
             raise FitError(f"--supersample must be >= 1, got {self.supersample}")
         if self.n_train < 2:
             raise FitError(f"n_train must be >= 2, got {self.n_train}")
+        if self.init not in ("uniform", "labels") or not 0 < self.init_fraction <= 1 or self.init_spread < 0:
+            raise FitError("init must be 'uniform' or 'labels', init_fraction in (0, 1], init_spread >= 0")
 
     @property
     def k(self) -> int:
@@ -190,6 +196,12 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
     cso = CSO(*bounds(cfg), particles=cfg.particles, phi=cfg.phi, seed=cfg.seed,
               evaluate=lambda X, idx, t: prob.evaluate(X, idx, prob.noise(t)), reevaluate=cfg.reevaluate,
               threads=cfg.threads)
+    if swarm is None and cfg.init == "labels":
+        from .seed_labels import fit_seed, seeded_init
+
+        seed_x = fit_seed(prob.labels, prob.h0_mean, prob.h0_std, prob.T, prob.writer, cso.lo, cso.hi, cfg.seed)
+        swarm = seeded_init(cso, seed_x, cfg.init_spread, cfg.init_fraction)
+        _record(history, swarm)
     if swarm is None:
         swarm = cso.init()
         _record(history, swarm)
