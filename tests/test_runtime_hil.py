@@ -171,7 +171,8 @@ def test_hil_camera_path_agrees_with_renderer(hil_factory, models: Path, tmp_pat
     """The same trajectory through arm dynamics + camera + vision vs the coverage renderer.
 
     Measure: Pearson correlation of the two 28x28 images (and soft IoU = sum min / sum max).
-    Threshold: corr >= 0.85 and IoU >= 0.6 for each of three digits.
+    Threshold: corr >= 0.9 and IoU >= 0.65 for each of three digits (measured over 20 runs, digits 0-9 x
+    2 seeds with the quick models: corr mean 0.985, min 0.952; IoU mean 0.864, min 0.751).
     """
     scores = []
     for digit in (0, 3, 8):
@@ -189,7 +190,7 @@ def test_hil_camera_path_agrees_with_renderer(hil_factory, models: Path, tmp_pat
         scores.append((digit, corr, iou))
     assert scores, "no digit left ink"
     for _digit, corr, iou in scores:
-        assert corr >= 0.85 and iou >= 0.6, scores
+        assert corr >= 0.9 and iou >= 0.65, scores
 
 
 def test_mjpeg_stream_camera_through_videocapture(hil_factory, models: Path, tmp_path: Path) -> None:
