@@ -14,98 +14,39 @@ What is measured, and the tolerance stated with it:
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
-from firmware_proto.control_table import deg_to_ticks, ticks_to_deg
 from firmware_proto.profile import load_profile
-from hil_sim.arm import ArmPhysics, MechParams
 from hil_sim.emulator import Emulator
 from hil_sim.host import PacketHost
-from hil_sim.servo_model import rise_and_overshoot, step_response
-from runtime import kinematics as K
+from tools.bench_hil import (
+    INK_Z,
+    SQUARE,
+    corner_error,
+    dist_to_square,
+    draw_square,
+    inked_path,
+    measure_step,
+    paper_ticks,
+)
 
 PROFILE = load_profile()
-GEOM = K.ArmGeometry.from_profile(PROFILE)
 BOX = PROFILE.box
-SQUARE = [(6.0, 6.0), (22.0, 6.0), (22.0, 22.0), (6.0, 22.0), (6.0, 6.0)]
-INK_Z = 2.0
 
 
-@pytest.mark.parametrize("joint_index,step_deg", [(0, 30.0), (1, 30.0)])
-def test_step_response_matches_servo_model(joint_index: int, step_deg: float) -> None:
-    emu = Emulator(PROFILE)
-    host = PacketHost(emu)
-    host.torque(True)
-    assert host.wait_idle()
-    sid = PROFILE.joints[joint_index].id
-    start = ticks_to_deg(int(host.read_field(sid, "present_position")))
-    t0 = int(host.read_field(sid, "realtime_tick"))
-    host.write_field(sid, "goal_position", deg_to_ticks(start + step_deg))
-    trace = [ticks_to_deg(int(host.read_field(sid, "present_position"))) - start for _ in range(400)]
-    t1 = int(host.read_field(sid, "realtime_tick"))
+@pytest.mark.parametrize("joint_index", [0, 1])
+def test_step_response_matches_servo_model(joint_index: int) -> None:
+    m = measure_step(joint_index, 30.0)
     # the fast-mode clock: the goal write is one setpoint (10 ms of motion, run when the next request
     # arrives) and every read is a 1 ms tick, so sample k is at 11 + k ms after the step
-    assert t1 - t0 == 10 + 400 + 1
-    arm = ArmPhysics(PROFILE)  # same geometry, at the same pose: the inertia the servo drives
-    inertia = arm.joint_inertia(joint_index)
-    ref = step_response(PROFILE.joints[joint_index], inertia, MechParams().gear_friction_nm[joint_index], step_deg)
-    rise, over = rise_and_overshoot(np.array(trace), step_deg)
-    rise_ref, over_ref = rise_and_overshoot(ref[10:], step_deg)  # ref[i] is at i + 1 ms
-    assert trace[0] < 0.1 * step_deg  # the 10 % crossing was sampled
-    assert abs(rise - rise_ref) <= 0.15 * rise_ref, (rise, rise_ref)
-    assert abs(over - over_ref) <= 4.0, (over, over_ref)
+    assert m["ticks_elapsed"] == 10 + m["samples"] + 1
+    assert m["first_sample_frac"] < 0.1  # the 10 % crossing was sampled
+    assert abs(m["rise_ms"] - m["rise_model_ms"]) <= 0.15 * m["rise_model_ms"], m
+    assert abs(m["overshoot_pct"] - m["overshoot_model_pct"]) <= 4.0, m
     # and the model is the profile's: a speed-limited 30 deg move cannot rise faster than the no-load speed
-    assert rise >= 0.8 * step_deg / PROFILE.joints[joint_index].servo.speed_dps * 1000 * 0.95
-    assert abs(trace[-1] - step_deg) < PROFILE.joints[joint_index].servo.deadband_deg + 0.5
-
-
-def _ticks(x: float, y: float, z: float) -> tuple[int, int, int]:
-    return tuple(int(t) for t in K.deg_to_ticks(K.paper_to_joints(GEOM, BOX, x, y, z).reshape(3)))
-
-
-def draw_square(speed_mm_s: float) -> Emulator:
-    """Command the square as 10 ms setpoints along straight lines at speed_mm_s (abrupt corners)."""
-    emu = Emulator(PROFILE)
-    host = PacketHost(emu)
-    host.torque(True)
-    for _ in range(60):
-        host.setpoint(_ticks(*SQUARE[0], 5.0))
-    assert host.wait_idle()
-    for _ in range(20):
-        host.setpoint(_ticks(*SQUARE[0], INK_Z))
-    assert host.wait_idle()
-    for (xa, ya), (xb, yb) in zip(SQUARE, SQUARE[1:], strict=False):
-        n = max(1, round(math.hypot(xb - xa, yb - ya) * BOX.mm_per_unit / speed_mm_s / 0.01))
-        for k in range(1, n + 1):
-            u = k / n
-            host.setpoint(_ticks(xa + (xb - xa) * u, ya + (yb - ya) * u, INK_Z))
-    assert host.wait_idle()
-    for _ in range(20):
-        host.setpoint(_ticks(*SQUARE[-1], 5.0))
-    assert host.wait_idle()
-    return emu
-
-
-def _dist_to_square(pts: np.ndarray) -> np.ndarray:
-    corners = np.array([BOX.paper_to_board(*c) for c in SQUARE])
-    d = np.full(len(pts), np.inf)
-    for a, b in zip(corners, corners[1:], strict=False):
-        ab = b - a
-        t = np.clip(((pts - a) @ ab) / (ab @ ab), 0.0, 1.0)
-        d = np.minimum(d, np.linalg.norm(pts - (a + t[:, None] * ab), axis=1))
-    return d
-
-
-def _inked_path(emu: Emulator) -> np.ndarray:
-    return np.array([(s.x_mm, s.y_mm) for s in emu.path if s.z < PROFILE.pen.contact_z])
-
-
-def _corner_error(path: np.ndarray) -> float:
-    corners = np.array([BOX.paper_to_board(*c) for c in SQUARE[1:4]])
-    return float(np.mean([np.linalg.norm(path - c, axis=1).min() for c in corners]))
+    assert m["rise_ms"] >= 0.8 * 30.0 / PROFILE.joints[joint_index].servo.speed_dps * 1000 * 0.95
+    assert abs(m["final_error_deg"]) < PROFILE.joints[joint_index].servo.deadband_deg + 0.5
 
 
 @pytest.fixture(scope="module")
@@ -114,9 +55,9 @@ def slow_square() -> Emulator:
 
 
 def test_slow_square_inks_within_tolerance(slow_square: Emulator) -> None:
-    path = _inked_path(slow_square)
+    path = inked_path(slow_square)
     assert len(path) > 500
-    d = _dist_to_square(path)
+    d = dist_to_square(path)
     assert d.max() <= 1.0 and np.median(d) <= 0.5, (d.max(), np.median(d))
     # the ink itself: every inked raster pixel is within half a stroke + 1 mm of the square
     board = slow_square.board
@@ -126,7 +67,7 @@ def test_slow_square_inks_within_tolerance(slow_square: Emulator) -> None:
     # the brush is as wide as it was pressed: lowering it fast dips below INK_Z for a moment
     z_min = min(s.z for s in slow_square.path if s.z < PROFILE.pen.contact_z)
     half_width_mm = PROFILE.pen.width_px(z_min) * BOX.mm_per_unit / 2
-    assert _dist_to_square(np.column_stack([xs, ys])).max() <= half_width_mm + 1.0
+    assert dist_to_square(np.column_stack([xs, ys])).max() <= half_width_mm + 1.0
     # and the whole square is inked: every commanded point has ink under it
     for (xa, ya), (xb, yb) in zip(SQUARE, SQUARE[1:], strict=False):
         for u in np.linspace(0, 1, 17):
@@ -136,8 +77,8 @@ def test_slow_square_inks_within_tolerance(slow_square: Emulator) -> None:
 
 def test_fast_square_rounds_its_corners(slow_square: Emulator) -> None:
     fast = draw_square(200.0)
-    slow_err = _corner_error(_inked_path(slow_square))
-    fast_err = _corner_error(_inked_path(fast))
+    slow_err = corner_error(inked_path(slow_square))
+    fast_err = corner_error(inked_path(fast))
     assert fast_err >= 1.2 and fast_err >= 2.5 * slow_err, (slow_err, fast_err)
 
 
@@ -147,7 +88,7 @@ def test_pen_above_contact_leaves_no_ink() -> None:
     host.torque(True)
     z_air = PROFILE.pen.contact_z + 0.3  # just above contact: the brush hovers
     for x in np.linspace(6, 22, 80):
-        host.setpoint(_ticks(x, 14.0, z_air))
+        host.setpoint(paper_ticks(x, 14.0, z_air))
     assert host.wait_idle()
     assert emu.board.coverage().max() == 0.0 and emu.board.inked_samples == 0
 
@@ -158,7 +99,7 @@ def test_runs_are_deterministic_for_a_seed() -> None:
         host = PacketHost(emu)
         host.torque(True)
         for x in np.linspace(8, 20, 40):
-            host.setpoint(_ticks(x, 10.0 + 0.3 * x, INK_Z))
+            host.setpoint(paper_ticks(x, 10.0 + 0.3 * x, INK_Z))
         host.wait_idle()
         return emu.board.snapshot(), emu.snapshot_jpeg()
 

@@ -16,6 +16,7 @@ disturbed by other work on the machine; the median is printed too).
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import statistics
 import sys
@@ -23,11 +24,13 @@ import time
 
 import numpy as np
 
-from firmware_proto.control_table import SERVO_TABLE
+from firmware_proto.control_table import SERVO_TABLE, deg_to_ticks, ticks_to_deg
 from firmware_proto.packet import SyncRead, SyncWrite, encode
 from firmware_proto.profile import load_profile
+from hil_sim.arm import ArmPhysics, MechParams
 from hil_sim.emulator import Emulator
 from hil_sim.host import PacketHost
+from hil_sim.servo_model import rise_and_overshoot, step_response
 from runtime import kinematics as K
 from runtime.planner import Planner
 
@@ -98,11 +101,102 @@ def physics_only(seconds: float = 3.0) -> float:
     return seconds / (time.perf_counter() - t0)
 
 
+# ---- measurements shared with tests/test_hil_physics.py (and printed by --report) ----------------
+PROFILE = load_profile()
+GEOM = K.ArmGeometry.from_profile(PROFILE)
+SQUARE = [(6.0, 6.0), (22.0, 6.0), (22.0, 22.0), (6.0, 22.0), (6.0, 6.0)]  # paper units, closed
+INK_Z = 2.0
+
+
+def measure_step(joint_index: int, step_deg: float, samples: int = 400) -> dict:
+    """A goal step through the protocol, sampled every request, against the 1-DOF servo model."""
+    emu = Emulator(PROFILE)
+    host = PacketHost(emu)
+    host.torque(True)
+    host.wait_idle()
+    sid = PROFILE.joints[joint_index].id
+    start = ticks_to_deg(int(host.read_field(sid, "present_position")))
+    t0 = int(host.read_field(sid, "realtime_tick"))
+    host.write_field(sid, "goal_position", deg_to_ticks(start + step_deg))
+    trace = np.array([ticks_to_deg(int(host.read_field(sid, "present_position"))) - start for _ in range(samples)])
+    t1 = int(host.read_field(sid, "realtime_tick"))
+    inertia = ArmPhysics(PROFILE).joint_inertia(joint_index)  # a fresh arm is at the same (home) pose
+    ref = step_response(PROFILE.joints[joint_index], inertia, MechParams().gear_friction_nm[joint_index], step_deg)
+    rise, over = rise_and_overshoot(trace, step_deg)
+    rise_ref, over_ref = rise_and_overshoot(ref[10:], step_deg)  # ref[i] is at i + 1 ms; sample k at 11 + k
+    return {"joint": PROFILE.joints[joint_index].name, "step_deg": step_deg, "samples": samples,
+            "ticks_elapsed": t1 - t0, "first_sample_frac": float(trace[0] / step_deg),
+            "rise_ms": rise, "rise_model_ms": rise_ref, "overshoot_pct": over, "overshoot_model_pct": over_ref,
+            "final_error_deg": float(trace[-1] - step_deg)}
+
+
+def paper_ticks(x: float, y: float, z: float) -> tuple[int, int, int]:
+    """Paper point + brush height -> servo ticks (the runtime's IK)."""
+    return tuple(int(t) for t in K.deg_to_ticks(K.paper_to_joints(GEOM, PROFILE.box, x, y, z).reshape(3)))
+
+
+def draw_square(speed_mm_s: float) -> Emulator:
+    """Command the square as 10 ms setpoints along straight lines at speed_mm_s (abrupt corners)."""
+    emu = Emulator(PROFILE)
+    host = PacketHost(emu)
+    host.torque(True)
+    for _ in range(60):
+        host.setpoint(paper_ticks(*SQUARE[0], 5.0))
+    host.wait_idle()
+    for _ in range(20):
+        host.setpoint(paper_ticks(*SQUARE[0], INK_Z))
+    host.wait_idle()
+    for (xa, ya), (xb, yb) in zip(SQUARE, SQUARE[1:], strict=False):
+        n = max(1, round(math.hypot(xb - xa, yb - ya) * PROFILE.box.mm_per_unit / speed_mm_s / 0.01))
+        for k in range(1, n + 1):
+            u = k / n
+            host.setpoint(paper_ticks(xa + (xb - xa) * u, ya + (yb - ya) * u, INK_Z))
+    host.wait_idle()
+    for _ in range(20):
+        host.setpoint(paper_ticks(*SQUARE[-1], 5.0))
+    host.wait_idle()
+    return emu
+
+
+def dist_to_square(pts: np.ndarray) -> np.ndarray:
+    corners = np.array([PROFILE.box.paper_to_board(*c) for c in SQUARE])
+    d = np.full(len(pts), np.inf)
+    for a, b in zip(corners, corners[1:], strict=False):
+        ab = b - a
+        t = np.clip(((pts - a) @ ab) / (ab @ ab), 0.0, 1.0)
+        d = np.minimum(d, np.linalg.norm(pts - (a + t[:, None] * ab), axis=1))
+    return d
+
+
+def inked_path(emu: Emulator) -> np.ndarray:
+    return np.array([(s.x_mm, s.y_mm) for s in emu.path if s.z < PROFILE.pen.contact_z])
+
+
+def corner_error(path: np.ndarray) -> float:
+    corners = np.array([PROFILE.box.paper_to_board(*c) for c in SQUARE[1:4]])
+    return float(np.mean([np.linalg.norm(path - c, axis=1).min() for c in corners]))
+
+
+def report() -> None:
+    """The physics numbers quoted in docs/hil.md."""
+    for j in (0, 1):
+        m = measure_step(j, 30.0)
+        print(f"step 30 deg {m['joint']}: rise 10-90 % {m['rise_ms']:.0f} ms (model {m['rise_model_ms']:.0f}), "
+              f"overshoot {m['overshoot_pct']:.2f} % (model {m['overshoot_model_pct']:.2f}), "
+              f"final error {m['final_error_deg']:+.2f} deg")
+    slow, fast = draw_square(10.0), draw_square(200.0)
+    d = dist_to_square(inked_path(slow))
+    print(f"square at 10 mm/s: inked tip path within {d.max():.2f} mm of the square (median {np.median(d):.2f})")
+    print(f"corner error: {corner_error(inked_path(slow)):.2f} mm at 10 mm/s, "
+          f"{corner_error(inked_path(fast)):.2f} mm at 200 mm/s")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tools.bench_hil", description=__doc__.split("\n\n")[0])
     ap.add_argument("--digit", type=int, default=3, choices=sorted(DIGITS))
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--speed", type=float, default=80.0, help="planner tip speed, mm/s (runtime default 80)")
+    ap.add_argument("--report", action="store_true", help="also print the step-response and square numbers")
     args = ap.parse_args(argv)
     if args.repeat < 1:
         print("error: --repeat must be at least 1", file=sys.stderr)
@@ -117,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"realtime factor median {statistics.median(factors):.1f}, best {max(factors):.1f} "
           f"(load average {load:.2f} on {os.cpu_count()} cores)")
     print(f"physics+ink only (no protocol): {physics_only():.1f}x")
+    if args.report:
+        report()
     print(f"realtime_factor={max(factors):.1f}")
     return 0
 
