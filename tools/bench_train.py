@@ -1,0 +1,142 @@
+"""Benchmark one CSO generation at the paper's scale (N=300, digit 5, k=8): our trainer vs a naive baseline.
+
+    .venv/bin/python tools/bench_train.py [--threads 1] [--draws 8] [--repeats 7]
+
+(a) ours: `trainer.cso.CSO.step` = random pairing, fused native loser update, batched rollout of the 150
+    losers x `draws` noise draws (fused native kernel), Eq. 14 fitness.
+(b) naive, same process, same work: per loser a `torch.nn.GRUCell` (+ Linear) built from its flat vector,
+    rolled out in a Python loop over steps (batch = the draws) with the dense canvas as input and the torch
+    writer, then a per-particle CSO update with torch.rand.
+Memory bandwidth is measured in the same run (a 400 MB float32 array copy; read + write bytes / time).
+Roofline: the bytes a generation cannot avoid moving, divided by that bandwidth, over the measured time.
+Bytes assumed: the loser update streams x_l, v_l, x_w in and x_l, v_l out = 5 * 4 * D * (N/2) bytes
+(205 MB at N=300), plus one read of each evaluated particle's parameters other than W_ih (9.5 KB each).
+W_ih rows that the incremental projection gathers, the images and the random numbers (generated in
+registers) are not counted, so the efficiency is if anything an overestimate of the true bound's distance.
+Wall-clock best-of-`repeats` (the machine is shared; the minimum is the least disturbed run).
+Last line: ``speedup_vs_naive=X roofline_efficiency=Y``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from runtime.digits import K_PER_DIGIT, T_SCALE  # noqa: E402
+from trainer import native  # noqa: E402
+from trainer.cso import CSO, stream_generator  # noqa: E402
+from trainer.fit import Problem, TrainConfig, bounds, make_problem  # noqa: E402
+from trainer.fitness import fitness  # noqa: E402
+from trainer.gru import LAYOUT, PARAM_COUNT, to_module  # noqa: E402
+from trainer.writer import BatchCanvas  # noqa: E402
+
+DIGIT = 5
+
+
+def inputs(cfg: TrainConfig) -> tuple[np.ndarray, np.ndarray, str]:
+    try:
+        from trainer.fit import load_inputs
+
+        train, labels = load_inputs(cfg, None)
+        return train, labels, "MNIST digit 5 + derived labels"
+    except Exception as e:  # the benchmark measures speed; synthetic inputs cost the same
+        rng = np.random.default_rng(0)
+        k = K_PER_DIGIT[DIGIT]
+        labels = np.c_[rng.uniform(4, 24, (5 * k, 2)), rng.uniform(0, 4, 5 * k)].reshape(5, k, 3)
+        return rng.random((200, 28, 28), np.float32), labels.astype(np.float32), f"synthetic ({type(e).__name__})"
+
+
+def naive_generation(prob: Problem, X: torch.Tensor, V: torch.Tensor, fit: torch.Tensor, t: int, phi: float,
+                     lo: torch.Tensor, hi: torch.Tensor) -> None:
+    """The same generation, one particle at a time with stock torch modules."""
+    n = X.shape[0]
+    perm = torch.randperm(n, generator=stream_generator(0, t, 1))
+    a, b = perm[: n // 2], perm[n // 2:]
+    winners = torch.where(fit[a] <= fit[b], a, b)
+    losers = torch.where(fit[a] <= fit[b], b, a)
+    mean = X.mean(0)
+    for w, lo_i in zip(winners.tolist(), losers.tolist(), strict=True):  # per-particle CSO update
+        r1, r2, r3 = torch.rand(PARAM_COUNT), torch.rand(PARAM_COUNT), torch.rand(PARAM_COUNT)
+        V[lo_i] = r1 * V[lo_i] + r2 * (X[w] - X[lo_i]) + phi * r3 * (mean - X[lo_i])
+        X[lo_i] = torch.minimum(torch.maximum(X[lo_i] + V[lo_i], lo), hi)
+    noise = prob.noise(t)
+    k, R = prob.cfg.k, noise.draws
+    target = prob.targets[noise.target_idx]
+    with torch.no_grad():
+        for p in losers.tolist():  # per-particle rollout through nn.GRUCell
+            m = to_module(X[p])
+            h = prob.h0_mean + prob.h0_std * noise.h0_eps
+            canvas = BatchCanvas(R, prob.writer)
+            img = torch.zeros(R, 784)
+            traj = torch.empty(R, k, 3)
+            for i in range(k):
+                mu, h = m(img, h)
+                q = prob.T * (mu + prob.point_std * noise.point_eps[:, i]).clamp(0, 1)
+                traj[:, i] = q
+                if i > 0:
+                    img = canvas.draw(traj[:, i - 1], q).reshape(R, 784)
+            fit[p] = fitness(img, target, traj, prob.labels, prob.cfg.fitness).mean()
+
+
+def bandwidth(threads: int, repeats: int) -> float:
+    torch.set_num_threads(threads)
+    src = torch.ones(100_000_000)
+    dst = torch.empty_like(src)
+    dst.copy_(src)
+    best = min(_timed(lambda: dst.copy_(src)) for _ in range(repeats))
+    return 2 * src.numel() * 4 / best
+
+
+def _timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--draws", type=int, default=8)
+    ap.add_argument("--repeats", type=int, default=7)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    cfg = TrainConfig(digit=DIGIT, draws=args.draws, threads=args.threads, progress=False)
+    train, labels, source = inputs(cfg)
+    stats = {"h0_mean": [0.0] * 28, "h0_std": [1.0] * 28, "point_std": [0.02] * 3}
+    prob = make_problem(cfg, train, labels, stats)
+    lo, hi = bounds(cfg)
+    cso = CSO(lo, hi, particles=cfg.particles, phi=cfg.phi, seed=0,
+              evaluate=lambda X, idx, t: prob.evaluate(X, idx, prob.noise(t)), threads=args.threads)
+    state = cso.init()
+    cso.step(state)  # warm-up (kernel build, caches)
+    ours = min(_timed(lambda: cso.step(state)) for _ in range(args.repeats))
+
+    X, V, fit = state.X.clone(), state.V.clone(), state.fit.clone()
+    naive_generation(prob, X, V, fit, 1, cfg.phi, lo, hi)  # warm-up
+    naive = min(_timed(lambda: naive_generation(prob, X, V, fit, 2, cfg.phi, lo, hi)) for _ in range(2))
+
+    bw = bandwidth(args.threads, 5)
+    n_losers = cfg.particles // 2
+    small = PARAM_COUNT - (LAYOUT.w_ih[1] - LAYOUT.w_ih[0])
+    bytes_moved = 5 * 4 * PARAM_COUNT * n_losers + 4 * small * n_losers
+    roofline_s = bytes_moved / bw
+    print(f"inputs: {source}; N={cfg.particles}, D={PARAM_COUNT}, k={cfg.k}, draws={cfg.draws}, "
+          f"threads={args.threads}, kernels={'native' if native.available() else 'torch'}, T={T_SCALE}")
+    print(f"ours:  {ours * 1e3:8.1f} ms / generation (best of {args.repeats})")
+    print(f"naive: {naive * 1e3:8.1f} ms / generation (GRUCell per particle, per-particle update; best of 2)")
+    print(f"memory bandwidth (copy, read+write): {bw / 1e9:.2f} GB/s; bytes assumed {bytes_moved / 1e6:.1f} MB "
+          f"-> roofline {roofline_s * 1e3:.1f} ms / generation")
+    print(f"paper-scale run (2400 generations) at this rate: {ours * 2400 / 60:.1f} min (paper: 4.1 h on a GTX 1080 Ti)")
+    print(f"speedup_vs_naive={naive / ours:.1f} roofline_efficiency={roofline_s / ours:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
