@@ -82,7 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     link.add_argument("--baud", type=int, default=1_000_000, help="serial baud rate (default 1000000)")
     link.add_argument("--can-interface", help="python-can interface (slcan, socketcan, virtual, ...)")
     link.add_argument("--can-channel", help="python-can channel, e.g. /dev/ttyACM0@1000000 for slcan")
-    link.add_argument("--timeout", type=float, default=0.05, help="reply timeout per attempt, s (default 0.05)")
+    link.add_argument("--timeout", type=float, help="reply timeout per attempt, s (default 0.05 serial, 0.25 CAN: "
+                                                    "slcan adapters batch frames)")
     link.add_argument("--retries", type=int, default=3, help="retries before a device counts as silent (default 3)")
     w = ap.add_argument_group("writing")
     w.add_argument("--digit", type=int, choices=DIGITS, help="the digit to write (0-9)")
@@ -114,11 +115,15 @@ def _has_link(a: argparse.Namespace) -> bool:
 
 
 def _open_link(a: argparse.Namespace):
-    opts = {"timeout_s": a.timeout, "retries": a.retries}
+    if a.timeout is not None and a.timeout <= 0:
+        raise UsageError("--timeout must be > 0 s")
     if a.port and (a.can_interface or a.can_channel):
         raise UsageError("give either --port or --can-interface/--can-channel, not both")
     if a.port:
+        # short: a lost reply must be retried well inside the device's 500 ms watchdog
+        opts = {"timeout_s": a.timeout or 0.05, "retries": a.retries}
         return open_link("serial", a.port, baudrate=a.baud, **opts)
+    opts = {"timeout_s": a.timeout or 0.25, "retries": a.retries}
     if not (a.can_interface and a.can_channel):
         raise UsageError("CAN needs both --can-interface and --can-channel")
     return open_link("can", a.can_channel, interface=a.can_interface, **opts)
