@@ -24,6 +24,8 @@ import pymunk
 from firmware_proto.profile import DeviceProfile, Joint
 
 DT = 0.001  # s, the fixed physics step (1 kHz)
+_RAD = math.pi / 180.0
+_DEG = 180.0 / math.pi
 N_JOINTS = 3  # shoulder, elbow, pen
 
 
@@ -66,13 +68,13 @@ class _Fast:
             self.set_torque = lib.cpBodySetTorque
             self.handle = lambda b: b._body
             # the raw solver step: pymunk's wrapper adds bookkeeping for callbacks we do not use
-            self.space_stepper = lambda sp: (lambda dt, _h=sp._space, _s=lib.cpSpaceStep: _s(_h, dt))
+            self.space_stepper = lambda sp: (lib.cpSpaceStep, sp._space)
         except (ImportError, AttributeError):  # pragma: no cover - only on a different pymunk layout
             self.angle = lambda b: b.angle
             self.omega = lambda b: b.angular_velocity
             self.set_torque = lambda b, t: setattr(b, "torque", t)
             self.handle = lambda b: b
-            self.space_stepper = lambda sp: sp.step
+            self.space_stepper = lambda sp: (lambda _h, dt: sp.step(dt), None)
 
 
 @dataclass
@@ -199,6 +201,12 @@ class ArmPhysics:
         f = self._f
         self._h = [f.handle(b) for b in (up, fo, rs, re, rp, pl)]
         self._space_step = f.space_stepper(sp)
+        pen = self.profile.pen_joint
+        z_per_rad = 5.0 / math.radians(pen.max_deg - pen.min_deg)
+        pmin = math.radians(pen.min_deg)
+        self._consts = tuple((g.kp, g.kd, g.stall, 1.0 / g.wmax, g.deadband * 0.5) for g in self.gains) + (
+            (self.profile.upper_mm, self.profile.fore_mm, m.brush_stiffness_nm_per_unit, m.pen_return_spring_nm,
+             m.pen_damping_nms, pmin, z_per_rad, pmin + self.profile.pen.contact_z / z_per_rad),)
 
     # ---- stepping ------------------------------------------------------------------------
     def step(self, n: int = 1, on_tip=None, on_lift=None) -> None:
@@ -213,19 +221,12 @@ class ArmPhysics:
         f = self._f
         ga, gw, st = f.angle, f.omega, f.set_torque
         hu, hf, hrs, hre, hrp, hpl = self._h
-        goal0, goal1, goal2 = (math.radians(d) for d in self.goal_deg)
+        g = self.goal_deg
+        goal0, goal1, goal2 = g[0] * _RAD, g[1] * _RAD, g[2] * _RAD
         d0, d1, d2 = self.torque_on  # a stalled joint still drives: it pushes against the jam
-        (kp0, kd0, s0, iw0, db0), (kp1, kd1, s1, iw1, db1), (kp2, kd2, s2, iw2, db2) = (
-            (g.kp, g.kd, g.stall, 1.0 / g.wmax, g.deadband * 0.5) for g in self.gains)
-        l1, l2 = self.profile.upper_mm, self.profile.fore_mm
-        kb = self.mech.brush_stiffness_nm_per_unit
-        spring = self.mech.pen_return_spring_nm
-        damp = self.mech.pen_damping_nms
-        pen = self.profile.pen_joint
-        pmin = math.radians(pen.min_deg)
-        z_per_rad = 5.0 / math.radians(pen.max_deg - pen.min_deg)
-        contact = pmin + self.profile.pen.contact_z / z_per_rad
-        space_step = self._space_step
+        ((kp0, kd0, s0, iw0, db0), (kp1, kd1, s1, iw1, db1), (kp2, kd2, s2, iw2, db2),
+         (l1, l2, kb, spring, damp, pmin, z_per_rad, contact)) = self._consts
+        cstep, sh = self._space_step
         cos, sin = math.cos, math.sin
         t0 = t1 = t2 = 0.0
         down = self._down
@@ -239,14 +240,14 @@ class ArmPhysics:
             if d0:
                 e = goal0 - a1
                 if -db0 < e < db0:
-                    t0 = 0.0
+                    t0 = 0.0  # (pymunk clears torques after every step: nothing to apply)
                 else:
                     w = gw(hu)
                     t0 = kp0 * e - kd0 * w
                     hi = s0 * (1.0 - w * iw0)
                     lo = -s0 * (1.0 + w * iw0)
                     t0 = (hi if hi < s0 else s0) if t0 > hi else ((lo if lo > -s0 else -s0) if t0 < lo else t0)
-                st(hrs, t0)
+                    st(hrs, t0)
             if d1:
                 e = goal1 - a12 + a1
                 if -db1 < e < db1:
@@ -257,8 +258,8 @@ class ArmPhysics:
                     hi = s1 * (1.0 - w * iw1)
                     lo = -s1 * (1.0 + w * iw1)
                     t1 = (hi if hi < s1 else s1) if t1 > hi else ((lo if lo > -s1 else -s1) if t1 < lo else t1)
-                st(hre, t1)
-                st(hu, -t1)  # the elbow servo's housing sits on the upper arm
+                    st(hre, t1)
+                    st(hu, -t1)  # the elbow servo's housing sits on the upper arm
             wp = gw(hpl)
             if d2:
                 e = goal2 - ap
@@ -270,15 +271,15 @@ class ArmPhysics:
                     hi = s2 * (1.0 - w * iw2)
                     lo = -s2 * (1.0 + w * iw2)
                     t2 = (hi if hi < s2 else s2) if t2 > hi else ((lo if lo > -s2 else -s2) if t2 < lo else t2)
-                st(hrp, t2)
+                    st(hrp, t2)
             if ap < contact:  # the brush touches: bristles push the pen lift up, and it may ink
                 st(hpl, spring - damp * wp + kb * (contact - ap) * z_per_rad)
-                space_step(DT)
+                cstep(sh, DT)
                 down = True
                 tip_due = on_tip is not None
             else:
                 st(hpl, spring - damp * wp)
-                space_step(DT)
+                cstep(sh, DT)
                 tip_due = False
                 if down:
                     down = False
@@ -314,6 +315,18 @@ class ArmPhysics:
             self._stall_joints[i] = None
 
     # ---- readouts --------------------------------------------------------------------------
+    def state(self) -> tuple[float, float, float, float, float, float, float, float, float]:
+        """(shoulder, elbow, pen) deg, their velocities in deg/s, tip x, y (mm) and z, in one cheap call."""
+        f = self._f
+        ga, gw = f.angle, f.omega
+        hu, hf, _, _, _, hpl = self._h
+        a1, a12, ap = ga(hu), ga(hf), ga(hpl)
+        w1, w12, wp = gw(hu), gw(hf), gw(hpl)
+        l1, l2 = self.profile.upper_mm, self.profile.fore_mm
+        c = self._consts[3]
+        return (a1 * _DEG, (a12 - a1) * _DEG, ap * _DEG, w1 * _DEG, (w12 - w1) * _DEG, wp * _DEG,
+                l1 * math.cos(a1) + l2 * math.cos(a12), l1 * math.sin(a1) + l2 * math.sin(a12), (ap - c[5]) * c[6])
+
     @property
     def time_s(self) -> float:
         return self.steps * DT

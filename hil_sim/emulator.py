@@ -31,6 +31,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import can
 
@@ -72,6 +73,8 @@ GOAL_ADDRESS = 116
 MOVING_ADDRESS = 122
 STATUS_WORD_ADDRESS = 180
 
+_WATCHED_FIELDS = frozenset({"watchdog_timeout", "moving_threshold", "temperature_limit"})
+
 # XL430 hardware_error_status bits
 HW_INPUT_VOLTAGE = 0x01
 HW_OVERHEATING = 0x04
@@ -97,8 +100,7 @@ class ServoState:
     temperature_limit_c: float = 72.0
 
 
-@dataclass
-class PathSample:
+class PathSample(NamedTuple):
     t: float
     x_mm: float
     y_mm: float
@@ -151,6 +153,7 @@ class Emulator:
         self._roles = ("shoulder", "elbow", "pen")
         self._tick_lo = [deg_to_ticks(j.min_deg) for j in self.profile.joints]
         self._tick_hi = [deg_to_ticks(j.max_deg) for j in self.profile.joints]
+        self._window = [j.servo.deadband_deg + j.servo.backlash_deg + 0.2 for j in self.profile.joints]
         self._decoder = StreamDecoder()
         self._pending_setpoint: set[int] = set()
         self._timed = list(self.faults.timed)
@@ -225,6 +228,8 @@ class Emulator:
             self.arm.goal_deg[i] = ticks_to_deg(int(self.device.get(dev_id, "goal_position")))
 
     def _on_write(self, dev_id: int, name: str, value: int | str) -> None:
+        if name not in _WATCHED_FIELDS:  # called for every applied field: keep the common case cheap
+            return
         if name == "watchdog_timeout" and dev_id == self.device.bridge_id:
             self._watchdog_ms = float(value) if int(value) else float("inf")
             return
@@ -240,29 +245,29 @@ class Emulator:
         self.events.watchdog_trips += 1
 
     # ================================================================ measured state -> tables
-    def moving(self, i: int) -> bool:
-        """Servo i is moving: torque on and either turning or not yet within its in-position window."""
-        if not self.arm.torque_on[i]:
-            return abs(self.arm.velocity_dps()[i]) > self.servos[i].moving_threshold_dps
-        j = self.profile.joints[i]
-        window = j.servo.deadband_deg + j.servo.backlash_deg + 0.2
-        return (abs(self.arm.velocity_dps()[i]) > self.servos[i].moving_threshold_dps
-                or abs(self.arm.goal_deg[i] - self.arm.angle_deg()[i]) > window)
+    def moving(self, i: int, state: tuple | None = None) -> bool:
+        """Servo i is moving: turning faster than its moving threshold, or torque on and not yet within
+        its in-position window (deadband + backlash + 0.2 deg) of the goal."""
+        st = state or self.arm.state()
+        if abs(st[3 + i]) > self.servos[i].moving_threshold_dps:
+            return True
+        return self.arm.torque_on[i] and abs(self.arm.goal_deg[i] - st[i]) > self._window[i]
 
     def any_moving(self) -> bool:
-        return any(self.moving(i) for i in range(3))
+        st = self.arm.state()
+        return self.moving(0, st) or self.moving(1, st) or self.moving(2, st)
 
     def _publish(self) -> None:
         dev = self.device
-        ang, vel, load = self.arm.angle_deg(), self.arm.velocity_dps(), self.arm.load
+        st = self.arm.state()
+        ang, vel, load = st[0:3], st[3:6], self.arm.load
         sag = NOMINAL_VOLTS - 0.15 * sum(abs(x) for x in load)
         volts = 4.2 if self._brownout_at is not None else sag
         for i, role in enumerate(self._roles):
             sid = dev.id_of(role)
             s = self.servos[i]
-            mv = self.moving(i)
-            j = self.profile.joints[i]
-            in_pos = abs(self.arm.goal_deg[i] - ang[i]) <= j.servo.deadband_deg + j.servo.backlash_deg + 0.2
+            mv = self.moving(i, st)
+            in_pos = abs(self.arm.goal_deg[i] - ang[i]) <= self._window[i]
             put = dev.set_internal
             # the pot reads the end stop, not the solver's one-step overshoot past it (hil_sim/arm.py)
             put(sid, "present_position", min(max(deg_to_ticks(ang[i]), self._tick_lo[i]), self._tick_hi[i]))
@@ -353,10 +358,9 @@ class Emulator:
     def _sample_path(self) -> None:
         if len(self.path) >= 2_000_000:  # ~2.8 h of simulated time; beyond that keep the start
             return
-        x, y = self.arm.tip_mm()
-        a = self.arm.angle_deg()
+        a1, a2, ap, _, _, _, x, y, z = self.arm.state()
         g = self.arm.goal_deg
-        self.path.append(PathSample(self.time_s, x, y, self.arm.z(), a[0], a[1], a[2], g[0], g[1], g[2]))
+        self.path.append(PathSample(self.time_s, x, y, z, a1, a2, ap, g[0], g[1], g[2]))
 
     def _grab_record_frame(self) -> None:
         import cv2

@@ -68,7 +68,7 @@ def write_digit(digit: int, speed_mm_s: float, seed: int = 0) -> dict:
                for row in m.ticks] for m in motions]
     n_setpoints = sum(len(f) for f in frames)
 
-    sim0, wall0 = emu.time_s, time.perf_counter()
+    sim0, wall0, cpu0 = emu.time_s, time.perf_counter(), time.thread_time()
     polls = 0
     for fs in frames:
         for fr in fs:
@@ -79,10 +79,11 @@ def write_digit(digit: int, speed_mm_s: float, seed: int = 0) -> dict:
             if len(st) == 3 and not any(s.data[0] for s in st):
                 break
     wall = time.perf_counter() - wall0
+    cpu = time.thread_time() - cpu0
     sim = emu.time_s - sim0
     ink = float(emu.board.paper28().sum())
-    return {"sim_s": sim, "wall_s": wall, "factor": sim / wall, "setpoints": n_setpoints, "polls": polls,
-            "ink_px": ink, "motions": len(motions)}
+    return {"sim_s": sim, "wall_s": wall, "factor": sim / wall, "cpu_factor": sim / cpu, "setpoints": n_setpoints,
+            "polls": polls, "ink_px": ink, "motions": len(motions)}
 
 
 def physics_only(seconds: float = 3.0) -> float:
@@ -173,8 +174,16 @@ def inked_path(emu: Emulator) -> np.ndarray:
 
 
 def corner_error(path: np.ndarray) -> float:
-    corners = np.array([PROFILE.box.paper_to_board(*c) for c in SQUARE[1:4]])
-    return float(np.mean([np.linalg.norm(path - c, axis=1).min() for c in corners]))
+    """Mean distance (mm) from the three inner commanded corners to the tip path (as a polyline, so the
+    10 ms sampling of a fast path does not inflate it)."""
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    den = np.maximum((ab * ab).sum(axis=1), 1e-12)
+    out = []
+    for c in (np.array(PROFILE.box.paper_to_board(*q)) for q in SQUARE[1:4]):
+        t = np.clip(((c - a) * ab).sum(axis=1) / den, 0.0, 1.0)
+        out.append(np.linalg.norm(a + t[:, None] * ab - c, axis=1).min())
+    return float(np.mean(out))
 
 
 def report() -> None:
@@ -210,6 +219,8 @@ def main(argv: list[str] | None = None) -> int:
     factors = [x["factor"] for x in runs]
     print(f"realtime factor median {statistics.median(factors):.1f}, best {max(factors):.1f} "
           f"(load average {load:.2f} on {os.cpu_count()} cores)")
+    print(f"simulated s per CPU s of this thread (what an idle core would give): "
+          f"{statistics.median(x['cpu_factor'] for x in runs):.1f}")
     print(f"physics+ink only (no protocol): {physics_only():.1f}x")
     if args.report:
         report()
