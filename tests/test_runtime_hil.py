@@ -1,7 +1,7 @@
 """End to end: cal-runtime writes digits on `cal-hil` (a real subprocess on real ptys) over serial and CAN.
 
-Each test starts its own emulator (a fresh, empty whiteboard) through `hil_factory` (ours: it
-reads cal-hil's endpoint lines in a thread, see Hil). Most runs call `runtime.cli.main` in this
+Each test starts its own emulator (a fresh, empty whiteboard) through hil_sim's `hil_factory`
+fixture (hil_sim/testing.py, enabled in tests/conftest.py). Most runs call `runtime.cli.main` in this
 process (the emulator is still a separate process behind a pty); the CAN runs and the Ctrl-C run
 start `cal-runtime` as a subprocess in which importing torch fails.
 """
@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import queue
 import signal
 import subprocess
 import sys
@@ -43,68 +42,6 @@ class _Block:
         return None
 sys.meta_path.insert(0, _Block())
 """
-
-
-class Hil:
-    """A running `cal-hil` subprocess and the endpoints it printed (serial, can-slcan, camera)."""
-
-    def __init__(self, *args: str, timeout_s: float = 60.0) -> None:
-        self.args = args
-        self.proc = subprocess.Popen([sys.executable, "-m", "hil_sim.cli", *args], stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, text=True)
-        self.endpoints: dict[str, str] = {}
-        lines: queue.Queue[str | None] = queue.Queue()
-
-        def pump() -> None:  # a thread: readline() on the pipe cannot be combined with select() safely
-            for line in self.proc.stdout:
-                lines.put(line.strip())
-            lines.put(None)
-
-        threading.Thread(target=pump, daemon=True).start()
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                line = lines.get(timeout=max(0.01, deadline - time.monotonic()))
-            except queue.Empty:
-                self.stop()
-                raise RuntimeError(f"cal-hil {' '.join(args)}: no 'ready' within {timeout_s:g} s") from None
-            if line is None:
-                err = self.proc.stderr.read()
-                self.stop()
-                raise RuntimeError(f"cal-hil {' '.join(args)} exited early: {err.strip()}")
-            if line == "ready":
-                break
-            key, sep, value = line.partition(": ")
-            if sep:
-                self.endpoints[key] = value
-
-    serial = property(lambda self: self.endpoints.get("serial"))
-    camera = property(lambda self: self.endpoints.get("camera"))
-    slcan_channel = property(lambda self: f"{self.endpoints['can-slcan']}@1000000")
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self.proc.stderr.close()
-        return self.proc.returncode
-
-
-@pytest.fixture
-def hil_factory():
-    started: list[Hil] = []
-
-    def start(*args: str) -> Hil:
-        started.append(Hil(*args))
-        return started[-1]
-
-    yield start
-    codes = [h.stop() for h in started]
-    assert all(c == 0 for c in codes), f"cal-hil exit codes {codes}"
 
 
 @pytest.fixture(scope="module")
