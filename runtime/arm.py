@@ -253,14 +253,33 @@ class Arm:
         return word
 
     def wait_done(self, expected_s: float = 0.0) -> dict:
-        """Poll the servos' moving flags until all are clear, checking for faults while waiting."""
+        """Poll the servos' moving flags until all are clear, checking for faults while waiting.
+
+        The pen is special: pressed into the board (low z) it cannot reach its goal angle, so its
+        `moving` flag (which includes "not yet in position") may never clear. A pen servo that reports
+        moving but has stood still for several polls is resting on the board: done."""
         f = SERVO_TABLE["moving"]
         ids = self._info().servo_ids
+        pen_id = ids[2]
         deadline = time.perf_counter() + self.settle_timeout_s + expected_s
+        still_since: float | None = None
+        still_polls = 0
+        pen_resting = False
         while True:
             got = self.link.sync_read(f.address, f.size, ids)
-            if not any(got[i][0] for i in ids):
-                break
+            if not got[ids[0]][0] and not got[ids[1]][0]:
+                if not got[pen_id][0]:
+                    break
+                v = int(self.link.read_field(pen_id, "present_velocity"))
+                if v == 0:
+                    now = time.perf_counter()
+                    still_since = now if still_since is None else still_since
+                    still_polls += 1
+                    if still_polls >= 4 and (self.pace == "asap" or now - still_since >= 0.04):
+                        pen_resting = True
+                        break
+                else:
+                    still_since, still_polls = None, 0
             self.check()
             if time.perf_counter() > deadline:
                 raise MoveTimeout(f"servos still moving {self.settle_timeout_s:g} s after the move should have ended "
@@ -268,7 +287,10 @@ class Arm:
             if self.pace == "realtime":
                 time.sleep(0.005)
         word = self.check()
-        return {"status_word": word, "flags": [b.name for b in StatusWord if word & b]}
+        st = {"status_word": word, "flags": [b.name for b in StatusWord if word & b]}
+        if pen_resting:
+            st["pen_resting_on_board"] = True
+        return st
 
     def run(self, motions: list[Motion]) -> dict:
         st: dict = {}
@@ -286,7 +308,7 @@ class Arm:
         moves.append(planner.joint_move(moves[-1].joints_deg[-1], home, 0))
         return self.run(moves)
 
-    def pen(self, planner: Planner, up: bool, z_down: float = 0.0) -> dict:
+    def pen(self, planner: Planner, up: bool, z_down: float = 2.0) -> dict:
         cur = self.present_deg()
         self._joints = cur
         return self.run([planner.pen_move(cur, np.array([np.nan, np.nan, z_down]), PEN_UP_Z if up else z_down, 0)])

@@ -247,3 +247,48 @@ def test_ctrl_c_mid_digit_lifts_pen_and_exits_130(hil_factory, models: Path, tmp
     assert doc["complete"] is False and 0 < len(doc["points"]) < K_PER_DIGIT[0]
     assert_commands_within_limits(doc)
     assert pen_after > contact_deg
+
+
+def test_arm_commands_and_device_dry_run(hil_factory, models: Path, capsys) -> None:
+    h = hil_factory("--fast", "--serial", "pty")
+    port = ["--port", h.serial]
+    assert cli.main([*port, "--status"]) == 0
+    out = capsys.readouterr().out
+    assert "status: READY" in out and "id 3:" in out and "faults: none" in out
+    assert cli.main([*port, "--pen", "down"]) == 0
+    assert device_counters(h.serial)["pen_deg"] < PROFILE.pen_z_to_deg(PROFILE.pen.contact_z)
+    assert cli.main([*port, "--home"]) == 0
+    c = device_counters(h.serial)
+    assert c["pen_deg"] == pytest.approx(PROFILE.pen_joint.home_deg, abs=3.0)
+    # dry run against the device: plans with its geometry, moves nothing
+    before = device_counters(h.serial)["accepted"]
+    assert cli.main([*port, "--digit", "6", "--models", str(models), "--dry-run"]) == 0
+    assert "dry-run: device on" in capsys.readouterr().out
+    assert device_counters(h.serial)["accepted"] == before
+    # e-stop latches; writing is then refused until it is cleared
+    assert cli.main([*port, "--estop"]) == 0
+    assert device_counters(h.serial)["status_word"] & 0x0008
+    assert cli.main([*port, "--digit", "6", "--models", str(models)]) == 1
+    assert "e-stop is latched" in capsys.readouterr().err
+    assert cli.main([*port, "--clear-estop"]) == 0
+    assert not device_counters(h.serial)["status_word"] & 0x0008
+
+
+def test_fully_pressed_pen_counts_as_done(hil_factory) -> None:
+    """z = 0 presses the brush into the board: the pen servo never reaches its goal angle, and the move
+    must still end (the pen is resting on the board), not time out."""
+    from runtime.arm import Arm
+    from runtime.planner import Planner
+
+    h = hil_factory("--fast", "--serial", "pty")
+    with open_link("serial", h.serial, timeout_s=0.05, retries=3) as link:
+        arm = Arm(link, pace="asap")
+        info = arm.connect()
+        arm.torque(True)
+        pl = Planner(info.geom, info.box)
+        for m in pl.step(None, (8.0, 8.0, 0.0), 0, arm.present_deg(), None):
+            arm.execute(m)
+        moves = pl.step((8.0, 8.0, 0.0), (20.0, 20.0, 0.0), 1, arm.joints(), (8.0, 8.0, 0.0))
+        statuses = [arm.execute(m) for m in moves]
+        assert any(st.get("pen_resting_on_board") for st in statuses)
+        assert not arm.status()["faults"]
