@@ -28,7 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 PAPER = {"particles": 300, "generations": 2400}
 PAPER_HOURS_DIGIT5 = 4.1
 # The options beyond the paper that the numbers support (see report/README.md, "Choosing the defaults").
-CHOSEN: dict[str, str] = {}
+CHOSEN: dict[str, str] = {"init": "labels"}
 
 
 def atomic_write(path: Path, text: str) -> None:
