@@ -15,9 +15,9 @@ import signal
 import sys
 import threading
 
-from firmware_proto.profile import ProfileError
+from firmware_proto.profile import ProfileError, load_profile
 
-from .faults import FAULTS, FaultError
+from .faults import FAULTS, FaultError, FaultSet
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,14 +44,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from .emulator import Emulator
-
-    try:
-        emu = Emulator(args.profile, mode=args.mode, seed=args.seed, faults=args.faults,
-                       record_frames=bool(args.record))
+    try:  # check the inputs before the heavy imports, so a typo fails fast
+        profile = load_profile(args.profile)
+        faults = FaultSet.from_spec(args.faults, args.seed)
     except (ProfileError, FaultError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    from .emulator import Emulator
+
+    emu = Emulator(profile, mode=args.mode, seed=args.seed, faults=faults, record_frames=bool(args.record))
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())

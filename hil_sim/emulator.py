@@ -26,17 +26,14 @@ pty, in-process python-can virtual bus) and the camera server are started by `st
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
-import can
-
-from firmware_proto import can_codec as cc
-from firmware_proto.can_device import CanDeviceAdapter
 from firmware_proto.control_table import StatusWord, deg_to_ticks, ticks_to_deg
 from firmware_proto.device import ControlTableDevice
 from firmware_proto.packet import (
@@ -60,6 +57,9 @@ from .arm import DT, ArmPhysics, MechParams
 from .board import Whiteboard
 from .camera import CameraEffects, CameraServer, VirtualCamera
 from .faults import Brownout, CameraFreeze, FaultSet, Overheat, Overload, Stall
+
+if TYPE_CHECKING:  # python-can (and cantools) load only when a CAN host appears
+    import can
 
 MODES = ("fast", "realtime")
 SETPOINT_PERIOD_S = 0.010  # one stream period of motion per setpoint (fast mode)
@@ -142,7 +142,8 @@ class Emulator:
         self.lock = threading.RLock()
         self.arm = ArmPhysics(self.profile, mech)
         self.board = Whiteboard(self.profile)
-        self.camera = VirtualCamera(self.profile, self.board, seed, camera_effects)
+        self._camera: VirtualCamera | None = None  # built on first use (its maps cost ~0.3 s)
+        self._camera_effects = camera_effects
         self.servos = [ServoState() for _ in range(3)]
         self.events = EmulatorEvents()
         self.path: list[PathSample] = []
@@ -183,7 +184,7 @@ class Emulator:
                                  clock=lambda: self.time_s)
         dev.on_watchdog = self._on_watchdog
         self.device = dev
-        self.can = CanDeviceAdapter(dev)
+        self._can = None  # the CAN side of this device, made when a CAN host first appears
         self._watchdog_ms = float(self.profile.watchdog_timeout_ms)
         for i, role in enumerate(self._roles):
             sid = dev.id_of(role)
@@ -462,6 +463,15 @@ class Emulator:
         self._advance_steps(int(round(SETPOINT_PERIOD_S / DT)))
 
     # ================================================================ host: CAN frames
+    @property
+    def can(self):
+        """The firmware_proto CanDeviceAdapter serving this device (imports cantools on first use)."""
+        if self._can is None:
+            from firmware_proto.can_device import CanDeviceAdapter
+
+            self._can = CanDeviceAdapter(self.device)
+        return self._can
+
     def can_handle(self, msg: can.Message) -> list[can.Message]:
         """One host CAN frame in, reply frames out (through the same device and clock)."""
         if self.faults.frame_lost():
@@ -472,10 +482,11 @@ class Emulator:
             self.events.packets += 1
             if self.mode == "realtime":
                 self._catch_up()
-            code = cc.function_code(msg.arbitration_id)
-            setpoint = code in _CAN_SETPOINT_CODES
+            setpoint_codes, read_code = _can_codes()
+            code = msg.arbitration_id >> 4  # cal_robot.dbc: function code << 4 | node
+            setpoint = code in setpoint_codes
             if self.mode == "fast" and not setpoint:
-                if code == _CAN_READ_CODE and _can_reads_moving(msg, self.device.bridge_id) and self.any_moving():
+                if code == read_code and _can_reads_moving(msg, self.device.bridge_id) and self.any_moving():
                     self.settle(POLL_ADVANCE_MAX_S)
                 else:
                     self._advance_steps(int(round(TRANSACTION_S / DT)))
@@ -505,6 +516,12 @@ class Emulator:
         return [m for m in msgs if not self.faults.frame_lost()]
 
     # ================================================================ camera
+    @property
+    def camera(self) -> VirtualCamera:
+        if self._camera is None:
+            self._camera = VirtualCamera(self.profile, self.board, self.seed, self._camera_effects)
+        return self._camera
+
     def frame(self):
         """The camera's view of the board right now (uint8 BGR)."""
         with self.lock:
@@ -609,6 +626,8 @@ class Emulator:
 
     def attach_virtual_bus(self, channel: str = "cal-hil") -> None:
         """Serve CAN on an in-process python-can `virtual` bus channel."""
+        import can
+
         bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
 
         def loop() -> None:
@@ -708,11 +727,17 @@ _I_READ, _I_WRITE, _I_REG_WRITE = int(Instruction.READ), int(Instruction.WRITE),
 _I_SYNC_READ, _I_SYNC_WRITE = int(Instruction.SYNC_READ), int(Instruction.SYNC_WRITE)
 _I_FAST_SYNC_READ, _I_BULK_READ, _I_BULK_WRITE = (int(Instruction.FAST_SYNC_READ), int(Instruction.BULK_READ),
                                                   int(Instruction.BULK_WRITE))
-_CAN_SETPOINT_CODES = frozenset(cc.function_code(cc.arbitration_id(n)) for n in ("SETPOINT", "PEN"))
-_CAN_READ_CODE = cc.function_code(cc.arbitration_id("REG_READ_REQ"))
+@functools.cache
+def _can_codes() -> tuple[frozenset[int], int]:
+    from firmware_proto import can_codec as cc
+
+    return (frozenset(cc.function_code(cc.arbitration_id(n)) for n in ("SETPOINT", "PEN")),
+            cc.function_code(cc.arbitration_id("REG_READ_REQ")))
 
 
 def _can_reads_moving(msg: can.Message, bridge_id: int) -> bool:
+    from firmware_proto import can_codec as cc
+
     try:
         s = cc.decode(msg).signals
     except cc.CanCodecError:
