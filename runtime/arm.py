@@ -246,9 +246,12 @@ class Arm:
             st = self.status()
             faults = st["faults"] or []
             if self.torque_expected and "TORQUE_ON" not in st["flags"]:
-                off = [sid for sid, sv in st["servos"].items() if not sv.get("torque_enable", 1)]
-                faults.append(f"torque is off on servo(s) {', '.join(off) or '?'} (device rebooted after a "
-                              "brownout, or the watchdog tripped)")
+                # torque off with no hardware error of its own: nothing but a reboot or the watchdog does that
+                off = [sid for sid, sv in st["servos"].items()
+                       if not sv.get("torque_enable", 1) and not sv.get("hardware_error_status")]
+                if off:
+                    faults.append(f"torque is off on servo(s) {', '.join(off)} (the device rebooted after a "
+                                  "brownout, or its watchdog tripped)")
             raise DeviceFault("device fault: " + "; ".join(faults), st)
         return word
 
@@ -282,8 +285,12 @@ class Arm:
                     still_since, still_polls = None, 0
             self.check()
             if time.perf_counter() > deadline:
-                raise MoveTimeout(f"servos still moving {self.settle_timeout_s:g} s after the move should have ended "
-                                  f"(stalled or blocked?): {self.status()['servos']}")
+                st = self.status()
+                names = dict(zip((str(i) for i in ids), ("shoulder", "elbow", "pen"), strict=True))
+                stuck = [f"{names[sid]} (id {sid}) at {sv['present_deg']:.1f} deg, load {sv['present_load'] / 10:.1f}%"
+                         for sid, sv in st["servos"].items() if sv["moving"]]
+                raise MoveTimeout(f"{'; '.join(stuck) or 'a servo'} still moving {self.settle_timeout_s:g} s after "
+                                  "the move should have ended: stalled or blocked? check the arm")
             if self.pace == "realtime":
                 time.sleep(0.005)
         word = self.check()

@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import time
 import urllib.error
 import urllib.request
@@ -21,8 +22,32 @@ class CameraError(RuntimeError):
     """The camera cannot be opened or returned no frame."""
 
 
+FROZEN_RETRIES = 3  # re-fetches of a frame identical to the previous one before calling the camera frozen
+
+
 class Camera:
-    def grab(self) -> np.ndarray:  # pragma: no cover - interface
+    """A frame source. A real sensor never delivers two bit-identical frames (noise), so a frame equal
+    to the previous one is a frozen or cached camera: it is fetched again, then refused."""
+
+    _last: bytes | None = None
+
+    def grab(self) -> np.ndarray:
+        frame = self._grab()
+        for _ in range(FROZEN_RETRIES):
+            key = hashlib.blake2b(frame.tobytes(), digest_size=16).digest()
+            if key != self._last:
+                self._last = key
+                return frame
+            time.sleep(0.05)
+            frame = self._grab()
+        raise CameraError(f"camera {self.name} keeps returning the very same frame: it is frozen or a cache "
+                          "serves an old image; restart the camera")
+
+    @property
+    def name(self) -> str:
+        return repr(getattr(self, "url", getattr(self, "source", "?")))
+
+    def _grab(self) -> np.ndarray:  # pragma: no cover - interface
         raise NotImplementedError
 
     def close(self) -> None:
@@ -38,12 +63,12 @@ class Camera:
 class SnapshotCamera(Camera):
     """A still-image URL fetched once per frame."""
 
-    def __init__(self, url: str, timeout_s: float = 5.0, retries: int = 2) -> None:
+    def __init__(self, url: str, timeout_s: float = 5.0, retries: int = 5) -> None:
         self.url = url
         self.timeout_s = timeout_s
         self.retries = retries
 
-    def grab(self) -> np.ndarray:
+    def _grab(self) -> np.ndarray:
         last = ""
         for attempt in range(self.retries + 1):
             try:
@@ -76,7 +101,7 @@ class CaptureCamera(Camera):
             raise CameraError(f"cannot open camera {source!r}; check --camera (a USB index like 0 or a URL)")
         self.cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
 
-    def grab(self) -> np.ndarray:
+    def _grab(self) -> np.ndarray:
         for _ in range(self.max_flush):
             t0 = time.perf_counter()
             if not self.cap.grab():

@@ -178,6 +178,7 @@ def test_noisy_link_completes_with_no_command_outside_limits(hil_factory, models
 @pytest.mark.parametrize("fault, expect", [
     ("overload=elbow@1.2s", "servo 2: overload"),
     ("brownout=@1.2s", "brownout"),
+    ("camera_freeze=@1.0s", "keeps returning the very same frame"),
 ])
 def test_fault_mid_digit_leaves_arm_safe_and_saves_partial(hil_factory, models: Path, tmp_path: Path, capsys,
                                                            fault: str, expect: str) -> None:
