@@ -410,7 +410,9 @@ class Emulator:
         A chunk that is exactly one frame (the usual request/response case) goes to the device
         as it is; anything else is split into packets first, so the clock can act between them.
         """
-        data = self.faults.mangle(data)
+        faults = self.faults
+        if faults.mangles_bytes:
+            data = faults.mangle(data)
         out = bytearray()
         with self.lock:
             self._last_host_wall = time.monotonic()
@@ -422,11 +424,11 @@ class Emulator:
                 for p in self._decoder.feed(data):
                     if not isinstance(p, Status):
                         out += self._host_packet(_classify(p, self.device.bridge_id), encode(p))
-        if out:
-            delay = self.faults.delay_s()
-            if delay > 0:
-                time.sleep(delay)
-        return self.faults.mangle(bytes(out))
+        if not out:
+            return b""
+        if faults.latency is not None:
+            time.sleep(faults.delay_s())
+        return faults.mangle(bytes(out)) if faults.mangles_bytes else bytes(out)
 
     def _host_packet(self, kind: tuple[frozenset[int], bool, bool], frame: bytes) -> bytes:
         """One host packet: the clock rule of the mode, then the device answers at that instant."""
@@ -454,7 +456,7 @@ class Emulator:
                 self._pending_setpoint |= goal_ids
                 if len(self._pending_setpoint) >= 3:
                     self._close_setpoint()
-        if reply and self.faults.reply_dropped():
+        if reply and self.faults.drops_replies and self.faults.reply_dropped():
             return b""
         return reply
 
@@ -701,24 +703,22 @@ def _peek_frame(data: bytes, bridge_id: int) -> tuple[frozenset[int], bool, bool
     n = len(data)
     if n < 10 or data[:4] != HEADER or 7 + (data[5] | data[6] << 8) != n or b"\xff\xff\xfd" in data[7:-2]:
         return None
-    dev_id, ins, prm = data[4], data[7], data[8:-2]
-
-    def u16(k: int) -> int:
-        return prm[k] | prm[k + 1] << 8
-
+    ins = data[7]
     if ins == _I_WRITE:
-        return (frozenset((dev_id,)) if len(prm) > 2 and _covers(u16(0), len(prm) - 2, GOAL_ADDRESS) else _NONE,
-                False, False)
-    if ins == _I_SYNC_WRITE and len(prm) >= 4:
-        addr, size = u16(0), u16(2)
-        if not _covers(addr, size, GOAL_ADDRESS):
+        addr, size = data[8] | data[9] << 8, n - 12
+        return (frozenset((data[4],)) if size > 0 and addr <= GOAL_ADDRESS < addr + size else _NONE), False, False
+    if n < 14:
+        return (None if ins in _DECODE_INSTRUCTIONS else (_NONE, False, False))
+    addr, size = data[8] | data[9] << 8, data[10] | data[11] << 8
+    if ins == _I_SYNC_WRITE:
+        if not addr <= GOAL_ADDRESS < addr + size:
             return _NONE, False, False
-        return frozenset(prm[4::size + 1]), False, False
-    if ins == _I_READ and len(prm) == 4:
-        return _NONE, _covers(u16(0), u16(2), _moving_addr(dev_id, bridge_id)), True
-    if ins in (_I_SYNC_READ, _I_FAST_SYNC_READ) and len(prm) >= 4:
-        return _NONE, _covers(u16(0), u16(2), MOVING_ADDRESS), True
-    if ins in (_I_BULK_READ, _I_BULK_WRITE, _I_REG_WRITE):
+        return frozenset(data[12:-2:size + 1]), False, False
+    if ins == _I_READ:
+        return _NONE, addr <= _moving_addr(data[4], bridge_id) < addr + size, True
+    if ins in (_I_SYNC_READ, _I_FAST_SYNC_READ):
+        return _NONE, addr <= MOVING_ADDRESS < addr + size, True
+    if ins in _DECODE_INSTRUCTIONS:
         return None  # rare: take the decoding path
     return _NONE, False, False
 
@@ -727,6 +727,8 @@ _I_READ, _I_WRITE, _I_REG_WRITE = int(Instruction.READ), int(Instruction.WRITE),
 _I_SYNC_READ, _I_SYNC_WRITE = int(Instruction.SYNC_READ), int(Instruction.SYNC_WRITE)
 _I_FAST_SYNC_READ, _I_BULK_READ, _I_BULK_WRITE = (int(Instruction.FAST_SYNC_READ), int(Instruction.BULK_READ),
                                                   int(Instruction.BULK_WRITE))
+_DECODE_INSTRUCTIONS = frozenset((_I_BULK_READ, _I_BULK_WRITE, _I_REG_WRITE, _I_READ, _I_SYNC_READ, _I_FAST_SYNC_READ,
+                                  _I_SYNC_WRITE))
 @functools.cache
 def _can_codes() -> tuple[frozenset[int], int]:
     from firmware_proto import can_codec as cc

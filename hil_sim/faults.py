@@ -191,6 +191,8 @@ class FaultSet:
         self.latency: Latency | None = first(Latency)
         self.camera_drop: CameraDrop | None = first(CameraDrop)
         self.camera_freeze: CameraFreeze | None = first(CameraFreeze)
+        self.mangles_bytes = self.corrupt is not None or self.drop_bytes is not None
+        self.drops_replies = self.drop_frames is not None
         self.timed = sorted((f for f in self.faults if isinstance(f, TimedJointFault | TimedFault)),
                             key=lambda f: f.at_s)
 
@@ -200,10 +202,6 @@ class FaultSet:
 
     def __bool__(self) -> bool:
         return bool(self.faults)
-
-    @property
-    def mangles_bytes(self) -> bool:
-        return self.corrupt is not None or self.drop_bytes is not None
 
     def mangle(self, data: bytes) -> bytes:
         """Apply byte corruption and byte drops to a chunk travelling either way."""
