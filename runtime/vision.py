@@ -80,15 +80,37 @@ class BoardVision:
         self._detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name)), params)
         self._targets = {mid: c * PX_PER_UNIT for mid, c in marker_layout_paper(box, gap_mm).items()}
         self.homography: np.ndarray | None = None
+        self._roi: tuple[int, int, int, int] | None = None  # x0, y0, x1, y1 around the last markers seen
+
+    ROI_MARGIN_PX = 40
 
     def find_markers(self, grey: np.ndarray) -> dict[int, np.ndarray]:
+        """Marker corners (image px). Searches first around where the markers were last seen (the
+        camera is fixed to the board, and detection on a crop is several times faster than on the
+        frame), then the whole frame if that does not find at least two."""
+        roi = self._roi
+        if roi is not None:
+            x0, y0, x1, y1 = roi
+            found = self._detect(grey[y0:y1, x0:x1], (x0, y0))
+            if len(found) >= 2:
+                return found
+        found = self._detect(grey, (0, 0))
+        if found:
+            pts = np.concatenate(list(found.values()))
+            m = self.ROI_MARGIN_PX
+            h, w = grey.shape[:2]
+            self._roi = (max(int(pts[:, 0].min()) - m, 0), max(int(pts[:, 1].min()) - m, 0),
+                         min(int(pts[:, 0].max()) + m, w), min(int(pts[:, 1].max()) + m, h))
+        return found
+
+    def _detect(self, grey: np.ndarray, offset: tuple[int, int]) -> dict[int, np.ndarray]:
         corners, ids, _ = self._detector.detectMarkers(grey)
         found: dict[int, np.ndarray] = {}
         if ids is None:
             return found
         for c, i in zip(corners, ids.ravel(), strict=True):
             if int(i) in self._targets:
-                found[int(i)] = c.reshape(4, 2).astype(np.float64)
+                found[int(i)] = c.reshape(4, 2).astype(np.float64) + offset
         return found
 
     def locate(self, grey: np.ndarray) -> tuple[np.ndarray, tuple[int, ...], bool]:

@@ -150,3 +150,16 @@ def test_incremental_image_equals_full_pooling() -> None:
         a, b = rng.uniform(-2, 30, 2), rng.uniform(-2, 30, 2)
         c.add_segment(a, b, rng.uniform(0, 4))
         assert np.array_equal(c.image(), pool_coverage(c.mask, 10))
+
+
+def test_marker_search_falls_back_to_whole_frame_when_the_camera_moved() -> None:
+    frame, _ = _synthetic_frame(np.zeros((280, 280), bool))
+    bv = vision.BoardVision(BOX)
+    assert bv.process(frame).markers_seen == (0, 1, 2, 3)
+    roi = bv._roi
+    h, w = frame.shape[:2]
+    moved = np.full((h + 300, w + 300, 3), 235, np.uint8)
+    moved[300:, 300:] = frame  # the whole view shifted down-right, beyond the remembered region
+    res = bv.process(moved)
+    assert res.markers_seen == (0, 1, 2, 3) and not res.reused_homography
+    assert bv._roi != roi
