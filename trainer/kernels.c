@@ -151,9 +151,22 @@ static void draw_capsule(float *sb, float *ib, int s, float x0, float y0, float 
 #define O_WFC 68376
 #define O_BFC 68460
 
-static inline float sigm(float x) { return 1.0f / (1.0f + expf(-x)); }
-/* tanh via one expf (glibc's tanhf goes through expm1f, 3x slower); abs. error ~1e-7 */
-static inline float tanh_fast(float x) { return 2.0f / (1.0f + expf(-2.0f * x)) - 1.0f; }
+/* exp(x) branch-free so that gate loops vectorise (glibc's expf is a call per element): x = n ln2 + r,
+ * |r| <= ln2/2, exp(r) by a degree-6 Taylor polynomial, 2^n through the exponent bits. Rel. error < 2e-7. */
+static inline float exp_fast(float x) {
+    x = x < -87.0f ? -87.0f : x;
+    x = x > 87.0f ? 87.0f : x;
+    float n = (x * 1.44269504f + 12582912.0f) - 12582912.0f; /* round to nearest (1.5 * 2^23 trick) */
+    float r = x - n * 0.693145752f - n * 1.42860677e-6f;
+    float p = 1.0f + r * (1.0f + r * (0.5f + r * (0.166666672f + r * (0.0416666679f + r * (0.00833333377f
+              + r * 0.00138888892f)))));
+    int32_t bits = ((int32_t)n + 127) << 23;
+    float scale;
+    __builtin_memcpy(&scale, &bits, 4);
+    return p * scale;
+}
+static inline float sigm(float x) { return 1.0f / (1.0f + exp_fast(-x)); }
+static inline float tanh_fast(float x) { return 2.0f / (1.0f + exp_fast(-2.0f * x)) - 1.0f; }
 
 /* The whole rollout of n particles x R noise draws (b = p * R + r) in one call: GRU step, point
  * sampling, capsule ink and the incremental input projection, per trajectory in thread-local memory.
@@ -187,12 +200,10 @@ void rollout_fused(const float *swarm, int64_t D, const int64_t *idx, int64_t n,
                     const float hj = h[j], *row = whh + j * 84;
                     for (int q = 0; q < 84; q++) gh[q] += hj * row[q];
                 }
-                for (int j = 0; j < 28; j++) {
-                    float rg = sigm(gi[j] + gh[j]);
-                    float zg = sigm(gi[28 + j] + gh[28 + j]);
-                    float c = tanh_fast(gi[56 + j] + rg * gh[56 + j]);
-                    h[j] = c + zg * (h[j] - c);
-                }
+                float rz[56], c[28];
+                for (int j = 0; j < 56; j++) rz[j] = sigm(gi[j] + gh[j]);
+                for (int j = 0; j < 28; j++) c[j] = tanh_fast(gi[56 + j] + rz[j] * gh[56 + j]);
+                for (int j = 0; j < 28; j++) h[j] = c[j] + rz[28 + j] * (h[j] - c[j]);
                 float q3[3];
                 for (int m = 0; m < 3; m++) {
                     float a = bfc[m];
