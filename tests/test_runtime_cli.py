@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -162,19 +161,29 @@ sys.meta_path.insert(0, _Block())
 """
 
 
-def test_runtime_path_runs_with_torch_onnx_trainer_blocked(models: Path, tmp_path: Path) -> None:
-    """The whole runtime path (policy, IK, planning, renderer, outputs) in a subprocess that cannot import torch."""
+@pytest.mark.slow
+def test_installed_runtime_path_runs_with_torch_onnx_trainer_blocked(tmp_path: Path) -> None:
+    """`pip install .` (no [train] extra, non-editable) then the whole runtime path — the shipped models
+    from the installed package, policy, IK, planning, renderer, outputs — in a subprocess that cannot
+    import torch, onnx, trainer or hil_sim."""
+    if not (ROOT / "runtime" / "models" / "digit_5.onnx").exists():
+        pytest.skip("no shipped models yet")
+    site = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
+                    "--target", str(site), str(ROOT)], check=True, cwd=tmp_path, capture_output=True, text=True)
     (tmp_path / "sitecustomize.py").write_text(BLOCK)
-    env = {**os.environ, "PYTHONPATH": f"{tmp_path}:{ROOT}"}
-    probe = ("import sys, runtime.cli as c\n"
-             "rc = c.main(sys.argv[1:])\n"
+    env = {"PYTHONPATH": f"{tmp_path}:{site}", "PATH": "/usr/bin:/bin", "PYTHONNOUSERSITE": "1"}
+    probe = ("import sys, runtime, runtime.cli as c\n"
+             "assert runtime.__file__.startswith(sys.argv[1]), runtime.__file__\n"
+             "rc = c.main(sys.argv[2:])\n"
              "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'onnx', 'trainer', 'hil_sim')]\n"
              "assert not bad, bad\n"
              "sys.exit(rc)\n")
-    out = subprocess.run([sys.executable, "-c", probe, "--digit", "5", "--models", str(models), "--preview",
-                          "--save", str(tmp_path / "out")], env=env, capture_output=True, text=True, timeout=120)
+    out = subprocess.run([sys.executable, "-c", probe, str(site), "--digit", "5", "--preview", "--save",
+                          str(tmp_path / "out")], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert (tmp_path / "out" / "digit5_000.json").exists()
+    doc = json.loads((tmp_path / "out" / "digit5_000.json").read_text())
+    assert doc["model"]["path"].startswith(str(site)) and doc["complete"]
     chk = subprocess.run([sys.executable, "-c", "import torch"], env=env, capture_output=True, text=True)
     assert chk.returncode != 0 and "blocked" in chk.stderr
 
