@@ -63,7 +63,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=i, help="seed of the whole run (default 0)")
     p.add_argument("--out", default=DEFAULT_RUNS, help="runs directory; the run goes to OUT/digit_D (default runs)")
     p.add_argument("--quick", action="store_true", help="tiny smoke-test preset (seconds); explicit flags override")
-    p.add_argument("--resume", action="store_true", help="continue the run in OUT/digit_D from its checkpoint")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in OUT/digit_D from its checkpoint (with --all: digits without one start)")
     p.add_argument("--data-dir", help="data directory (default: $CAL_DATA_DIR, ./data, ../shared/data)")
     p.add_argument("--draws", type=i, help="noise draws per evaluation, shared by a generation (default 8)")
     p.add_argument("--bound", type=f, help="position bound of the GRU weights, +-B (default 0.5)")
@@ -129,13 +130,16 @@ def build_config(args: argparse.Namespace, digit: int):
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
-    from .fit import FitError, fit
+    from .fit import FitError, fit, run_dir
 
     digits = range(10) if args.all else [args.digit]
     try:
         for d in digits:
             cfg = build_config(args, d)
-            s = fit(cfg, Path(args.out), resume=args.resume, data_dir=args.data_dir)
+            resume = args.resume
+            if resume and args.all and not (run_dir(Path(args.out), d) / "checkpoint.pt").exists():
+                resume = False  # --all --resume: continue the digits that have a checkpoint, start the others
+            s = fit(cfg, Path(args.out), resume=resume, data_dir=args.data_dir)
             print(f"digit {d}: fitness {s['fitness_validation']:.4f} (validation), {s['generations_done']} generations "
                   f"in {s['elapsed_s']:.1f} s -> {Path(args.out) / f'digit_{d}'}")
     except (FitError, ValueError, OSError) as e:
