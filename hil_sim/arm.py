@@ -212,9 +212,9 @@ class ArmPhysics:
     def step(self, n: int = 1, on_tip=None, on_lift=None) -> None:
         """Advance n fixed steps.
 
-        `on_tip(x_mm, y_mm, z)` is called after each step in which the brush was below its contact
-        height (the only steps that can ink), so pen-up travel costs nothing extra; `on_lift()` once
-        when the brush leaves the board.
+        `on_tip(x_mm, y_mm, z)` is called after every other step in which the brush was below its
+        contact height (the only steps that can ink), so pen-up travel costs nothing extra; `on_lift()`
+        once when the brush leaves the board.
         The servo law is inlined (see `servo_torque` for the readable version): a function call
         per joint per step would cost more than the physics solver.
         """
@@ -231,7 +231,7 @@ class ArmPhysics:
         t0 = t1 = t2 = 0.0
         down = self._down
         tip_due = False  # the previous step inked: report its tip with this step's fresh reads
-        for _ in range(n):
+        for k in range(n):
             a1 = ga(hu)
             a12 = ga(hf)
             ap = ga(hpl)
@@ -260,25 +260,30 @@ class ArmPhysics:
                     t1 = (hi if hi < s1 else s1) if t1 > hi else ((lo if lo > -s1 else -s1) if t1 < lo else t1)
                     st(hre, t1)
                     st(hu, -t1)  # the elbow servo's housing sits on the upper arm
-            wp = gw(hpl)
+            pen_t = spring  # the return spring; its damper matters only while the lever moves freely
             if d2:
                 e = goal2 - ap
                 if -db2 < e < db2:
                     t2 = 0.0
                 else:
-                    w = wp
+                    w = gw(hpl)
+                    pen_t -= damp * w
                     t2 = kp2 * e - kd2 * w
                     hi = s2 * (1.0 - w * iw2)
                     lo = -s2 * (1.0 + w * iw2)
                     t2 = (hi if hi < s2 else s2) if t2 > hi else ((lo if lo > -s2 else -s2) if t2 < lo else t2)
                     st(hrp, t2)
+            else:
+                pen_t -= damp * gw(hpl)
             if ap < contact:  # the brush touches: bristles push the pen lift up, and it may ink
-                st(hpl, spring - damp * wp + kb * (contact - ap) * z_per_rad)
+                st(hpl, pen_t + kb * (contact - ap) * z_per_rad)
                 cstep(sh, DT)
                 down = True
-                tip_due = on_tip is not None
+                # the tip is reported every other step: 500 Hz is 0.4 mm apart at 200 mm/s, where the
+                # chord to a curve of >= 2 mm radius is off by < 0.01 mm (and a chunk's last step always)
+                tip_due = on_tip is not None and (k & 1 == 1 or k == n - 1)
             else:
-                st(hpl, spring - damp * wp)
+                st(hpl, pen_t)
                 cstep(sh, DT)
                 tip_due = False
                 if down:
