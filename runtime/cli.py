@@ -12,6 +12,7 @@ Ctrl-C while writing: pen up, hold position, exit 130.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import sys
 import time
 from pathlib import Path
@@ -43,11 +44,12 @@ class ArmExecutor:
     def __init__(self, arm: Arm, camera, vision: BoardVision) -> None:
         self.arm, self.camera, self.vision = arm, camera, vision
         self.baseline: np.ndarray | None = None  # ink already in the box when the sample began
+        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="camera")
 
     def begin_sample(self) -> float:
         """Look at the box before writing. Ink already there (an unwiped board, the previous sample of
         --count) is masked out of what the GRU sees; returns the inked fraction of the box."""
-        res = self.vision.process(self.camera.grab())
+        res = self.vision.process(self._grab_keeping_link_alive())
         self.baseline = res.ink if res.ink.any() else None
         return float(res.ink.mean())
 
@@ -60,9 +62,21 @@ class ArmExecutor:
     def status(self) -> dict:
         return self.arm.status()
 
+    KEEPALIVE_S = 0.1
+
+    def _grab_keeping_link_alive(self):
+        """Grab a frame; if the camera is slow (an IP camera can take longer than the bridge's 500 ms
+        watchdog), keep talking to the device meanwhile so it does not drop torque."""
+        fut = self._pool.submit(self.camera.grab)
+        while True:
+            try:
+                return fut.result(timeout=self.KEEPALIVE_S)
+            except concurrent.futures.TimeoutError:
+                self.arm.check()
+
     def observe(self) -> Observation:
         t0 = time.perf_counter()
-        frame = self.camera.grab()
+        frame = self._grab_keeping_link_alive()
         t1 = time.perf_counter()
         res = self.vision.process(frame)
         image = res.image if self.baseline is None else to_canvas(res.ink & ~self.baseline)
@@ -72,6 +86,10 @@ class ArmExecutor:
 
     def make_safe(self) -> None:
         self.arm.make_safe()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        self.camera.close()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -238,6 +256,7 @@ def run_commands(a: argparse.Namespace, arm: Arm, planner: Planner) -> int:
 def run_arm(a: argparse.Namespace, pol: Policy | None) -> int:
     link = _open_link(a)
     arm = Arm(link)
+    ex: ArmExecutor | None = None
     try:
         info = arm.connect()
         _log(f"device: {info.profile_name} model 0x{info.model_number:04X} firmware {info.firmware_version} "
@@ -251,13 +270,11 @@ def run_arm(a: argparse.Namespace, pol: Policy | None) -> int:
         source = a.camera if a.camera is not None else info.camera_url
         if not source:
             raise CameraError("the device reports no camera endpoint; pass --camera (a USB index or URL)")
-        camera = open_camera(source)
-        vision = BoardVision(info.box)
+        ex = ArmExecutor(arm, open_camera(source), BoardVision(info.box))
         st = arm.status()
         if "ESTOP" in st["flags"]:
             raise ArmError("the device's e-stop is latched; clear it with --clear-estop once the arm is safe")
         arm.raise_on_fault(st)
-        ex = ArmExecutor(arm, camera, vision)
         ctx = {"link": {"channel": link.channel, "backend": type(link).__name__, "pace": arm.pace},
                "camera": str(source)}
         for i in range(a.count):
@@ -280,16 +297,17 @@ def run_arm(a: argparse.Namespace, pol: Policy | None) -> int:
                     _log(f"sample {i}: saved {', '.join(str(p) for p in paths.values())}")
             _log(f"sample {i} seed {seed}: {len(rec.steps)} points, {arm.setpoints_sent - sent0} setpoints, "
                  f"{rec.wall_s:.2f} s")
-        ex.make_safe()
+            ex.make_safe()  # pen up between samples and at the end
         if not a.no_home:
             arm.home(planner)
-        camera.close()
         return 0
     except BaseException:
         if arm.torque_expected:  # an error or Ctrl-C outside a sample (e.g. while homing): same safe stop
             arm.make_safe()
         raise
     finally:
+        if ex is not None:
+            ex.close()
         arm.close()
 
 

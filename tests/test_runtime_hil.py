@@ -293,3 +293,38 @@ def test_fully_pressed_pen_counts_as_done(hil_factory) -> None:
         statuses = [arm.execute(m) for m in moves]
         assert any(st.get("pen_resting_on_board") for st in statuses)
         assert not arm.status()["faults"]
+
+
+def test_slow_camera_does_not_starve_the_watchdog(hil_factory, models: Path, tmp_path: Path) -> None:
+    """An IP camera slower than the bridge's 500 ms watchdog: the runtime keeps the link alive while it
+    waits for the frame, so torque stays on and the digit completes."""
+    import http.server
+    import urllib.request
+
+    h = hil_factory("--fast", "--serial", "pty")
+
+    class SlowProxy(http.server.BaseHTTPRequestHandler):
+        def log_message(self, *args):
+            pass
+
+        def do_GET(self):  # noqa: N802
+            time.sleep(0.65)
+            data = urllib.request.urlopen(h.camera, timeout=5).read()
+            self.send_response(200)
+            self.send_header("Content-Type", "image/jpeg")
+            self.send_header("Content-Length", str(len(data)))
+            self.end_headers()
+            self.wfile.write(data)
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), SlowProxy)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    try:
+        url = f"http://127.0.0.1:{srv.server_address[1]}/snapshot.jpg"
+        rc = cli.main(["--port", h.serial, "--digit", "1", "--models", str(models), "--camera", url,
+                       "--save", str(tmp_path), "--no-home"])
+    finally:
+        srv.shutdown()
+        srv.server_close()
+    assert rc == 0
+    doc = check_outputs(tmp_path, 1)
+    assert min(s["grab_s"] for s in doc["timings"]["per_step"]) > 0.6
