@@ -63,7 +63,7 @@ class Camera:
 class SnapshotCamera(Camera):
     """A still-image URL fetched once per frame."""
 
-    def __init__(self, url: str, timeout_s: float = 5.0, retries: int = 5) -> None:
+    def __init__(self, url: str, timeout_s: float = 2.0, retries: int = 5) -> None:
         self.url = url
         self.timeout_s = timeout_s
         self.retries = retries

@@ -12,8 +12,8 @@ Ctrl-C while writing: pen up, hold position, exit 130.
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -44,7 +44,6 @@ class ArmExecutor:
     def __init__(self, arm: Arm, camera, vision: BoardVision) -> None:
         self.arm, self.camera, self.vision = arm, camera, vision
         self.baseline: np.ndarray | None = None  # ink already in the box when the sample began
-        self._pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="camera")
 
     def begin_sample(self) -> float:
         """Look at the box before writing. Ink already there (an unwiped board, the previous sample of
@@ -66,13 +65,25 @@ class ArmExecutor:
 
     def _grab_keeping_link_alive(self):
         """Grab a frame; if the camera is slow (an IP camera can take longer than the bridge's 500 ms
-        watchdog), keep talking to the device meanwhile so it does not drop torque."""
-        fut = self._pool.submit(self.camera.grab)
-        while True:
+        watchdog), keep talking to the device meanwhile so it does not drop torque. The grab runs in a
+        daemon thread, so Ctrl-C is never held up by a hanging camera."""
+        box: dict = {}
+        done = threading.Event()
+
+        def work() -> None:
             try:
-                return fut.result(timeout=self.KEEPALIVE_S)
-            except concurrent.futures.TimeoutError:
-                self.arm.check()
+                box["frame"] = self.camera.grab()
+            except BaseException as e:  # handed to the caller's thread
+                box["error"] = e
+            finally:
+                done.set()
+
+        threading.Thread(target=work, name="camera-grab", daemon=True).start()
+        while not done.wait(self.KEEPALIVE_S):
+            self.arm.check()
+        if "error" in box:
+            raise box["error"]
+        return box["frame"]
 
     def observe(self) -> Observation:
         t0 = time.perf_counter()
@@ -88,7 +99,6 @@ class ArmExecutor:
         self.arm.make_safe()
 
     def close(self) -> None:
-        self._pool.shutdown(wait=False, cancel_futures=True)
         self.camera.close()
 
 
