@@ -61,3 +61,20 @@ def test_virtual_bus_in_process_with_heartbeats() -> None:
             assert "DEVICE_HEARTBEAT" in seen
         finally:
             bus.shutdown()
+
+
+@pytest.mark.hil
+def test_lost_can_frames_host_sees_timeouts(hil_factory) -> None:
+    """On CAN a corrupted frame never arrives (the bus CRC drops it): the host sees silence."""
+    from firmware_proto.link import LinkError
+
+    h = hil_factory("--can", "slcan", "--serial", "none", "--no-camera", "--faults", "corrupt=0.05", "--seed", "1")
+    ok = failed = 0
+    with open_link("can", f"slcan:{h.can_slcan}", timeout_s=0.05, retries=0, heartbeat_s=0) as link:
+        for _ in range(40):
+            try:
+                assert link.read_field(1, "model_number") == 1060
+                ok += 1
+            except LinkError:
+                failed += 1
+    assert ok and failed  # (1 - 0.05)^8 per frame, request and reply: ~44 % of exchanges lose one

@@ -69,6 +69,7 @@ def test_bad_input_is_one_clear_line_and_exit_2(args: list[str], message: str) -
     assert r.stdout == ""
 
 
+@pytest.mark.slow
 def test_record_writes_board_png_tip_path_csv_and_gif(tmp_path) -> None:
     out = tmp_path / "rec"
     geom = K.ArmGeometry.from_profile(PROFILE)
@@ -98,6 +99,7 @@ def test_record_writes_board_png_tip_path_csv_and_gif(tmp_path) -> None:
     assert not list(out.glob("*.tmp"))
 
 
+@pytest.mark.slow
 def test_realtime_mode_moves_with_the_wall_clock(hil_factory) -> None:
     h = hil_factory("--realtime", "--no-camera")
     with open_link("serial", h.serial, timeout_s=0.5) as link:

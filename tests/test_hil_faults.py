@@ -71,6 +71,7 @@ def test_cli_rejects_a_bad_spec_in_one_line(hil_factory) -> None:
         hil_factory("--faults", "bogus=1")
 
 
+@pytest.mark.slow
 def test_corrupt_bytes_host_sees_corrupt_frames_and_timeouts_that_retries_absorb(hil_factory) -> None:
     h = hil_factory("--faults", "corrupt=0.03", "--seed", "3")
     with open_link("serial", h.serial, timeout_s=0.02, retries=0) as bare:

@@ -44,6 +44,7 @@ def test_estop_drops_torque_within_one_tick_and_the_pen_springs_up() -> None:
 
 
 @pytest.mark.hil
+@pytest.mark.slow
 def test_watchdog_host_silence_lifts_the_pen_and_holds(hil) -> None:
     with open_link("serial", hil.serial, timeout_s=0.5) as link:
         for s in (1, 2, 3):
