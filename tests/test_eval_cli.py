@@ -87,3 +87,22 @@ def test_empty_models_dir_and_bad_digits_are_clear_errors(tmp_path, capsys):
     assert rc == 1 and "0..9" in capsys.readouterr().err
     rc = cli.main(["--models", str(tmp_path), "--out", str(tmp_path / "o"), "--digits", "3"])
     assert rc == 1 and "digit_3.onnx" in capsys.readouterr().err
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_cal_eval_through_hil_writes_on_the_emulator(tmp_path):
+    models = tmp_path / "models"
+    scripted.export_scripted(SEVEN, 7, models / "digit_7.onnx", point_std=0.0)
+    out = tmp_path / "out"
+    rc = cli.main(["--models", str(models), "--out", str(out), "--samples", "3", "--through", "hil",
+                   "--hil-samples", "1", "--no-order", "--gan-train-epochs", "1"])
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())
+    hil = res["hil"]["7"]
+    assert hil["samples"] == 1 and (out / "hil_grid.png").is_file()
+    # the arm wrote the same commanded points; its camera image is a 7 the classifier reads
+    traj = np.load(out / "samples.npz")["traj_7"][0]
+    assert traj == pytest.approx(SEVEN, abs=0.05)
+    assert hil["recognisability"] == 1.0
+    assert "HIL loop" in (out / "README.md").read_text()

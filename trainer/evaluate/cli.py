@@ -27,7 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", type=Path, required=True, help="output directory (results.json, README.md, figures)")
     ap.add_argument("--samples", type=int, default=100, help="samples per digit through the simulated writer")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--through", choices=("sim", "hil"), default="sim")
+    ap.add_argument("--through", choices=("sim", "hil"), default="sim",
+                    help="sim: simulated writer only; hil: also --hil-samples per digit on the emulated arm")
     ap.add_argument("--hil-samples", type=int, default=9, help="samples per digit through the HIL loop")
     ap.add_argument("--digits", type=int, nargs="+", default=None, help="digits to evaluate (default: all present)")
     ap.add_argument("--runs", type=Path, default=None, help="training run directories (fitness curves, Fig. 11)")
@@ -78,6 +79,8 @@ def run(args: argparse.Namespace) -> dict:
     from . import evaluate as E
     from . import figures, report, sampling
 
+    args.out.mkdir(parents=True, exist_ok=True)
+
     torch.set_num_threads(args.threads)
     if args.samples < 2:
         raise EvalError(f"--samples must be >= 2 (FID needs two samples), got {args.samples}")
@@ -108,6 +111,15 @@ def run(args: argparse.Namespace) -> dict:
     res["digits"] = {str(d): E.digit_metrics(written[d], net, net200, with_order=not args.no_order)
                      for d in digits}
     res["baseline"] = {str(d): E.real_baseline(d, net) for d in digits}
+    if args.through == "hil":
+        from .hil import write_hil
+
+        hil_w = {d: write_hil(args.models, d, args.hil_samples, args.seed) for d in digits}
+        res["hil"] = {str(d): E.digit_metrics(hil_w[d], net, net200, with_order=not args.no_order) for d in digits}
+        if not args.no_figures:
+            figures.grid(hil_w, args.out / "hil_grid.png", title="written through the HIL loop (cal-hil + cal-runtime)")
+            res["config"]["hil_grid"] = "hil_grid.png"
+        res["config"]["hil_samples"] = args.hil_samples
     res["gan_train"] = E.gan_train({d: written[d].images for d in digits}, epochs=args.gan_train_epochs,
                                    seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -146,14 +158,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     args.command = None if argv is None else "cal-eval " + " ".join(argv)
     try:
-        if args.through == "hil":
-            raise EvalError("--through hil is not available yet (the HIL runtime loop is not wired into cal-eval); "
-                            "use --through sim")
         res = run(args)
     except (EvalError, ModelError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    except FileNotFoundError as e:
+    except (FileNotFoundError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     print(json.dumps({d: {"recognisability": r["recognisability"],

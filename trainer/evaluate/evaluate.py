@@ -22,7 +22,7 @@ def image_quality(written: np.ndarray, ref: np.ndarray, net: C.LeNet) -> dict:
     mw, mr = C.run(net, written, "midlayer"), C.run(net, ref, "midlayer")
     mse = M.pairwise_mse(written, ref)
     out = {
-        "fid": M.frechet_distance(fw, fr),
+        "fid": M.frechet_distance(fw, fr) if len(fw) >= 2 else None,  # FID needs two samples
         "mae": M.summarise_pairs(M.pairwise_mae(written, ref), higher_is_better=False),
         "psnr": M.summarise_pairs(M.psnr_from_mse(mse), higher_is_better=True),
         "ssim": M.summarise_pairs(M.pairwise_ssim(written, ref[:REFERENCE_SSIM_MAX]), higher_is_better=True),

@@ -76,7 +76,7 @@ def table2(res: dict) -> list[str]:
             near = "—" if name == "fid" else f(_metric(q, name, "nearest"), 4)
             base = res.get("baseline", {}).get(str(d))
             b = f(_metric(base["quality"], name, "pairwise"), 4) if base else "n/a"
-            win = _better(ours, po, hib)
+            win = ours is not None and _better(ours, po, hib)
             wins += win
             lines.append(f"| {d} | {f(g, 4)} | {f(rl, 4)} | {f(po, 4)} | {'**' if win else ''}{f(ours, 4)}"
                          f"{'**' if win else ''} | {near} | {b} |")
@@ -116,6 +116,21 @@ def summary(res: dict) -> list[str]:
     return lines
 
 
+def hil_table(res: dict) -> list[str]:
+    lines = ["## Simulated writer vs the HIL loop (emulated arm + camera + vision)", "",
+             f"{res['config'].get('hil_samples')} samples per digit through `cal-hil --fast` + `cal-runtime` (a "
+             "fresh emulator per sample), against the simulated-writer samples above.", "",
+             "| digit | recognisability sim | recognisability HIL | drop (points) | SSIM sim | SSIM HIL | "
+             "human direction HIL |", "|---|" + "---:|" * 6]
+    for d in sorted(int(x) for x in res["hil"]):
+        s, h = res["digits"][str(d)], res["hil"][str(d)]
+        drop = 100 * (s["recognisability"] - h["recognisability"])
+        lines.append(f"| {d} | {pct(s['recognisability'])} | {pct(h['recognisability'])} | {drop:.1f} | "
+                     f"{f(s['quality']['ssim']['pairwise'])} | {f(h['quality']['ssim']['pairwise'])} | "
+                     f"{pct(h.get('order', {}).get('human_direction'))} |")
+    return lines + [""]
+
+
 def render_readme(res: dict, extra_sections: list[str] | None = None) -> str:
     cfg = res["config"]
     clf = cfg.get("classifier", {})
@@ -138,6 +153,8 @@ def render_readme(res: dict, extra_sections: list[str] | None = None) -> str:
     out += ["", f"GAN-train (LeNet trained on the written digits, tested on the real evaluation images): "
                 f"**{pct(gt.get('accuracy'))}**"
             + (f" over digits {gt.get('digits')}" if gt.get("digits") else f" ({gt.get('why', '')})"), ""]
+    if res.get("hil"):
+        out += hil_table(res)
     out += ["## Table II: quality (paper's numbers beside ours)", "",
             "Caveats: the paper's FID uses Inception features and its PerLoss a VGG16; no such weights exist "
             "offline, so ours use the LeNet above (the numbers are not on the same scale). The paper does not "
