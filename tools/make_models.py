@@ -112,12 +112,15 @@ def note(rec: dict) -> str:
         return "no digit trained yet"
     scales = sorted({(v["particles"], v["generations"]) for v in done})
     paper = all(s == (PAPER["particles"], PAPER["generations"]) for s in scales)
-    walls = ", ".join(f"{v['digit']}: {v['wall_s'] / 60:.1f} min" for v in sorted(done, key=lambda v: v["digit"]))
+    # the trainer's own elapsed time accumulates over --resume; make_models' wall_s covers one invocation
+    walls = ", ".join(f"{v['digit']}: {(v.get('trainer_elapsed_s') or v['wall_s']) / 60:.1f} min"
+                      for v in sorted(done, key=lambda v: v["digit"]))
     scale = "; ".join(f"N={p}, g={g}" for p, g in scales)
     opts = done[0].get("options") or {}
     return (f"{len(done)} digit(s) trained by `python -m tools.make_models` at {scale} "
             f"({'the paper scale' if paper else 'NOT the paper scale of N=300, g=2400'}), "
-            f"{done[0]['threads']} torch thread(s) per digit on a shared 2-core machine; wall time per digit: "
+            f"{done[0]['threads']} torch thread(s) per digit, two digits at a time, on a 2-core machine shared with "
+            f"other jobs; wall time per digit (trainer-measured: VAE + seed + CSO + validation): "
             f"{walls} (paper: {PAPER_HOURS_DIGIT5} h for digit 5 on an i7-6850K + GTX 1080 Ti). Options beyond "
             f"the trainer defaults: {', '.join(f'{k}={v}' for k, v in opts.items()) or 'none'}.")
 
@@ -145,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resume", action="store_true", help="continue digits that have a checkpoint in --runs")
     ap.add_argument("--set", dest="set_items", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--paper", action="store_true", help="the paper's setting: drop the CHOSEN options")
+    ap.add_argument("--renote", action="store_true", help="rewrite the note of <models>/training.json and exit")
     ap.add_argument("--one", type=int, default=None, help=argparse.SUPPRESS)  # worker mode: one digit, JSON out
     args = ap.parse_args(argv)
     try:
@@ -162,6 +166,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     rec_path = args.models / "training.json"
+    if args.renote:
+        rec = json.loads(rec_path.read_text())
+        rec["note"] = note(rec)
+        atomic_write(rec_path, json.dumps(rec, indent=1) + "\n")
+        print(rec["note"])
+        return 0
     rec = json.loads(rec_path.read_text()) if rec_path.is_file() else {"digits": {}}
     failed = 0
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
