@@ -72,16 +72,30 @@ def apply_sets(cfg, sets: dict[str, str]):
 def train_digit(d: int, particles: int, generations: int, threads: int, sets: dict[str, str], runs: Path,
                 models: Path, resume: bool) -> dict:
     """Train + export one digit in this process; returns its record."""
+    import numpy as np
     import torch
 
     from trainer.export import export_digit
     from trainer.fit import TrainConfig, fit
 
     torch.set_num_threads(threads)
+    sets = dict(sets)
+    pen_lift = sets.pop("labels.pen_lift", "1") not in ("0", "false", "no")
     cfg = TrainConfig(digit=d, particles=particles, generations=generations, threads=threads, progress=False)
     cfg = apply_sets(cfg, sets)
+    inputs = None
+    if not pen_lift:  # ablation: the labels' air moves become inked moves (no pen lift anywhere after Q_1)
+        from firmware_proto.profile import load_profile
+        from trainer.data.labels import default_z
+        from trainer.fit import load_inputs
+
+        train, labels = load_inputs(cfg, None)
+        labels = np.array(labels, np.float32)
+        labels[:, 1:, 2] = default_z(load_profile().pen)[0]
+        inputs = (train, labels)
+        sets["labels.pen_lift"] = "0"
     t0 = time.time()
-    summ = fit(cfg, runs, resume=resume and (runs / f"digit_{d}" / "checkpoint.pt").exists())
+    summ = fit(cfg, runs, resume=resume and (runs / f"digit_{d}" / "checkpoint.pt").exists(), inputs=inputs)
     wall = time.time() - t0
     path = export_digit(runs, d, models)
     return {"digit": d, "ok": True, "wall_s": round(wall, 1), "particles": particles,
