@@ -189,6 +189,8 @@ class Emulator:
         for i, role in enumerate(self._roles):
             sid = dev.id_of(role)
             self.arm.goal_deg[i] = ticks_to_deg(int(dev.get(sid, "goal_position")))
+            if self.arm.torque_on[i]:
+                self.events.torque_off_at[i] = self.time_s
             self.arm.torque_on[i] = False
             self.servos[i].hw_error = 0
             self.servos[i].stall_s = 0.0
@@ -222,11 +224,20 @@ class Emulator:
             self.events.estops += 1
 
     def _on_reboot(self, dev_id: int) -> None:
+        dev = self.device
+        if dev_id == dev.bridge_id:  # RAM back to defaults, the watchdog timeout included
+            t = int(dev.get(dev_id, "watchdog_timeout"))
+            self._watchdog_ms = float(t) if t else float("inf")
+            return
         i = self._index(dev_id)
         if i is not None:
-            self.servos[i].hw_error = 0
-            self.servos[i].stall_s = 0.0
-            self.arm.goal_deg[i] = ticks_to_deg(int(self.device.get(dev_id, "goal_position")))
+            s = self.servos[i]
+            s.hw_error = 0
+            s.stall_s = 0.0
+            # a factory reset may have rewritten the EEPROM settings the emulator acts on
+            s.moving_threshold_dps = int(dev.get(dev_id, "moving_threshold")) * 0.229 * 6.0
+            s.temperature_limit_c = float(dev.get(dev_id, "temperature_limit"))
+            self.arm.goal_deg[i] = ticks_to_deg(int(dev.get(dev_id, "goal_position")))
 
     def _on_write(self, dev_id: int, name: str, value: int | str) -> None:
         if name not in _WATCHED_FIELDS:  # called for every applied field: keep the common case cheap
