@@ -14,7 +14,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware_proto.control_table import BRIDGE_TABLE, SERVO_TABLE, StatusWord, ticks_to_deg
-from firmware_proto.link import HOST_PROTOCOL_VERSION, MIN_FIRMWARE_MAJOR, Link, LinkError, VersionMismatch
+from firmware_proto.link import (
+    HOST_PROTOCOL_VERSION,
+    MIN_FIRMWARE_MAJOR,
+    Link,
+    LinkError,
+    LinkTimeout,
+    VersionMismatch,
+)
 from firmware_proto.profile import Pen, WritingBox
 from runtime import kinematics as K
 from runtime.planner import PEN_UP_Z, STREAM_PERIOD_S, Motion, Planner
@@ -231,11 +238,30 @@ class Arm:
         # otherwise leave the arm short of the target (the resend is idempotent).
         rows.append(rows[-1])
         period = self.period_s if self.pace == "realtime" else 0.0
-        self.link.stream_setpoints(rows, period)
-        self.setpoints_sent += len(rows)
-        self.commanded.extend(rows)
-        self._joints = motion.joints_deg[-1].copy()
-        return self.wait_done(motion.duration_s)
+        try:
+            self.link.stream_setpoints(rows, period)
+            self.setpoints_sent += len(rows)
+            self.commanded.extend(rows)
+            self._joints = motion.joints_deg[-1].copy()
+            return self.wait_done(motion.duration_s)
+        except LinkTimeout as e:
+            self._diagnose_silence(e)
+            raise
+
+    REBOOT_WAIT_S = 0.5
+
+    def _diagnose_silence(self, err: LinkTimeout) -> None:
+        """The device stopped answering mid-move. Give it the time a reboot takes, then ask again: a
+        device that answers with torque off rebooted (a brownout); one that stays silent lost power or
+        its cable. Raises DeviceFault for the first case; returns (the caller re-raises) for the second."""
+        time.sleep(self.REBOOT_WAIT_S)
+        try:
+            word = int(self.link.read_field(self._info().bridge_id, "status_word"))
+        except LinkError:
+            return
+        if self.torque_expected and not word & StatusWord.TORQUE_ON:
+            raise DeviceFault("device fault: the device stopped answering and came back with torque off: it "
+                              "rebooted (brownout? check the servo power supply)", {"status_word": word}) from err
 
     def check(self) -> int:
         """Light fault check (one 2-byte read): raise DeviceFault with the full status on any fault bit,
