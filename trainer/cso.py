@@ -15,6 +15,7 @@ deterministic for a seed, independent of thread count, and resumable from any ge
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -86,16 +87,45 @@ class CSO:
         a_wins = fit[a] <= fit[b]
         return torch.where(a_wins, a, b), torch.where(a_wins, b, a)
 
+    PIPELINE_CHUNKS = 6
+
     def step(self, s: SwarmState) -> torch.Tensor:
-        """One generation in place; returns the indices that were re-evaluated."""
+        """One generation in place; returns the indices that were re-evaluated.
+
+        With threads >= 2 (and only losers re-evaluated) the loser update of slice c+1 of the losers runs
+        in a second thread while slice c is evaluated: the update is memory-bound and the rollout
+        compute-bound, so they overlap well. Both orders give bit-identical results (the update only reads
+        the mean; the moves are accumulated in slot order and applied to the mean at the end).
+        """
         t = s.generation + 1
         winners, losers = self.pairs(t, s.fit)
-        native.cso_update(s.X, s.V, s.mean, losers, winners, self.phi, self.lo, self.hi,
-                          native.generation_keys(self.seed, t), threads=self.threads)
+        keys = native.generation_keys(self.seed, t)
+        moved = torch.zeros_like(s.mean)
+
+        def update(lo_: int, hi_: int) -> None:
+            native.cso_update(s.X, s.V, s.mean, losers[lo_:hi_], winners[lo_:hi_], self.phi, self.lo, self.hi, keys,
+                              threads=1 if self.threads >= 2 else self.threads, slot0=lo_, moved=moved)
+
+        if self.threads >= 2 and self.reevaluate == "losers" and losers.numel() >= 2 * self.PIPELINE_CHUNKS:
+            idx = losers
+            f = torch.empty(losers.numel(), dtype=torch.float64)
+            bounds_ = torch.linspace(0, losers.numel(), self.PIPELINE_CHUNKS + 1).round().long().tolist()
+            pool = self._pool()
+            fut = pool.submit(update, bounds_[0], bounds_[1])
+            for c in range(self.PIPELINE_CHUNKS):
+                fut.result()
+                if c + 1 < self.PIPELINE_CHUNKS:
+                    fut = pool.submit(update, bounds_[c + 1], bounds_[c + 2])
+                a, b = bounds_[c], bounds_[c + 1]
+                f[a:b] = self.evaluate(s.X, losers[a:b], t).double()
+            native.apply_mean(s.mean, moved, self.n)
+        else:
+            update(0, losers.numel())
+            native.apply_mean(s.mean, moved, self.n)
+            idx = losers if self.reevaluate == "losers" else torch.arange(self.n)
+            f = self.evaluate(s.X, idx, t).double()
         if t % self.MEAN_REFRESH == 0:
             s.mean.copy_(s.X.mean(0))
-        idx = losers if self.reevaluate == "losers" else torch.arange(self.n)
-        f = self.evaluate(s.X, idx, t).double()
         s.fit[idx] = f
         j = int(torch.argmin(f))
         if float(f[j]) < s.best_f:
@@ -103,3 +133,13 @@ class CSO:
             s.best_x = s.X[idx[j]].clone()
         s.generation = t
         return idx
+
+    def _pool(self) -> ThreadPoolExecutor:
+        if getattr(self, "_executor", None) is None:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="cso-update")
+        return self._executor
+
+    def close(self) -> None:
+        if getattr(self, "_executor", None) is not None:
+            self._executor.shutdown()
+            self._executor = None

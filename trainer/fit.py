@@ -170,9 +170,12 @@ def run_dir(out: Path, digit: int) -> Path:
 
 
 def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None = None,
-        inputs: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
-    """Train one digit into ``out/digit_D``; returns the result summary. ``inputs`` bypasses the data layer."""
-    torch.set_num_threads(cfg.threads)
+        inputs: tuple[np.ndarray, np.ndarray] | None = None, plots: bool = True) -> dict:
+    """Train one digit into ``out/digit_D``; returns the result summary.
+
+    ``inputs`` (train images, labels) bypasses the data layer; ``plots=False`` skips the two figures.
+    """
+    torch.set_num_threads(1)  # torch ops here are small; `threads` drives the kernels and the update pipeline
     rd = run_dir(out, cfg.digit)
     cp_path = rd / "checkpoint.pt"
     config = cfg.as_dict()
@@ -225,7 +228,8 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
         if bar is not None:
             bar.close()
     save_checkpoint()
-    return finish(cfg, prob, swarm, stats, history, rd, elapsed0 + time.perf_counter() - t_start)
+    cso.close()
+    return finish(cfg, prob, swarm, stats, history, rd, elapsed0 + time.perf_counter() - t_start, plots)
 
 
 def _record(history: dict, s: SwarmState) -> None:
@@ -243,7 +247,7 @@ def _progress(cfg: TrainConfig, done: int):
 
 
 def finish(cfg: TrainConfig, prob: Problem, swarm: SwarmState, stats: dict, history: dict, rd: Path,
-           elapsed_s: float) -> dict:
+           elapsed_s: float, plots: bool = True) -> dict:
     """Choose the particle on fresh validation draws, write result.pt, history and the two figures."""
     top = torch.argsort(swarm.fit)[:8]
     cands = torch.cat([swarm.best_x[None], swarm.X[top]])
@@ -269,6 +273,8 @@ def finish(cfg: TrainConfig, prob: Problem, swarm: SwarmState, stats: dict, hist
     ckpt.atomic_torch_save(result, rd / "result.pt")
     summary = {k: v for k, v in result.items() if k not in ("particle", "stats")}
     ckpt.atomic_write_text(rd / "history.json", json.dumps({"summary": summary, **history}))
+    if not plots:
+        return summary
     try:
         from .plots import plot_fitness_curve, plot_writing_process
 

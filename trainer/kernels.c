@@ -29,24 +29,25 @@ static inline uint32_t hash32(uint32_t counter, uint32_t k1, uint32_t k2) {
 
 #define CHUNK 2048
 
-/* For each loser slot j (0..nl-1) with rows losers[j], winners[j]:
- *   v = r1*v + r2*(xw - xl) + phi*r3*(mean - xl); xl = clamp(xl + v, lo, hi)
- * then mean += (sum of the losers' position changes) / n_total. X, V are [N, D] row-major. */
-void cso_update(float *X, float *V, float *mean, const int64_t *losers, const int64_t *winners, int64_t nl,
-                int64_t D, int64_t n_total, float phi, const float *lo, const float *hi, uint32_t k1, uint32_t k2,
-                int threads) {
+/* For each loser slot j (0..nl-1) with rows losers[j], winners[j] (global slot slot0 + j, which keys its
+ * random numbers):
+ *   v = r1*v + r2*(xw - xl) + phi*r3*(mean - xl); xl = clamp(xl + v, lo, hi); moved += xl_new - xl_old
+ * X, V are [N, D] row-major; `mean` is only read. Calling it on consecutive slices of the loser list gives
+ * bit-identical X, V and `moved` to one call over the whole list (moved is accumulated in slot order). */
+void cso_update(float *X, float *V, const float *mean, const int64_t *losers, const int64_t *winners, int64_t nl,
+                int64_t slot0, int64_t D, float phi, const float *lo, const float *hi, uint32_t k1, uint32_t k2,
+                float *moved, int threads) {
     int64_t nchunks = (D + CHUNK - 1) / CHUNK;
-    float inv_n = 1.0f / (float)n_total;
 #pragma omp parallel for schedule(static) num_threads(threads)
     for (int64_t c = 0; c < nchunks; c++) {
         int64_t d0 = c * CHUNK, d1 = d0 + CHUNK < D ? d0 + CHUNK : D;
         float acc[CHUNK];
-        for (int64_t d = d0; d < d1; d++) acc[d - d0] = 0.0f;
+        for (int64_t d = d0; d < d1; d++) acc[d - d0] = moved[d];
         for (int64_t j = 0; j < nl; j++) {
             float *xl = X + losers[j] * D;
             float *vl = V + losers[j] * D;
             const float *xw = X + winners[j] * D;
-            uint32_t base = (uint32_t)(j * D) * 2u;
+            uint32_t base = (uint32_t)((slot0 + j) * D) * 2u;
             for (int64_t d = d0; d < d1; d++) {
                 /* two hashes give 64 random bits -> three 21-bit uniforms r1, r2, r3 in [0, 1) */
                 uint32_t ctr = base + (uint32_t)d * 2u;
@@ -66,8 +67,14 @@ void cso_update(float *X, float *V, float *mean, const int64_t *losers, const in
                 acc[d - d0] += nx - x;
             }
         }
-        for (int64_t d = d0; d < d1; d++) mean[d] += acc[d - d0] * inv_n;
+        for (int64_t d = d0; d < d1; d++) moved[d] = acc[d - d0];
     }
+}
+
+/* mean += moved / n_total (after all losers of a generation have moved). */
+void cso_apply_mean(float *mean, const float *moved, int64_t D, int64_t n_total) {
+    float inv_n = 1.0f / (float)n_total;
+    for (int64_t d = 0; d < D; d++) mean[d] += moved[d] * inv_n;
 }
 
 /* Ink one capsule (x0, y0) -> (x1, y1), radius rad, into one trajectory's sub-pixel canvas sb [28s x 28s]

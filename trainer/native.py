@@ -59,8 +59,10 @@ def load() -> ctypes.CDLL | None:
             return None
     dll = ctypes.CDLL(str(lib))
     p, i64, f32, u32, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float, ctypes.c_uint32, ctypes.c_int
-    dll.cso_update.argtypes = [p, p, p, p, p, i64, i64, i64, f32, p, p, u32, u32, i32]
+    dll.cso_update.argtypes = [p, p, p, p, p, i64, i64, i64, f32, p, p, u32, u32, p, i32]
     dll.cso_update.restype = None
+    dll.cso_apply_mean.argtypes = [p, p, i64, i64]
+    dll.cso_apply_mean.restype = None
     dll.rollout_fused.argtypes = [p, i64, p, i64, i32, i32, p, p, p, p, p, p, f32, f32, f32, i32, p, p, p, i32]
     dll.rollout_fused.restype = None
     return dll
@@ -121,36 +123,51 @@ def loser_uniforms_torch(j: int, D: int, k1: int, k2: int) -> tuple[torch.Tensor
 
 def cso_update(X: torch.Tensor, V: torch.Tensor, mean: torch.Tensor, losers: torch.Tensor, winners: torch.Tensor,
                phi: float, lo: torch.Tensor, hi: torch.Tensor, keys: tuple[int, int], threads: int = 1,
-               native: bool | None = None) -> None:
-    """In place: the CSO loser update (Cheng & Jin) and the running mean of the swarm."""
+               native: bool | None = None, slot0: int = 0, moved: torch.Tensor | None = None) -> None:
+    """In place: the CSO loser update (Cheng & Jin) of losers (global slots slot0..), then the running mean.
+
+    With ``moved`` given, the losers' moves are only accumulated into it (call ``apply_mean`` once after all
+    slices of a generation); without it the mean is updated at the end of this call.
+    """
     lib = load() if native is not False else None
     losers = losers.to(torch.int64).contiguous()
     winners = winners.to(torch.int64).contiguous()
     n, D = X.shape
+    acc = torch.zeros(D) if moved is None else moved
+    for t in (X, V, mean, lo, hi, acc):
+        if not (t.dtype == torch.float32 and t.is_contiguous()):
+            raise ValueError("cso_update needs contiguous float32 tensors")
     if lib is not None:
-        for t in (X, V, mean, lo, hi):
-            assert t.dtype == torch.float32 and t.is_contiguous()
-        lib.cso_update(_ptr(X), _ptr(V), _ptr(mean), _ptr(losers), _ptr(winners), losers.numel(), D, n,
-                       float(phi), _ptr(lo), _ptr(hi), keys[0], keys[1], int(threads))
-        return
-    _cso_update_torch(X, V, mean, losers, winners, phi, lo, hi, keys)
+        lib.cso_update(_ptr(X), _ptr(V), _ptr(mean), _ptr(losers), _ptr(winners), losers.numel(), int(slot0), D,
+                       float(phi), _ptr(lo), _ptr(hi), keys[0], keys[1], _ptr(acc), int(threads))
+    else:
+        _cso_update_torch(X, V, mean, losers, winners, phi, lo, hi, keys, slot0, acc)
+    if moved is None:
+        apply_mean(mean, acc, n, native)
 
 
-def _cso_update_torch(X, V, mean, losers, winners, phi, lo, hi, keys) -> None:
-    n, D = X.shape
+def apply_mean(mean: torch.Tensor, moved: torch.Tensor, n_total: int, native: bool | None = None) -> None:
+    """mean += moved / n_total, as the kernel computes it."""
+    lib = load() if native is not False else None
+    if lib is not None:
+        lib.cso_apply_mean(_ptr(mean), _ptr(moved), mean.numel(), int(n_total))
+    else:
+        mean += moved * torch.tensor(1.0 / n_total, dtype=torch.float32)
+
+
+def _cso_update_torch(X, V, mean, losers, winners, phi, lo, hi, keys, slot0, acc) -> None:
+    D = X.shape[1]
     k1, k2 = keys
-    total = torch.zeros(D, dtype=torch.float32)
     phi32 = torch.tensor(phi, dtype=torch.float32)
     for j in range(losers.numel()):  # one loser at a time keeps the memory small; same numbers as the kernel
-        r1, r2, r3 = loser_uniforms_torch(j, D, k1, k2)
+        r1, r2, r3 = loser_uniforms_torch(slot0 + j, D, k1, k2)
         li, wi = int(losers[j]), int(winners[j])
         x = X[li]
         v = (r1 * V[li] + r2 * (X[wi] - x)) + (phi32 * r3) * (mean - x)
         nx = torch.minimum(torch.maximum(x + v, lo), hi)
-        total += nx - x
+        acc += nx - x
         V[li] = v
         X[li] = nx
-    mean += total * (1.0 / n)
 
 
 def rollout_fused(swarm: torch.Tensor, idx: torch.Tensor, h0: torch.Tensor, point_eps: torch.Tensor,

@@ -98,6 +98,33 @@ class NoiseStats:
         return asdict(self)
 
 
+class Adam:
+    """Plain Adam (Kingma & Ba) with bias correction. torch.optim's constructor imports torch._dynamo,
+    which costs ~5 s per process on this machine; the VAE needs nothing more than this."""
+
+    def __init__(self, params: list[torch.Tensor], lr: float, betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8) -> None:
+        self.params, self.lr, self.betas, self.eps, self.t = params, lr, betas, eps, 0
+        self.m = [torch.zeros_like(p) for p in params]
+        self.v = [torch.zeros_like(p) for p in params]
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        self.t += 1
+        b1, b2 = self.betas
+        c1, c2 = 1 - b1 ** self.t, 1 - b2 ** self.t
+        for p, m, v in zip(self.params, self.m, self.v, strict=True):
+            if p.grad is None:
+                continue
+            m.mul_(b1).add_(p.grad, alpha=1 - b1)
+            v.mul_(b2).addcmul_(p.grad, p.grad, value=1 - b2)
+            p.addcdiv_(m, (v / c2).sqrt_().add_(self.eps), value=-self.lr / c1)
+
+
 def train_vae(images: np.ndarray, cfg: VAEConfig, seed: int = 0) -> tuple[VAE, NoiseStats]:
     """Train the VAE on ``images`` [n, 28, 28] in 0..1 (seeded) and derive the noise statistics."""
     x = torch.as_tensor(np.asarray(images, dtype=np.float32))
@@ -106,7 +133,7 @@ def train_vae(images: np.ndarray, cfg: VAEConfig, seed: int = 0) -> tuple[VAE, N
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)  # parameter init
     model = VAE()
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    opt = Adam(list(model.parameters()), lr=cfg.lr)
     n = x.shape[0]
     curve: list[float] = []
     for _ in range(cfg.epochs):
