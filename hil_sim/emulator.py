@@ -15,7 +15,8 @@ Time (docs/hil.md, "Time in the emulator"):
   status word) while the arm moves runs the physics until it settles (at most POLL_ADVANCE_MAX_S
   per poll), any other request costs TRANSACTION_S, and when the host says nothing for
   IDLE_GRACE_S of wall time the clock runs at wall speed (so the watchdog fires as on hardware);
-  before the host's first packet nobody is watching and the clock stands still.
+  before the host's first packet nobody is watching and the clock stands still. (This idle clock
+  belongs to `start()`: an in-process Emulator that was not started is a pure function of its input.)
 Nothing ever moves time backwards.
 
 Host entry points (all thread-safe, one lock): `feed(bytes) -> bytes` (the serial byte stream),
@@ -164,6 +165,8 @@ class Emulator:
         self._camera_url = ""
         self._last_host_wall = time.monotonic()
         self._host_seen = False  # fast mode's idle clock starts with the host's first packet
+        self._idle_mark = 0.0  # wall time up to which host silence has been turned into simulated time
+        self._idle_clock = False  # fast mode with start(): quiet host time runs at wall speed
         self._last_host_sim = 0.0
         self._next_watchdog = 0.0
         self._next_path = 0.0
@@ -426,8 +429,7 @@ class Emulator:
             data = faults.mangle(data)
         out = bytearray()
         with self.lock:
-            self._last_host_wall = time.monotonic()
-            self._host_seen = True
+            self._host_arrives()
             kind = _peek_frame(data, self.device.bridge_id) if not self._decoder.buffered else None
             if kind is not None:
                 out += self._host_packet(kind, data)
@@ -490,8 +492,7 @@ class Emulator:
         if self.faults.frame_lost():
             return []
         with self.lock:
-            self._last_host_wall = time.monotonic()
-            self._host_seen = True
+            self._host_arrives()
             self.events.packets += 1
             if self.mode == "realtime":
                 self._catch_up()
@@ -586,20 +587,34 @@ class Emulator:
             with self.lock:
                 self._catch_up()
 
+    def _idle_catch_up(self, now: float) -> None:
+        """Fast mode: run the physics for the wall time the host has been quiet beyond IDLE_GRACE_S
+        (accounted exactly, whether the idle thread or the host's next packet gets here first)."""
+        if not self._idle_clock or not self._host_seen:
+            return
+        start = max(self._last_host_wall + IDLE_GRACE_S, self._idle_mark)
+        n = int((now - start) / DT)
+        if n > 0:
+            self._idle_mark = start + n * DT
+            self._advance_steps(n)
+
+    def _host_arrives(self) -> None:
+        now = time.monotonic()
+        self._idle_catch_up(now)
+        self._last_host_wall = now
+        self._host_seen = True
+
     def _idle_loop(self) -> None:
-        last = time.monotonic()
         while not self._stop.wait(0.010):
-            now = time.monotonic()
             with self.lock:
-                if self._host_seen and now - self._last_host_wall > IDLE_GRACE_S:
-                    self._advance_steps(int(round((now - last) / DT)))
-            last = now
+                self._idle_catch_up(time.monotonic())
 
     def start(self) -> Emulator:
         """Start the clock thread of the mode (realtime pacing, or fast mode's idle clock)."""
         with self.lock:
             self._rt_wall0 = time.monotonic()
             self._rt_step0 = self.arm.steps
+        self._idle_clock = self.mode == "fast"
         target = self._realtime_loop if self.mode == "realtime" else self._idle_loop
         self._spawn(target, "hil-clock")
         return self
