@@ -214,8 +214,8 @@ def line_to_joints(g: ArmGeometry, box: WritingBox, p0: tuple[float, float], p1:
         raise JointLimitError(f"pen would need {pen_deg_:.2f} deg (limits {g.pen.min_deg:g}..{g.pen.max_deg:g})")
     # Law of cosines on r = |P|: q2 = +-acos(c2), q1 = atan2(P) -+ acos((r^2 + l1^2 - l2^2) / (2 l1 r)).
     # P as one complex array: one multiply-add gives both coordinates, abs() gives r.
-    P = f * complex(dx, dy)
-    P += complex(ax, ay)
+    P = f * np.complex128(complex(dx, dy))  # a numpy scalar: a Python complex takes a slower path
+    P += np.complex128(complex(ax, ay))
     r = np.abs(P)
     out = np.empty((3, len(f)))
     r2 = r * r

@@ -8,6 +8,7 @@ link (runtime/arm.py) or the coverage renderer (SimulatedExecutor: --preview / -
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -24,8 +25,15 @@ from runtime.render import CoverageCanvas
 @dataclass
 class Observation:
     image: np.ndarray  # 28x28 float32, 1 = ink
-    board: np.ndarray  # 280x280 uint8 rectified view (camera) or rendered board
+    _board: np.ndarray | Callable[[], np.ndarray]  # 280x280 uint8 rectified view (camera) or rendered board
     info: dict = field(default_factory=dict)
+
+    @property
+    def board(self) -> np.ndarray:
+        """The 280x280 view (rendered on first use when it comes from the renderer)."""
+        if callable(self._board):
+            self._board = self._board()
+        return self._board
 
 
 class Executor(Protocol):
@@ -146,7 +154,8 @@ class SimulatedExecutor:
         return {"simulated": True}
 
     def observe(self) -> Observation:
-        return Observation(self.canvas.image(), 255 - self.canvas.board_image())
+        mask = self.canvas.mask.copy()  # the board as it is now, rendered only if someone asks
+        return Observation(self.canvas.image(), lambda: np.where(mask, 0, 255).astype(np.uint8))
 
     def make_safe(self) -> None:
         self._joints[2] = float(K.pen_deg(self.geom, PEN_UP_Z))
