@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
         for v in args.variant:
             if "=" not in v:
                 raise ValueError(f"--variant takes NAME=DIR, got {v!r}")
-            name, d = v.split("=", 1)
+            name, d = v.rsplit("=", 1)
             variants.append((name, load(Path(d))))
     except (ValueError, FileNotFoundError, json.JSONDecodeError) as e:
         print(f"error: {e}", file=sys.stderr)
