@@ -37,6 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-order", action="store_true", help="skip the writing-order metrics")
     ap.add_argument("--no-figures", action="store_true")
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
+    ap.add_argument("--ablations", type=Path, default=None,
+                    help="directory with index.json + results of option/ablation runs (default OUT/ablations)")
     ap.add_argument("--title", default="", help="title line for README.md (e.g. an ablation name)")
     return ap
 
@@ -137,7 +139,13 @@ def run(args: argparse.Namespace) -> dict:
                         **{f"images_{d}": written[d].images.astype(np.float16) for d in digits})
     res["config"]["seconds"] = round(time.time() - t0, 1)
     report.write_json(args.out / "results.json", res)
-    text = report.render_readme(res)
+    extra = []
+    abl = args.ablations if args.ablations is not None else args.out / "ablations"
+    if (abl / "index.json").is_file():
+        from .ablations import from_index
+
+        extra.append(from_index(abl))
+    text = report.render_readme(res, extra)
     if args.title:
         text = text.replace("# Writing quality report", f"# Writing quality report: {args.title}", 1)
     report.atomic_write_text(args.out / "README.md", text)
