@@ -91,6 +91,7 @@ def bandwidth(threads: int, repeats: int) -> float:
     dst = torch.empty_like(src)
     dst.copy_(src)
     best = min(_timed(lambda: dst.copy_(src)) for _ in range(repeats))
+    torch.set_num_threads(1)
     return 2 * src.numel() * 4 / best
 
 
@@ -102,11 +103,12 @@ def _timed(fn) -> float:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--threads", type=int, default=1, help="2 = overlap the loser update with the rollout")
     ap.add_argument("--draws", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=7)
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    # torch's own ops stay on one thread as in `cal-train fit`; --threads drives our kernels / update pipeline
+    torch.set_num_threads(1)
     cfg = TrainConfig(digit=DIGIT, draws=args.draws, threads=args.threads, progress=False)
     train, labels, source = inputs(cfg)
     stats = {"h0_mean": [0.0] * 28, "h0_std": [1.0] * 28, "point_std": [0.02] * 3}
@@ -133,7 +135,7 @@ def main() -> int:
     print(f"naive: {naive * 1e3:8.1f} ms / generation (GRUCell per particle, per-particle update; best of 2)")
     print(f"memory bandwidth (copy, read+write): {bw / 1e9:.2f} GB/s; bytes assumed {bytes_moved / 1e6:.1f} MB "
           f"-> roofline {roofline_s * 1e3:.1f} ms / generation")
-    print(f"paper-scale run (2400 generations) at this rate: {ours * 2400 / 60:.1f} min (paper: 4.1 h on a GTX 1080 Ti)")
+    print(f"2400 generations at this rate: {ours * 2400 / 60:.1f} min (paper: 4.1 h on a GTX 1080 Ti)")
     print(f"speedup_vs_naive={naive / ours:.1f} roofline_efficiency={roofline_s / ours:.2f}")
     return 0
 
