@@ -96,3 +96,27 @@ def test_stream_is_mjpeg_for_videocapture_and_plain_http(hil_module) -> None:
     with urllib.request.urlopen(hil.camera, timeout=5) as r:
         assert r.headers["Content-Type"] == "image/jpeg"
         assert cv2.imdecode(np.frombuffer(r.read(), np.uint8), cv2.IMREAD_COLOR) is not None
+
+
+def test_markers_sit_where_the_pinhole_model_puts_the_box_corners() -> None:
+    """In-process: the ArUco corner on each box corner is found where `VirtualCamera.project` maps that
+    corner (pose, intrinsics and distortion agree with the renderer), in the host's marker layout."""
+    from hil_sim.board import Whiteboard
+    from hil_sim.camera import MARKER_GAP_MM, VirtualCamera
+    from runtime import vision
+
+    assert MARKER_GAP_MM == vision.MARKER_GAP_MM  # hil_sim may not import runtime: this pins the two together
+    board = Whiteboard(PROFILE)
+    cam = VirtualCamera(PROFILE, board, seed=1)
+    frame = cam.render(board.snapshot())
+    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, PROFILE.box.marker_dict)),
+                                  cv2.aruco.DetectorParameters())
+    corners, ids, _ = det.detectMarkers(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
+    found = {int(i): c.reshape(4, 2) for c, i in zip(corners, ids.ravel(), strict=True)}
+    assert sorted(found) == sorted(PROFILE.box.marker_ids)
+    # ArUco corner order is TL, TR, BR, BL of the printed marker; the one on the box corner is the
+    # marker's BR for the box's TL, BL for TR, TL for BR, TR for BL
+    on_box = (2, 3, 0, 1)
+    for mid, k, corner_mm in zip(PROFILE.box.marker_ids, on_box, PROFILE.box.corners_mm(), strict=True):
+        u, v = cam.project(*corner_mm)
+        assert np.hypot(*(found[mid][k] - (u, v))) < 1.5, (mid, found[mid][k], (u, v))
