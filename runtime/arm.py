@@ -217,6 +217,18 @@ class Arm:
             raise DeviceFault("device fault: " + "; ".join(st["faults"]), st)
         return st
 
+    def check_before_session(self) -> dict:
+        """Faults that must stop a new session before any motion.
+
+        A watchdog trip left by the previous host (it went silent, the bridge lifted the pen and dropped
+        torque) is what every clean exit leaves behind; it is recoverable by enabling torque again, so a
+        new session reports it and carries on. E-stop and hardware errors still refuse."""
+        st = self.status()
+        stale = FAULT_TEXT[StatusWord.WATCHDOG]
+        if stale in st["faults"]:
+            st = {**st, "faults": [f for f in st["faults"] if f != stale], "recovered_watchdog": True}
+        return self.raise_on_fault(st)
+
     # ---- commands ----------------------------------------------------------------------------------
     def torque(self, on: bool) -> None:
         for sid in self._info().servo_ids:

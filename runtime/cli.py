@@ -235,6 +235,11 @@ def run_simulated(a: argparse.Namespace, pol: Policy) -> int:
     return 0
 
 
+def _note_recovered(st: dict) -> None:
+    if st.get("recovered_watchdog"):
+        _log("note: the bridge watchdog had dropped torque after the previous host went silent; re-enabling torque")
+
+
 def run_commands(a: argparse.Namespace, arm: Arm, planner: Planner) -> int:
     if a.estop:
         arm.estop()
@@ -252,7 +257,7 @@ def run_commands(a: argparse.Namespace, arm: Arm, planner: Planner) -> int:
                  f"{s['present_input_voltage'] / 10:.1f} V {s['present_temperature']} C "
                  f"hw_error=0x{int(s['hardware_error_status']):02X}")
         return 0
-    arm.raise_on_fault()
+    _note_recovered(arm.check_before_session())
     arm.torque(True)
     if a.home:
         arm.home(planner)
@@ -281,10 +286,9 @@ def run_arm(a: argparse.Namespace, pol: Policy | None) -> int:
         if not source:
             raise CameraError("the device reports no camera endpoint; pass --camera (a USB index or URL)")
         ex = ArmExecutor(arm, open_camera(source), BoardVision(info.box))
-        st = arm.status()
-        if "ESTOP" in st["flags"]:
+        if arm.status()["flags"].count("ESTOP"):
             raise ArmError("the device's e-stop is latched; clear it with --clear-estop once the arm is safe")
-        arm.raise_on_fault(st)
+        _note_recovered(arm.check_before_session())
         ctx = {"link": {"channel": link.channel, "backend": type(link).__name__, "pace": arm.pace},
                "camera": str(source)}
         for i in range(a.count):

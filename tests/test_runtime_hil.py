@@ -92,6 +92,24 @@ def device_counters(port: str, **opts) -> dict:
                 "status_word": int(link.read_field(200, "status_word"))}
 
 
+def test_second_session_recovers_from_the_watchdog_trip_the_first_left(hil_factory, models: Path,
+                                                                        tmp_path: Path, capsys) -> None:
+    """A clean exit leaves the host silent, so the bridge's watchdog drops torque; the next run must carry on."""
+    from firmware_proto.control_table import StatusWord
+
+    h = hil_factory("--fast", "--serial", "pty")
+    args = ["--port", h.serial, "--digit", "1", "--models", str(models)]
+    assert cli.main([*args, "--save", str(tmp_path / "a")]) == 0
+    deadline = time.monotonic() + 10
+    while not device_counters(h.serial)["status_word"] & StatusWord.WATCHDOG:
+        assert time.monotonic() < deadline, "the watchdog never tripped after the host went silent"
+        time.sleep(1.0)
+    assert cli.main([*args, "--save", str(tmp_path / "b")]) == 0
+    cap = capsys.readouterr()
+    assert "re-enabling torque" in cap.out + cap.err
+    check_outputs(tmp_path / "b", 1)
+
+
 @pytest.mark.parametrize("digit", range(10))
 def test_every_digit_over_serial(hil_factory, models: Path, tmp_path: Path, digit: int) -> None:
     h = hil_factory("--fast", "--serial", "pty", "--seed", str(digit))
