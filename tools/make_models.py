@@ -98,6 +98,9 @@ def train_digit(d: int, particles: int, generations: int, threads: int, sets: di
     summ = fit(cfg, runs, resume=resume and (runs / f"digit_{d}" / "checkpoint.pt").exists(), inputs=inputs)
     wall = time.time() - t0
     path = export_digit(runs, d, models)
+    # the fitness history travels with the models, so the report's Fig. 11 needs no run directory
+    hist = (runs / f"digit_{d}" / "history.json").read_text()
+    atomic_write(models / "history" / f"digit_{d}.history.json", hist)
     return {"digit": d, "ok": True, "wall_s": round(wall, 1), "particles": particles,
             "generations": summ.get("generations_done", generations), "threads": threads,
             "fitness_validation": summ.get("fitness_validation"), "trainer_elapsed_s": summ.get("elapsed_s"),

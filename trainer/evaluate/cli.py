@@ -58,13 +58,14 @@ def _digits(args: argparse.Namespace) -> list[int]:
     return found
 
 
-def fitness_curves(runs: Path | None, digits: list[int]) -> dict[int, np.ndarray]:
-    """Mean-fitness curves from training run dirs: <runs>/digit_D/history.json (key mean_fitness)."""
+def fitness_curves(runs: Path | None, models: Path, digits: list[int]) -> dict[int, np.ndarray]:
+    """Mean-fitness curves: <runs>/digit_D/history.json, else <models>/history/digit_D.history.json."""
     out: dict[int, np.ndarray] = {}
-    if runs is None:
-        return out
     for d in digits:
-        for cand in (runs / f"digit_{d}" / "history.json", runs / f"digit_{d}.history.json"):
+        cands = [models / "history" / f"digit_{d}.history.json"]
+        if runs is not None:
+            cands = [runs / f"digit_{d}" / "history.json", *cands]
+        for cand in cands:
             if cand.is_file():
                 h = json.loads(cand.read_text())
                 key = next((k for k in ("mean_fitness", "mean", "fitness_mean") if k in h), None)
@@ -131,7 +132,7 @@ def run(args: argparse.Namespace) -> dict:
         fd = args.fig10_digit if args.fig10_digit in written else digits[0]
         figures.steps_of_one_digit(written[fd], args.out / f"fig10_steps_{fd}.png")
         res["config"]["fig10"] = [f"fig10_steps_{fd}.png"]
-        curves = fitness_curves(args.runs, digits)
+        curves = fitness_curves(args.runs, args.models, digits)
         if curves:
             figures.fitness_curves(curves, args.out / "fig11_fitness.png")
             res["config"]["fig11"] = True
