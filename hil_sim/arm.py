@@ -124,7 +124,7 @@ class ArmPhysics:
         p, m = self.profile, self.mech
         l1, l2 = p.upper_mm / 1000.0, p.fore_mm / 1000.0
         sp = self.space = pymunk.Space()
-        sp.iterations = 10
+        sp.iterations = 5  # short joint chains: the step response and square numbers equal those at 10
         static = sp.static_body
 
         # upper arm: rod + elbow servo at its end; body origin on the shoulder axis
