@@ -8,8 +8,9 @@ and turns any fault into a typed error after leaving the arm safe (pen up, holdi
 
 from __future__ import annotations
 
+import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -166,10 +167,35 @@ class Arm:
         self.link.ping(bid)
         self.table = decode_bridge(self.read_chunked(bid, 0, BRIDGE_TABLE["profile_name"].end))
         check_versions(self.table)
-        self.info = device_info_from_table(self.table, bid)
+        self.info = self._narrow_to_servo_limits(device_info_from_table(self.table, bid))
         self.link.servo_ids = self.info.servo_ids
         self._joints = self.present_deg()
         return self.info
+
+    def _narrow_to_servo_limits(self, info: DeviceInfo) -> DeviceInfo:
+        """Plan inside what each servo will actually accept, not only what the bridge advertises.
+
+        A servo whose stored position limits were narrowed (by a tool, or left from another arm) refuses
+        goals outside them with DATA_LIMIT, and a SYNC WRITE has no reply to say so: planning against the
+        bridge's wider range would leave that joint frozen while the run reports success."""
+        geom = info.geom
+        narrowed = {}
+        for name, sid in zip(("shoulder", "elbow", "pen"), info.servo_ids, strict=True):
+            lo = ticks_to_deg(int(self.link.read_field(sid, "min_position_limit")))
+            hi = ticks_to_deg(int(self.link.read_field(sid, "max_position_limit")))
+            lim = getattr(geom, name)
+            new = K.Limits(max(lim.min_deg, lo), min(lim.max_deg, hi))
+            if new != lim:
+                if name == "pen" or new.min_deg >= new.max_deg:
+                    # the pen's z -> angle map spans the bridge's full pen range, so it cannot be narrowed
+                    raise DeviceMismatch(f"servo {sid} ({name}) position limits {lo:.1f}..{hi:.1f} deg do not cover "
+                                         f"the joint's {lim.min_deg:.1f}..{lim.max_deg:.1f} deg; restore them with "
+                                         "`cal-proto write` (min/max_position_limit) or a factory reset")
+                print(f"warning: servo {sid} ({name}) accepts only {new.min_deg:.1f}..{new.max_deg:.1f} deg (its "
+                      f"stored position limits), narrower than the bridge's {lim.min_deg:.1f}..{lim.max_deg:.1f}; "
+                      "planning inside them", file=sys.stderr)
+                narrowed[name] = new
+        return replace(info, geom=replace(geom, **narrowed)) if narrowed else info
 
     def read_chunked(self, dev_id: int, addr: int, size: int, chunk: int = 32) -> bytes:
         """A long read as several short ones: on a noisy line a short exchange survives far more often

@@ -110,6 +110,24 @@ def test_second_session_recovers_from_the_watchdog_trip_the_first_left(hil_facto
     check_outputs(tmp_path / "b", 1)
 
 
+def test_servo_limits_narrower_than_the_bridge_are_respected(hil_factory, models: Path, tmp_path: Path,
+                                                             capsys) -> None:
+    """An elbow whose stored max_position_limit is narrower than the bridge's range refuses SYNC WRITE goals
+    silently (no reply); the runtime must read the servo's own limits and refuse before sending any goal."""
+    from firmware_proto.control_table import deg_to_ticks
+
+    h = hil_factory("--fast", "--serial", "pty")
+    with open_link("serial", h.serial, timeout_s=0.05, retries=8) as link:
+        link.write_field(2, "torque_enable", 0)
+        link.write_field(2, "max_position_limit", deg_to_ticks(100.0))  # the box needs up to ~110 deg
+    rc = cli.main(["--port", h.serial, "--digit", "1", "--models", str(models), "--save", str(tmp_path)])
+    cap = capsys.readouterr()
+    assert rc == 1
+    assert "servo 2 (elbow) accepts only" in cap.err and "does not fit the arm" in cap.err
+    c = device_counters(h.serial)
+    assert c["rejected"] == 0 and c["accepted"] == 0
+
+
 @pytest.mark.parametrize("digit", range(10))
 def test_every_digit_over_serial(hil_factory, models: Path, tmp_path: Path, digit: int) -> None:
     h = hil_factory("--fast", "--serial", "pty", "--seed", str(digit))
