@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -215,8 +216,12 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
         ckpt.save(cp_path, state, config, TRAINER_VERSION)
 
     bar = _progress(cfg, swarm.generation)
+    stop = _StopOnSigint()
     try:
         while swarm.generation < cfg.generations:
+            if stop.requested:  # Ctrl-C: checkpoint the consistent state between generations, then stop
+                save_checkpoint()
+                raise KeyboardInterrupt
             cso.step(swarm)
             _record(history, swarm)
             if bar is not None:
@@ -225,11 +230,34 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
             if swarm.generation % cfg.checkpoint_every == 0:
                 save_checkpoint()
     finally:
+        stop.restore()
         if bar is not None:
             bar.close()
     save_checkpoint()
     cso.close()
     return finish(cfg, prob, swarm, stats, history, rd, elapsed0 + time.perf_counter() - t_start, plots)
+
+
+class _StopOnSigint:
+    """Turns the first Ctrl-C into a request honoured between generations (a second one interrupts at once)."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._old = None
+        try:
+            self._old = signal.signal(signal.SIGINT, self._handle)
+        except ValueError:  # not the main thread: leave SIGINT alone
+            self._old = None
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def restore(self) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+            self._old = None
 
 
 def _record(history: dict, s: SwarmState) -> None:
@@ -243,7 +271,8 @@ def _progress(cfg: TrainConfig, done: int):
         return None
     from tqdm import tqdm
 
-    return tqdm(total=cfg.generations, initial=done, desc=f"digit {cfg.digit}", unit="gen", dynamic_ncols=True)
+    return tqdm(total=cfg.generations, initial=done, desc=f"digit {cfg.digit}", unit="gen", dynamic_ncols=True,
+                mininterval=0.5)
 
 
 def finish(cfg: TrainConfig, prob: Problem, swarm: SwarmState, stats: dict, history: dict, rd: Path,
