@@ -130,6 +130,7 @@ def build_config(args: argparse.Namespace, digit: int):
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
+    from .data.paths import DataError
     from .fit import FitError, fit, run_dir
 
     digits = range(10) if args.all else [args.digit]
@@ -142,7 +143,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
             s = fit(cfg, Path(args.out), resume=resume, data_dir=args.data_dir)
             print(f"digit {d}: fitness {s['fitness_validation']:.4f} (validation), {s['generations_done']} generations "
                   f"in {s['elapsed_s']:.1f} s -> {Path(args.out) / f'digit_{d}'}")
-    except (FitError, ValueError, OSError) as e:
+    except (FitError, DataError, ValueError, OSError) as e:
         print(f"error: {_one_line(e)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
