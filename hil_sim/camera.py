@@ -209,6 +209,16 @@ class VirtualCamera:
 BOUNDARY = "calhilframe"
 
 
+class _QuietHTTPServer(ThreadingHTTPServer):
+    """A viewer hanging up mid-frame is normal for an IP camera: no traceback on stderr for that."""
+
+    def handle_error(self, request, client_address) -> None:  # noqa: ANN001 - socketserver's signature
+        import sys
+
+        if not isinstance(sys.exc_info()[1], ConnectionError | TimeoutError):
+            super().handle_error(request, client_address)
+
+
 class CameraServer:
     """`/snapshot.jpg` and `/stream.mjpg` on 127.0.0.1, in a daemon thread.
 
@@ -237,7 +247,7 @@ class CameraServer:
                 else:
                     self.send_error(404, "try /snapshot.jpg or /stream.mjpg")
 
-        self.httpd = ThreadingHTTPServer((host, port), Handler)
+        self.httpd = _QuietHTTPServer((host, port), Handler)
         self.httpd.daemon_threads = True
         self.port = self.httpd.server_address[1]
         self._thread = threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.1},

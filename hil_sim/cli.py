@@ -71,7 +71,12 @@ def main(argv: list[str] | None = None) -> int:
         lines.append("ready")
         for line in lines:
             print(line, flush=True)
-        done.wait()
+        reported: set[str] = set()
+        while not done.wait(0.25):
+            for err in emu.transport_errors():  # a bug, not the host's fault: say so, keep serving
+                if err not in reported:
+                    reported.add(err)
+                    print(f"error: emulator failed handling host data on {err}", file=sys.stderr, flush=True)
     except OSError as e:
         print(f"error: cannot start a transport: {e}", file=sys.stderr)
         rc = 1

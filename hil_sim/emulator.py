@@ -172,6 +172,7 @@ class Emulator:
         self._next_path = 0.0
         self._threads: list[threading.Thread] = []
         self._closers: list[Callable[[], None]] = []
+        self._servers: list[tuple[str, object]] = []  # transports that keep a handler exception in .error
         self._stop = threading.Event()
         self.camera_server: CameraServer | None = None
         self.serial_port = ""
@@ -640,6 +641,7 @@ class Emulator:
 
         srv = PtyServer(self.feed, name="hil-serial").start()
         self._closers.append(srv.stop)
+        self._servers.append(("serial", srv))
         self.serial_port = srv.port
         return srv.port
 
@@ -649,6 +651,7 @@ class Emulator:
 
         srv = SlcanPtyServer(self.can_handle, self.can_poll, tick_period_s=0.01).start()
         self._closers.append(srv.stop)
+        self._servers.append(("can-slcan", srv))
         self.slcan_port = srv.path
         return srv.path
 
@@ -673,6 +676,15 @@ class Emulator:
 
         self._spawn(loop, "hil-vcan")
         self._closers.append(bus.shutdown)
+
+    def transport_errors(self) -> list[str]:
+        """Exceptions a transport caught from the emulator (it keeps serving): one line each."""
+        out = []
+        for name, srv in self._servers:
+            err = getattr(srv, "error", None)
+            if err is not None:
+                out.append(f"{name}: {type(err).__name__}: {err}")
+        return out
 
     def close(self) -> None:
         """Stop every thread and transport this emulator started."""

@@ -11,8 +11,10 @@ Fixtures
   depend on each other's state).
 
 Teardown sends SIGTERM, waits for a clean exit (exit status 0), kills after 5 s if it must, and
-closes the pipes; the ptys go with the process. Outside pytest, `HilProcess.start(...)` is a
-context manager: `with HilProcess.start("--can", "slcan") as h: ...`.
+closes the pipes; the ptys go with the process. A process that exited non-zero or wrote `error:` /
+a traceback to stderr (e.g. the emulator failed on host data it was fed) fails the test.
+Outside pytest, `HilProcess.start(...)` is a context manager:
+`with HilProcess.start("--can", "slcan") as h: ...`.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ class HilProcess:
         self.endpoints = endpoints
         self.args = args
         self.returncode: int | None = None
+        self.stderr = ""  # what the process wrote to stderr, after stop()
 
     serial = property(lambda self: self.endpoints.get("serial"))
     can_slcan = property(lambda self: self.endpoints.get("can-slcan"))
@@ -85,9 +88,9 @@ class HilProcess:
         return cls(proc, endpoints, tuple(args))
 
     def stop(self, timeout_s: float = 5.0) -> int:
-        """SIGTERM, wait, kill if needed; returns the exit status (idempotent)."""
+        """SIGTERM, wait, kill if needed; returns the exit status (idempotent). Keeps stderr in .stderr."""
         if self.returncode is None:
-            self.returncode = _terminate(self.proc, timeout_s)
+            self.returncode, self.stderr = _terminate(self.proc, timeout_s)
         return self.returncode
 
     def __enter__(self) -> HilProcess:
@@ -97,7 +100,7 @@ class HilProcess:
         self.stop()
 
 
-def _terminate(proc: subprocess.Popen, timeout_s: float = 5.0) -> int:
+def _terminate(proc: subprocess.Popen, timeout_s: float = 5.0) -> tuple[int, str]:
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -105,10 +108,13 @@ def _terminate(proc: subprocess.Popen, timeout_s: float = 5.0) -> int:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+    err = b""
+    if proc.stderr is not None:
+        err = proc.stderr.read() or b""
     for f in (proc.stdout, proc.stderr):
         if f is not None:
             f.close()
-    return proc.returncode
+    return proc.returncode, err.decode(errors="replace") if isinstance(err, bytes) else str(err)
 
 
 @pytest.fixture
@@ -126,6 +132,8 @@ def hil_factory() -> Iterator[Callable[..., HilProcess]]:
         rc = h.stop()
         if rc != 0:
             bad.append(f"cal-hil {' '.join(h.args)} exited with {rc}")
+        elif "error:" in h.stderr or "Traceback" in h.stderr:
+            bad.append(f"cal-hil {' '.join(h.args)} reported: {h.stderr.strip()[-500:]}")
     assert not bad, "; ".join(bad)
 
 
@@ -139,3 +147,4 @@ def hil_module() -> Iterator[HilProcess]:
     h = HilProcess.start()
     yield h
     assert h.stop() == 0, "cal-hil did not exit cleanly"
+    assert "error:" not in h.stderr and "Traceback" not in h.stderr, h.stderr[-500:]
