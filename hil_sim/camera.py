@@ -212,7 +212,7 @@ BOUNDARY = "calhilframe"
 class _QuietHTTPServer(ThreadingHTTPServer):
     """A viewer hanging up mid-frame is normal for an IP camera: no traceback on stderr for that."""
 
-    def handle_error(self, request, client_address) -> None:  # noqa: ANN001 - socketserver's signature
+    def handle_error(self, request, client_address) -> None:
         import sys
 
         if not isinstance(sys.exc_info()[1], ConnectionError | TimeoutError):
