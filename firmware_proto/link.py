@@ -258,11 +258,16 @@ class SerialLink(Link):
             if attempt:
                 self.retries_used += 1
                 time.sleep(self.backoff_s * (2 ** (attempt - 1)))
-                self._port().reset_input_buffer()
-                self._dec.reset()
+            # Drop anything unread before every send, not only on retries: a reply that arrived after its
+            # request timed out (a slow device answers a retried request twice) carries only an id and data,
+            # so left in the buffer it would be taken as the answer to the *next* request to that id.
+            self._port().reset_input_buffer()
+            self._dec.reset()
             self._send(pkt if not got else _narrow(pkt, [i for i in want if i not in got]))
             got.update(self._collect([i for i in want if i not in got], time.perf_counter() + self.timeout_s))
             if len(got) == len(want):
+                if attempt:
+                    self._drain_late_replies()
                 break
         missing = [i for i in want if i not in got]
         if missing:
@@ -277,6 +282,23 @@ class SerialLink(Link):
             if st.code:
                 raise DeviceStatusError(i, st.error, what)
         return got
+
+    def _drain_late_replies(self) -> None:
+        """After a retried exchange the device may still answer the earlier copy of the request. Swallow
+        what arrives until the line has been quiet for one reply timeout (at most three), so that late
+        duplicate cannot be taken as the answer to the next request."""
+        import serial
+
+        ser = self._port()
+        end = time.perf_counter() + 3 * self.timeout_s
+        quiet_until = time.perf_counter() + self.timeout_s
+        while (now := time.perf_counter()) < min(end, quiet_until):
+            try:
+                if ser.read(max(1, ser.in_waiting)):
+                    quiet_until = now + self.timeout_s
+            except (serial.SerialException, OSError) as e:
+                raise PortError(f"read from '{self.channel}' failed: {e}; is the device still connected?") from None
+        self._dec.reset()
 
     def _corrupt_count(self) -> int:
         e = self._dec.errors

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import socket
 import threading
+import time
 
 import pytest
 
@@ -189,3 +190,23 @@ def test_spy_url_logs_the_exchange(tmp_path) -> None:
 def test_bad_options() -> None:
     with pytest.raises(ValueError, match="timeout_s"):
         SerialLink("loop://", timeout_s=0)
+
+
+def test_late_duplicate_reply_is_not_taken_for_the_next_request() -> None:
+    """A slow device answers the first copy of a request after the host already retried it, then answers the
+    retry too; that second (stale) answer must not become the reply to the host's next request."""
+    dev = ControlTableDevice(PROFILE)
+    delays = [0.12, 0.05]  # seconds before the replies to the first two requests (timeout is 0.1 s)
+
+    def slow(data: bytes) -> bytes:
+        out = dev.feed(data)
+        if out and delays:
+            time.sleep(delays.pop(0))
+        return out
+
+    with PtyServer(slow) as srv, open_link("serial", srv.port, timeout_s=0.1, retries=2, backoff_s=0.001) as link:
+        model = link.read(1, 0, 2)  # model number, answered late and twice
+        assert int.from_bytes(model, "little") == 1060 and link.retries_used == 1
+        # same id, same size, different field: a stale model-number reply would read as 1060 here
+        assert int.from_bytes(link.read(1, 132, 2), "little") != 1060
+        assert link.read_field(1, "model_number") == 1060
