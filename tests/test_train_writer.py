@@ -59,3 +59,14 @@ def test_batch_and_bad_shapes():
         assert np.allclose(batch[i], render_trajectory(pts[i]))
     with pytest.raises(ValueError, match=r"\[k, 3\]"):
         render_trajectory(np.zeros((4, 2)))
+
+
+def test_agrees_with_the_runtime_renderer_that_matches_the_camera():
+    """runtime.render samples the 10x10-per-pixel grid the vision pipeline rectifies to (contracts)."""
+    from runtime.render import render_trajectory as runtime_render
+
+    rng = np.random.default_rng(11)
+    for _ in range(4):
+        pts = random_trajectory(rng, 7)
+        ours, theirs = render_trajectory(pts), runtime_render(pts, PEN)
+        assert np.abs(ours - theirs).mean() < 0.005 and np.abs(ours - theirs).max() < 0.2
