@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 
 from .cso import CSO, SwarmState, stream_generator
-from .gru import GRUGenerator, from_module, to_module
+from .gru import GRUGenerator, from_module, views
 from .writer import BatchCanvas, WriterConfig
 
 
@@ -61,9 +61,19 @@ def fit_seed(labels: torch.Tensor, h0_mean: torch.Tensor, h0_std: torch.Tensor, 
             loss.backward()
             opt.step()
             with torch.no_grad():  # keep the seed a legal swarm position
-                flat = from_module(m).clamp(lo, hi)
-                m.load_state_dict(to_module(flat).state_dict())
+                _project(m, lo, hi)
     return from_module(m).clamp(lo, hi)
+
+
+def _project(m: GRUGenerator, lo: torch.Tensor, hi: torch.Tensor) -> None:
+    """Clamp m's weights in place into [lo, hi] (flat layout of trainer.gru)."""
+    v = views(from_module(m).clamp(lo, hi)[None])
+    m.cell.weight_ih.copy_(v.w_ih[0].T)
+    m.cell.weight_hh.copy_(v.w_hh[0].T)
+    m.cell.bias_ih.copy_(v.b_ih[0])
+    m.cell.bias_hh.copy_(v.b_hh[0])
+    m.fc.weight.copy_(v.w_fc[0].T)
+    m.fc.bias.copy_(v.b_fc[0])
 
 
 def seeded_init(cso: CSO, seed_x: torch.Tensor, spread: float, fraction: float) -> SwarmState:

@@ -1,0 +1,97 @@
+"""The options issue 7 added to the trainer (init=labels, seq_metric, shape_blur) and make_models' settings."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from trainer.fit import FitError, TrainConfig
+from trainer.fitness import FitnessConfig, fitness, similarities
+from trainer.gru import PARAM_COUNT
+from trainer.seed_labels import fit_seed, teacher_canvases
+from trainer.writer import WriterConfig
+
+torch.set_num_threads(1)
+LABELS = torch.tensor([[[6.0, 6.0, 4.5], [21.0, 6.0, 1.0], [12.0, 23.0, 1.0]],
+                       [[7.0, 7.0, 4.5], [20.0, 7.0, 1.0], [13.0, 22.0, 1.0]]])
+
+
+def test_teacher_canvases_follow_the_segment_semantics():
+    c = teacher_canvases(LABELS, WriterConfig())
+    assert c.shape == (2, 3, 784)
+    assert c[:, 0].sum() == 0 and c[:, 1].sum() == 0  # Q_1 only places the brush
+    assert (c[:, 2].sum(-1) > 10).all()  # step 3 sees the bar Q_1 -> Q_2
+
+
+def test_fit_seed_learns_the_labels_and_respects_bounds():
+    lo, hi = -torch.full((PARAM_COUNT,), 0.5), torch.full((PARAM_COUNT,), 0.5)
+    h0m, h0s, T = torch.zeros(28), torch.full((28,), 0.1), torch.tensor([28.0, 28.0, 5.0])
+
+    def err(x: torch.Tensor) -> float:
+        from trainer.gru import to_module
+
+        m = to_module(x)
+        canv = teacher_canvases(LABELS, WriterConfig())
+        h = h0m.expand(2, 28)
+        e = 0.0
+        with torch.no_grad():
+            for i in range(3):
+                mean, h = m(canv[:, i], h)
+                e += float(((mean - LABELS[:, i] / T) ** 2).mean())
+        return e
+
+    x0 = fit_seed(LABELS, h0m, h0s, T, WriterConfig(), lo, hi, seed=0, steps=0)
+    x = fit_seed(LABELS, h0m, h0s, T, WriterConfig(), lo, hi, seed=0, steps=30, draws=2)
+    assert x.shape == (PARAM_COUNT,) and bool((x >= lo).all() and (x <= hi).all())
+    assert err(x) < 0.3 * err(x0)
+
+
+def test_distance_sequence_similarity_is_one_on_the_label_and_falls_with_offset():
+    cfg = FitnessConfig(seq_metric="distance", seq_sigma_px=4.0)
+    img = torch.rand(1, 784)
+    s0 = similarities(img, img, LABELS[:1], LABELS[:1], cfg)
+    assert float(s0.sequence) == pytest.approx(1.0) and float(s0.centred) == pytest.approx(1.0)
+    near = similarities(img, img, LABELS[:1] + torch.tensor([1.0, 0, 0]), LABELS[:1], cfg).sequence
+    far = similarities(img, img, LABELS[:1] + torch.tensor([6.0, 0, 0]), LABELS[:1], cfg).sequence
+    assert 1.0 > float(near) > float(far) > 0.0
+    # the paper's cosine barely notices a shift of the same size (the saturation the option fixes)
+    cos_far = similarities(img, img, LABELS[:1] + torch.tensor([6.0, 0, 0]), LABELS[:1], FitnessConfig()).sequence
+    assert float(cos_far) > 0.95
+
+
+def test_shape_blur_gives_signal_before_strokes_overlap():
+    a = torch.zeros(1, 28, 28)
+    b = torch.zeros(1, 28, 28)
+    a[0, 5:20, 10] = 1
+    b[0, 5:20, 13] = 1  # parallel stroke 3 px away: no overlap
+    plain = similarities(a.reshape(1, 784), b.reshape(1, 784), LABELS[:1], LABELS[:1], FitnessConfig()).shape
+    blurred = similarities(a.reshape(1, 784), b.reshape(1, 784), LABELS[:1], LABELS[:1],
+                           FitnessConfig(shape_blur_px=1.5)).shape
+    assert float(plain) == pytest.approx(0.0, abs=1e-6) and float(blurred) > 0.2
+
+
+def test_paper_defaults_are_unchanged():
+    cfg = FitnessConfig()
+    assert (cfg.seq_metric, cfg.shape_blur_px, cfg.name, cfg.alpha, cfg.beta, cfg.gamma) == (
+        "cosine", 0.0, "eq14", 0.2, 0.5, 0.3)
+    assert TrainConfig(digit=3).init == "uniform"
+    with pytest.raises(FitError, match="init"):
+        TrainConfig(digit=3, init="zeros")
+    with pytest.raises(ValueError, match="seq_metric"):
+        FitnessConfig(seq_metric="l7")
+    img = torch.rand(2, 784)
+    f = fitness(img, img, LABELS, LABELS, cfg)
+    assert f.shape == (2,)
+
+
+def test_make_models_settings_apply_and_reject_unknown_keys():
+    from tools.make_models import apply_sets, parse_sets
+
+    cfg = apply_sets(TrainConfig(digit=2), {"init": "labels", "fitness.seq_metric": "distance", "draws": "4",
+                                            "fitness.center_sign": "1.0"})
+    assert cfg.init == "labels" and cfg.fitness.seq_metric == "distance" and cfg.draws == 4
+    assert cfg.fitness.center_sign == 1.0
+    with pytest.raises(ValueError, match="unknown option"):
+        apply_sets(TrainConfig(digit=2), {"fitness.nope": "1"})
+    assert parse_sets([], paper=True) == {}
+    assert parse_sets(["a.b=1"], paper=True) == {"a.b": "1"}
