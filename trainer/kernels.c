@@ -81,7 +81,7 @@ void cso_apply_mean(float *mean, const float *moved, int64_t D, int64_t n_total)
  * (bounding box and per-row line band only), refresh its 28x28 image ib there, and when gi is not NULL add
  * W_ih @ (image change) to gi (wih: pixel-major [784, 84]). */
 static void draw_capsule(float *sb, float *ib, int s, float x0, float y0, float x1, float y1, float rad, float *gi,
-                         const float *wih) {
+                         const float *wih, int *touched) {
     if (!(rad > 0.0f)) return;
     const int W = 28 * s;
     const float inv_s = 1.0f / (float)s, inv_ss = 1.0f / (float)(s * s);
@@ -96,6 +96,8 @@ static void draw_capsule(float *sb, float *ib, int s, float x0, float y0, float 
     if (c1 > 27) c1 = 27;
     if (r1 > 27) r1 = 27;
     if (c0 > c1 || r0 > r1) return;
+    if (r0 < touched[0]) touched[0] = r0; /* paper rows of sb that hold ink (the caller clears only those) */
+    if (r1 > touched[1]) touched[1] = r1;
     float len = sqrtf(l2);
     int band_lo[28], band_hi[28]; /* per paper row: the sub-pixel column range that was touched */
     for (int row = r0; row <= r1; row++) {
@@ -136,8 +138,13 @@ static void draw_capsule(float *sb, float *ib, int s, float x0, float y0, float 
         int cc0 = band_lo[row] / s, cc1 = (band_hi[row] - 1) / s;
         for (int col = cc0; col <= cc1; col++) {
             float acc = 0.0f;
-            for (int j = 0; j < s; j++)
-                for (int i = 0; i < s; i++) acc += sb[(int64_t)(row * s + j) * W + col * s + i];
+            if (s == 2) {
+                const float *a = sb + (int64_t)(row * 2) * W + col * 2;
+                acc = (a[0] + a[1]) + (a[W] + a[W + 1]);
+            } else {
+                for (int j = 0; j < s; j++)
+                    for (int i = 0; i < s; i++) acc += sb[(int64_t)(row * s + j) * W + col * s + i];
+            }
             float nv = acc * inv_ss;
             float delta = nv - ib[row * 28 + col];
             if (delta != 0.0f) {
@@ -187,7 +194,7 @@ void rollout_fused(const float *swarm, int64_t D, const int64_t *idx, int64_t n,
     const int W = 28 * s;
 #pragma omp parallel num_threads(threads)
     {
-        float *sub = (float *)malloc(sizeof(float) * (size_t)W * W);
+        float *sub = (float *)calloc((size_t)W * W, sizeof(float));
 #pragma omp for schedule(dynamic, 8)
         for (int64_t b = 0; b < B; b++) {
             int64_t p = b / R;
@@ -199,7 +206,7 @@ void rollout_fused(const float *swarm, int64_t D, const int64_t *idx, int64_t n,
             for (int q = 0; q < 84; q++) gi[q] = bih[q];
             for (int j = 0; j < 28; j++) h[j] = h0[r * 28 + j];
             for (int q = 0; q < 784; q++) ib[q] = 0.0f;
-            for (int q = 0; q < W * W; q++) sub[q] = 0.0f;
+            int touched[2] = {28, -1};
             float prev_x = 0.0f, prev_y = 0.0f;
             for (int i = 0; i < k; i++) {
                 for (int q = 0; q < 84; q++) gh[q] = bhh[q];
@@ -229,13 +236,15 @@ void rollout_fused(const float *swarm, int64_t D, const int64_t *idx, int64_t n,
                     float z = q3[2] < 0.0f ? 0.0f : q3[2];
                     float wid = w_contact + (contact_z - z) / contact_z * (w_zero - w_contact);
                     if (width_scale) wid *= width_scale[r];
-                    draw_capsule(sub, ib, s, prev_x, prev_y, x, y, 0.5f * wid, i < k - 1 ? gi : (float *)0, w);
+                    draw_capsule(sub, ib, s, prev_x, prev_y, x, y, 0.5f * wid, i < k - 1 ? gi : (float *)0, w,
+                                 touched);
                 }
                 prev_x = x;
                 prev_y = y;
                 if (frames)
                     for (int q = 0; q < 784; q++) frames[(b * k + i) * 784 + q] = ib[q];
             }
+            for (int q = touched[0] * s * W; q < (touched[1] + 1) * s * W; q++) sub[q] = 0.0f;
         }
         free(sub);
     }
