@@ -27,9 +27,16 @@ MASK32 = 0xFFFFFFFF
 
 
 def _cache_dir() -> Path:
-    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "cal-robot" / "kernels"
-    base.mkdir(parents=True, exist_ok=True)
-    return base
+    """~/.cache/cal-robot/kernels, or a per-user temp directory if that cannot be created."""
+    for base in (Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "cal-robot" / "kernels",
+                 Path(tempfile.gettempdir()) / f"cal-robot-kernels-{os.getuid()}"):
+        try:
+            base.mkdir(parents=True, exist_ok=True)
+            if os.access(base, os.W_OK):
+                return base
+        except OSError:
+            continue
+    raise OSError("no writable directory for the trainer's compiled kernels")
 
 
 @lru_cache(maxsize=1)
@@ -41,22 +48,12 @@ def load() -> ctypes.CDLL | None:
     if cc is None:
         warnings.warn("no C compiler found; the trainer uses its (slower) torch kernels", stacklevel=2)
         return None
-    src = SOURCE.read_bytes()
-    key = hashlib.sha256(src + " ".join(FLAGS).encode() + platform.machine().encode()
-                         + platform.node().encode()).hexdigest()[:16]
-    lib = _cache_dir() / f"cal_kernels_{key}.so"
-    if not lib.exists():
-        fd, tmp = tempfile.mkstemp(dir=lib.parent, suffix=".so")
-        os.close(fd)
-        try:
-            subprocess.run([cc, *FLAGS, "-o", tmp, str(SOURCE), "-lm"], check=True, capture_output=True, text=True)
-            os.replace(tmp, lib)
-        except (subprocess.CalledProcessError, OSError) as e:
-            Path(tmp).unlink(missing_ok=True)
-            msg = getattr(e, "stderr", "") or str(e)
-            warnings.warn(f"building trainer/kernels.c failed ({msg.strip()[:200]}); using torch kernels",
-                          stacklevel=2)
-            return None
+    try:
+        lib = _build(cc)
+    except (subprocess.CalledProcessError, OSError) as e:
+        msg = getattr(e, "stderr", "") or str(e)
+        warnings.warn(f"building trainer/kernels.c failed ({msg.strip()[:200]}); using torch kernels", stacklevel=2)
+        return None
     dll = ctypes.CDLL(str(lib))
     p, i64, f32, u32, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_float, ctypes.c_uint32, ctypes.c_int
     dll.cso_update.argtypes = [p, p, p, p, p, i64, i64, i64, f32, p, p, u32, u32, p, i32]
@@ -66,6 +63,31 @@ def load() -> ctypes.CDLL | None:
     dll.rollout_fused.argtypes = [p, i64, p, i64, i32, i32, p, p, p, p, p, p, f32, f32, f32, i32, p, p, p, i32]
     dll.rollout_fused.restype = None
     return dll
+
+
+def _build(cc: str) -> Path:
+    """Compile (once per source/flags/machine) and return the shared library's path.
+
+    Without OpenMP support the kernels still build (the pragmas are ignored: one thread).
+    """
+    src = SOURCE.read_bytes()
+    key = hashlib.sha256(src + " ".join(FLAGS).encode() + platform.machine().encode()
+                         + platform.node().encode()).hexdigest()[:16]
+    lib = _cache_dir() / f"cal_kernels_{key}.so"
+    if lib.exists():
+        return lib
+    fd, tmp = tempfile.mkstemp(dir=lib.parent, suffix=".so")
+    os.close(fd)
+    try:
+        try:
+            subprocess.run([cc, *FLAGS, "-o", tmp, str(SOURCE), "-lm"], check=True, capture_output=True, text=True)
+        except subprocess.CalledProcessError:
+            flags = [f for f in FLAGS if f != "-fopenmp"]
+            subprocess.run([cc, *flags, "-o", tmp, str(SOURCE), "-lm"], check=True, capture_output=True, text=True)
+        os.replace(tmp, lib)  # atomic: concurrent builders never load a half-written library
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+    return lib
 
 
 def available() -> bool:
