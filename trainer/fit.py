@@ -182,6 +182,8 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
     config = cfg.as_dict()
     if not resume and cp_path.exists():
         raise FitError(f"{rd} already holds a run; pass --resume to continue it or choose another --out")
+    for stale in rd.glob("*.tmp"):  # left by a kill -9 during an atomic write; never read
+        stale.unlink(missing_ok=True)
     train, labels = inputs if inputs is not None else load_inputs(cfg, data_dir)
     t_start = time.perf_counter()
     if resume:
