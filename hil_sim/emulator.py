@@ -66,7 +66,7 @@ MODES = ("fast", "realtime")
 SETPOINT_PERIOD_S = 0.010  # one stream period of motion per setpoint (fast mode)
 TRANSACTION_S = 0.001  # any other host request costs one control tick (fast mode)
 POLL_ADVANCE_MAX_S = 0.050  # a `moving` poll runs the physics at most this far (fast mode; keeps replies prompt)
-IDLE_GRACE_S = 0.050  # wall-clock host silence after which fast mode's clock runs at wall speed
+IDLE_GRACE_S = 0.100  # wall-clock host silence after which fast mode's clock runs at wall speed
 CHUNK_STEPS = 10  # physics steps between bookkeeping passes (thermal, faults, watchdog, path)
 WATCHDOG_CHECK_S = 0.010
 PATH_PERIOD_S = 0.010  # tip path sample period for the recorder / checker
@@ -84,7 +84,7 @@ HW_OVERLOAD = 0x20
 OVERLOAD_LOAD = 0.95  # fraction of stall torque ...
 OVERLOAD_AFTER_S = 1.0  # ... held this long with the joint not moving -> overload error, torque off
 AMBIENT_C = 25.0
-BROWNOUT_SAG_S = 0.100  # low-voltage warning before the supply collapses
+BROWNOUT_SAG_S = 0.200  # low-voltage warning before the supply collapses
 BROWNOUT_SILENT_S = 0.300  # reboot time: the bridge answers nothing
 NOMINAL_VOLTS = 6.0
 

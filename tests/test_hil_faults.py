@@ -148,13 +148,13 @@ def test_overload_on_the_pen_host_sees_error_bit_and_torque_that_will_not_stay_o
 
 
 def test_overheat_host_sees_temperature_climb_past_the_limit(hil_factory) -> None:
-    h = hil_factory("--faults", "overheat=shoulder@0.1s")
+    h = hil_factory("--faults", "overheat=shoulder@0.3s")
     with open_link("serial", h.serial, timeout_s=0.5) as link:
         _torque_on(link)
         limit = int(link.read_field(1, "temperature_limit"))
-        temps = []
+        temps = [int(link.read_field(1, "present_temperature"))]  # before the fault: room temperature
         for _ in range(20):
-            _walk_clock_to(link, 0.1 + 0.1 * (len(temps) + 1))
+            _walk_clock_to(link, 0.3 + 0.1 * len(temps))
             temps.append(int(link.read_field(1, "present_temperature")))
             if int(link.read_field(1, "hardware_error_status")):
                 break
@@ -170,18 +170,21 @@ def test_brownout_host_sees_low_voltage_then_silence_then_a_rebooted_arm(hil_fac
         link.send_setpoint(2100, 2900, 3000)
         assert int(link.read_field(PROFILE.bridge_id, "setpoints_accepted")) == 3
         assert int(link.read_field(1, "present_input_voltage")) >= 55
-        _walk_clock_to(link, 0.42)
-        volts = int(link.read_field(1, "present_input_voltage"))
+        volts = 60
+        for _ in range(2000):  # each read is 1 ms: walk into the 200 ms sag before the reboot
+            volts = int(link.read_field(1, "present_input_voltage"))
+            if volts < 50:
+                break
         assert volts < 50 and int(link.read_field(1, "hardware_error_status")) & HW_VOLTAGE
         silent = 0
-        for _ in range(200):
+        for _ in range(1000):  # 1 ms per answered read: through the rest of the sag, then the reboot
             try:
                 link.read_field(1, "torque_enable")
                 if silent:
                     break
             except LinkTimeout:
                 silent += 1
-                time.sleep(0.1)  # a quiet host: the fast-mode clock runs at wall speed meanwhile
+                time.sleep(0.2)  # a quiet host: past 100 ms the fast-mode clock runs at wall speed
         assert silent >= 2  # ~300 ms of reboot: nobody answers
         assert [link.read_field(i, "torque_enable") for i in (1, 2, 3)] == [0, 0, 0]
         assert int(link.read_field(PROFILE.bridge_id, "setpoints_accepted")) == 0
