@@ -131,6 +131,51 @@ def hil_table(res: dict) -> list[str]:
     return lines + [""]
 
 
+def goals(res: dict) -> list[str]:
+    """Where each goal of issue 7 stands, computed from the numbers above."""
+    digs = sorted(int(d) for d in res["digits"])
+    R = res["digits"]
+    counts = {}
+    for how in ("pairwise", "nearest"):
+        wins = total = 0
+        for name in METRIC_TITLES:
+            for d in digs:
+                ours = _metric(R[str(d)]["quality"], name, how)
+                total += 1
+                wins += ours is not None and _better(ours, paper.TABLE2[name][d][2], paper.HIGHER_IS_BETTER[name])
+        counts[how] = (wins, total)
+    low = [d for d in digs if R[str(d)]["recognisability"] < 0.97]
+    hd = [d for d in digs if (R[str(d)].get("order", {}).get("human_direction") or 0) < 0.95]
+    lines = ["## Goals: where each stands", "",
+             f"- Table II vs the paper's Ours: better in {counts['pairwise'][0]} of {counts['pairwise'][1]} digit x "
+             f"metric cells with the pairwise aggregation, {counts['nearest'][0]} of {counts['nearest'][1]} with "
+             "nearest (FID is the same in both). Not like for like: our FID/PerLoss use LeNet features and the "
+             "paper does not say how it paired images; even 200 real MNIST images do not reach the paper's "
+             "pairwise-looking values (last column of each table).",
+             "- Recognisability >= 97% per digit (simulated writer): "
+             + ("met on every digit." if not low else f"not met on digits {low} "
+                f"({', '.join(pct(R[str(d)]['recognisability']) for d in low)})."),
+             "- Human direction >= 95% per digit: " + ("met on every digit." if not hd else f"not met on digits {hd}.")]
+    for d in (4, 5):
+        if str(d) in R and "order" in R[str(d)]:
+            o = R[str(d)]["order"]
+            lines.append(f"- Stroke count of {d}: {pct(o['stroke_agreement'])} of samples use the human mode of "
+                         f"{o['human_strokes_mode']} strokes ({o['strokes_hist']}).")
+    if res.get("hil"):
+        drops = {d: 100 * (R[str(d)]["recognisability"] - res["hil"][str(d)]["recognisability"])
+                 for d in digs if str(d) in res["hil"]}
+        bad = [d for d, v in drops.items() if v > 3]
+        lines.append("- HIL drop <= 3 points: " + ("met on every digit" if not bad else f"not met on digits {bad}")
+                     + f" (only {res['config'].get('hil_samples')} HIL samples per digit: one sample is "
+                       f"{100 / max(1, res['config'].get('hil_samples') or 1):.0f} points).")
+    else:
+        lines.append("- HIL drop: not measured in this run (use --through hil).")
+    lines.append("- Table I: the paper's variance/entropy are undefined (values up to 0.3 exceed the maximum "
+                 "per-pixel variance of 0.25 for 0..1 images), so 'above the paper' cannot be checked; ours are "
+                 "shown beside real MNIST's.")
+    return lines + [""]
+
+
 def render_readme(res: dict, extra_sections: list[str] | None = None) -> str:
     cfg = res["config"]
     clf = cfg.get("classifier", {})
@@ -142,6 +187,7 @@ def render_readme(res: dict, extra_sections: list[str] | None = None) -> str:
            "images (never the writer's 200 training images, never the classifier's training images).", ""]
     if cfg.get("training_note"):
         out += [f"**How the models were trained:** {cfg['training_note']}", ""]
+    out += goals(res)
     out += ["## Summary: recognisability and writing order against real people", "",
             f"Classifier: LeNet trained here on {clf.get('train_images', '?')} t10k images (the evaluation "
             f"images excluded), accuracy on the {clf.get('eval_images', '?')} evaluation images "
