@@ -100,8 +100,13 @@ class SniffProcess:
         return self.proc.returncode, out, err
 
 
-def test_sniff_serial_with_dynamixel_sdk_as_the_host_then_replay(emu, tmp_path, capsys):
+def test_sniff_serial_with_dynamixel_sdk_as_the_host_then_replay(emu, tmp_path, capsys, monkeypatch):
+    import dynamixel_sdk.port_handler
     from dynamixel_sdk import COMM_SUCCESS, PacketHandler, PortHandler
+
+    # The SDK's reply timeout (~34 ms at 1 Mbaud) is shorter than two hops through a sniffer on a loaded
+    # 2-core machine; a longer latency timer keeps the test about the sniffer, not about CPU contention.
+    monkeypatch.setattr(dynamixel_sdk.port_handler, "LATENCY_TIMER", 250)
 
     log = tmp_path / "sdk.jsonl"
     sn = SniffProcess("--host-side", str(tmp_path / "arm"), "--device", emu.serial, "--log", str(log))
