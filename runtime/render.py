@@ -24,10 +24,12 @@ class CoverageCanvas:
     """An incremental canvas: add inked segments, read the 28x28 coverage image at any time.
 
     The union of capsules cannot be formed from per-pixel fractions, so the canvas keeps the
-    binary 280x280 mask and pools it on demand.
+    binary 280x280 mask and pools it on demand. This is the one numpy capsule renderer for single
+    trajectories (trainer/data/render.py builds on it; trainer/writer.py is the batched torch path).
+    ``pen`` may be None when only `add_capsule` (explicit radii) is used.
     """
 
-    def __init__(self, pen: Pen, supersample: int = SUPERSAMPLE, size: int = CANVAS) -> None:
+    def __init__(self, pen: Pen | None, supersample: int = SUPERSAMPLE, size: int = CANVAS) -> None:
         self.pen = pen
         self.ss = supersample
         self.size = size
@@ -45,12 +47,17 @@ class CoverageCanvas:
 
     def add_segment(self, p0: tuple[float, float], p1: tuple[float, float], z: float) -> None:
         """Ink the capsule from p0 to p1 (paper units) drawn at brush height z (no ink if pen up)."""
+        if self.pen is None:
+            raise ValueError("CoverageCanvas.add_segment needs a pen (construct the canvas with one)")
         w = self.pen.width_px(float(z))
         if w <= 0.0:
             return
         self.add_capsule(p0, p1, w / 2.0)
 
     def add_capsule(self, p0: tuple[float, float], p1: tuple[float, float], radius: float) -> None:
+        """Ink every sample within ``radius`` (paper units) of the segment p0 -> p1 (round caps)."""
+        if radius <= 0.0:
+            return
         x0, y0 = float(p0[0]), float(p0[1])
         x1, y1 = float(p1[0]), float(p1[1])
         ss, n = self.ss, self.mask.shape[0]

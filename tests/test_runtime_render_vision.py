@@ -34,7 +34,7 @@ def test_pen_up_segment_leaves_no_ink_and_first_point_only_places() -> None:
 
 
 def test_renderer_agrees_with_trainer_data_rasteriser() -> None:
-    # trainer/data/render.py is the trainer's own rasteriser of the same contract quantity
+    # trainer/data/render.py wraps CoverageCanvas with a width callable instead of a Pen: same numbers
     tr = pytest.importorskip("trainer.data.render")
     ours = render_trajectory(TRAJ, PEN, supersample=4)
     theirs = tr.render_points(TRAJ, PEN.width_px, supersample=4)
@@ -139,6 +139,14 @@ def test_virtual_camera_frame_matches_renderer_and_marker_layout() -> None:
     corr = np.corrcoef(res.image.ravel(), ref.ravel())[0, 1]
     iou = np.minimum(res.image, ref).sum() / np.maximum(res.image, ref).sum()
     assert corr >= 0.88 and iou >= 0.65, (corr, iou)
+
+
+def test_canvas_without_pen_takes_explicit_radii_only() -> None:
+    c = CoverageCanvas(None, supersample=4)
+    c.add_capsule((10.0, 10.0), (10.0, 10.0), 2.0)  # a dot: a disc of radius 2
+    assert c.image().sum() == pytest.approx(np.pi * 4.0, rel=0.05)
+    with pytest.raises(ValueError, match="needs a pen"):
+        c.add_segment((1.0, 1.0), (5.0, 5.0), 0.0)
 
 
 def test_incremental_image_equals_full_pooling() -> None:

@@ -12,7 +12,7 @@ the mean of its sub-pixels. x and y of the grid are separate 1-D arrays that bro
 this 4-8x faster than (x, y) pairs on a last axis).
 
 Slow path (`reference_render`): per pixel, point-sample the exact union on a fine grid (default
-32 x 32 per pixel). Used by the tests to bound the error of the fast path.
+32 x 32 per pixel) with runtime/render.py. Used by the tests to bound the error of the fast path.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ import torch
 
 from firmware_proto.profile import Pen, load_profile
 from runtime.digits import CANVAS
+from runtime.render import render_trajectory as runtime_render_trajectory
 
 
 def default_pen() -> Pen:
@@ -172,38 +173,8 @@ def render_trajectory(points: np.ndarray, pen: Pen | None = None, supersample: i
 
 
 def reference_render(points: np.ndarray, pen: Pen | None = None, samples: int = 32) -> np.ndarray:
-    """Slow exact-ish reference: per pixel, the fraction of ``samples x samples`` points inside any capsule."""
-    pen = pen or default_pen()
-    p = np.asarray(points, dtype=np.float64)
-    segs = []
-    for i in range(1, len(p)):
-        w = pen.width_px(float(p[i, 2]))
-        if w > 0:
-            segs.append((p[i - 1, 0], p[i - 1, 1], p[i, 0], p[i, 1], w / 2))
-    out = np.zeros((CANVAS, CANVAS), np.float32)
-    off = (np.arange(samples) + 0.5) / samples
-    def dist(px: float, py: float, seg) -> float:
-        ax, ay, bx, by, _ = seg
-        dx, dy = bx - ax, by - ay
-        t = min(max(((px - ax) * dx + (py - ay) * dy) / max(dx * dx + dy * dy, 1e-12), 0.0), 1.0)
-        return math.hypot(px - ax - t * dx, py - ay - t * dy)
+    """Slow exact-ish reference: per pixel, the fraction of ``samples x samples`` points inside any capsule.
 
-    half_diag = math.sqrt(0.5)
-    for row in range(CANVAS):
-        for col in range(CANVAS):
-            cx, cy = col + 0.5, row + 0.5
-            margins = [dist(cx, cy, sg) - sg[4] for sg in segs]
-            if not margins or min(margins) > half_diag:  # the whole pixel is outside every capsule
-                continue
-            if min(margins) < -half_diag:  # the whole pixel is inside one capsule
-                out[row, col] = 1.0
-                continue
-            sx, sy = np.meshgrid(col + off, row + off)
-            inside = np.zeros_like(sx, dtype=bool)
-            for ax, ay, bx, by, r in segs:
-                dx, dy = bx - ax, by - ay
-                l2 = max(dx * dx + dy * dy, 1e-12)
-                t = np.clip(((sx - ax) * dx + (sy - ay) * dy) / l2, 0, 1)
-                inside |= (sx - ax - t * dx) ** 2 + (sy - ay - t * dy) ** 2 <= r * r
-            out[row, col] = inside.mean()
-    return out
+    This is runtime/render.py's numpy point-sampling renderer (the one the camera pipeline is matched to),
+    independent of the fast path's torch box-filtered distance."""
+    return runtime_render_trajectory(np.asarray(points, dtype=np.float64), pen or default_pen(), supersample=samples)
