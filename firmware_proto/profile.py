@@ -17,6 +17,9 @@ DEFAULT_PROFILE = PROFILES_DIR / "scara_hobby_v1.toml"
 
 PAPER_SIZE = 28.0  # the writing box is 28 x 28 paper units (the MNIST frame)
 Z_MAX = 5.0  # paper units of the brush-height coordinate
+# Gap between a writing-box corner and the nearest corner of its ArUco marker, mm on the board (both
+# axes). 0: each marker has one corner *on* its box corner (docs/hil.md).
+MARKER_GAP_MM = 0.0
 
 
 class ProfileError(ValueError):
@@ -88,6 +91,24 @@ class WritingBox:
     def corners_mm(self) -> list[tuple[float, float]]:
         """Box corners in board mm: top-left, top-right, bottom-right, bottom-left (paper frame)."""
         return [self.paper_to_board(x, y) for x, y in ((0, 0), (28, 0), (28, 28), (0, 28))]
+
+    def marker_corners_mm(self, gap_mm: float = MARKER_GAP_MM) -> dict[int, list[tuple[float, float]]]:
+        """Board-mm corners of each ArUco marker, in ArUco corner order (TL, TR, BR, BL as printed).
+
+        The one marker layout: the emulator's camera draws it, the runtime's vision rectifies with it.
+        Markers are printed upright in the paper frame (top edge toward paper y = 0, away from the
+        base), each diagonally outside its box corner: marker_ids[0] top-left, [1] top-right,
+        [2] bottom-right, [3] bottom-left of the box.
+        """
+        m = self.marker_size_mm / self.mm_per_unit  # marker side in paper units
+        g = gap_mm / self.mm_per_unit
+        p = PAPER_SIZE
+        origins = [(-g - m, -g - m), (p + g, -g - m), (p + g, p + g), (-g - m, p + g)]  # each marker's TL, paper
+        out = {}
+        for mid, (x0, y0) in zip(self.marker_ids, origins, strict=True):
+            square = ((x0, y0), (x0 + m, y0), (x0 + m, y0 + m), (x0, y0 + m))
+            out[int(mid)] = [self.paper_to_board(x, y) for x, y in square]
+        return out
 
 
 @dataclass(frozen=True)

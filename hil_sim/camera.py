@@ -8,8 +8,8 @@ the whiteboard, the ArUco markers and the ink coverage. Then exposure, uneven li
 a side light), defocus blur and sensor noise, then JPEG.
 
 Markers (docs/hil.md): ids `box.marker_ids` = top-left, top-right, bottom-right, bottom-left,
-each an upright square of `box.marker_size_mm` placed diagonally outside its box corner, its
-nearest corner MARKER_GAP_MM from the box corner along both axes (runtime/vision.py's layout).
+each an upright square of `box.marker_size_mm` placed diagonally outside its box corner, where
+`WritingBox.marker_corners_mm()` puts it (the layout runtime/vision.py rectifies with).
 """
 
 from __future__ import annotations
@@ -26,10 +26,6 @@ from firmware_proto.profile import DeviceProfile
 
 from .board import PX_PER_MM, Whiteboard
 
-# Gap between each box corner and the nearest corner of its marker (both axes). The host's vision
-# (runtime/vision.py MARKER_GAP_MM) uses the same number; hil_sim may not import runtime, so a test
-# checks that the two agree.
-MARKER_GAP_MM = 0.0
 TEXTURE_PX_PER_MM = 5.0  # half the ink raster's density: an exact 2x INTER_AREA
 BOARD_BGR = (226, 230, 232)  # a slightly warm whiteboard
 INK_BGR = (70, 35, 25)  # dark blue-black marker ink
@@ -127,13 +123,10 @@ class VirtualCamera:
         aruco = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, box.marker_dict))
         m_px = int(round(box.marker_size_mm * TEXTURE_PX_PER_MM))
         s = TEXTURE_PX_PER_MM
-        corners = box.corners_mm()  # TL, TR, BR, BL
-        gap = int(round(MARKER_GAP_MM * s))
-        # where the marker's top-left sits relative to its box corner, in texture (col, row) px
-        offsets = ((-gap - m_px, -gap - m_px), (gap, -gap - m_px), (gap, gap), (-gap - m_px, gap))
-        for mid, (cx_mm, cy_mm), (oc, orow) in zip(box.marker_ids, corners, offsets, strict=True):
-            c0 = int(round((cx_mm - self.board.x0_mm) * s)) + oc
-            r0 = int(round((self.board.y_top_mm - cy_mm) * s)) + orow
+        for mid, corners in box.marker_corners_mm().items():
+            tl_x, tl_y = corners[0]  # the printed marker's top-left, board mm
+            c0 = int(round((tl_x - self.board.x0_mm) * s))
+            r0 = int(round((self.board.y_top_mm - tl_y) * s))
             img = cv2.aruco.generateImageMarker(aruco, int(mid), m_px).astype(np.float32)
             shade = img[..., None] / 255.0
             bg[r0:r0 + m_px, c0:c0 + m_px] = shade * np.float32(BOARD_BGR) + (1 - shade) * 25.0

@@ -15,15 +15,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from firmware_proto.profile import PAPER_SIZE, WritingBox
+from firmware_proto.profile import MARKER_GAP_MM, PAPER_SIZE, WritingBox
 from runtime.digits import CANVAS
 
 RECT_PX = 280  # rectified box side: 10 px per paper unit
 PX_PER_UNIT = RECT_PX / PAPER_SIZE
-# Gap between a box corner and the nearest corner of its marker, in mm on the board. 0: each marker
-# has one corner *on* its box corner (docs/hil.md; hil_sim/camera.py draws the same layout, and
-# tests/test_runtime_render_vision.py checks the two against each other through the virtual camera).
-MARKER_GAP_MM = 0.0
 INK_FRACTION = 0.65  # ink if darker than this fraction of the white level (tuned on the virtual camera, see docs)
 
 
@@ -32,22 +28,8 @@ class VisionError(RuntimeError):
 
 
 def marker_layout_mm(box: WritingBox, gap_mm: float = MARKER_GAP_MM) -> dict[int, np.ndarray]:
-    """Board-mm corners of each marker, in ArUco corner order (TL, TR, BR, BL as printed).
-
-    Markers are printed upright in the paper frame (their top edge toward paper y = 0, i.e. away
-    from the base), each diagonally outside its box corner: ids[0] top-left, ids[1] top-right,
-    ids[2] bottom-right, ids[3] bottom-left of the box.
-    """
-    m = box.marker_size_mm / box.mm_per_unit  # marker side in paper units
-    g = gap_mm / box.mm_per_unit
-    p = PAPER_SIZE
-    # top-left paper corner of each marker square
-    origins = [(-g - m, -g - m), (p + g, -g - m), (p + g, p + g), (-g - m, p + g)]
-    out = {}
-    for mid, (x0, y0) in zip(box.marker_ids, origins, strict=True):
-        paper = [(x0, y0), (x0 + m, y0), (x0 + m, y0 + m), (x0, y0 + m)]
-        out[int(mid)] = np.array([box.paper_to_board(x, y) for x, y in paper], dtype=np.float64)
-    return out
+    """Board-mm corners of each marker (ArUco order TL, TR, BR, BL): `WritingBox.marker_corners_mm` as arrays."""
+    return {mid: np.array(c, dtype=np.float64) for mid, c in box.marker_corners_mm(gap_mm).items()}
 
 
 def marker_layout_paper(box: WritingBox, gap_mm: float = MARKER_GAP_MM) -> dict[int, np.ndarray]:

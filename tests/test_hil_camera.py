@@ -100,12 +100,11 @@ def test_stream_is_mjpeg_for_videocapture_and_plain_http(hil_module) -> None:
 
 def test_markers_sit_where_the_pinhole_model_puts_the_box_corners() -> None:
     """In-process: the ArUco corner on each box corner is found where `VirtualCamera.project` maps that
-    corner (pose, intrinsics and distortion agree with the renderer), in the host's marker layout."""
+    corner (pose, intrinsics and distortion agree with the renderer), and every marker corner sits where
+    `WritingBox.marker_corners_mm` (the one layout, also the host vision's) says."""
     from hil_sim.board import Whiteboard
-    from hil_sim.camera import MARKER_GAP_MM, VirtualCamera
-    from runtime import vision
+    from hil_sim.camera import VirtualCamera
 
-    assert MARKER_GAP_MM == vision.MARKER_GAP_MM  # hil_sim may not import runtime: this pins the two together
     board = Whiteboard(PROFILE)
     cam = VirtualCamera(PROFILE, board, seed=1)
     frame = cam.render(board.snapshot())
@@ -120,3 +119,7 @@ def test_markers_sit_where_the_pinhole_model_puts_the_box_corners() -> None:
     for mid, k, corner_mm in zip(PROFILE.box.marker_ids, on_box, PROFILE.box.corners_mm(), strict=True):
         u, v = cam.project(*corner_mm)
         assert np.hypot(*(found[mid][k] - (u, v))) < 1.5, (mid, found[mid][k], (u, v))
+    for mid, corners_mm in PROFILE.box.marker_corners_mm().items():
+        for k, corner_mm in enumerate(corners_mm):
+            u, v = cam.project(*corner_mm)
+            assert np.hypot(*(found[mid][k] - (u, v))) < 1.5, (mid, k, found[mid][k], (u, v))

@@ -41,6 +41,28 @@ def test_renderer_agrees_with_trainer_data_rasteriser() -> None:
     assert np.abs(ours - theirs).max() < 1e-6
 
 
+def test_marker_corners_sit_diagonally_outside_the_box_corners() -> None:
+    """`WritingBox.marker_corners_mm` (the one layout camera and vision share): upright squares of the
+    marker size, one corner on each box corner (gap 0), the rest outside the box; a gap moves them out."""
+    m = BOX.marker_size_mm
+    layout = BOX.marker_corners_mm()
+    assert list(layout) == list(BOX.marker_ids)
+    on_box = (2, 3, 0, 1)  # ArUco corner index on the box's TL, TR, BR, BL corner
+    for mid, k, box_corner in zip(BOX.marker_ids, on_box, BOX.corners_mm(), strict=True):
+        c = np.array(layout[mid])
+        assert np.allclose(c[k], box_corner)
+        # printed upright: TL -> TR is +x, TL -> BL is -y (image down = toward the base), side = marker size
+        assert np.allclose(c[1] - c[0], (m, 0)) and np.allclose(c[3] - c[0], (0, -m))
+        assert np.allclose(c[2], c[1] + c[3] - c[0])
+        paper = np.array([BOX.board_to_paper(*p) for p in c])
+        eps = 1e-9
+        assert ((paper <= eps) | (paper >= 28 - eps)).any(axis=1).all()  # no corner strictly inside the box
+    gapped = BOX.marker_corners_mm(gap_mm=3.0)
+    for mid, k, box_corner in zip(BOX.marker_ids, on_box, BOX.corners_mm(), strict=True):
+        assert np.allclose(np.abs(np.array(gapped[mid][k]) - box_corner), (3.0, 3.0))
+    assert all(np.array_equal(vision.marker_layout_mm(BOX)[mid], np.array(c)) for mid, c in layout.items())
+
+
 def _synthetic_frame(board_ink: np.ndarray, px_per_mm: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
     """A top-down board image (markers + ink) warped by a perspective homography like a tilted webcam."""
     layout = vision.marker_layout_mm(BOX)
