@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
-import tempfile
 import warnings
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -20,6 +18,7 @@ import torch
 
 from runtime.digits import T_SCALE
 
+from .atomic import atomic_write_bytes
 from .fit import TRAINER_VERSION, run_dir
 from .gru import to_module
 
@@ -119,22 +118,9 @@ def check_parity(model: torch.nn.Module, data: bytes, trials: int = 8, seed: int
     return worst
 
 
-def atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def export_digit(runs: Path, digit: int, out_dir: Path) -> Path:
     res = load_result(Path(runs), digit)
     data = to_onnx_bytes(res["particle"], metadata(res))
     path = Path(out_dir) / f"digit_{digit}.onnx"
-    atomic_write(path, data)
+    atomic_write_bytes(path, data)
     return path

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import os
 import stat
-import tempfile
 from pathlib import Path
+
+from ..atomic import atomic_write_bytes as atomic_write_bytes  # the data layer's writes (labels, plots, caches)
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DATASET_DIRS = ("mnist", "pendigits", "mnist-stroke-sequences")
@@ -90,19 +91,3 @@ def cache_dir(data_dir: str | os.PathLike[str] | None = None) -> Path:
     home = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "cal-robot"
     home.mkdir(parents=True, exist_ok=True)
     return home
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write via a temp file in the same directory and os.replace, so readers never see half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file normal permissions
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
