@@ -31,6 +31,7 @@ from firmware_proto.packet import (
     BulkWrite,
     FactoryReset,
     FastSyncRead,
+    Instruction,
     Packet,
     Ping,
     Read,
@@ -44,9 +45,13 @@ from firmware_proto.packet import (
     Write,
     crc16,
     encode,
+    parse_body,
 )
 from firmware_proto.profile import DeviceProfile
 from firmware_proto.stream import StreamDecoder
+
+_SYNC_WRITE = int(Instruction.SYNC_WRITE)
+_GOAL_ADDRESS = 116  # XL430 goal_position (4 bytes): the one write of every setpoint has its own path
 
 GoalHook = Callable[[int, int], None]  # (id, goal ticks)
 TorqueHook = Callable[[int, bool], None]  # (id, enabled)
@@ -70,6 +75,9 @@ class Unit:
     mem: bytearray
     pending: list[tuple[int, bytes]] | None = None  # registered (REG_WRITE) write waiting for ACTION
     internal: dict[str, int] = field(default_factory=dict)
+    # (address, size) -> the fields a write covers, as (field, start, end) offsets into its data, or the
+    # WriteRejected its layout earns: the layout depends only on the table, so it is worked out once
+    plans: dict[tuple[int, int], tuple[tuple[Field, int, int], ...] | WriteRejected] = field(default_factory=dict)
 
     def get(self, name: str) -> int | str:
         f = self.table.by_name.get(name) or self.table[name]
@@ -173,6 +181,13 @@ class ControlTableDevice:
 
     def feed(self, data: bytes, now_s: float | None = None) -> bytes:
         """Host bytes in (any chunking), reply bytes out."""
+        if type(data) is bytes:
+            body = self._decoder.whole_frame(data, _SYNC_WRITE)
+            if body is not None:  # a chunk that is one whole SYNC WRITE (every setpoint): no packet object
+                self._now = self._last_rx = self._clock() if now_s is None else now_s
+                self.packets_handled += 1
+                self._sync_write_body(data[4], body)
+                return b""
         pkts = self._decoder.feed(data)
         if not pkts:
             return b""
@@ -187,6 +202,26 @@ class ControlTableDevice:
             out += self.handle(p)
         return bytes(out)
 
+    def _sync_write_body(self, dev_id: int, body: bytes) -> None:
+        """A SYNC WRITE from its body, as `handle(SyncWrite.parse(...))` would apply it (and never replies)."""
+        n = len(body)
+        if n >= 5:
+            length = body[3] | (body[4] << 8)
+            if (n - 5) % (length + 1) == 0:
+                addr = body[1] | (body[2] << 8)
+                # a dict, as SyncWrite.parse builds it: a repeated id keeps its first place and its last data
+                data = {body[k]: body[k + 1:k + 1 + length] for k in range(5, n, length + 1)}
+                units = self.units
+                for i, d in data.items():
+                    if i in units:
+                        self._try_write(i, addr, d)
+                while self._rekey:
+                    old, new = self._rekey.pop(0)
+                    if old in units and new not in units:
+                        units[new] = units.pop(old)
+                return
+        self.handle(parse_body(dev_id, body))  # malformed: the generic path answers it
+
     def handle(self, p: Packet) -> bytes:
         """Answer one decoded instruction packet."""
         reply = self._dispatch(p)
@@ -197,6 +232,12 @@ class ControlTableDevice:
         return reply
 
     def _dispatch(self, p: Packet) -> bytes:
+        if type(p) is SyncWrite:  # the setpoint stream's packet: checked first
+            units = self.units
+            for i, d in p.data.items():
+                if i in units:
+                    self._try_write(i, p.address, d)
+            return b""
         if isinstance(p, Ping):
             if p.id == BROADCAST_ID:
                 return b"".join(self._ping_reply(i) for i in self.ids)
@@ -329,21 +370,33 @@ class ControlTableDevice:
     # ------------------------------------------------------------------ writes
 
     def _spans(self, u: Unit, addr: int, data: bytes) -> list[tuple[Field, int | str]]:
-        t = u.table
-        end = addr + len(data)
-        if not data or end > t.size:
-            raise WriteRejected(StatusError.ACCESS, f"write {addr}..{end} outside the table (size {t.size})")
+        return [(f, f.decode(data[a:b])) for f, a, b in self._plan(u, addr, len(data))]
+
+    def _plan(self, u: Unit, addr: int, n: int) -> tuple[tuple[Field, int, int], ...]:
+        """The fields a write of n bytes at addr covers (cached per unit), or raise why it is refused."""
+        plan = u.plans.get((addr, n))
+        if plan is None:
+            plan = u.plans[(addr, n)] = self._layout(u.table, addr, n)
+        if type(plan) is WriteRejected:
+            raise WriteRejected(plan.code, str(plan))
+        return plan
+
+    @staticmethod
+    def _layout(t: ControlTable, addr: int, n: int) -> tuple[tuple[Field, int, int], ...] | WriteRejected:
+        end = addr + n
+        if not n or end > t.size:
+            return WriteRejected(StatusError.ACCESS, f"write {addr}..{end} outside the table (size {t.size})")
         out = []
         a = addr
         while a < end:
             f = t.field_at(a)
             if f is None:
-                raise WriteRejected(StatusError.ACCESS, f"address {a} is not defined")
+                return WriteRejected(StatusError.ACCESS, f"address {a} is not defined")
             if f.address != a or f.end > end:
-                raise WriteRejected(StatusError.DATA_LENGTH, f"write covers part of {f.name}")
-            out.append((f, f.decode(data[a - addr:f.end - addr])))
+                return WriteRejected(StatusError.DATA_LENGTH, f"write covers part of {f.name}")
+            out.append((f, a - addr, f.end - addr))
             a = f.end
-        return out
+        return tuple(out)
 
     def _check_write(self, u: Unit, addr: int, data: bytes) -> list[tuple[Field, int | str]]:
         spans = self._spans(u, addr, data)
@@ -380,6 +433,10 @@ class ControlTableDevice:
 
     def _try_write(self, i: int, addr: int, data: bytes) -> StatusError:
         u = self.units[i]
+        if addr == _GOAL_ADDRESS and u.role != "bridge":
+            f = u.table.by_name.get("goal_position")
+            if f is not None and f.address == addr and f.size == len(data) and f.access is Access.RW and not f.ascii:
+                return self._write_goal(i, u, f, data)
         try:
             spans = self._check_write(u, addr, data)
         except WriteRejected as e:
@@ -391,9 +448,39 @@ class ControlTableDevice:
             self._apply(i, u, f, v)
         return StatusError.NONE
 
+    def _write_goal(self, i: int, u: Unit, f: Field, data: bytes) -> StatusError:
+        """A servo's goal_position write alone (every setpoint): `_check_write` + `_apply`, unrolled."""
+        v = int.from_bytes(data, "little", signed=f.signed)
+        mem = u.mem
+        # the same checks in the same order as _check_write: access (RW, never refused), range, limits
+        ok = (v in f.choices) if f.choices else (f.min <= v <= f.max)
+        if ok:
+            lo, hi = u.table.by_name["min_position_limit"], u.table.by_name["max_position_limit"]
+            ok = (int.from_bytes(mem[lo.address:lo.end], "little", signed=lo.signed) <= v
+                  <= int.from_bytes(mem[hi.address:hi.end], "little", signed=hi.signed))
+            code = StatusError.DATA_LIMIT
+        else:
+            code = StatusError.DATA_RANGE
+        bridge = self.units[self.bridge_id]
+        if not ok:
+            self._count("setpoints_rejected")
+            bridge.internal["limit_reject"] = 1
+            return code
+        mem[f.address:f.end] = data
+        self._count("setpoints_accepted")
+        bridge.internal["limit_reject"] = 0
+        if self.on_goal:
+            self.on_goal(i, v)
+        if self.on_write:
+            self.on_write(i, "goal_position", v)
+        return StatusError.NONE
+
     def _count(self, name: str) -> None:
         b = self.units[self.bridge_id]
-        b.put(b.table[name], (int(b.get(name)) + 1) & 0xFFFFFFFF)
+        f = b.table.by_name[name]
+        mem = b.mem
+        mem[f.address:f.end] = f.encode((int.from_bytes(mem[f.address:f.end], "little", signed=f.signed) + 1)
+                                        & 0xFFFFFFFF)
 
     def _apply(self, i: int, u: Unit, f: Field, v: int | str) -> None:
         old = u.get(f.name)

@@ -74,11 +74,30 @@ def _make_crc_table() -> tuple[int, ...]:
 _CRC_TABLE = _make_crc_table()
 
 
+_CRC_TABLE16: list[int] = []  # two bytes at a time, built on first use (65536 entries, ~20 ms)
+
+
+def _crc_table16() -> list[int]:
+    # Two steps of the byte loop from register c over bytes (b0, b1) depend only on w = c ^ (b0 << 8 | b1).
+    if not _CRC_TABLE16:
+        t = _CRC_TABLE
+        _CRC_TABLE16[:] = [((t[w >> 8] << 8) & 0xFFFF) ^ t[(t[w >> 8] >> 8) ^ (w & 0xFF)] for w in range(65536)]
+    return _CRC_TABLE16
+
+
 def crc16(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
-    """CRC-16/BUYPASS (poly 0x8005, init 0, no reflection), table driven."""
+    """CRC-16/BUYPASS (poly 0x8005, init 0, no reflection), table driven (16 bits per step for a frame)."""
     t = _CRC_TABLE
-    for b in data:
-        crc = ((crc << 8) & 0xFFFF) ^ t[((crc >> 8) ^ b) & 0xFF]
+    n = len(data)
+    if n < 16:
+        for b in data:
+            crc = ((crc << 8) & 0xFFFF) ^ t[((crc >> 8) ^ b) & 0xFF]
+        return crc
+    t16 = _CRC_TABLE16 or _crc_table16()
+    for w in struct.unpack_from(f">{n >> 1}H", data):
+        crc = t16[crc ^ w]
+    if n & 1:
+        crc = ((crc << 8) & 0xFFFF) ^ t[((crc >> 8) ^ data[n - 1]) & 0xFF]
     return crc
 
 

@@ -129,6 +129,36 @@ class StreamDecoder:
         self._acc = acc
         return out
 
+    def whole_frame(self, data: bytes, instruction: int) -> bytes | None:
+        """If `feed(data)` would take exactly one CRC-valid, unstuffed frame of `instruction` from `data` and
+        nothing else, do what feed does to the decoder's state and return the frame's body (instruction +
+        params) for the caller to parse; otherwise return None and leave the decoder untouched.
+
+        The fast path of a device that receives one whole request per chunk: no search, no packet object.
+        """
+        n = len(data)
+        if (n < 10 or data[7] != instruction or self._on_frame is not None or data[:4] != HEADER
+                or 7 + (data[5] | (data[6] << 8)) != n or n > 7 + MAX_LENGTH or not valid_id(data[4])):
+            return None
+        buf = self._buf
+        t = len(buf)
+        if t != self._acc:  # unaccounted bytes before the frame: feed would count them as garbage
+            return None
+        if t and (bytes(buf) + data[:3]).find(HEADER) >= 0:  # a header would start in the kept tail
+            return None
+        if data.find(HEADER, 1) >= 0:  # a second header: feed's interruption / tail-overlap rules apply
+            return None
+        body = data[7:n - 2]
+        if b"\xff\xff\xfd" in body or crc16(memoryview(data)[:n - 2]) != (data[n - 2] | (data[n - 1] << 8)):
+            return None
+        # feed's bookkeeping for one accepted frame: counted, and its last 3 bytes kept (accounted)
+        self.frames += 1
+        self.frame_bytes += n
+        self._base += t + n - 3
+        buf[:] = data[n - 3:]
+        self._acc = 3
+        return body
+
     def _parse(self, dev_id: int, buf: bytearray, i: int, end: int) -> Packet | None:
         body = bytes(buf[i + 7:end - 2])
         if b"\xff\xff\xfd" in body:
