@@ -9,9 +9,7 @@ import types
 from dataclasses import replace
 from pathlib import Path
 
-from .fitness import FITNESS_NAMES, FitnessConfig
-from .vae import VAEConfig
-from .writer import Randomisation
+# No torch at import: `cal-train --help` and `cal-train data` build this parser too (tests/test_train_cli.py).
 
 DEFAULT_RUNS = "runs"
 DEFAULT_MODELS = str(Path(__file__).resolve().parents[1] / "runtime" / "models")
@@ -33,6 +31,21 @@ def _finite(kind):
         return v
     parse.__name__ = kind.__name__
     return parse
+
+
+class _FitnessNames:
+    """argparse choices of --fitness, read from trainer.fitness (which imports torch) only when checked or shown."""
+
+    def _names(self) -> tuple[str, ...]:
+        from .fitness import FITNESS_NAMES
+
+        return FITNESS_NAMES
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._names()
+
+    def __iter__(self):
+        return iter(self._names())
 
 
 def _digit(text: str) -> int:
@@ -73,7 +86,8 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=i, help="CPU threads (default 1; results do not depend on it)")
     p.add_argument("--checkpoint-every", type=i, help="generations between checkpoints (default 200)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--fitness", choices=FITNESS_NAMES, help="eq14 (paper) or eq20 (ablation without the centre term)")
+    p.add_argument("--fitness", choices=_FitnessNames(), metavar="NAME",
+                   help="eq14 (paper) or eq20 (ablation without the centre term)")
     p.add_argument("--center-sign", choices=("reward", "printed"),
                    help="centre term: reward similarity (default) or the sign as printed in Eq. 14")
     p.add_argument("--label-combine", choices=("mean", "max"), help="how the five labels combine (default mean)")
@@ -103,6 +117,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
 def build_config(args: argparse.Namespace, digit: int):
     from .fit import TrainConfig, quick
+    from .fitness import FitnessConfig
+    from .vae import VAEConfig
+    from .writer import Randomisation
 
     cfg = TrainConfig(digit=digit)
     if args.quick:
