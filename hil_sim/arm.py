@@ -10,8 +10,8 @@ End stops at the joint limits are RotaryLimitJoints, so a present position never
 
 Units inside the space are SI (m, kg, s, N.m); the public API speaks degrees and board mm.
 The step is fixed at 1 kHz; nothing here is random, so a run is a pure function of its inputs.
-Per-step Python work is kept to a few attribute reads and writes through pymunk's cffi handles
-because the controller, not the solver, dominates the cost (SPIKE-NOTES).
+Per-step Python work is kept to a few reads and writes of the bodies' memory (see `_Fast`) because
+the controller, not the solver, dominates the cost (SPIKE-NOTES).
 """
 
 from __future__ import annotations
@@ -56,25 +56,63 @@ def _rod_moment(mass: float, length: float, cog: float) -> float:
     return mass * length * length / 12.0 + mass * (length / 2.0 - cog) ** 2
 
 
+# Slots of a body's angle, angular velocity and torque in chipmunk's cpBody struct, counted in doubles
+# (after the two integration function pointers: m, m_inv, i, i_inv, cog, p, v, f, then a, w, t).
+_A, _W, _T = 14, 15, 16
+
+
+class _BodyView:
+    """The fallback for `_Fast.view`: the same three slots through pymunk's public properties."""
+
+    __slots__ = ("_b",)
+
+    def __init__(self, body: pymunk.Body) -> None:
+        self._b = body
+
+    def __getitem__(self, k: int) -> float:
+        return self._b.angle if k == _A else self._b.angular_velocity if k == _W else self._b.torque
+
+    def __setitem__(self, k: int, v: float) -> None:
+        if k != _T:
+            raise IndexError("only the torque slot is written")
+        self._b.torque = v
+
+
 class _Fast:
-    """cffi getters/setters of pymunk bodies; falls back to the public properties if absent."""
+    """Cheap access to pymunk bodies, falling back to the public properties if pymunk's layout differs.
+
+    A cffi call (cpBodyGetAngle ...) costs ~0.5 us here, an index into the body's memory ~0.1 us: with a
+    dozen accesses per 1 kHz step that is most of the step. `view(body)` is the body's struct seen as
+    doubles (`v[_A]` angle, `v[_W]` angular velocity, `v[_T] = torque`), used only when a probe body
+    reads and writes back exactly through it and body sleeping is off: cpBodySetTorque also wakes the
+    body, which only matters when bodies can sleep.
+    """
 
     def __init__(self) -> None:
         try:
-            from pymunk._chipmunk_cffi import lib
+            from pymunk._chipmunk_cffi import ffi, lib
 
-            self.angle = lib.cpBodyGetAngle
-            self.omega = lib.cpBodyGetAngularVelocity
-            self.set_torque = lib.cpBodySetTorque
-            self.handle = lambda b: b._body
-            # the raw solver step: pymunk's wrapper adds bookkeeping for callbacks we do not use
-            self.space_stepper = lambda sp: (lib.cpSpaceStep, sp._space)
+            self.space_stepper = lambda sp: (lib.cpSpaceStep, sp._space)  # without pymunk's callback bookkeeping
+            self._ffi, self._lib = ffi, lib
+            self.direct = self._probe()
         except (ImportError, AttributeError):  # pragma: no cover - only on a different pymunk layout
-            self.angle = lambda b: b.angle
-            self.omega = lambda b: b.angular_velocity
-            self.set_torque = lambda b, t: setattr(b, "torque", t)
-            self.handle = lambda b: b
             self.space_stepper = lambda sp: (lambda _h, dt: sp.step(dt), None)
+            self.direct = False
+
+    def _probe(self) -> bool:
+        ffi, lib = self._ffi, self._lib
+        b = pymunk.Body(1.25, 2.5)
+        b.angle, b.angular_velocity, b.torque = 0.123456789, -4.5678912, 7.891234
+        d = ffi.cast("double *", b._body)
+        if (d[_A], d[_W], d[_T]) != (0.123456789, -4.5678912, 7.891234):
+            return False
+        d[_T] = -3.25
+        return lib.cpBodyGetTorque(b._body) == -3.25 and lib.cpBodyGetAngle(b._body) == 0.123456789
+
+    def view(self, body: pymunk.Body, space: pymunk.Space):
+        if self.direct and space.sleep_time_threshold == float("inf"):
+            return self._ffi.cast("double *", body._body)
+        return _BodyView(body)
 
 
 @dataclass
@@ -199,7 +237,7 @@ class ArmPhysics:
             c.collide_bodies = False
         sp.add(*cons)
         f = self._f
-        self._h = [f.handle(b) for b in (up, fo, rs, re, rp, pl)]
+        self._v = [f.view(b, sp) for b in (up, fo, rs, re, rp, pl)]
         self._space_step = f.space_stepper(sp)
         pen = self.profile.pen_joint
         z_per_rad = 5.0 / math.radians(pen.max_deg - pen.min_deg)
@@ -218,9 +256,8 @@ class ArmPhysics:
         The servo law is inlined (see `servo_torque` for the readable version): a function call
         per joint per step would cost more than the physics solver.
         """
-        f = self._f
-        ga, gw, st = f.angle, f.omega, f.set_torque
-        hu, hf, hrs, hre, hrp, hpl = self._h
+        vu, vf, vrs, vre, vrp, vpl = self._v
+        A, W, T = _A, _W, _T
         g = self.goal_deg
         goal0, goal1, goal2 = g[0] * _RAD, g[1] * _RAD, g[2] * _RAD
         d0, d1, d2 = self.torque_on  # a stalled joint still drives: it pushes against the jam
@@ -232,9 +269,9 @@ class ArmPhysics:
         down = self._down
         tip_due = False  # the previous step inked: report its tip with this step's fresh reads
         for k in range(n):
-            a1 = ga(hu)
-            a12 = ga(hf)
-            ap = ga(hpl)
+            a1 = vu[A]
+            a12 = vf[A]
+            ap = vpl[A]
             if tip_due:
                 on_tip(l1 * cos(a1) + l2 * cos(a12), l1 * sin(a1) + l2 * sin(a12), (ap - pmin) * z_per_rad)
             if d0:
@@ -242,48 +279,48 @@ class ArmPhysics:
                 if -db0 < e < db0:
                     t0 = 0.0  # (pymunk clears torques after every step: nothing to apply)
                 else:
-                    w = gw(hu)
+                    w = vu[W]
                     t0 = kp0 * e - kd0 * w
                     hi = s0 * (1.0 - w * iw0)
                     lo = -s0 * (1.0 + w * iw0)
                     t0 = (hi if hi < s0 else s0) if t0 > hi else ((lo if lo > -s0 else -s0) if t0 < lo else t0)
-                    st(hrs, t0)
+                    vrs[T] = t0
             if d1:
                 e = goal1 - a12 + a1
                 if -db1 < e < db1:
                     t1 = 0.0
                 else:
-                    w = gw(hf) - gw(hu)
+                    w = vf[W] - vu[W]
                     t1 = kp1 * e - kd1 * w
                     hi = s1 * (1.0 - w * iw1)
                     lo = -s1 * (1.0 + w * iw1)
                     t1 = (hi if hi < s1 else s1) if t1 > hi else ((lo if lo > -s1 else -s1) if t1 < lo else t1)
-                    st(hre, t1)
-                    st(hu, -t1)  # the elbow servo's housing sits on the upper arm
+                    vre[T] = t1
+                    vu[T] = -t1  # the elbow servo's housing sits on the upper arm
             pen_t = spring  # the return spring; its damper matters only while the lever moves freely
             if d2:
                 e = goal2 - ap
                 if -db2 < e < db2:
                     t2 = 0.0
                 else:
-                    w = gw(hpl)
+                    w = vpl[W]
                     pen_t -= damp * w
                     t2 = kp2 * e - kd2 * w
                     hi = s2 * (1.0 - w * iw2)
                     lo = -s2 * (1.0 + w * iw2)
                     t2 = (hi if hi < s2 else s2) if t2 > hi else ((lo if lo > -s2 else -s2) if t2 < lo else t2)
-                    st(hrp, t2)
+                    vrp[T] = t2
             else:
-                pen_t -= damp * gw(hpl)
+                pen_t -= damp * vpl[W]
             if ap < contact:  # the brush touches: bristles push the pen lift up, and it may ink
-                st(hpl, pen_t + kb * (contact - ap) * z_per_rad)
+                vpl[T] = pen_t + kb * (contact - ap) * z_per_rad
                 cstep(sh, DT)
                 down = True
                 # the tip is reported every other step: 500 Hz is 0.4 mm apart at 200 mm/s, where the
                 # chord to a curve of >= 2 mm radius is off by < 0.01 mm (and a chunk's last step always)
                 tip_due = on_tip is not None and (k & 1 == 1 or k == n - 1)
             else:
-                st(hpl, pen_t)
+                vpl[T] = pen_t
                 cstep(sh, DT)
                 tip_due = False
                 if down:
@@ -291,8 +328,8 @@ class ArmPhysics:
                     if on_lift is not None:
                         on_lift()
         if tip_due:
-            a1, a12 = ga(hu), ga(hf)
-            on_tip(l1 * cos(a1) + l2 * cos(a12), l1 * sin(a1) + l2 * sin(a12), (ga(hpl) - pmin) * z_per_rad)
+            a1, a12 = vu[A], vf[A]
+            on_tip(l1 * cos(a1) + l2 * cos(a12), l1 * sin(a1) + l2 * sin(a12), (vpl[A] - pmin) * z_per_rad)
         self._down = down
         self.steps += n
         self.load[0] = t0 / s0 if d0 else 0.0
@@ -322,11 +359,9 @@ class ArmPhysics:
     # ---- readouts --------------------------------------------------------------------------
     def state(self) -> tuple[float, float, float, float, float, float, float, float, float]:
         """(shoulder, elbow, pen) deg, their velocities in deg/s, tip x, y (mm) and z, in one cheap call."""
-        f = self._f
-        ga, gw = f.angle, f.omega
-        hu, hf, _, _, _, hpl = self._h
-        a1, a12, ap = ga(hu), ga(hf), ga(hpl)
-        w1, w12, wp = gw(hu), gw(hf), gw(hpl)
+        vu, vf, _, _, _, vpl = self._v
+        a1, a12, ap = vu[_A], vf[_A], vpl[_A]
+        w1, w12, wp = vu[_W], vf[_W], vpl[_W]
         l1, l2 = self.profile.upper_mm, self.profile.fore_mm
         c = self._consts[3]
         return (a1 * _DEG, (a12 - a1) * _DEG, ap * _DEG, w1 * _DEG, (w12 - w1) * _DEG, wp * _DEG,
