@@ -11,67 +11,39 @@ from __future__ import annotations
 
 import argparse
 import json
-import queue
 import shlex
-import signal
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from hil_sim.testing import HilProcess, HilStartError
+
 ROOT = Path(__file__).resolve().parents[1]
 CLASSIFIER = ROOT / "trainer" / "weights" / "mnist_classifier.onnx"
 MODELS = ROOT / "runtime" / "models"
+START_TIMEOUT_S = 60.0
+STOP_TIMEOUT_S = 15.0  # on SIGTERM the emulator writes its record (board.png, writing.gif) before exiting
 
 
 class DemoError(RuntimeError):
     pass
 
 
-def start_emulator(record_dir: Path, seed: int) -> tuple[subprocess.Popen, dict[str, str]]:
-    cmd = [sys.executable, "-m", "hil_sim.cli", "--fast", "--serial", "pty", "--seed", str(seed),
-           "--record", str(record_dir)]
-    print("$ cal-hil " + " ".join(shlex.quote(c) for c in cmd[3:]), flush=True)
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
-    lines: queue.Queue[str | None] = queue.Queue()
-
-    def pump() -> None:
-        for line in proc.stdout:
-            lines.put(line.strip())
-        lines.put(None)
-
-    threading.Thread(target=pump, daemon=True).start()
-    endpoints: dict[str, str] = {}
-    while True:
-        try:
-            line = lines.get(timeout=60)
-        except queue.Empty:
-            stop_emulator(proc)
-            raise DemoError("cal-hil printed no 'ready' within 60 s") from None
-        if line is None:
-            err = proc.stderr.read().strip()
-            stop_emulator(proc)
-            raise DemoError(f"cal-hil exited early: {err}")
-        print(f"  {line}", flush=True)
-        if line == "ready":
-            return proc, endpoints
-        k, sep, v = line.partition(": ")
-        if sep:
-            endpoints[k] = v
-
-
-def stop_emulator(proc: subprocess.Popen) -> int:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return proc.returncode
+def start_emulator(record_dir: Path, seed: int) -> HilProcess:
+    """`cal-hil --fast --serial pty` as a subprocess (hil_sim.testing's launcher), its endpoints echoed."""
+    args = ("--fast", "--serial", "pty", "--seed", str(seed), "--record", str(record_dir))
+    print("$ cal-hil " + " ".join(shlex.quote(c) for c in args), flush=True)
+    try:
+        h = HilProcess.start(*args, timeout_s=START_TIMEOUT_S)
+    except HilStartError as e:
+        raise DemoError(str(e)) from None
+    for k, v in h.endpoints.items():
+        print(f"  {k}: {v}", flush=True)
+    print("  ready", flush=True)
+    return h
 
 
 def classify(png: Path) -> tuple[int, float, list[float]] | None:
@@ -100,17 +72,17 @@ def main(argv: list[str] | None = None) -> int:
     out = a.save.resolve()
     out.mkdir(parents=True, exist_ok=True)
     try:
-        proc, ep = start_emulator(out / "hil", a.seed)
+        hil = start_emulator(out / "hil", a.seed)
     except DemoError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     try:
-        cmd = [sys.executable, "-m", "runtime.cli", "--port", ep["serial"], "--digit", str(a.digit),
+        cmd = [sys.executable, "-m", "runtime.cli", "--port", hil.serial, "--digit", str(a.digit),
                "--models", str(a.models), "--seed", str(a.seed), "--save", str(out)]
         print("$ cal-runtime " + " ".join(shlex.quote(c) for c in cmd[3:]), flush=True)
         rc = subprocess.run(cmd, cwd=ROOT).returncode
     finally:
-        hil_rc = stop_emulator(proc)
+        hil_rc = hil.stop(timeout_s=STOP_TIMEOUT_S)
     if rc != 0:
         print(f"error: cal-runtime exited with status {rc} (its message is above)", file=sys.stderr)
         return rc
