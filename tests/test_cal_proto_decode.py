@@ -190,3 +190,22 @@ def test_usage_error_is_one_line_and_exit_2(capsys):
     err = capsys.readouterr().err
     assert e.value.code == 2 and err.count("\n") == 1
     assert err.startswith("error: cal-proto:") and "invalid choice" in err
+
+
+def test_heartbeat_and_error_enums_named_or_marked_unknown_and_repeats_filtered():
+    from tools.cal_proto.decode import HeartbeatFilter, describe_can
+
+    def hb(counter: int, state: int) -> can.Message:
+        return can_codec.encode("DEVICE_HEARTBEAT", {"Counter": counter, "State": state, "StatusWord": 0,
+                                                     "SeqGaps": 0, "WatchdogTimeout": 500})
+
+    known = int(next(iter(can_codec.ArmState)))
+    unknown = max(int(s) for s in can_codec.ArmState) + 1
+    ev = [describe_can(m) for m in (hb(1, known), hb(2, known), hb(3, unknown))]
+    assert f"state {can_codec.ArmState(known).name}," in ev[0].text()
+    assert f"state unknown state {unknown}," in ev[2].text()
+    flt = HeartbeatFilter()
+    assert [flt.repeats(e) for e in ev] == [False, True, False]  # only the counter changed in the second
+    bad_kind = max(int(k) for k in can_codec.ErrorKind) + 1
+    err = describe_can(can_codec.encode("ERROR", {"Kind": bad_kind, "ServoId": 2, "ErrorBits": 6, "Seq": 9}))
+    assert f"unknown kind {bad_kind} on" in err.text() and err.can_frame().name == "ERROR"

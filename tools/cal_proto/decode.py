@@ -14,6 +14,7 @@ import re
 import sys
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from enum import Enum
 from pathlib import Path
 
 import can
@@ -185,6 +186,15 @@ class Event:
     @property
     def ok(self) -> bool:
         return self.kind in ("packet", "can", "slcan")
+
+    def can_frame(self) -> can_codec.CanFrame | None:
+        """The decoded CAN frame of this event; None if it is not CAN or not one of our messages."""
+        if self.can_msg is None:
+            return None
+        try:
+            return can_codec.decode(self.can_msg)
+        except can_codec.CanCodecError:
+            return None
 
     def text(self, with_hex: bool = True) -> str:
         lines = [self.headline, *self.details]
@@ -466,22 +476,24 @@ def describe_can(msg: can.Message) -> Event:
         err = f", error: {status_error_text(s['Error'])}" if "Error" in s else ""
         det.append(f"  {id_label(s['ServoId'])}{err}")
     elif fr.name == "ERROR":
-        try:
-            kind = can_codec.ErrorKind(s["Kind"]).name
-        except ValueError:
-            kind = f"unknown kind {s['Kind']}"
+        kind = _enum_name(can_codec.ErrorKind, s["Kind"], "kind")
         det.append(f"  {kind} on {id_label(s['ServoId'])}, seq {s['Seq']}: {status_error_text(s['ErrorBits'])}")
     elif fr.name == "DEVICE_HEARTBEAT":
-        try:
-            state = can_codec.ArmState(s["State"]).name
-        except ValueError:
-            state = f"unknown state {s['State']}"
+        state = _enum_name(can_codec.ArmState, s["State"], "state")
         sw = format_value(BRIDGE_TABLE["status_word"], s["StatusWord"])
         det.append(f"  counter {s['Counter']}, state {state}, status_word {sw}, seq gaps {s['SeqGaps']}, "
                    f"watchdog {s['WatchdogTimeout']} ms")
     else:
         det.append("  " + ", ".join(f"{k} = {v}" for k, v in s.items()))
     return Event("can", bytes(msg.data), head, det, can_msg=msg)
+
+
+def _enum_name(enum: type[Enum], value: int, what: str) -> str:
+    """An enum member's name, or 'unknown <what> <value>' for a value a newer device may send."""
+    try:
+        return enum(value).name
+    except ValueError:
+        return f"unknown {what} {value}"
 
 
 class HeartbeatFilter:
@@ -491,13 +503,8 @@ class HeartbeatFilter:
         self._last: dict[str, dict] = {}
 
     def repeats(self, ev: Event) -> bool:
-        if ev.can_msg is None:
-            return False
-        try:
-            f = can_codec.decode(ev.can_msg)
-        except can_codec.CanCodecError:
-            return False
-        if not f.name.endswith("HEARTBEAT"):
+        f = ev.can_frame()
+        if f is None or not f.name.endswith("HEARTBEAT"):
             return False
         sig = {k: v for k, v in f.signals.items() if k != "Counter"}
         same = self._last.get(f.name) == sig

@@ -21,7 +21,6 @@ from pathlib import Path
 import can
 import serial
 
-from firmware_proto import can_codec
 from firmware_proto.packet import Status
 
 from .decode import Decoder, Event, HeartbeatFilter, describe_can, print_events
@@ -78,11 +77,8 @@ def _error_code(ev: Event) -> int | None:
     """The status error number a reply carries (serial STATUS, CAN *_RESP.Error / ERROR.ErrorBits), else None."""
     if isinstance(ev.packet, Status):
         return ev.packet.error & 0x7F
-    if ev.can_msg is None:
-        return None
-    try:
-        f = can_codec.decode(ev.can_msg)
-    except can_codec.CanCodecError:
+    f = ev.can_frame()
+    if f is None:
         return None
     if "Error" in f.signals:
         return f.signals["Error"] & 0x7F
