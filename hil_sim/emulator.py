@@ -74,6 +74,7 @@ GOAL_ADDRESS = 116
 MOVING_ADDRESS = 122
 STATUS_WORD_ADDRESS = 180
 
+_ROLE_INDEX = {"shoulder": 0, "elbow": 1, "pen": 2}  # the order of self._roles and the arm's joints
 _WATCHED_FIELDS = frozenset({"watchdog_timeout", "moving_threshold", "temperature_limit"})
 
 # XL430 hardware_error_status bits
@@ -203,11 +204,12 @@ class Emulator:
         self._publish()
 
     def _index(self, dev_id: int) -> int | None:
-        role = self.device.units[dev_id].role if dev_id in self.device.units else None
-        return self._roles.index(role) if role in self._roles else None
+        u = self.device.units.get(dev_id)
+        return None if u is None else _ROLE_INDEX.get(u.role)
 
-    def _on_goal(self, dev_id: int, ticks: int) -> None:
-        i = self._index(dev_id)
+    def _on_goal(self, dev_id: int, ticks: int) -> None:  # every setpoint, three times
+        u = self.device.units.get(dev_id)
+        i = None if u is None else _ROLE_INDEX.get(u.role)
         if i is not None:
             self.arm.goal_deg[i] = ticks_to_deg(ticks)
 
@@ -331,16 +333,18 @@ class Emulator:
             self._after_chunk(k * DT)
 
     def _after_chunk(self, dt: float) -> None:
-        t = self.time_s
-        while self._timed and self._timed[0].at_s <= t + 1e-9:
-            self._fire(self._timed.pop(0))
         arm = self.arm
+        t = arm.steps * DT  # self.time_s
+        timed = self._timed
+        while timed and timed[0].at_s <= t + 1e-9:
+            self._fire(timed.pop(0))
         vel = None
+        load, torque_on = arm.load, arm.torque_on
         for i, s in enumerate(self.servos):
-            ld = arm.load[i]
+            ld = load[i]
             # heat: copper losses ~ load^2 (2 W at stall), 30 K/W to ambient, 2 J/K
             s.temperature_c += dt * (2.0 * ld * ld + s.heater_w - (s.temperature_c - AMBIENT_C) / 30.0) / 2.0
-            if arm.torque_on[i] and not s.hw_error:
+            if torque_on[i] and not s.hw_error:
                 if s.temperature_c > s.temperature_limit_c:
                     self._hw_fault(i, HW_OVERHEATING)
                     self.events.overheats += 1
