@@ -147,19 +147,8 @@ _CAN_PAIRS = {"REG_READ_REQ": "reg_read", "REG_WRITE_REQ": "reg_write", "REBOOT_
 _CAN_REPLIES = {"REG_READ_RESP": "reg_read", "REG_WRITE_RESP": "reg_write", "REBOOT_RESP": "reboot"}
 
 
-def _can_frame(ev: Event):
-    from firmware_proto import can_codec
-
-    if ev.can_msg is None:
-        return None
-    try:
-        return can_codec.decode(ev.can_msg)
-    except can_codec.CanCodecError:
-        return None
-
-
 def can_request_keys(ev: Event) -> list[tuple]:
-    f = _can_frame(ev)
+    f = ev.can_frame()
     if f is None:
         return []
     if f.name in _CAN_PAIRS:
@@ -170,7 +159,7 @@ def can_request_keys(ev: Event) -> list[tuple]:
 
 
 def can_reply_key(ev: Event) -> tuple | None:
-    f = _can_frame(ev)
+    f = ev.can_frame()
     if f is None:
         return None
     if f.name in _CAN_REPLIES:
