@@ -58,6 +58,24 @@ def render(variants: list[tuple[str, dict]], title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def hil_rows(variants: list[tuple[str, dict]]) -> str:
+    lines = ["Through the HIL loop (means over digits):", "",
+             "| variant | HIL samples/digit | recognisability sim | recognisability HIL | drop (points) | SSIM sim | "
+             "SSIM HIL |", "|---|---:|---:|---:|---:|---:|---:|"]
+    for name, r in variants:
+        h = r.get("hil")
+        if not h:
+            lines.append(f"| {name} | n/a | | | | | |")
+            continue
+        ds = sorted(h)
+        rs = _mean([r["digits"][d]["recognisability"] for d in ds])
+        rh = _mean([h[d]["recognisability"] for d in ds])
+        lines.append(f"| {name} | {r['config'].get('hil_samples')} | {pct(rs)} | {pct(rh)} | {100 * (rs - rh):.1f} | "
+                     f"{f(_mean([r['digits'][d]['quality']['ssim']['pairwise'] for d in ds]))} | "
+                     f"{f(_mean([h[d]['quality']['ssim']['pairwise'] for d in ds]))} |")
+    return "\n".join(lines) + "\n"
+
+
 def from_index(ablations_dir: Path) -> str:
     """Sections for ``<dir>/index.json``: [{"title": ..., "note": ..., "variants": [[name, subdir], ...]}, ...]."""
     idx = json.loads((ablations_dir / "index.json").read_text())
@@ -65,6 +83,8 @@ def from_index(ablations_dir: Path) -> str:
     for sec in idx:
         variants = [(name, load(ablations_dir / sub)) for name, sub in sec["variants"]]
         text = render(variants, sec["title"])
+        if sec.get("hil"):
+            text += "\n" + hil_rows(variants)
         if sec.get("note"):
             text = text.replace("\n\n", f"\n\n{sec['note']}\n\n", 1)
         parts.append(text)
