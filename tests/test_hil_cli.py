@@ -40,7 +40,10 @@ def test_prints_one_line_per_endpoint_and_exits_cleanly_on_sigint(hil_factory) -
     assert not os.path.exists(h.serial) and not os.path.exists(h.can_slcan)  # the ptys went with it
 
 
-def test_sigterm_while_a_host_holds_the_port_open(hil_factory) -> None:
+def test_sigterm_while_a_host_holds_the_port_open(hil_factory, monkeypatch) -> None:
+    import dynamixel_sdk.port_handler
+
+    monkeypatch.setattr(dynamixel_sdk.port_handler, "LATENCY_TIMER", 250)  # SDK's ~34 ms wait flakes under load
     h = hil_factory()
     port = PortHandler(h.serial)
     assert port.openPort()

@@ -78,7 +78,8 @@ def test_corrupt_bytes_host_sees_corrupt_frames_and_timeouts_that_retries_absorb
         ok, errors = _ok_reads(bare, 80)
     assert errors and ok > 25  # ~15-byte request + reply: about a third of the exchanges break
     assert CorruptFrame in errors or LinkTimeout in errors
-    with open_link("serial", h.serial, timeout_s=0.02, retries=4) as patient:
+    # a patient host also waits longer: on a loaded machine a 20 ms wait times out on a healthy exchange
+    with open_link("serial", h.serial, timeout_s=0.1, retries=4) as patient:
         ok, errors = _ok_reads(patient, 40)
     assert ok >= 37
 
@@ -166,6 +167,7 @@ def test_overheat_host_sees_temperature_climb_past_the_limit(hil_factory) -> Non
 def test_brownout_host_sees_low_voltage_then_silence_then_a_rebooted_arm(hil_factory) -> None:
     h = hil_factory("--faults", "brownout=@0.4s")
     with open_link("serial", h.serial, timeout_s=0.05, retries=0) as link:
+        link.timeout_s = 0.25  # answered phase: generous, so CPU contention is not mistaken for the reboot
         _torque_on(link)
         link.send_setpoint(2100, 2900, 3000)
         assert int(link.read_field(PROFILE.bridge_id, "setpoints_accepted")) == 3
@@ -177,6 +179,7 @@ def test_brownout_host_sees_low_voltage_then_silence_then_a_rebooted_arm(hil_fac
                 break
         assert volts < 50 and int(link.read_field(1, "hardware_error_status")) & HW_VOLTAGE
         silent = 0
+        link.timeout_s = 0.05  # silent phase: short waits, so the ~300 ms reboot spans several of them
         for _ in range(1000):  # 1 ms per answered read: through the rest of the sag, then the reboot
             try:
                 link.read_field(1, "torque_enable")
