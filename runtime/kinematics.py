@@ -178,6 +178,8 @@ def paper_to_joints(g: ArmGeometry, box: WritingBox, x, y, z) -> np.ndarray:
 
 
 _DEG = 180.0 / math.pi
+# ndarray.min / .max without their Python-level wrapper (the same reduction, NaN propagating)
+_amin, _amax = np.minimum.reduce, np.maximum.reduce
 
 
 def line_to_joints(g: ArmGeometry, box: WritingBox, p0: tuple[float, float], p1: tuple[float, float],
@@ -240,13 +242,13 @@ def line_to_joints(g: ArmGeometry, box: WritingBox, p0: tuple[float, float], p1:
     out[:2] *= _DEG
     out[2] = pen_deg_
     sh = out[0]
-    lo, hi = sh.min(), sh.max()
+    lo, hi = _amin(sh), _amax(sh)
     s_lo = g.shoulder.min_deg
     if lo < s_lo or hi >= s_lo + 360.0:  # wrap into [min, min + 360) as `inverse` does
         sh -= s_lo
         sh %= 360.0
         sh += s_lo
-        lo, hi = sh.min(), sh.max()
+        lo, hi = _amin(sh), _amax(sh)
     if not (lo >= g.shoulder.min_deg and hi <= g.shoulder.max_deg):  # also catches NaN
         check_limits(g, sh, out[1], out[2])
         raise JointLimitError("shoulder angle is not finite")
