@@ -78,6 +78,7 @@ class Unit:
     # (address, size) -> the fields a write covers, as (field, start, end) offsets into its data, or the
     # WriteRejected its layout earns: the layout depends only on the table, so it is worked out once
     plans: dict[tuple[int, int], tuple[tuple[Field, int, int], ...] | WriteRejected] = field(default_factory=dict)
+    goal_plan: tuple | None = None  # what the goal_position fast path needs (`_goal_plan`); () = not eligible
 
     def get(self, name: str) -> int | str:
         f = self.table.by_name.get(name) or self.table[name]
@@ -87,6 +88,18 @@ class Unit:
 
     def put(self, f: Field, value: int | str) -> None:
         self.mem[f.address:f.end] = f.encode(value)
+
+
+def _goal_plan(u: Unit) -> tuple:
+    """Layout and static range of a servo's goal_position and its position limits, for the setpoint path;
+    () when the unit has no plain goal_position field (the bridge), which sends writes the generic way."""
+    t = u.table
+    f = t.by_name.get("goal_position")
+    lo, hi = t.by_name.get("min_position_limit"), t.by_name.get("max_position_limit")
+    if (u.role == "bridge" or f is None or lo is None or hi is None or f.address != _GOAL_ADDRESS
+            or f.access is not Access.RW or f.ascii or lo.ascii or hi.ascii):
+        return ()
+    return (f, f.size, f.signed, f.choices, f.min, f.max, lo.address, lo.end, lo.signed, hi.address, hi.end, hi.signed)
 
 
 class ControlTableDevice:
@@ -433,10 +446,12 @@ class ControlTableDevice:
 
     def _try_write(self, i: int, addr: int, data: bytes) -> StatusError:
         u = self.units[i]
-        if addr == _GOAL_ADDRESS and u.role != "bridge":
-            f = u.table.by_name.get("goal_position")
-            if f is not None and f.address == addr and f.size == len(data) and f.access is Access.RW and not f.ascii:
-                return self._write_goal(i, u, f, data)
+        if addr == _GOAL_ADDRESS:
+            plan = u.goal_plan
+            if plan is None:
+                plan = u.goal_plan = _goal_plan(u)
+            if plan and len(data) == plan[1]:
+                return self._write_goal(i, u, plan, data)
         try:
             spans = self._check_write(u, addr, data)
         except WriteRejected as e:
@@ -448,39 +463,37 @@ class ControlTableDevice:
             self._apply(i, u, f, v)
         return StatusError.NONE
 
-    def _write_goal(self, i: int, u: Unit, f: Field, data: bytes) -> StatusError:
+    def _write_goal(self, i: int, u: Unit, plan: tuple, data: bytes) -> StatusError:
         """A servo's goal_position write alone (every setpoint): `_check_write` + `_apply`, unrolled."""
-        v = int.from_bytes(data, "little", signed=f.signed)
+        f, _, signed, choices, fmin, fmax, lo_a, lo_e, lo_signed, hi_a, hi_e, hi_signed = plan
+        v = int.from_bytes(data, "little", signed=signed)
         mem = u.mem
         # the same checks in the same order as _check_write: access (RW, never refused), range, limits
-        ok = (v in f.choices) if f.choices else (f.min <= v <= f.max)
-        if ok:
-            lo, hi = u.table.by_name["min_position_limit"], u.table.by_name["max_position_limit"]
-            ok = (int.from_bytes(mem[lo.address:lo.end], "little", signed=lo.signed) <= v
-                  <= int.from_bytes(mem[hi.address:hi.end], "little", signed=hi.signed))
+        if (v in choices) if choices else (fmin <= v <= fmax):
+            if (int.from_bytes(mem[lo_a:lo_e], "little", signed=lo_signed) <= v
+                    <= int.from_bytes(mem[hi_a:hi_e], "little", signed=hi_signed)):
+                mem[f.address:f.end] = data
+                self._count("setpoints_accepted")
+                self.units[self.bridge_id].internal["limit_reject"] = 0
+                if self.on_goal:
+                    self.on_goal(i, v)
+                if self.on_write:
+                    self.on_write(i, "goal_position", v)
+                return StatusError.NONE
             code = StatusError.DATA_LIMIT
         else:
             code = StatusError.DATA_RANGE
-        bridge = self.units[self.bridge_id]
-        if not ok:
-            self._count("setpoints_rejected")
-            bridge.internal["limit_reject"] = 1
-            return code
-        mem[f.address:f.end] = data
-        self._count("setpoints_accepted")
-        bridge.internal["limit_reject"] = 0
-        if self.on_goal:
-            self.on_goal(i, v)
-        if self.on_write:
-            self.on_write(i, "goal_position", v)
-        return StatusError.NONE
+        self._count("setpoints_rejected")
+        self.units[self.bridge_id].internal["limit_reject"] = 1
+        return code
 
     def _count(self, name: str) -> None:
         b = self.units[self.bridge_id]
         f = b.table.by_name[name]
+        a, e = f.address, f.end
         mem = b.mem
-        mem[f.address:f.end] = f.encode((int.from_bytes(mem[f.address:f.end], "little", signed=f.signed) + 1)
-                                        & 0xFFFFFFFF)
+        mem[a:e] = ((int.from_bytes(mem[a:e], "little", signed=f.signed) + 1) & 0xFFFFFFFF).to_bytes(
+            f.size, "little", signed=f.signed)
 
     def _apply(self, i: int, u: Unit, f: Field, v: int | str) -> None:
         old = u.get(f.name)
