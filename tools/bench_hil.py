@@ -1,6 +1,6 @@
 """Fast-mode speed of the HIL emulator: simulated seconds per wall second while writing a digit.
 
-    python -m tools.bench_hil [--digit 3] [--repeat 3] [--speed 80]
+    python -m tools.bench_hil [--digit 3] [--repeat 7] [--speed 80]
 
 The host side is what cal-runtime does, in-process and without a pty: the runtime's Planner turns a
 fixed, human-like trajectory of the digit into pen moves and Cartesian-straight segments (IK'd,
@@ -9,8 +9,10 @@ decoder, checks and hooks, the fast-mode clock, physics, ink), and after each mo
 the servos' `moving` flags until they clear, as `runtime.arm.Arm.wait_done` does. Setpoint packets
 are encoded before the clock starts, so the number is the emulator's cost, not the host's.
 
-Prints a few lines of detail and, last, `realtime_factor=X` (the best of --repeat runs: the least
-disturbed by other work on the machine; the median is printed too).
+Prints a few lines of detail and, last, `realtime_factor=X` (wall clock, the best of --repeat runs: the
+least disturbed by other work on the machine; the median is printed too). The same runs are also timed in
+CPU time of the emulator's thread (`time.thread_time`), which other processes on a busy machine do not
+inflate: that factor is what one free core gives.
 """
 
 from __future__ import annotations
@@ -203,7 +205,7 @@ def report() -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tools.bench_hil", description=__doc__.split("\n\n")[0])
     ap.add_argument("--digit", type=int, default=3, choices=sorted(DIGITS))
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=7, help="runs of the digit (each ~0.05 s); the best is reported")
     ap.add_argument("--speed", type=float, default=80.0, help="planner tip speed, mm/s (runtime default 80)")
     ap.add_argument("--report", action="store_true", help="also print the step-response and square numbers")
     args = ap.parse_args(argv)
@@ -219,11 +221,15 @@ def main(argv: list[str] | None = None) -> int:
     factors = [x["factor"] for x in runs]
     print(f"realtime factor median {statistics.median(factors):.1f}, best {max(factors):.1f} "
           f"(load average {load:.2f} on {os.cpu_count()} cores)")
-    print(f"simulated s per CPU s of this thread (what an idle core would give): "
-          f"{statistics.median(x['cpu_factor'] for x in runs):.1f}")
+    cpu = [x["cpu_factor"] for x in runs]
+    print(f"simulated s per CPU s of this thread (what an idle core would give): median {statistics.median(cpu):.1f}, "
+          f"best {max(cpu):.1f}")
+    print(f"per setpoint: {1e6 * statistics.median(x['wall_s'] for x in runs) / r['setpoints']:.0f} us wall, "
+          f"{1e6 * r['sim_s'] / statistics.median(cpu) / r['setpoints']:.0f} us CPU (median runs)")
     print(f"physics+ink only (no protocol): {physics_only():.1f}x")
     if args.report:
         report()
+    print(f"cpu_factor={max(cpu):.1f}")
     print(f"realtime_factor={max(factors):.1f}")
     return 0
 
