@@ -182,6 +182,36 @@ _DEG = 180.0 / math.pi
 _amin, _amax = np.minimum.reduce, np.maximum.reduce
 
 
+_LINE_CONSTS: dict[tuple[int, int], tuple] = {}
+
+
+def _line_consts(g: ArmGeometry, box: WritingBox) -> tuple:
+    """What `line_to_joints` derives from the geometry and the box alone, worked out once per pair.
+
+    Includes an interval of the elbow's cosine c2 well inside the elbow limits (1e-9 from its edges, far
+    beyond acos rounding): a segment whose c2 range lies in it needs no acos to pass the elbow check.
+    """
+    key = (id(g), id(box))
+    hit = _LINE_CONSTS.get(key)
+    if hit is not None and hit[0] is g and hit[1] is box:
+        return hit[2]
+    l1, l2 = g.upper_mm, g.fore_mm
+    sign = g.branch_sign
+    lo, hi = (g.elbow.min_deg, g.elbow.max_deg) if sign > 0 else (-g.elbow.max_deg, -g.elbow.min_deg)
+    a_lo, a_hi = max(lo, 0.0), min(hi, 180.0)  # |q2| = acos(c2) in [0, 180] must lie in [a_lo, a_hi]
+    if a_lo <= a_hi:
+        c_ok = (math.cos(math.radians(a_hi)) + 1e-9, math.cos(math.radians(a_lo)) - 1e-9)
+    else:
+        c_ok = (math.inf, -math.inf)  # no angle fits: always the exact check (which raises)
+    cx, cy = box.center_mm
+    consts = (box.mm_per_unit, cx, cy, l1, l2, 1.0 / (2.0 * l1 * l2), (l1 * l1 + l2 * l2) / (2.0 * l1 * l2), sign,
+              *c_ok)
+    if len(_LINE_CONSTS) > 64:  # a long-lived process meeting many geometries: keep the cache small
+        _LINE_CONSTS.clear()
+    _LINE_CONSTS[key] = (g, box, consts)
+    return consts
+
+
 def line_to_joints(g: ArmGeometry, box: WritingBox, p0: tuple[float, float], p1: tuple[float, float],
                    f: np.ndarray, pen_deg_: float) -> np.ndarray:
     """Checked joint degrees [n, 3] of the points p0 + f * (p1 - p0), f in [0, 1] (paper units), pen fixed.
@@ -193,25 +223,22 @@ def line_to_joints(g: ArmGeometry, box: WritingBox, p0: tuple[float, float], p1:
     foot of the perpendicular, and the elbow angle is monotone in that distance. The shoulder angle
     has no such structure and is checked on every waypoint.
     """
-    s = box.mm_per_unit
-    cx, cy = box.center_mm
+    s, cx, cy, l1, l2, k2, k0, sign, c_ok_lo, c_ok_hi = _line_consts(g, box)
     half = PAPER_SIZE / 2
-    l1, l2 = g.upper_mm, g.fore_mm
     ax, ay = cx + (p0[0] - half) * s, cy - (p0[1] - half) * s
     dx, dy = (p1[0] - p0[0]) * s, -(p1[1] - p0[1]) * s
     dd = dx * dx + dy * dy
     fs = min(max(-(ax * dx + ay * dy) / dd, 0.0), 1.0) if dd > 0 else 0.0
     r2s = [(ax + u * dx) ** 2 + (ay + u * dy) ** 2 for u in (0.0, 1.0, fs)]
-    k2, k0 = 1.0 / (2.0 * l1 * l2), (l1 * l1 + l2 * l2) / (2.0 * l1 * l2)
     c_lo, c_hi = min(r2s) * k2 - k0, max(r2s) * k2 - k0
     if c_lo < -1.0 - _REACH_TOL_MM or c_hi > 1.0 + _REACH_TOL_MM:
         u = np.array([0.0, 1.0, fs])
         inverse(g, ax + u * dx, ay + u * dy)  # raises UnreachableError naming the point
-    sign = g.branch_sign
-    for c in (c_lo, c_hi):  # elbow extremes (monotone in r)
-        e = sign * math.degrees(math.acos(min(max(c, -1.0), 1.0)))
-        if not g.elbow.min_deg <= e <= g.elbow.max_deg:
-            raise JointLimitError(f"elbow would need {e:.2f} deg (limits {g.elbow.min_deg:g}..{g.elbow.max_deg:g})")
+    if not c_ok_lo <= c_lo <= c_hi <= c_ok_hi:  # not clearly inside: the exact check on the elbow angles
+        for c in (c_lo, c_hi):  # elbow extremes (monotone in r)
+            e = sign * math.degrees(math.acos(min(max(c, -1.0), 1.0)))
+            if not g.elbow.min_deg <= e <= g.elbow.max_deg:
+                raise JointLimitError(f"elbow would need {e:.2f} deg (limits {g.elbow.min_deg:g}..{g.elbow.max_deg:g})")
     if not g.pen.min_deg <= pen_deg_ <= g.pen.max_deg:
         raise JointLimitError(f"pen would need {pen_deg_:.2f} deg (limits {g.pen.min_deg:g}..{g.pen.max_deg:g})")
     # Law of cosines on r = |P|: q2 = +-acos(c2), q1 = atan2(P) -+ acos((r^2 + l1^2 - l2^2) / (2 l1 r)).
