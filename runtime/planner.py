@@ -23,7 +23,6 @@ DEFAULT_ACCEL_MM_S2 = 800.0
 PLACE_SPEED_DEG_S = 120.0  # joint-space speed of pen-up placement moves
 PEN_SPEED_DEG_S = 300.0  # what we allow the pen-lift servo (SG90: ~600 deg/s unloaded)
 PEN_UP_Z = Z_MAX
-_PEN_LIST_MAX = 16  # pen ramps up to this many setpoints are built from Python floats
 
 
 @dataclass
@@ -134,19 +133,11 @@ class Planner:
             return Motion("pen", idx, np.array(((j0, j1, target),)),
                           np.array(((round(c + j0 * kt), round(c + j1 * kt), round(c + target * kt)),), np.int64),
                           self.period, end, lambda: end[None, :].copy())
-        dz = (target - start) / n
-        if n <= _PEN_LIST_MAX:  # a few rows: Python floats and two arrays beat a dozen numpy calls
-            pen = [j * dz + start for j in range(1, n)]  # the numpy form below, operation for operation
-            pen.append(target)
-            jt0, jt1 = round(c + j0 * kt), round(c + j1 * kt)  # round() and np.rint both round half to even
-            return Motion("pen", idx, np.array([(j0, j1, p) for p in pen]),
-                          np.array([(jt0, jt1, round(c + p * kt)) for p in pen], np.int64),
-                          n * self.period, end, lambda: np.tile(end, (n, 1)))
         joints = np.empty((n, 3))
         joints[:, 0] = j0
         joints[:, 1] = j1
         t, _ = _grid(1.0, n)
-        np.multiply(t[:n], dz, out=joints[:, 2])
+        np.multiply(t[:n], (target - start) / n, out=joints[:, 2])
         joints[:, 2] += start
         joints[-1, 2] = target
         return self._motion("pen", idx, lambda: np.tile(end, (n, 1)), joints, end)

@@ -42,20 +42,22 @@ PAPER_GENERATION_S = 0.57
 SYNC_WRITE_FRAME_BYTES = 29  # SYNC WRITE of 4-byte goal positions to 3 ids, Protocol 2.0 (no stuffing)
 
 
-def bench_step_overhead(models: Path, reps: int) -> tuple[float, float]:
-    """(bare run us, host overhead us): medians over every step of `reps` rollouts of each digit.
+def bench_step_overhead(models: Path, reps: int) -> tuple[float, float, float, float]:
+    """(bare run us, host overhead us, the same two in CPU time): medians over every step of `reps` rollouts
+    of each digit.
 
     Measured inside real rollouts (the renderer standing in for the camera), each step timing the
     bare `InferenceSession.run` on that step's inputs and then the host work of the same step:
     sampling, clip to the box, planning (IK + limit checks of every waypoint, ticks). Interleaving
-    the two keeps them under the same machine load.
+    the two keeps them under the same machine load. Both are also timed in CPU time of this thread
+    (the session runs in it: one intra-op thread), which other processes' preemptions do not inflate.
     """
     info = device_info_from_profile(load_profile())
     planner = Planner(info.geom, info.box)
     home = np.array(info.home_deg)
     outs = ["mean", "h_out"]
-    bare, host = [], []
-    clock = time.perf_counter
+    bare, host, bare_cpu, host_cpu = [], [], [], []
+    clock, cpu = time.perf_counter, time.thread_time
     for d in DIGITS:
         pol = load_policy(models, d)
         sess = pol.session
@@ -68,12 +70,12 @@ def bench_step_overhead(models: Path, reps: int) -> tuple[float, float]:
             prev = None
             for i in range(pol.k):
                 feeds = {"image": img, "h": h}
-                t0 = clock()
+                c0, t0 = cpu(), clock()
                 mean, h = sess.run(outs, feeds)
-                t1 = clock()
+                t1, c1 = clock(), cpu()
                 q = clip_to_box(pol.sample_point(mean[0], rng))
                 motions = planner.step(prev, q, i, ex.joints(), prev)
-                t2 = clock()
+                t2, c2 = clock(), cpu()
                 for m in motions:
                     ex.execute(m)
                 img = ex.observe().image.reshape(1, 784)
@@ -81,7 +83,9 @@ def bench_step_overhead(models: Path, reps: int) -> tuple[float, float]:
                 if r:  # the first rollout of a model warms its caches
                     bare.append(t1 - t0)
                     host.append(t2 - t1)
-    return float(np.median(bare) * 1e6), float(np.median(host) * 1e6)
+                    bare_cpu.append(c1 - c0)
+                    host_cpu.append(c2 - c1)
+    return tuple(float(np.median(x) * 1e6) for x in (bare, host, bare_cpu, host_cpu))
 
 
 def bench_generation(models: Path, reps: int) -> tuple[dict[int, float], dict[int, float]]:
@@ -208,10 +212,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models", type=Path, default=DEFAULT_MODELS_DIR)
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
     a = ap.parse_args(argv)
-    bare, host = bench_step_overhead(a.models, 6 if a.quick else 40)
+    bare, host, bare_cpu, host_cpu = bench_step_overhead(a.models, 6 if a.quick else 40)
     ratio = host / bare
     print(f"per step: bare InferenceSession.run {bare:.1f} us, host overhead (sample + IK + plan) {host:.1f} us "
           f"-> ratio {ratio:.2f} (goal <= 2)")
+    print(f"per step in CPU time of this thread: bare {bare_cpu:.1f} us, host {host_cpu:.1f} us "
+          f"-> ratio {host_cpu / bare_cpu:.2f}")
     best, medians = bench_generation(a.models, 5 if a.quick else 20)
     gen = float(np.median(list(best.values())))
     print("generation per digit, best of runs (ms): " + " ".join(f"{d}:{t * 1000:.2f}" for d, t in best.items()))
