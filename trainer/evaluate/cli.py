@@ -39,6 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
     ap.add_argument("--ablations", type=Path, default=None,
                     help="directory with index.json + results of option/ablation runs (default OUT/ablations)")
+    ap.add_argument("--render-only", action="store_true",
+                    help="rewrite OUT/README.md from OUT/results.json (e.g. after adding ablations); no sampling")
     ap.add_argument("--title", default="", help="title line for README.md (e.g. an ablation name)")
     return ap
 
@@ -140,6 +142,13 @@ def run(args: argparse.Namespace) -> dict:
                         **{f"images_{d}": written[d].images.astype(np.float16) for d in digits})
     res["config"]["seconds"] = round(time.time() - t0, 1)
     report.write_json(args.out / "results.json", res)
+    write_readme(args, res)
+    return res
+
+
+def write_readme(args: argparse.Namespace, res: dict) -> None:
+    from . import report
+
     extra = []
     abl = args.ablations if args.ablations is not None else args.out / "ablations"
     if (abl / "index.json").is_file():
@@ -150,7 +159,6 @@ def run(args: argparse.Namespace) -> dict:
     if args.title:
         text = text.replace("# Writing quality report", f"# Writing quality report: {args.title}", 1)
     report.atomic_write_text(args.out / "README.md", text)
-    return res
 
 
 def _maybe_json(s):
@@ -167,7 +175,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     args.command = None if argv is None else "cal-eval " + " ".join(argv)
     try:
-        res = run(args)
+        if args.render_only:
+            p = args.out / "results.json"
+            if not p.is_file():
+                raise EvalError(f"--render-only needs {p}; run cal-eval without it first")
+            res = json.loads(p.read_text())
+            write_readme(args, res)
+        else:
+            res = run(args)
     except (EvalError, ModelError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
