@@ -27,6 +27,7 @@ def _save(fig, path: Path) -> None:
 def grid(written: dict[int, Written], path: Path, per_digit: int = 9, title: str = "") -> None:
     """Fig. 8: ``per_digit`` samples of each digit, one row per digit."""
     digits = sorted(written)
+    per_digit = max(1, min(per_digit, max(len(w.images) for w in written.values())))
     fig, axes = plt.subplots(len(digits), per_digit, figsize=(per_digit * 0.8, len(digits) * 0.8), squeeze=False)
     for r, d in enumerate(digits):
         for c in range(per_digit):
