@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from runtime.digits import CANVAS, HIDDEN, K_PER_DIGIT, T_SCALE
+from runtime.digits import CANVAS, HIDDEN, K_RANGE, T_SCALE
 
 FORMAT_VERSION = "1"
 DEFAULT_MODELS_DIR = Path(__file__).resolve().parent / "models"
@@ -72,9 +72,10 @@ def parse_metadata(meta: dict, path: Path, expect_digit: int | None = None) -> M
         raise ModelError(f"{path}: metadata 'digit' and 'k' must be integers") from None
     if expect_digit is not None and digit != expect_digit:
         raise ModelError(f"{path}: file is for digit {expect_digit} but the model says digit {digit}")
-    if not 0 <= digit <= 9 or k != K_PER_DIGIT[digit]:
-        raise ModelError(f"{path}: digit {digit} needs k={K_PER_DIGIT[digit] if 0 <= digit <= 9 else '?'}, "
-                         f"model has k={k}")
+    if not 0 <= digit <= 9:
+        raise ModelError(f"{path}: metadata digit must be 0..9, got {digit}")
+    if k not in K_RANGE:
+        raise ModelError(f"{path}: metadata k must be {K_RANGE.start}..{K_RANGE.stop - 1} trajectory points, got {k}")
     T = tuple(float(t) for t in _json(meta, "T", path))
     if len(T) != 3 or T != T_SCALE:
         raise ModelError(f"{path}: metadata T={T} differs from the digit spec {T_SCALE}")

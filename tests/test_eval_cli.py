@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from runtime.digits import K_PER_DIGIT
+from runtime.policy import load_policy
 from trainer.evaluate import cli, sampling, scripted
 
 torch.set_num_threads(1)
@@ -70,7 +70,7 @@ def test_cal_eval_on_the_shipped_models(tmp_path):
         r = res["digits"][str(d)]
         assert 0.0 <= r["recognisability"] <= 1.0
         assert np.isfinite(r["quality"]["fid"]) and r["quality"]["ssim"]["pairwise"] <= 1.0
-        assert len(np.load(out / "samples.npz")[f"traj_{d}"][0]) == K_PER_DIGIT[d]
+        assert len(np.load(out / "samples.npz")[f"traj_{d}"][0]) == load_policy(SHIPPED, d).k
 
 
 def test_missing_models_dir_is_a_clear_error(tmp_path, capsys):

@@ -25,7 +25,7 @@ from firmware_proto.control_table import ticks_to_deg
 from firmware_proto.link import open_link
 from firmware_proto.profile import load_profile
 from runtime import cli
-from runtime.digits import K_PER_DIGIT
+from runtime.policy import load_policy
 from runtime.render import render_trajectory
 
 pytestmark = pytest.mark.hil
@@ -64,7 +64,8 @@ def check_outputs(out: Path, digit: int, sample: int = 0, complete: bool = True)
     assert doc["complete"] is complete, doc["error"]
     assert doc["mode"] == "arm" and doc["digit"] == digit
     if complete:
-        assert len(doc["points"]) == K_PER_DIGIT[digit] == len(doc["pen_down"]) == len(doc["device_status"])
+        k = load_policy(Path(doc["model"]["path"]).parent, digit).k  # the model's own k (an option may change it)
+        assert len(doc["points"]) == k == doc["k"] == len(doc["pen_down"]) == len(doc["device_status"])
         img = cv2.imread(str(stem) + ".png", cv2.IMREAD_GRAYSCALE)
         board = cv2.imread(str(stem) + "_board.png", cv2.IMREAD_GRAYSCALE)
         assert img.shape == (28, 28) and board.shape == (280, 280)
@@ -281,7 +282,7 @@ def test_ctrl_c_mid_digit_lifts_pen_and_exits_130(hil_factory, models: Path, tmp
     assert p.returncode == 130, err
     assert "interrupted: pen up, holding position" in err
     doc = json.loads((tmp_path / "digit0_000.json").read_text())
-    assert doc["complete"] is False and 0 < len(doc["points"]) < K_PER_DIGIT[0]
+    assert doc["complete"] is False and 0 < len(doc["points"]) < load_policy(models, 0).k
     assert_commands_within_limits(doc)
     assert pen_after > contact_deg
 

@@ -6,8 +6,9 @@
 Each digit is `trainer.fit.fit` + `trainer.export.export_digit` (the trainer's API). CHOSEN holds the
 non-paper options that the evaluation numbers support (docs/evaluation.md, report/README.md);
 `--paper` drops them (the paper's setting), `--set` adds or overrides any (fitness.*, vae.*,
-randomisation.* or a TrainConfig field). Wall time per digit is measured here and written, with the
-scale actually run, to <models>/training.json after every digit, so a partial rebuild is recorded.
+randomisation.* or a TrainConfig field); `--set D:KEY=VALUE` applies to digit D only. Wall time per
+digit is measured here and written, with the scale actually run, to <models>/training.json after every
+digit, so a partial rebuild is recorded.
 With --jobs 2 two digits train at once, one torch thread each (the machine has two cores).
 """
 
@@ -79,7 +80,7 @@ def train_digit(d: int, particles: int, generations: int, threads: int, sets: di
     from trainer.fit import TrainConfig, fit
 
     torch.set_num_threads(threads)
-    sets = dict(sets)
+    sets = sets_for_digit(sets, d)
     pen_lift = sets.pop("labels.pen_lift", "1") not in ("0", "false", "no")
     cfg = TrainConfig(digit=d, particles=particles, generations=generations, threads=threads, progress=False)
     cfg = apply_sets(cfg, sets)
@@ -133,13 +134,31 @@ def note(rec: dict) -> str:
     walls = ", ".join(f"{v['digit']}: {(v.get('trainer_elapsed_s') or v['wall_s']) / 60:.1f} min"
                       for v in sorted(done, key=lambda v: v["digit"]))
     scale = "; ".join(f"N={p}, g={g}" for p, g in scales)
-    opts = done[0].get("options") or {}
+    all_opts = [v.get("options") or {} for v in done]
+    opts = {k: v for k, v in all_opts[0].items() if all(o.get(k) == v for o in all_opts)}
+    extra = "; ".join(f"digit {v['digit']}: " + ", ".join(f"{k}={x}" for k, x in (v.get("options") or {}).items()
+                                                           if k not in opts)
+                      for v in sorted(done, key=lambda v: v["digit"]) if set(v.get("options") or {}) - set(opts))
     return (f"{len(done)} digit(s) trained by `python -m tools.make_models` at {scale} "
             f"({'the paper scale' if paper else 'NOT the paper scale of N=300, g=2400'}), "
             f"{done[0]['threads']} torch thread(s) per digit, two digits at a time, on a 2-core machine shared with "
             f"other jobs; wall time per digit (trainer-measured: VAE + seed + CSO + validation): "
             f"{walls} (paper: {PAPER_HOURS_DIGIT5} h for digit 5 on an i7-6850K + GTX 1080 Ti). Options beyond "
-            f"the trainer defaults: {', '.join(f'{k}={v}' for k, v in opts.items()) or 'none'}.")
+            f"the trainer defaults: {', '.join(f'{k}={v}' for k, v in opts.items()) or 'none'}"
+            f"{'; per digit: ' + extra if extra else ''}.")
+
+
+def sets_for_digit(sets: dict[str, str], d: int) -> dict[str, str]:
+    """The options that apply to digit d: plain keys, and "D:key" keys for this digit (prefix dropped)."""
+    out = {k: v for k, v in sets.items() if ":" not in k}
+    for k, v in sets.items():
+        if ":" in k:
+            digit, _, name = k.partition(":")
+            if not digit.isdigit() or not 0 <= int(digit) <= 9:
+                raise ValueError(f"--set {k}: a per-digit option is D:KEY with D in 0..9")
+            if int(digit) == d:
+                out[name] = v
+    return out
 
 
 def parse_sets(items: list[str], paper: bool) -> dict[str, str]:

@@ -23,12 +23,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from runtime.digits import K_PER_DIGIT, T_SCALE
+from runtime.digits import K_PER_DIGIT, K_RANGE, T_SCALE
 
 from . import checkpoint as ckpt
 from . import native
 from .cso import CSO, SwarmState, stream_generator
-from .fitness import FitnessConfig, fitness
+from .fitness import FitnessConfig, combine_draws, fitness
 from .gru import LAYOUT, PARAM_COUNT
 from .rollout import Noise, make_noise, rollout
 from .vae import VAEConfig, train_vae
@@ -69,6 +69,8 @@ class TrainConfig:
     init: str = "uniform"
     init_spread: float = 0.05
     init_fraction: float = 1.0
+    # Trajectory points; 0 = the paper's k for the digit (runtime.digits.K_PER_DIGIT)
+    points: int = 0
 
     def __post_init__(self) -> None:
         if self.digit not in range(10):
@@ -93,10 +95,13 @@ class TrainConfig:
             raise FitError(f"n_train must be >= 2, got {self.n_train}")
         if self.init not in ("uniform", "labels") or not 0 < self.init_fraction <= 1 or self.init_spread < 0:
             raise FitError("init must be 'uniform' or 'labels', init_fraction in (0, 1], init_spread >= 0")
+        if self.points and self.points not in K_RANGE:
+            raise FitError(f"points must be 0 (the paper's k) or {K_RANGE.start}..{K_RANGE.stop - 1}, "
+                           f"got {self.points}")
 
     @property
     def k(self) -> int:
-        return K_PER_DIGIT[self.digit]
+        return self.points or K_PER_DIGIT[self.digit]
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -140,9 +145,11 @@ class Problem:
                      threads=self.cfg.threads)
         if self.cfg.fitness.shape_target == "sample":
             target = self.targets[noise.target_idx][None]  # [1, R, 784]: draw r's target, shared by all particles
+        elif self.cfg.fitness.shape_target == "nearest":
+            target = self.targets  # [T, 784]: the best matches among all training images
         else:
             target = self.mean_target[None, None]
-        return fitness(ro.image, target, ro.traj, self.labels, self.cfg.fitness).mean(1)
+        return combine_draws(fitness(ro.image, target, ro.traj, self.labels, self.cfg.fitness), self.cfg.fitness)
 
 
 def load_inputs(cfg: TrainConfig, data_dir: str | None) -> tuple[np.ndarray, np.ndarray]:

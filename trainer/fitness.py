@@ -11,7 +11,12 @@ Choices (docs/training.md explains each):
   says the term is for; +1 is the sign as printed in Eq. 14.
 - ``label_combine``: how the five labels combine: "mean" (default) or "max" of the similarities.
 - ``shape_target``: which image P is: "sample" (default: one training image per noise draw, the
-  paper's "a numeral sample") or "mean" (the mean training image). The fit loop supplies it.
+  paper's "a numeral sample"), "mean" (the mean training image), or "nearest" (beyond the paper:
+  psi(P, P') is the mean of the ``shape_topk`` best cosines over all training images, i.e. "looks
+  like some real digit" rather than "overlaps one random digit"). The fit loop supplies P.
+- ``draw_combine`` (beyond the paper): how the fitness of the noise draws of one evaluation combine:
+  "mean" (default) or "worst_half" (the mean of the worse half: a generator whose unlucky draws
+  write an unreadable digit scores worse than one that is reliably good).
 """
 
 from __future__ import annotations
@@ -38,6 +43,8 @@ class FitnessConfig:
     shape_blur_px: float = 0.0  # Gaussian blur sigma of P and P' before psi(P, P'): signal before strokes overlap
     seq_metric: str = "cosine"  # "cosine" (Eq. 13) or "distance": exp(-mean_i |Q_i - Q'_i|^2 / (2 sigma^2))
     seq_sigma_px: float = 4.0  # sigma of the "distance" similarity, in paper px (z scaled by 28/5)
+    shape_topk: int = 5  # shape_target="nearest": how many best-matching training images are averaged
+    draw_combine: str = "mean"  # "mean" (paper) or "worst_half" over the noise draws of one evaluation
 
     def __post_init__(self) -> None:
         if self.name not in FITNESS_NAMES:
@@ -46,8 +53,12 @@ class FitnessConfig:
             raise ValueError(f"center_sign must be -1 (reward similarity) or +1 (as printed), got {self.center_sign}")
         if self.label_combine not in ("mean", "max"):
             raise ValueError(f"label_combine must be 'mean' or 'max', got {self.label_combine!r}")
-        if self.shape_target not in ("sample", "mean"):
-            raise ValueError(f"shape_target must be 'sample' or 'mean', got {self.shape_target!r}")
+        if self.shape_target not in ("sample", "mean", "nearest"):
+            raise ValueError(f"shape_target must be 'sample', 'mean' or 'nearest', got {self.shape_target!r}")
+        if self.shape_topk < 1:
+            raise ValueError(f"shape_topk must be >= 1, got {self.shape_topk}")
+        if self.draw_combine not in ("mean", "worst_half"):
+            raise ValueError(f"draw_combine must be 'mean' or 'worst_half', got {self.draw_combine!r}")
         if not self.eta > 0:
             raise ValueError(f"eta must be > 0, got {self.eta}")
         if self.seq_metric not in ("cosine", "distance"):
@@ -81,8 +92,12 @@ def similarities(image: torch.Tensor, target: torch.Tensor, traj: torch.Tensor, 
     # psi(P, P') with the norms taken on the un-broadcast tensors (the target is shared by many images)
     if cfg.shape_blur_px > 0:
         image, target = _blurred(image, cfg.shape_blur_px), _blurred(target, cfg.shape_blur_px)
-    dot = (image * target).sum(-1)
-    shape = dot / (image.norm(dim=-1) * target.norm(dim=-1) + cfg.eta)
+    if cfg.shape_target == "nearest":  # target: every training image [T, 784]
+        cos = (image @ target.T) / (image.norm(dim=-1, keepdim=True) * target.norm(dim=-1) + cfg.eta)
+        shape = cos.topk(min(cfg.shape_topk, target.shape[0]), dim=-1).values.mean(-1)
+    else:
+        dot = (image * target).sum(-1)
+        shape = dot / (image.norm(dim=-1) * target.norm(dim=-1) + cfg.eta)
     lead = traj.shape[:-2]
     q = traj.reshape(*lead, 1, -1)  # [..., 1, 3k]
     ql = labels.reshape(labels.shape[0], -1)  # [L, 3k]
@@ -134,3 +149,10 @@ def fitness(image: torch.Tensor, target: torch.Tensor, traj: torch.Tensor, label
             cfg: FitnessConfig) -> torch.Tensor:
     """Fitness [...] (lower is better) of written results against their targets and the labels."""
     return FITNESS_FUNCTIONS[cfg.name](similarities(image, target, traj, labels, cfg), cfg)
+
+
+def combine_draws(f: torch.Tensor, cfg: FitnessConfig) -> torch.Tensor:
+    """[P, R] fitness of R noise draws -> [P]: their mean, or the mean of the worse (higher) half."""
+    if cfg.draw_combine == "mean" or f.shape[-1] == 1:
+        return f.mean(-1)
+    return f.topk((f.shape[-1] + 1) // 2, dim=-1).values.mean(-1)

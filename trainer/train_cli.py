@@ -91,7 +91,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--center-sign", choices=("reward", "printed"),
                    help="centre term: reward similarity (default) or the sign as printed in Eq. 14")
     p.add_argument("--label-combine", choices=("mean", "max"), help="how the five labels combine (default mean)")
-    p.add_argument("--shape-target", choices=("sample", "mean"), help="shape target image (default sample)")
+    p.add_argument("--shape-target", choices=("sample", "mean", "nearest"), help="shape target image (default sample)")
     for name in ("alpha", "beta", "gamma", "lam", "eta"):
         p.add_argument(f"--{name}", type=f, help=f"fitness weight {name}")
     p.add_argument("--vae-epochs", type=i, help="VAE pretraining epochs (default 100)")
@@ -104,6 +104,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--blur", type=f, help="domain randomisation: Gaussian blur sigma of the image, px")
     p.add_argument("--pixel-noise", type=f, help="domain randomisation: image noise std")
     p.add_argument("--supersample", type=i, help="writer sub-pixels per pixel side (default 2)")
+    p.add_argument("--points", type=i, help="trajectory points k (default 0 = the paper's k for the digit)")
+    p.add_argument("--init", choices=("uniform", "labels"),
+                   help="swarm start: the paper's uniform, or near a GRU cloned to the labels (default uniform)")
     p.set_defaults(func=cmd_fit)
 
     e = sub.add_parser("export", help="export trained runs to ONNX models for the runtime")
@@ -126,7 +129,8 @@ def build_config(args: argparse.Namespace, digit: int):
         cfg = quick(cfg)
     direct = {"particles": args.particles, "generations": args.generations, "phi": args.phi, "seed": args.seed,
               "draws": args.draws, "bound": args.bound, "bound_fc": args.bound_fc, "reevaluate": args.reevaluate,
-              "threads": args.threads, "checkpoint_every": args.checkpoint_every, "supersample": args.supersample}
+              "threads": args.threads, "checkpoint_every": args.checkpoint_every, "supersample": args.supersample,
+              "points": args.points, "init": args.init}
     cfg = replace(cfg, **{k: v for k, v in direct.items() if v is not None})
     fit_kw = {"name": args.fitness, "label_combine": args.label_combine, "shape_target": args.shape_target,
               "alpha": args.alpha, "beta": args.beta, "gamma": args.gamma, "lam": args.lam, "eta": args.eta}
