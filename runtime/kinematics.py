@@ -178,8 +178,6 @@ def paper_to_joints(g: ArmGeometry, box: WritingBox, x, y, z) -> np.ndarray:
 
 
 _DEG = 180.0 / math.pi
-# ndarray.min / .max without their Python-level wrapper (the same reduction, NaN propagating)
-_amin, _amax = np.minimum.reduce, np.maximum.reduce
 
 
 _LINE_CONSTS: dict[tuple[int, int], tuple] = {}
@@ -204,8 +202,12 @@ def _line_consts(g: ArmGeometry, box: WritingBox) -> tuple:
     else:
         c_ok = (math.inf, -math.inf)  # no angle fits: always the exact check (which raises)
     cx, cy = box.center_mm
-    consts = (box.mm_per_unit, cx, cy, l1, l2, 1.0 / (2.0 * l1 * l2), (l1 * l1 + l2 * l2) / (2.0 * l1 * l2), sign,
-              *c_ok)
+    k2, k0 = 1.0 / (2.0 * l1 * l2), (l1 * l1 + l2 * l2) / (2.0 * l1 * l2)
+    # [2, 1] columns that broadcast over r^2: row 0 -> (r^2 + l1^2 - l2^2) / (2 l1) (then / r), row 1 -> c2
+    cos_mul = np.array([[1.0 / (2.0 * l1)], [k2]])
+    cos_add = np.array([[(l1 * l1 - l2 * l2) / (2.0 * l1)], [-k0]])
+    deg_mul = np.array([[_DEG], [sign * _DEG]])
+    consts = (box.mm_per_unit, cx, cy, l1, l2, k2, k0, sign, *c_ok, cos_mul, cos_add, deg_mul)
     if len(_LINE_CONSTS) > 64:  # a long-lived process meeting many geometries: keep the cache small
         _LINE_CONSTS.clear()
     _LINE_CONSTS[key] = (g, box, consts)
@@ -213,7 +215,7 @@ def _line_consts(g: ArmGeometry, box: WritingBox) -> tuple:
 
 
 def line_to_joints(g: ArmGeometry, box: WritingBox, p0: tuple[float, float], p1: tuple[float, float],
-                   f: np.ndarray, pen_deg_: float) -> np.ndarray:
+                   f: np.ndarray, pen_deg_: float, out: np.ndarray | None = None) -> np.ndarray:
     """Checked joint degrees [n, 3] of the points p0 + f * (p1 - p0), f in [0, 1] (paper units), pen fixed.
 
     The same closed form as `inverse` + `check_limits`, fused for one straight segment, because the
@@ -222,8 +224,11 @@ def line_to_joints(g: ArmGeometry, box: WritingBox, p0: tuple[float, float], p1:
     the squared distance to the shoulder is a convex quadratic, so its extremes are an endpoint or the
     foot of the perpendicular, and the elbow angle is monotone in that distance. The shoulder angle
     has no such structure and is checked on every waypoint.
+
+    `out`, if given, is a [3, n] float64 array (rows shoulder, elbow, pen) the result is written into;
+    the return value is then its transpose (the planner packs several motions into one buffer).
     """
-    s, cx, cy, l1, l2, k2, k0, sign, c_ok_lo, c_ok_hi = _line_consts(g, box)
+    s, cx, cy, l1, l2, k2, k0, sign, c_ok_lo, c_ok_hi, cos_mul, cos_add, deg_mul = _line_consts(g, box)
     half = PAPER_SIZE / 2
     ax, ay = cx + (p0[0] - half) * s, cy - (p0[1] - half) * s
     dx, dy = (p1[0] - p0[0]) * s, -(p1[1] - p0[1]) * s
@@ -242,42 +247,37 @@ def line_to_joints(g: ArmGeometry, box: WritingBox, p0: tuple[float, float], p1:
     if not g.pen.min_deg <= pen_deg_ <= g.pen.max_deg:
         raise JointLimitError(f"pen would need {pen_deg_:.2f} deg (limits {g.pen.min_deg:g}..{g.pen.max_deg:g})")
     # Law of cosines on r = |P|: q2 = +-acos(c2), q1 = atan2(P) -+ acos((r^2 + l1^2 - l2^2) / (2 l1 r)).
-    # P as one complex array: one multiply-add gives both coordinates, abs() gives r.
+    # P as one complex array: one multiply-add gives both coordinates, abs() gives r. Both cosines are
+    # affine in r^2 (the shoulder's then divided by r), so they are formed as the two rows of one
+    # [2, n] block by broadcasting, and one arccos / one degree scaling serves both rows.
     P = f * np.complex128(complex(dx, dy))  # a numpy scalar: a Python complex takes a slower path
     P += np.complex128(complex(ax, ay))
     r = np.abs(P)
-    out = np.empty((3, len(f)))
-    r2 = r * r
-    c2 = np.multiply(r2, k2, out=out[1])
-    c2 -= k0
-    near = c_lo < -1.0 + 1e-9 or c_hi > 1.0 - 1e-9
-    if near:
-        np.clip(c2, -1.0, 1.0, out=c2)
-    np.arccos(c2, out=c2)
-    r2 += l1 * l1 - l2 * l2
-    r2 /= r
-    r2 *= 1.0 / (2.0 * l1)
-    if near:
-        np.clip(r2, -1.0, 1.0, out=r2)
-    beta = np.arccos(r2, out=r2)
-    q1 = np.arctan2(P.imag, P.real, out=out[0])
+    if out is None:
+        out = np.empty((3, len(f)))
+    cosines = out[:2]  # row 0: cos(beta), row 1: c2 = cos(q2)
+    np.multiply(np.multiply(r, r), cos_mul, out=cosines)
+    cosines += cos_add
+    q1 = out[0]
+    q1 /= r
+    if c_lo < -1.0 + 1e-9 or c_hi > 1.0 - 1e-9:  # at the edge of the reach: rounding may leave [-1, 1]
+        np.clip(cosines, -1.0, 1.0, out=cosines)
+    np.arccos(cosines, out=cosines)
     if sign > 0:
-        q1 -= beta
+        np.subtract(np.arctan2(P.imag, P.real), q1, out=q1)
     else:
-        q1 += beta
-        out[1] *= -1.0
-    out[:2] *= _DEG
+        q1 += np.arctan2(P.imag, P.real)
+    cosines *= deg_mul  # radians -> degrees, and the elbow's sign of the branch
     out[2] = pen_deg_
-    sh = out[0]
-    lo, hi = _amin(sh), _amax(sh)
+    lo, hi = q1[q1.argmin()], q1[q1.argmax()]  # argmin/argmax: far cheaper than min/max here; NaN comes first
     s_lo = g.shoulder.min_deg
     if lo < s_lo or hi >= s_lo + 360.0:  # wrap into [min, min + 360) as `inverse` does
-        sh -= s_lo
-        sh %= 360.0
-        sh += s_lo
-        lo, hi = _amin(sh), _amax(sh)
+        q1 -= s_lo
+        q1 %= 360.0
+        q1 += s_lo
+        lo, hi = q1[q1.argmin()], q1[q1.argmax()]
     if not (lo >= g.shoulder.min_deg and hi <= g.shoulder.max_deg):  # also catches NaN
-        check_limits(g, sh, out[1], out[2])
+        check_limits(g, q1, out[1], out[2])
         raise JointLimitError("shoulder angle is not finite")
     return out.T
 

@@ -25,7 +25,7 @@ PEN_SPEED_DEG_S = 300.0  # what we allow the pen-lift servo (SG90: ~600 deg/s un
 PEN_UP_Z = Z_MAX
 
 
-@dataclass
+@dataclass(slots=True)
 class Motion:
     """What the executor streams for one move; every row is already IK'd and inside the limits."""
 
@@ -89,8 +89,8 @@ def trapezoid(length: float, v_max: float, a_max: float, period: float = STREAM_
     k = 0.5 * a_max / length
     np.multiply(t2[:i1], k, out=s[:i1])
     if i2 > i1:
-        np.multiply(t[i1:i2], v_top / length, out=s[i1:i2])
-        s[i1:i2] += (0.5 * a_max * t_acc * t_acc - v_top * t_acc) / length
+        cruise = np.multiply(t[i1:i2], v_top / length, out=s[i1:i2])
+        cruise += (0.5 * a_max * t_acc * t_acc - v_top * t_acc) / length
     if n - 1 > i2:
         d = np.subtract(t_tot, t[i2:n - 1], out=s[i2:n - 1])
         d *= d
@@ -116,14 +116,19 @@ class Planner:
         return Motion(kind, idx, joints, np.rint(ticks, out=ticks).astype(np.int64), len(joints) * self.period, end,
                       paper)
 
-    def pen_move(self, at_joints: np.ndarray, at_paper: np.ndarray, z: float, idx: int) -> Motion:
-        """Change the pen height in place: a short ramp of the pen servo only. The shoulder and elbow
-        keep their (already checked) angles, and a ramp between two in-limit pen angles stays in limits,
-        so only the target needs checking."""
+    def _pen_target(self, z: float) -> float:
+        """Pen servo angle for height z (clipped to 0..Z_MAX), refused if outside the pen's limits."""
         g = self.geom.pen
         target = g.min_deg + min(max(z, 0.0), Z_MAX) / Z_MAX * (g.max_deg - g.min_deg)
         if not g.min_deg <= target <= g.max_deg:
             raise K.JointLimitError(f"pen would need {target:.2f} deg (limits {g.min_deg:g}..{g.max_deg:g})")
+        return target
+
+    def pen_move(self, at_joints: np.ndarray, at_paper: np.ndarray, z: float, idx: int) -> Motion:
+        """Change the pen height in place: a short ramp of the pen servo only. The shoulder and elbow
+        keep their (already checked) angles, and a ramp between two in-limit pen angles stays in limits,
+        so only the target needs checking."""
+        target = self._pen_target(z)
         start = float(at_joints[2])
         n = max(1, math.ceil(abs(target - start) / (PEN_SPEED_DEG_S * self.period)))
         j0, j1 = float(at_joints[0]), float(at_joints[1])
@@ -134,12 +139,7 @@ class Planner:
                           np.array(((round(c + j0 * kt), round(c + j1 * kt), round(c + target * kt)),), np.int64),
                           self.period, end, lambda: end[None, :].copy())
         joints = np.empty((n, 3))
-        joints[:, 0] = j0
-        joints[:, 1] = j1
-        t, _ = _grid(1.0, n)
-        np.multiply(t[:n], (target - start) / n, out=joints[:, 2])
-        joints[:, 2] += start
-        joints[-1, 2] = target
+        _pen_ramp(joints.T, j0, j1, start, target)
         return self._motion("pen", idx, lambda: np.tile(end, (n, 1)), joints, end)
 
     def joint_move(self, from_joints: np.ndarray, target: np.ndarray, idx: int, kind: str = "joint") -> Motion:
@@ -190,8 +190,49 @@ class Planner:
                 current_joints = moves[-1].joints_deg[-1]
             moves.append(self.place(current_joints, point, idx))
             return moves
-        pen = self.pen_move(current_joints, prev_point, float(point[2]), idx)
-        return [pen, self.segment(prev_point, point, idx)]
+        return self._pen_and_segment(prev_point, point, idx, current_joints)
+
+    def _pen_and_segment(self, p0, p1, idx: int, at_joints: np.ndarray) -> list[Motion]:
+        """[pen_move(at_joints, p0, p1.z), segment(p0, p1)] with the same values, checks and errors, planned
+        into one [3, pen + segment] buffer so the tick conversion (and the ends) are one numpy call each
+        rather than one per motion: at ~30 waypoints numpy's per-call cost is most of a step's overhead."""
+        x0, y0, x1, y1, z = float(p0[0]), float(p0[1]), float(p1[0]), float(p1[1]), float(p1[2])
+        target = self._pen_target(z)  # the pen move's target is also the segment's pen angle
+        start = float(at_joints[2])
+        period = self.period
+        n_pen = max(1, math.ceil(abs(target - start) / (PEN_SPEED_DEG_S * period)))
+        f = trapezoid(math.hypot(x1 - x0, y1 - y0) * self.box.mm_per_unit, self.speed, self.accel, period)
+        buf = np.empty((3, n_pen + len(f)))  # rows shoulder, elbow, pen; columns pen move then segment
+        j0, j1 = float(at_joints[0]), float(at_joints[1])
+        if n_pen == 1:
+            buf[:, 0] = (j0, j1, target)
+        else:
+            _pen_ramp(buf[:, :n_pen], j0, j1, start, target)
+        K.line_to_joints(self.geom, self.box, (x0, y0), (x1, y1), f, target, out=buf[:, n_pen:])
+        ticks = buf * K.TICKS_PER_DEG  # the same two roundings as deg_to_ticks, then to the nearest tick
+        ticks += K.TICK_CENTER
+        ticks = np.rint(ticks, out=ticks).astype(np.int64).T
+        joints = buf.T
+        ends = np.array((x0, y0, z, x1, y1, z))
+        pen_end, seg_end = ends[:3], ends[3:]
+
+        def seg_paper() -> np.ndarray:
+            return np.column_stack([x0 + f * (x1 - x0), y0 + f * (y1 - y0), np.full(len(f), z)])
+
+        return [Motion("pen", idx, joints[:n_pen], ticks[:n_pen], n_pen * period, pen_end,
+                       (lambda: pen_end[None, :].copy()) if n_pen == 1 else (lambda: np.tile(pen_end, (n_pen, 1)))),
+                Motion("segment", idx, joints[n_pen:], ticks[n_pen:], len(f) * period, seg_end, seg_paper)]
+
+
+def _pen_ramp(cols: np.ndarray, j0: float, j1: float, start: float, target: float) -> None:
+    """Fill a [3, n] block with n pen setpoints from `start` to `target` (shoulder and elbow held)."""
+    n = cols.shape[1]
+    cols[0] = j0
+    cols[1] = j1
+    t, _ = _grid(1.0, n)
+    np.multiply(t[:n], (target - start) / n, out=cols[2])
+    cols[2] += start
+    cols[2, -1] = target
 
 
 def clip_to_box(q) -> tuple[float, float, float]:
