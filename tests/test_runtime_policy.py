@@ -76,7 +76,8 @@ def test_missing_model_names_the_digit_and_file(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("over, msg", [
     ({"format_version": "2"}, "format_version '2'"),
-    ({"k": "9"}, "needs k=7"),
+    ({"k": "1"}, "k must be 2..32 trajectory points, got 1"),
+    ({"k": "x"}, "must be integers"),
     ({"digit": "5"}, "file is for digit 3 but the model says digit 5"),
     ({"h0_mean": json.dumps([0.0] * 5)}, "'h0_mean' must be 28"),
     ({"point_std": None}, "no 'point_std'"),

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.fitness import FitnessConfig, fitness, similarities
+from trainer.fitness import FitnessConfig, combine_draws, fitness, similarities
 from trainer.writer import render_trajectory
 
 LABEL = np.array([[8, 5, 4.5], [8, 12, 1.0], [14, 12, 1.0], [19, 16, 1.0], [14, 23, 1.0]], np.float32)
@@ -63,4 +63,33 @@ def test_terms_signs_and_combination():
                                 dict(shape_target="best"), dict(eta=0.0), dict(lam=1.5)])
 def test_bad_config_is_refused(kw):
     with pytest.raises(ValueError):
+        FitnessConfig(**kw)
+
+
+def test_nearest_shape_target_rewards_resembling_any_training_image():
+    img = torch.from_numpy(render_trajectory(LABEL)).reshape(1, -1)
+    other = torch.from_numpy(render_trajectory(LABEL + np.array([6.0, 0, 0], np.float32))).reshape(1, -1)
+    blank_far = torch.zeros(1, 784)
+    blank_far[0, 0] = 1.0  # one ink pixel far from the stroke: cosine ~0
+    targets = torch.cat([other, img, blank_far])  # the written image is one of the "training images"
+    traj, labels = torch.from_numpy(LABEL)[None], torch.from_numpy(np.stack([LABEL] * 5))
+    top1 = similarities(img, targets, traj, labels, FitnessConfig(shape_target="nearest", shape_topk=1)).shape
+    top2 = similarities(img, targets, traj, labels, FitnessConfig(shape_target="nearest", shape_topk=2)).shape
+    direct = similarities(img, other, traj, labels, FitnessConfig()).shape
+    assert float(top1[0]) == pytest.approx(1.0, abs=1e-5)
+    assert float(top2[0]) == pytest.approx((1.0 + float(direct[0])) / 2, abs=1e-5)
+    assert float(direct[0]) < 0.9  # the shifted copy really is a worse match
+
+
+def test_worst_half_draw_combination_scores_the_unlucky_draws():
+    f = torch.tensor([[1.0, 4.0, 2.0, 3.0], [2.5, 2.5, 2.5, 2.5]])
+    assert combine_draws(f, FitnessConfig()).tolist() == [2.5, 2.5]
+    assert combine_draws(f, FitnessConfig(draw_combine="worst_half")).tolist() == [3.5, 2.5]
+    assert combine_draws(f[:, :1], FitnessConfig(draw_combine="worst_half")).tolist() == [1.0, 2.5]
+
+
+@pytest.mark.parametrize("kw, msg", [({"shape_target": "nope"}, "shape_target"), ({"shape_topk": 0}, "shape_topk"),
+                                     ({"draw_combine": "median"}, "draw_combine")])
+def test_new_options_are_validated(kw, msg):
+    with pytest.raises(ValueError, match=msg):
         FitnessConfig(**kw)
