@@ -180,10 +180,11 @@ def paper_to_joints(g: ArmGeometry, box: WritingBox, x, y, z) -> np.ndarray:
 _DEG = 180.0 / math.pi
 
 
+_HALF = PAPER_SIZE / 2
 _LINE_CONSTS: dict[tuple[int, int], tuple] = {}
 
 
-def _line_consts(g: ArmGeometry, box: WritingBox) -> tuple:
+def line_consts(g: ArmGeometry, box: WritingBox) -> tuple:
     """What `line_to_joints` derives from the geometry and the box alone, worked out once per pair.
 
     Includes an interval of the elbow's cosine c2 well inside the elbow limits (1e-9 from its edges, far
@@ -207,7 +208,8 @@ def _line_consts(g: ArmGeometry, box: WritingBox) -> tuple:
     cos_mul = np.array([[1.0 / (2.0 * l1)], [k2]])
     cos_add = np.array([[(l1 * l1 - l2 * l2) / (2.0 * l1)], [-k0]])
     deg_mul = np.array([[_DEG], [sign * _DEG]])
-    consts = (box.mm_per_unit, cx, cy, l1, l2, k2, k0, sign, *c_ok, cos_mul, cos_add, deg_mul)
+    consts = (box.mm_per_unit, cx, cy, l1, l2, k2, k0, sign, *c_ok, cos_mul, cos_add, deg_mul, g.pen.min_deg,
+              g.pen.max_deg, g.shoulder.min_deg, g.shoulder.max_deg)
     if len(_LINE_CONSTS) > 64:  # a long-lived process meeting many geometries: keep the cache small
         _LINE_CONSTS.clear()
     _LINE_CONSTS[key] = (g, box, consts)
@@ -228,14 +230,29 @@ def line_to_joints(g: ArmGeometry, box: WritingBox, p0: tuple[float, float], p1:
     `out`, if given, is a [3, n] float64 array (rows shoulder, elbow, pen) the result is written into;
     the return value is then its transpose (the planner packs several motions into one buffer).
     """
-    s, cx, cy, l1, l2, k2, k0, sign, c_ok_lo, c_ok_hi, cos_mul, cos_add, deg_mul = _line_consts(g, box)
-    half = PAPER_SIZE / 2
-    ax, ay = cx + (p0[0] - half) * s, cy - (p0[1] - half) * s
-    dx, dy = (p1[0] - p0[0]) * s, -(p1[1] - p0[1]) * s
+    if out is None:
+        out = np.empty((3, len(f)))
+    return line_joints_into(line_consts(g, box), g, float(p0[0]), float(p0[1]), float(p1[0]), float(p1[1]), f,
+                            pen_deg_, out)
+
+
+def line_joints_into(c: tuple, g: ArmGeometry, x0: float, y0: float, x1: float, y1: float, f: np.ndarray,
+                     pen_deg_: float, out: np.ndarray) -> np.ndarray:
+    """`line_to_joints` with its constants (`line_consts(g, box)`) passed in: what the planner calls once a step.
+    Writes rows 0..2 of `out` [3, n] and returns out.T."""
+    s, cx, cy, l1, l2, k2, k0, sign, c_ok_lo, c_ok_hi, cos_mul, cos_add, deg_mul, pen_lo, pen_hi, s_lo, s_hi = c
+    ax, ay = cx + (x0 - _HALF) * s, cy - (y0 - _HALF) * s
+    dx, dy = (x1 - x0) * s, -(y1 - y0) * s
     dd = dx * dx + dy * dy
-    fs = min(max(-(ax * dx + ay * dy) / dd, 0.0), 1.0) if dd > 0 else 0.0
-    r2s = [(ax + u * dx) ** 2 + (ay + u * dy) ** 2 for u in (0.0, 1.0, fs)]
-    c_lo, c_hi = min(r2s) * k2 - k0, max(r2s) * k2 - k0
+    if dd > 0:
+        fs = -(ax * dx + ay * dy) / dd
+        fs = 0.0 if fs < 0.0 else 1.0 if fs > 1.0 else fs  # min(max(fs, 0), 1), NaN kept
+    else:
+        fs = 0.0
+    # squared distance at u = 0, 1, fs (written out: a comprehension costs a function call)
+    bx, by, fx, fy = ax + dx, ay + dy, ax + fs * dx, ay + fs * dy
+    ra, rb, rf = ax * ax + ay * ay, bx * bx + by * by, fx * fx + fy * fy
+    c_lo, c_hi = min(ra, rb, rf) * k2 - k0, max(ra, rb, rf) * k2 - k0
     if c_lo < -1.0 - _REACH_TOL_MM or c_hi > 1.0 + _REACH_TOL_MM:
         u = np.array([0.0, 1.0, fs])
         inverse(g, ax + u * dx, ay + u * dy)  # raises UnreachableError naming the point
@@ -244,8 +261,8 @@ def line_to_joints(g: ArmGeometry, box: WritingBox, p0: tuple[float, float], p1:
             e = sign * math.degrees(math.acos(min(max(c, -1.0), 1.0)))
             if not g.elbow.min_deg <= e <= g.elbow.max_deg:
                 raise JointLimitError(f"elbow would need {e:.2f} deg (limits {g.elbow.min_deg:g}..{g.elbow.max_deg:g})")
-    if not g.pen.min_deg <= pen_deg_ <= g.pen.max_deg:
-        raise JointLimitError(f"pen would need {pen_deg_:.2f} deg (limits {g.pen.min_deg:g}..{g.pen.max_deg:g})")
+    if not pen_lo <= pen_deg_ <= pen_hi:
+        raise JointLimitError(f"pen would need {pen_deg_:.2f} deg (limits {pen_lo:g}..{pen_hi:g})")
     # Law of cosines on r = |P|: q2 = +-acos(c2), q1 = atan2(P) -+ acos((r^2 + l1^2 - l2^2) / (2 l1 r)).
     # P as one complex array: one multiply-add gives both coordinates, abs() gives r. Both cosines are
     # affine in r^2 (the shoulder's then divided by r), so they are formed as the two rows of one
@@ -253,8 +270,6 @@ def line_to_joints(g: ArmGeometry, box: WritingBox, p0: tuple[float, float], p1:
     P = f * np.complex128(complex(dx, dy))  # a numpy scalar: a Python complex takes a slower path
     P += np.complex128(complex(ax, ay))
     r = np.abs(P)
-    if out is None:
-        out = np.empty((3, len(f)))
     cosines = out[:2]  # row 0: cos(beta), row 1: c2 = cos(q2)
     np.multiply(np.multiply(r, r), cos_mul, out=cosines)
     cosines += cos_add
@@ -270,13 +285,12 @@ def line_to_joints(g: ArmGeometry, box: WritingBox, p0: tuple[float, float], p1:
     cosines *= deg_mul  # radians -> degrees, and the elbow's sign of the branch
     out[2] = pen_deg_
     lo, hi = q1[q1.argmin()], q1[q1.argmax()]  # argmin/argmax: far cheaper than min/max here; NaN comes first
-    s_lo = g.shoulder.min_deg
     if lo < s_lo or hi >= s_lo + 360.0:  # wrap into [min, min + 360) as `inverse` does
         q1 -= s_lo
         q1 %= 360.0
         q1 += s_lo
         lo, hi = q1[q1.argmin()], q1[q1.argmax()]
-    if not (lo >= g.shoulder.min_deg and hi <= g.shoulder.max_deg):  # also catches NaN
+    if not (lo >= s_lo and hi <= s_hi):  # also catches NaN
         check_limits(g, q1, out[1], out[2])
         raise JointLimitError("shoulder angle is not finite")
     return out.T

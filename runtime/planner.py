@@ -108,6 +108,19 @@ class Planner:
         self.geom, self.box = geom, box
         self.speed, self.accel, self.period = speed_mm_s, accel_mm_s2, period_s
 
+    def __setattr__(self, name: str, value) -> None:
+        # the per-step constants below derive from every public attribute: any change re-derives them
+        object.__setattr__(self, name, value)
+        object.__setattr__(self, "_step_consts", None)
+
+    def _derive_step_consts(self) -> tuple:
+        """What every step needs from geometry, box and speeds, gathered once (attribute chains cost per step)."""
+        g = self.geom.pen
+        c = (g.min_deg, g.max_deg, g.max_deg - g.min_deg, PEN_SPEED_DEG_S * self.period, self.box.mm_per_unit,
+             self.speed, self.accel, self.period, K.line_consts(self.geom, self.box), self.geom)
+        object.__setattr__(self, "_step_consts", c)
+        return c
+
     def _motion(self, kind: str, idx: int, paper, joints: np.ndarray, end: np.ndarray | None = None) -> Motion:
         ticks = joints * K.TICKS_PER_DEG
         ticks += K.TICK_CENTER
@@ -190,25 +203,30 @@ class Planner:
                 current_joints = moves[-1].joints_deg[-1]
             moves.append(self.place(current_joints, point, idx))
             return moves
-        return self._pen_and_segment(prev_point, point, idx, current_joints)
-
-    def _pen_and_segment(self, p0, p1, idx: int, at_joints: np.ndarray) -> list[Motion]:
-        """[pen_move(at_joints, p0, p1.z), segment(p0, p1)] with the same values, checks and errors, planned
-        into one [3, pen + segment] buffer so the tick conversion (and the ends) are one numpy call each
-        rather than one per motion: at ~30 waypoints numpy's per-call cost is most of a step's overhead."""
-        x0, y0, x1, y1, z = float(p0[0]), float(p0[1]), float(p1[0]), float(p1[1]), float(p1[2])
-        target = self._pen_target(z)  # the pen move's target is also the segment's pen angle
-        start = float(at_joints[2])
-        period = self.period
-        n_pen = max(1, math.ceil(abs(target - start) / (PEN_SPEED_DEG_S * period)))
-        f = trapezoid(math.hypot(x1 - x0, y1 - y0) * self.box.mm_per_unit, self.speed, self.accel, period)
-        buf = np.empty((3, n_pen + len(f)))  # rows shoulder, elbow, pen; columns pen move then segment
-        j0, j1 = float(at_joints[0]), float(at_joints[1])
+        # pen_move(current_joints, prev_point, z) then segment(prev_point, point), fused: the same values, checks
+        # and errors, planned into one [3, pen + segment] buffer so the tick conversion (and the ends) are one
+        # numpy call each rather than one per motion. At ~30 waypoints numpy's per-call cost, and on a busy
+        # machine the cache misses of every Python line, are most of a step's overhead (tools/bench_runtime.py).
+        pen_lo, pen_hi, pen_span, pen_step, mm, speed, accel, period, line, geom = (self._step_consts
+                                                                                    or self._derive_step_consts())
+        x0, y0, x1, y1 = float(prev_point[0]), float(prev_point[1]), float(point[0]), float(point[1])
+        z = float(point[2])
+        target = pen_lo + min(max(z, 0.0), Z_MAX) / Z_MAX * pen_span  # = _pen_target(z): also the segment's pen
+        if not pen_lo <= target <= pen_hi:
+            raise K.JointLimitError(f"pen would need {target:.2f} deg (limits {pen_lo:g}..{pen_hi:g})")
+        start = float(current_joints[2])
+        n_pen = max(1, math.ceil(abs(target - start) / pen_step))
+        f = trapezoid(math.hypot(x1 - x0, y1 - y0) * mm, speed, accel, period)
+        n = len(f)
+        buf = np.empty((3, n_pen + n))  # rows shoulder, elbow, pen; columns pen move then segment
         if n_pen == 1:
-            buf[:, 0] = (j0, j1, target)
-        else:
-            _pen_ramp(buf[:, :n_pen], j0, j1, start, target)
-        K.line_to_joints(self.geom, self.box, (x0, y0), (x1, y1), f, target, out=buf[:, n_pen:])
+            buf[:, 0] = (float(current_joints[0]), float(current_joints[1]), target)
+        else:  # the ramp of _pen_ramp from Python floats (the same products and sums): one numpy call, not five
+            q = (target - start) / n_pen
+            ramp = [j * q + start for j in range(1, n_pen)]
+            ramp.append(target)
+            buf[:, :n_pen] = ([float(current_joints[0])] * n_pen, [float(current_joints[1])] * n_pen, ramp)
+        K.line_joints_into(line, geom, x0, y0, x1, y1, f, target, buf[:, n_pen:])
         ticks = buf * K.TICKS_PER_DEG  # the same two roundings as deg_to_ticks, then to the nearest tick
         ticks += K.TICK_CENTER
         ticks = np.rint(ticks, out=ticks).astype(np.int64).T
@@ -217,11 +235,11 @@ class Planner:
         pen_end, seg_end = ends[:3], ends[3:]
 
         def seg_paper() -> np.ndarray:
-            return np.column_stack([x0 + f * (x1 - x0), y0 + f * (y1 - y0), np.full(len(f), z)])
+            return np.column_stack([x0 + f * (x1 - x0), y0 + f * (y1 - y0), np.full(n, z)])
 
         return [Motion("pen", idx, joints[:n_pen], ticks[:n_pen], n_pen * period, pen_end,
                        (lambda: pen_end[None, :].copy()) if n_pen == 1 else (lambda: np.tile(pen_end, (n_pen, 1)))),
-                Motion("segment", idx, joints[n_pen:], ticks[n_pen:], len(f) * period, seg_end, seg_paper)]
+                Motion("segment", idx, joints[n_pen:], ticks[n_pen:], n * period, seg_end, seg_paper)]
 
 
 def _pen_ramp(cols: np.ndarray, j0: float, j1: float, start: float, target: float) -> None:
@@ -238,4 +256,7 @@ def _pen_ramp(cols: np.ndarray, j0: float, j1: float, start: float, target: floa
 def clip_to_box(q) -> tuple[float, float, float]:
     """Keep a sampled point inside the paper box (x, y in 0..28, z in 0..5)."""
     x, y, z = q
-    return (min(max(float(x), 0.0), 28.0), min(max(float(y), 0.0), 28.0), min(max(float(z), 0.0), Z_MAX))
+    x, y, z = float(x), float(y), float(z)
+    if 0.0 <= x <= 28.0 and 0.0 <= y <= 28.0 and 0.0 <= z <= Z_MAX:  # the usual case (NaN fails and is passed on below)
+        return x, y, z
+    return min(max(x, 0.0), 28.0), min(max(y, 0.0), 28.0), min(max(z, 0.0), Z_MAX)

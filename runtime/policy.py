@@ -146,10 +146,15 @@ class Policy:
 
     def sample_point(self, mean: np.ndarray, rng: np.random.Generator) -> tuple[float, float, float]:
         """Q = T * clip(N(mean, point_std), 0, 1) in paper units (x, y in 0..28, z in 0..5)."""
-        n = rng.standard_normal(3).tolist()  # three scalars: Python floats beat numpy's per-call overhead
-        m, ps, T = mean.tolist(), self._ps_list, self._T_list
-        return (T[0] * min(max(m[0] + ps[0] * n[0], 0.0), 1.0), T[1] * min(max(m[1] + ps[1] * n[1], 0.0), 1.0),
-                T[2] * min(max(m[2] + ps[2] * n[2], 0.0), 1.0))
+        n0, n1, n2 = rng.standard_normal(3).tolist()  # three scalars: Python floats beat numpy's per-call overhead
+        m0, m1, m2 = mean.tolist()
+        (p0, p1, p2), (t0, t1, t2) = self._ps_list, self._T_list
+        # clip to [0, 1] written out (as min(max(v, 0), 1) does it: NaN and -0.0 pass through unchanged)
+        x, y, z = m0 + p0 * n0, m1 + p1 * n1, m2 + p2 * n2
+        x = 0.0 if x < 0.0 else 1.0 if x > 1.0 else x
+        y = 0.0 if y < 0.0 else 1.0 if y > 1.0 else y
+        z = 0.0 if z < 0.0 else 1.0 if z > 1.0 else z
+        return t0 * x, t1 * y, t2 * z
 
 
 def load_policy(models_dir: str | Path, digit: int) -> Policy:
