@@ -70,13 +70,23 @@ def trapezoid(length: float, v_max: float, a_max: float, period: float = STREAM_
     arm is never asked to move faster than planned: a profile is stretched to whole periods, not
     squeezed into them.
     """
+    return _trapezoid(length, _profile_consts(v_max, a_max, period))
+
+
+def _profile_consts(v_max: float, a_max: float, period: float) -> tuple:
+    """What `_trapezoid` derives from the speed, acceleration and period alone (a planner keeps it)."""
+    return v_max, a_max, period, v_max * v_max / a_max, v_max / a_max, 0.5 * a_max
+
+
+def _trapezoid(length: float, c: tuple) -> np.ndarray:
+    v_max, a_max, period, d_acc, t_acc_full, half_a = c
     if length <= 1e-9:  # nothing to move (and 1 / length would overflow)
         return np.ones(1)
-    if length >= v_max * v_max / a_max:
-        t_acc = v_max / a_max
-        t_tot = 2 * t_acc + (length - v_max * v_max / a_max) / v_max
+    if length >= d_acc:  # reaches v_max: accelerate, cruise, decelerate
+        t_acc = t_acc_full
+        t_tot = 2 * t_acc + (length - d_acc) / v_max
         v_top = v_max
-    else:
+    else:  # a triangle: decelerate as soon as half the length is covered
         t_acc = math.sqrt(length / a_max)
         t_tot = 2 * t_acc
         v_top = a_max * t_acc
@@ -86,11 +96,11 @@ def trapezoid(length: float, v_max: float, a_max: float, period: float = STREAM_
     i1 = min(n - 1, int(t_acc / period + 1e-12))
     i2 = max(i1, min(n - 1, int((t_tot - t_acc) / period + 1e-12)))
     s = np.empty(n)
-    k = 0.5 * a_max / length
+    k = half_a / length
     np.multiply(t2[:i1], k, out=s[:i1])
     if i2 > i1:
         cruise = np.multiply(t[i1:i2], v_top / length, out=s[i1:i2])
-        cruise += (0.5 * a_max * t_acc * t_acc - v_top * t_acc) / length
+        cruise += (half_a * t_acc * t_acc - v_top * t_acc) / length
     if n - 1 > i2:
         d = np.subtract(t_tot, t[i2:n - 1], out=s[i2:n - 1])
         d *= d
@@ -117,7 +127,8 @@ class Planner:
         """What every step needs from geometry, box and speeds, gathered once (attribute chains cost per step)."""
         g = self.geom.pen
         c = (g.min_deg, g.max_deg, g.max_deg - g.min_deg, PEN_SPEED_DEG_S * self.period, self.box.mm_per_unit,
-             self.speed, self.accel, self.period, K.line_consts(self.geom, self.box), self.geom)
+             _profile_consts(self.speed, self.accel, self.period), self.period, K.line_consts(self.geom, self.box),
+             self.geom)
         object.__setattr__(self, "_step_consts", c)
         return c
 
@@ -207,8 +218,8 @@ class Planner:
         # and errors, planned into one [3, pen + segment] buffer so the tick conversion (and the ends) are one
         # numpy call each rather than one per motion. At ~30 waypoints numpy's per-call cost, and on a busy
         # machine the cache misses of every Python line, are most of a step's overhead (tools/bench_runtime.py).
-        pen_lo, pen_hi, pen_span, pen_step, mm, speed, accel, period, line, geom = (self._step_consts
-                                                                                    or self._derive_step_consts())
+        pen_lo, pen_hi, pen_span, pen_step, mm, profile, period, line, geom = (self._step_consts
+                                                                               or self._derive_step_consts())
         x0, y0, x1, y1 = float(prev_point[0]), float(prev_point[1]), float(point[0]), float(point[1])
         z = float(point[2])
         target = pen_lo + min(max(z, 0.0), Z_MAX) / Z_MAX * pen_span  # = _pen_target(z): also the segment's pen
@@ -216,30 +227,44 @@ class Planner:
             raise K.JointLimitError(f"pen would need {target:.2f} deg (limits {pen_lo:g}..{pen_hi:g})")
         start = float(current_joints[2])
         n_pen = max(1, math.ceil(abs(target - start) / pen_step))
-        f = trapezoid(math.hypot(x1 - x0, y1 - y0) * mm, speed, accel, period)
+        f = _trapezoid(math.hypot(x1 - x0, y1 - y0) * mm, profile)
         n = len(f)
-        buf = np.empty((3, n_pen + n))  # rows shoulder, elbow, pen; columns pen move then segment
+        j0, j1 = float(current_joints[0]), float(current_joints[1])
+        # rows x | shoulder, y | elbow, z | pen; columns: the pen move's and the segment's end points (paper),
+        # the pen move's setpoints, the segment's setpoints. Everything scalar goes in with one assignment.
+        e = 2 + n_pen
+        buf = np.empty((3, e + n))
+        # element by element: numpy's conversion of a nested sequence costs more than these nine stores
+        buf[0, 0] = x0
+        buf[1, 0] = y0
+        buf[2, 0] = z
+        buf[0, 1] = x1
+        buf[1, 1] = y1
+        buf[2, 1] = z
         if n_pen == 1:
-            buf[:, 0] = (float(current_joints[0]), float(current_joints[1]), target)
-        else:  # the ramp of _pen_ramp from Python floats (the same products and sums): one numpy call, not five
+            buf[0, 2] = j0
+            buf[1, 2] = j1
+            buf[2, 2] = target
+        else:  # the ramp of _pen_ramp from Python floats (the same products and sums)
             q = (target - start) / n_pen
             ramp = [j * q + start for j in range(1, n_pen)]
             ramp.append(target)
-            buf[:, :n_pen] = ([float(current_joints[0])] * n_pen, [float(current_joints[1])] * n_pen, ramp)
-        K.line_joints_into(line, geom, x0, y0, x1, y1, f, target, buf[:, n_pen:])
-        ticks = buf * K.TICKS_PER_DEG  # the same two roundings as deg_to_ticks, then to the nearest tick
+            buf[0, 2:e] = j0
+            buf[1, 2:e] = j1
+            buf[2, 2:e] = ramp
+        K.line_joints_into(line, geom, x0, y0, x1, y1, f, target, buf[:, e:])
+        ticks = buf[:, 2:] * K.TICKS_PER_DEG  # the same two roundings as deg_to_ticks, then to the nearest tick
         ticks += K.TICK_CENTER
         ticks = np.rint(ticks, out=ticks).astype(np.int64).T
         joints = buf.T
-        ends = np.array((x0, y0, z, x1, y1, z))
-        pen_end, seg_end = ends[:3], ends[3:]
+        pen_end, seg_end = buf[:, 0], buf[:, 1]
 
         def seg_paper() -> np.ndarray:
             return np.column_stack([x0 + f * (x1 - x0), y0 + f * (y1 - y0), np.full(n, z)])
 
-        return [Motion("pen", idx, joints[:n_pen], ticks[:n_pen], n_pen * period, pen_end,
+        return [Motion("pen", idx, joints[2:e], ticks[:n_pen], n_pen * period, pen_end,
                        (lambda: pen_end[None, :].copy()) if n_pen == 1 else (lambda: np.tile(pen_end, (n_pen, 1)))),
-                Motion("segment", idx, joints[n_pen:], ticks[n_pen:], n * period, seg_end, seg_paper)]
+                Motion("segment", idx, joints[e:], ticks[n_pen:], n * period, seg_end, seg_paper)]
 
 
 def _pen_ramp(cols: np.ndarray, j0: float, j1: float, start: float, target: float) -> None:
