@@ -267,22 +267,23 @@ def line_joints_into(c: tuple, g: ArmGeometry, x0: float, y0: float, x1: float, 
     # P as one complex array: one multiply-add gives both coordinates, abs() gives r. Both cosines are
     # affine in r^2 (the shoulder's then divided by r), so they are formed as the two rows of one
     # [2, n] block by broadcasting, and one arccos / one degree scaling serves both rows.
-    P = f * np.complex128(complex(dx, dy))  # a numpy scalar: a Python complex takes a slower path
-    P += np.complex128(complex(ax, ay))
-    r = np.abs(P)
+    # (ufuncs called with positional `out` and array operands: cheaper per call than keywords and Python floats)
+    P = np.multiply(f, np.complex128(complex(dx, dy)))  # a numpy scalar: a Python complex takes a slower path
+    np.add(P, np.complex128(complex(ax, ay)), P)
+    r = np.absolute(P)
     cosines = out[:2]  # row 0: cos(beta), row 1: c2 = cos(q2)
-    np.multiply(np.multiply(r, r), cos_mul, out=cosines)
-    cosines += cos_add
+    np.multiply(np.multiply(r, r), cos_mul, cosines)
+    np.add(cosines, cos_add, cosines)
     q1 = out[0]
-    q1 /= r
+    np.divide(q1, r, q1)
     if c_lo < -1.0 + 1e-9 or c_hi > 1.0 - 1e-9:  # at the edge of the reach: rounding may leave [-1, 1]
         np.clip(cosines, -1.0, 1.0, out=cosines)
-    np.arccos(cosines, out=cosines)
+    np.arccos(cosines, cosines)
     if sign > 0:
-        np.subtract(np.arctan2(P.imag, P.real), q1, out=q1)
+        np.subtract(np.arctan2(P.imag, P.real), q1, q1)
     else:
-        q1 += np.arctan2(P.imag, P.real)
-    cosines *= deg_mul  # radians -> degrees, and the elbow's sign of the branch
+        np.add(q1, np.arctan2(P.imag, P.real), q1)
+    np.multiply(cosines, deg_mul, cosines)  # radians -> degrees, and the elbow's sign of the branch
     out[2] = pen_deg_
     lo, hi = q1[q1.argmin()], q1[q1.argmax()]  # argmin/argmax: far cheaper than min/max here; NaN comes first
     if lo < s_lo or hi >= s_lo + 360.0:  # wrap into [min, min + 360) as `inverse` does

@@ -49,6 +49,8 @@ class Motion:
         return len(self.ticks)
 
 
+# 0-d arrays: as ufunc operands they take a shorter path than Python floats (the same values)
+_TICKS_PER_DEG, _TICK_CENTER, _ONE = np.array(K.TICKS_PER_DEG), np.array(float(K.TICK_CENTER)), np.array(1.0)
 _GRIDS: dict[float, tuple[np.ndarray, np.ndarray]] = {}
 
 
@@ -97,15 +99,15 @@ def _trapezoid(length: float, c: tuple) -> np.ndarray:
     i2 = max(i1, min(n - 1, int((t_tot - t_acc) / period + 1e-12)))
     s = np.empty(n)
     k = half_a / length
-    np.multiply(t2[:i1], k, out=s[:i1])
+    np.multiply(t2[:i1], k, s[:i1])  # (ufuncs with positional `out`: cheaper per call than the keyword)
     if i2 > i1:
-        cruise = np.multiply(t[i1:i2], v_top / length, out=s[i1:i2])
-        cruise += (half_a * t_acc * t_acc - v_top * t_acc) / length
+        cruise = np.multiply(t[i1:i2], v_top / length, s[i1:i2])
+        np.add(cruise, (half_a * t_acc * t_acc - v_top * t_acc) / length, cruise)
     if n - 1 > i2:
-        d = np.subtract(t_tot, t[i2:n - 1], out=s[i2:n - 1])
-        d *= d
-        d *= -k
-        d += 1.0
+        d = np.subtract(t_tot, t[i2:n - 1], s[i2:n - 1])
+        np.multiply(d, d, d)
+        np.multiply(d, -k, d)
+        np.add(d, _ONE, d)
     s[-1] = 1.0
     return s
 
@@ -253,9 +255,9 @@ class Planner:
             buf[1, 2:e] = j1
             buf[2, 2:e] = ramp
         K.line_joints_into(line, geom, x0, y0, x1, y1, f, target, buf[:, e:])
-        ticks = buf[:, 2:] * K.TICKS_PER_DEG  # the same two roundings as deg_to_ticks, then to the nearest tick
-        ticks += K.TICK_CENTER
-        ticks = np.rint(ticks, out=ticks).astype(np.int64).T
+        ticks = np.multiply(buf[:, 2:], _TICKS_PER_DEG)  # deg_to_ticks' two roundings, then the nearest tick
+        np.add(ticks, _TICK_CENTER, ticks)
+        ticks = np.rint(ticks, ticks).astype(np.int64).T
         joints = buf.T
         pen_end, seg_end = buf[:, 0], buf[:, 1]
 
