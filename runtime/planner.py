@@ -77,11 +77,12 @@ def trapezoid(length: float, v_max: float, a_max: float, period: float = STREAM_
 
 def _profile_consts(v_max: float, a_max: float, period: float) -> tuple:
     """What `_trapezoid` derives from the speed, acceleration and period alone (a planner keeps it)."""
-    return v_max, a_max, period, v_max * v_max / a_max, v_max / a_max, 0.5 * a_max
+    return (v_max, a_max, period, v_max * v_max / a_max, v_max / a_max, 0.5 * a_max) + _grid(period, 1)
 
 
 def _trapezoid(length: float, c: tuple) -> np.ndarray:
-    v_max, a_max, period, d_acc, t_acc_full, half_a = c
+    # (scalar steps written as comparisons rather than min/max calls: the same values, fewer calls per step)
+    v_max, a_max, period, d_acc, t_acc_full, half_a, t, t2 = c
     if length <= 1e-9:  # nothing to move (and 1 / length would overflow)
         return np.ones(1)
     if length >= d_acc:  # reaches v_max: accelerate, cruise, decelerate
@@ -92,11 +93,18 @@ def _trapezoid(length: float, c: tuple) -> np.ndarray:
         t_acc = math.sqrt(length / a_max)
         t_tot = 2 * t_acc
         v_top = a_max * t_acc
-    n = max(1, math.ceil(t_tot / period - 1e-9))
-    t, t2 = _grid(period, n)
+    n = math.ceil(t_tot / period - 1e-9) or 1  # at least one sample (t_tot > 0 here)
+    if n > len(t):
+        t, t2 = _grid(period, n)
     # sample j (time (j+1) * period) is accelerating while t <= t_acc, cruising while t <= t_tot - t_acc
-    i1 = min(n - 1, int(t_acc / period + 1e-12))
-    i2 = max(i1, min(n - 1, int((t_tot - t_acc) / period + 1e-12)))
+    i1 = int(t_acc / period + 1e-12)
+    if i1 > n - 1:
+        i1 = n - 1
+    i2 = int((t_tot - t_acc) / period + 1e-12)
+    if i2 > n - 1:
+        i2 = n - 1
+    if i2 < i1:
+        i2 = i1
     s = np.empty(n)
     k = half_a / length
     np.multiply(t2[:i1], k, s[:i1])  # (ufuncs with positional `out`: cheaper per call than the keyword)
@@ -224,11 +232,12 @@ class Planner:
                                                                                or self._derive_step_consts())
         x0, y0, x1, y1 = float(prev_point[0]), float(prev_point[1]), float(point[0]), float(point[1])
         z = float(point[2])
-        target = pen_lo + min(max(z, 0.0), Z_MAX) / Z_MAX * pen_span  # = _pen_target(z): also the segment's pen
+        # = _pen_target(z), also the segment's pen angle (min(max(z, 0), Z_MAX) as comparisons, NaN kept)
+        target = pen_lo + (0.0 if z < 0.0 else Z_MAX if z > Z_MAX else z) / Z_MAX * pen_span
         if not pen_lo <= target <= pen_hi:
             raise K.JointLimitError(f"pen would need {target:.2f} deg (limits {pen_lo:g}..{pen_hi:g})")
         start = float(current_joints[2])
-        n_pen = max(1, math.ceil(abs(target - start) / pen_step))
+        n_pen = math.ceil(abs(target - start) / pen_step) or 1
         f = _trapezoid(math.hypot(x1 - x0, y1 - y0) * mm, profile)
         n = len(f)
         j0, j1 = float(current_joints[0]), float(current_joints[1])
