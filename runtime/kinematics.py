@@ -252,7 +252,16 @@ def line_joints_into(c: tuple, g: ArmGeometry, x0: float, y0: float, x1: float, 
     # squared distance at u = 0, 1, fs (written out: a comprehension costs a function call)
     bx, by, fx, fy = ax + dx, ay + dy, ax + fs * dx, ay + fs * dy
     ra, rb, rf = ax * ax + ay * ay, bx * bx + by * by, fx * fx + fy * fy
-    c_lo, c_hi = min(ra, rb, rf) * k2 - k0, max(ra, rb, rf) * k2 - k0
+    lo, hi = ra, ra  # min(ra, rb, rf) and max(...) as the builtins do it (keep the first unless strictly beyond)
+    if rb < lo:
+        lo = rb
+    if rf < lo:
+        lo = rf
+    if rb > hi:
+        hi = rb
+    if rf > hi:
+        hi = rf
+    c_lo, c_hi = lo * k2 - k0, hi * k2 - k0
     if c_lo < -1.0 - _REACH_TOL_MM or c_hi > 1.0 + _REACH_TOL_MM:
         u = np.array([0.0, 1.0, fs])
         inverse(g, ax + u * dx, ay + u * dy)  # raises UnreachableError naming the point
