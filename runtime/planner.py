@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -269,13 +270,21 @@ class Planner:
         ticks = np.rint(ticks, ticks).astype(np.int64).T
         joints = buf.T
         pen_end, seg_end = buf[:, 0], buf[:, 1]
-
-        def seg_paper() -> np.ndarray:
-            return np.column_stack([x0 + f * (x1 - x0), y0 + f * (y1 - y0), np.full(n, z)])
-
+        # the paper waypoints stay lazy (partial objects: no closure cells for the step's locals)
         return [Motion("pen", idx, joints[2:e], ticks[:n_pen], n_pen * period, pen_end,
-                       (lambda: pen_end[None, :].copy()) if n_pen == 1 else (lambda: np.tile(pen_end, (n_pen, 1)))),
-                Motion("segment", idx, joints[e:], ticks[n_pen:], n * period, seg_end, seg_paper)]
+                       partial(_pen_paper, pen_end, n_pen)),
+                Motion("segment", idx, joints[e:], ticks[n_pen:], n * period, seg_end,
+                       partial(_segment_paper, x0, y0, x1, y1, z, f))]
+
+
+def _pen_paper(end: np.ndarray, n: int) -> np.ndarray:
+    """[n, 3] paper waypoints of a pen move at `end` (as pen_move builds them)."""
+    return end[None, :].copy() if n == 1 else np.tile(end, (n, 1))
+
+
+def _segment_paper(x0: float, y0: float, x1: float, y1: float, z: float, f: np.ndarray) -> np.ndarray:
+    """[n, 3] paper waypoints p0 + f * (p1 - p0) at height z (as segment builds them)."""
+    return np.column_stack([x0 + f * (x1 - x0), y0 + f * (y1 - y0), np.full(len(f), z)])
 
 
 def _pen_ramp(cols: np.ndarray, j0: float, j1: float, start: float, target: float) -> None:
