@@ -227,8 +227,9 @@ class Planner:
             return moves
         # pen_move(current_joints, prev_point, z) then segment(prev_point, point), fused: the same values, checks
         # and errors, planned into one [3, pen + segment] buffer so the tick conversion (and the ends) are one
-        # numpy call each rather than one per motion. At ~30 waypoints numpy's per-call cost, and on a busy
-        # machine the cache misses of every Python line, are most of a step's overhead (tools/bench_runtime.py).
+        # numpy call each rather than one per motion. At ~30 waypoints the fixed cost of each numpy call and
+        # each Python builtin call is most of a step's overhead (tools/bench_runtime.py), hence the style below;
+        # tests/test_runtime_planner.py pins this path to pen_move + segment and to the reference IK.
         pen_lo, pen_hi, pen_span, pen_step, mm, profile, period, line, geom = (self._step_consts
                                                                                or self._derive_step_consts())
         x0, y0, x1, y1 = float(prev_point[0]), float(prev_point[1]), float(point[0]), float(point[1])
@@ -242,38 +243,30 @@ class Planner:
         f = _trapezoid(math.hypot(x1 - x0, y1 - y0) * mm, profile)
         n = len(f)
         j0, j1 = float(current_joints[0]), float(current_joints[1])
-        # rows x | shoulder, y | elbow, z | pen; columns: the pen move's and the segment's end points (paper),
-        # the pen move's setpoints, the segment's setpoints. Everything scalar goes in with one assignment.
-        e = 2 + n_pen
-        buf = np.empty((3, e + n))
-        # element by element: numpy's conversion of a nested sequence costs more than these nine stores
-        buf[0, 0] = x0
-        buf[1, 0] = y0
-        buf[2, 0] = z
-        buf[0, 1] = x1
-        buf[1, 1] = y1
-        buf[2, 1] = z
-        if n_pen == 1:
-            buf[0, 2] = j0
-            buf[1, 2] = j1
-            buf[2, 2] = target
+        # rows shoulder, elbow, pen; columns: the pen move's setpoints, then the segment's
+        buf = np.empty((3, n_pen + n))
+        if n_pen == 1:  # element by element: cheaper than numpy's conversion of a sequence
+            buf[0, 0] = j0
+            buf[1, 0] = j1
+            buf[2, 0] = target
         else:  # the ramp of _pen_ramp from Python floats (the same products and sums)
             q = (target - start) / n_pen
             ramp = [j * q + start for j in range(1, n_pen)]
             ramp.append(target)
-            buf[0, 2:e] = j0
-            buf[1, 2:e] = j1
-            buf[2, 2:e] = ramp
-        K.line_joints_into(line, geom, x0, y0, x1, y1, f, target, buf[:, e:])
-        ticks = np.multiply(buf[:, 2:], _TICKS_PER_DEG)  # deg_to_ticks' two roundings, then the nearest tick
+            buf[0, :n_pen] = j0
+            buf[1, :n_pen] = j1
+            buf[2, :n_pen] = ramp
+        K.line_joints_into(line, geom, x0, y0, x1, y1, f, target, buf[:, n_pen:])
+        ticks = np.multiply(buf, _TICKS_PER_DEG)  # deg_to_ticks' two roundings, then the nearest tick
         np.add(ticks, _TICK_CENTER, ticks)
         ticks = np.rint(ticks, ticks).astype(np.int64).T
         joints = buf.T
-        pen_end, seg_end = buf[:, 0], buf[:, 1]
+        ends = np.array((x0, y0, z, x1, y1, z))
+        pen_end, seg_end = ends[:3], ends[3:]
         # the paper waypoints stay lazy (partial objects: no closure cells for the step's locals)
-        return [Motion("pen", idx, joints[2:e], ticks[:n_pen], n_pen * period, pen_end,
+        return [Motion("pen", idx, joints[:n_pen], ticks[:n_pen], n_pen * period, pen_end,
                        partial(_pen_paper, pen_end, n_pen)),
-                Motion("segment", idx, joints[e:], ticks[n_pen:], n * period, seg_end,
+                Motion("segment", idx, joints[n_pen:], ticks[n_pen:], n * period, seg_end,
                        partial(_segment_paper, x0, y0, x1, y1, z, f))]
 
 
