@@ -277,8 +277,8 @@ def line_joints_into(c: tuple, g: ArmGeometry, x0: float, y0: float, x1: float, 
     # affine in r^2 (the shoulder's then divided by r), so they are formed as the two rows of one
     # [2, n] block by broadcasting, and one arccos / one degree scaling serves both rows.
     # (ufuncs called with positional `out` and array operands: cheaper per call than keywords and Python floats)
-    P = np.multiply(f, np.complex128(complex(dx, dy)))  # a numpy scalar: a Python complex takes a slower path
-    np.add(P, np.complex128(complex(ax, ay)), P)
+    P = np.multiply(f, complex(dx, dy))  # (a Python complex operand: cheaper here than a numpy scalar)
+    np.add(P, complex(ax, ay), P)
     r = np.absolute(P)
     cosines = out[:2]  # row 0: cos(beta), row 1: c2 = cos(q2)
     np.multiply(np.multiply(r, r), cos_mul, cosines)
