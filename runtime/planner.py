@@ -239,7 +239,8 @@ class Planner:
         if not pen_lo <= target <= pen_hi:
             raise K.JointLimitError(f"pen would need {target:.2f} deg (limits {pen_lo:g}..{pen_hi:g})")
         start = float(current_joints[2])
-        n_pen = math.ceil(abs(target - start) / pen_step) or 1
+        span = target - start
+        n_pen = math.ceil((-span if span < 0.0 else span) / pen_step) or 1  # |span| without the abs() call
         f = _trapezoid(math.hypot(x1 - x0, y1 - y0) * mm, profile)
         n = len(f)
         j0, j1 = float(current_joints[0]), float(current_joints[1])
