@@ -78,12 +78,13 @@ def trapezoid(length: float, v_max: float, a_max: float, period: float = STREAM_
 
 def _profile_consts(v_max: float, a_max: float, period: float) -> tuple:
     """What `_trapezoid` derives from the speed, acceleration and period alone (a planner keeps it)."""
-    return (v_max, a_max, period, v_max * v_max / a_max, v_max / a_max, 0.5 * a_max) + _grid(period, 1)
+    t, t2 = _grid(period, 1)
+    return v_max, a_max, period, v_max * v_max / a_max, v_max / a_max, 0.5 * a_max, t, t2, len(t)
 
 
 def _trapezoid(length: float, c: tuple) -> np.ndarray:
     # (scalar steps written as comparisons rather than min/max calls: the same values, fewer calls per step)
-    v_max, a_max, period, d_acc, t_acc_full, half_a, t, t2 = c
+    v_max, a_max, period, d_acc, t_acc_full, half_a, t, t2, n_grid = c
     if length <= 1e-9:  # nothing to move (and 1 / length would overflow)
         return np.ones(1)
     if length >= d_acc:  # reaches v_max: accelerate, cruise, decelerate
@@ -95,7 +96,7 @@ def _trapezoid(length: float, c: tuple) -> np.ndarray:
         t_tot = 2 * t_acc
         v_top = a_max * t_acc
     n = math.ceil(t_tot / period - 1e-9) or 1  # at least one sample (t_tot > 0 here)
-    if n > len(t):
+    if n > n_grid:
         t, t2 = _grid(period, n)
     # sample j (time (j+1) * period) is accelerating while t <= t_acc, cruising while t <= t_tot - t_acc
     i1 = int(t_acc / period + 1e-12)
