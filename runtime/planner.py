@@ -17,6 +17,7 @@ import numpy as np
 
 from firmware_proto.profile import Z_MAX, WritingBox
 from runtime import kinematics as K
+from runtime.kinematics import line_joints_into
 
 STREAM_PERIOD_S = 0.01  # one setpoint per 10 ms (the emulator's fast-mode time quantum)
 DEFAULT_SPEED_MM_S = 80.0
@@ -258,17 +259,15 @@ class Planner:
             buf[0, :n_pen] = j0
             buf[1, :n_pen] = j1
             buf[2, :n_pen] = ramp
-        K.line_joints_into(line, geom, x0, y0, x1, y1, f, target, buf[:, n_pen:])
+        seg_joints = line_joints_into(line, geom, x0, y0, x1, y1, f, target, buf[:, n_pen:])  # a view of buf
         ticks = np.multiply(buf, _TICKS_PER_DEG)  # deg_to_ticks' two roundings, then the nearest tick
         np.add(ticks, _TICK_CENTER, ticks)
         ticks = np.rint(ticks, ticks).astype(np.int64).T
-        joints = buf.T
-        ends = np.array((x0, y0, z, x1, y1, z))
-        pen_end, seg_end = ends[:3], ends[3:]
+        pen_end = np.array((x0, y0, z))
         # the paper waypoints stay lazy (partial objects: no closure cells for the step's locals)
-        return [Motion("pen", idx, joints[:n_pen], ticks[:n_pen], n_pen * period, pen_end,
+        return [Motion("pen", idx, buf[:, :n_pen].T, ticks[:n_pen], n_pen * period, pen_end,
                        partial(_pen_paper, pen_end, n_pen)),
-                Motion("segment", idx, joints[n_pen:], ticks[n_pen:], n * period, seg_end,
+                Motion("segment", idx, seg_joints, ticks[n_pen:], n * period, np.array((x1, y1, z)),
                        partial(_segment_paper, x0, y0, x1, y1, z, f))]
 
 
