@@ -1,4 +1,4 @@
-"""The options issue 7 added to the trainer (init=labels, seq_metric, shape_blur) and make_models' settings."""
+"""The options issue 7 added to the trainer (init=labels, seq_metric, shape_blur, points) and make_models settings."""
 
 from __future__ import annotations
 
@@ -95,3 +95,21 @@ def test_make_models_settings_apply_and_reject_unknown_keys():
         apply_sets(TrainConfig(digit=2), {"fitness.nope": "1"})
     assert parse_sets([], paper=True) == {}
     assert parse_sets(["a.b=1"], paper=True) == {"a.b": "1"}
+
+
+def test_per_digit_settings_apply_only_to_their_digit():
+    from tools.make_models import CHOSEN, parse_sets, sets_for_digit
+
+    sets = parse_sets(["fitness.alpha=0.4", "4:points=5", "5:fitness.alpha=0.2"], paper=True)
+    assert sets_for_digit(sets, 4) == {"fitness.alpha": "0.4", "points": "5"}
+    assert sets_for_digit(sets, 5) == {"fitness.alpha": "0.2"}  # the digit's own value wins
+    assert sets_for_digit(sets, 7) == {"fitness.alpha": "0.4"}
+    with pytest.raises(ValueError, match="D:KEY"):
+        sets_for_digit({"x:points": "5"}, 4)
+    assert all(":" not in k or k.split(":")[0].isdigit() for k in CHOSEN)
+
+
+def test_points_option_sets_k_and_is_validated():
+    assert TrainConfig(digit=4).k == 4 and TrainConfig(digit=4, points=5).k == 5
+    with pytest.raises(FitError, match="points"):
+        TrainConfig(digit=4, points=1)

@@ -55,6 +55,8 @@ def render(variants: list[tuple[str, dict]], title: str) -> str:
     lines += ["", "Recognisability per digit:", ""] + per_digit(variants, lambda d: d["recognisability"])
     lines += ["", "Human direction per digit:", ""] + per_digit(variants,
                                                                 lambda d: d.get("order", {}).get("human_direction"))
+    lines += ["", "Stroke-count agreement with the humans' most common count, per digit:", ""]
+    lines += per_digit(variants, lambda d: d.get("order", {}).get("stroke_agreement"))
     return "\n".join(lines) + "\n"
 
 
