@@ -31,7 +31,7 @@ models: $(STAMP)
 	$(BIN)/python -m tools.make_models
 
 report: $(STAMP)
-	$(BIN)/cal-eval --models runtime/models --out report
+	$(BIN)/cal-eval --models runtime/models --out report --samples 100 --through hil --hil-samples 30 --threads 2
 
 clean:
 	rm -rf $(VENV) build *.egg-info
