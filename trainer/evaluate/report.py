@@ -86,16 +86,19 @@ def table2(res: dict) -> list[str]:
 
 
 def table1(res: dict) -> list[str]:
-    lines = ["| digit | paper var Eq.20 | paper var Eq.14 | ours var | ours std | real var / std | "
-             "paper ent Eq.20 | paper ent Eq.14 | ours ent | real ent |", "|---|" + "---:|" * 9]
+    # "x4": the same variance for images scaled to [-1, 1] (the GAN convention), one reading under which
+    # the paper's values (up to 0.3) are possible at all.
+    lines = ["| digit | paper var Eq.20 | paper var Eq.14 | ours var | ours std | real var / std | ours var x4 | "
+             "real var x4 | paper ent Eq.20 | paper ent Eq.14 | ours ent | real ent |", "|---|" + "---:|" * 11]
     for d in sorted(int(x) for x in res["digits"]):
         v20, v14, e20, e14 = paper.TABLE1[d]
         dv = res["digits"][str(d)]["diversity"]
         base = res.get("baseline", {}).get(str(d), {}).get("diversity")
         rb = f"{f(base['variance'])} / {f(base['std'])}" if base else "n/a"
         re_ = f(base["entropy"]) if base else "n/a"
-        lines.append(f"| {d} | {v20} | {v14} | {f(dv['variance'])} | {f(dv['std'])} | {rb} | {e20} | {e14} | "
-                     f"{f(dv['entropy'])} | {re_} |")
+        r4 = f(4 * base["variance"]) if base else "n/a"
+        lines.append(f"| {d} | {v20} | {v14} | {f(dv['variance'])} | {f(dv['std'])} | {rb} | {f(4 * dv['variance'])} | "
+                     f"{r4} | {e20} | {e14} | {f(dv['entropy'])} | {re_} |")
     return lines
 
 
@@ -170,9 +173,12 @@ def goals(res: dict) -> list[str]:
                        f"{100 / max(1, res['config'].get('hil_samples') or 1):.0f} points).")
     else:
         lines.append("- HIL drop: not measured in this run (use --through hil).")
-    lines.append("- Table I: the paper's variance/entropy are undefined (values up to 0.3 exceed the maximum "
-                 "per-pixel variance of 0.25 for 0..1 images), so 'above the paper' cannot be checked; ours are "
-                 "shown beside real MNIST's.")
+    above = [d for d in digs if 4 * R[str(d)]["diversity"]["variance"] > paper.TABLE1[d][1]]
+    lines.append("- Table I: the paper does not define its variance/entropy (values up to 0.3 exceed the maximum "
+                 "per-pixel variance of 0.25 for 0..1 images), so 'above the paper' cannot be checked as printed; "
+                 "ours are shown beside real MNIST's. Read as images in [-1, 1] (x4; real MNIST then scores in the "
+                 "range of the paper's columns), ours is above the paper's Eq. 14 column on "
+                 + (f"digits {above}." if above else "no digit: our writers are less diverse than real MNIST."))
     return lines + [""]
 
 
