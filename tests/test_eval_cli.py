@@ -106,3 +106,15 @@ def test_cal_eval_through_hil_writes_on_the_emulator(tmp_path):
     assert traj == pytest.approx(SEVEN, abs=0.05)
     assert hil["recognisability"] == 1.0
     assert "HIL loop" in (out / "README.md").read_text()
+
+
+def test_recognise_tool_reads_the_shipped_models_and_refuses_a_missing_dir(tmp_path, capsys):
+    from tools.recognise import main as recognise
+
+    if not (SHIPPED / "digit_1.onnx").is_file():
+        pytest.skip("no shipped model for digit 1 (make models)")
+    assert recognise([str(SHIPPED), "--digits", "1", "--samples", "6"]) == 0
+    line = capsys.readouterr().out.strip()
+    assert line.startswith(f"digit 1: k={load_policy(SHIPPED, 1).k} recognisability=") and "strokes={" in line
+    assert recognise([str(tmp_path), "--digits", "1"]) == 2
+    assert "no model for digit 1" in capsys.readouterr().err
