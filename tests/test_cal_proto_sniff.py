@@ -187,6 +187,6 @@ def test_monitor_live_redraws_until_interrupted(device):
         assert line, p.stderr.read()
         lines.append(line)
     p.send_signal(signal.SIGINT)
-    out, err = p.communicate(timeout=10)
+    out, err = p.communicate(timeout=60)  # a hang guard only: a loaded CI machine once needed > 10 s
     assert p.returncode == 0, err
     assert sum(1 for ln in lines if ln.startswith("cal-proto monitor")) >= 3
