@@ -40,6 +40,8 @@ from firmware_proto.link import (
 )
 from firmware_proto.packet import StatusError
 
+# At most this many streamed setpoints unanswered: half the 8-bit sequence space, so answers stay unambiguous.
+STREAM_WINDOW = 128
 INTERFACES = ("virtual", "slcan")
 _RESPONSES = frozenset({"REG_READ_RESP", "REG_WRITE_RESP", "REBOOT_RESP"})
 
@@ -402,9 +404,21 @@ class CanLink(Link):
         return self._status
 
     def stream_setpoints(self, setpoints: Iterable[tuple[int, int, int]], period_s: float) -> int:
-        """Send triples on a fixed period; confirm the last one so a late refusal is not missed."""
-        n = super().stream_setpoints(setpoints, period_s)
-        if n:
+        """Send triples on a fixed period; confirm the last one so a late refusal is not missed.
+
+        The sequence number is 8 bits, so an answer names its setpoint unambiguously only while fewer than
+        256 are unanswered: every STREAM_WINDOW setpoints the stream waits for the latest one's answer.
+        """
+        n = 0
+        batch: list[tuple[int, int, int]] = []
+        for sp in setpoints:
+            batch.append(sp)
+            if len(batch) == STREAM_WINDOW:
+                n += super().stream_setpoints(batch, period_s)
+                self.await_setpoint((self._seq - 1) % cc.SEQ_MODULO)
+                batch = []
+        if batch:
+            n += super().stream_setpoints(batch, period_s)
             self.await_setpoint((self._seq - 1) % cc.SEQ_MODULO)
         return n
 

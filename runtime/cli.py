@@ -12,6 +12,7 @@ Ctrl-C while writing: pen up, hold position, exit 130.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import threading
 import time
@@ -328,6 +329,10 @@ def run_arm(a: argparse.Namespace, pol: Policy | None) -> int:
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     a = ap.parse_args(argv)
+    # Ctrl-C is the user's stop (pen up, hold): honour it even when a background shell started us with
+    # SIGINT ignored, which Python would otherwise inherit silently.
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     commands = a.status or a.home or a.pen or a.estop or a.clear_estop
     try:
         if a.count < 1:

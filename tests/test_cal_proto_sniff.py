@@ -179,8 +179,10 @@ def test_monitor_live_redraws_until_interrupted(device):
     import sys
 
     dev, srv = device
+    # started with SIGINT ignored, as a background shell (`cmd &`) starts it: Ctrl-C must still end it
     p = subprocess.Popen([sys.executable, "-m", "tools.cal_proto", "monitor", "--port", srv.port,
-                          "--interval", "0.05"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                          "--interval", "0.05"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     lines = []
     while sum(1 for ln in lines if ln.startswith("bridge 200:")) < 3:
         line = p.stdout.readline()

@@ -263,9 +263,11 @@ def test_estop_from_a_second_host_mid_digit(hil_factory, models: Path, tmp_path:
 def test_ctrl_c_mid_digit_lifts_pen_and_exits_130(hil_factory, models: Path, tmp_path: Path) -> None:
     """SIGINT while the pen is on the board (watched over CAN from a second host): pen up, partial output, 130."""
     h = hil_factory("--fast", "--serial", "pty", "--can", "slcan")
-    # slow enough (8 mm/s, ~10 s for the digit) that a loaded machine still interrupts it mid-digit
+    # Slow enough (8 mm/s) that a loaded machine still interrupts it mid-digit; started with SIGINT ignored, as
+    # a background shell (`cmd &`) starts its children, which cal-runtime must override to stay stoppable.
     p = run_runtime_subprocess(["--port", h.serial, "--digit", "0", "--models", str(models), "--save",
-                                str(tmp_path), "--pace", "realtime", "--speed", "8"], tmp_path)
+                                str(tmp_path), "--pace", "realtime", "--speed", "8"], tmp_path,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     contact_deg = PROFILE.pen_z_to_deg(PROFILE.pen.contact_z)
     pen_down_seen = False
     with open_link("can", h.slcan_channel, interface="slcan", timeout_s=0.1, retries=5) as watch:

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
+import threading
 from collections.abc import Callable
 
 from .errors import ToolError
@@ -146,6 +148,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.cmd is None:
         ap.print_help()
         return EXIT_USAGE
+    # Ctrl-C ends monitor/sniff/replay: honour it even when a background shell started us with SIGINT ignored
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     from firmware_proto.link import LinkError
 
     try:

@@ -300,6 +300,10 @@ class Sniffer:
                 self._fail(f"the device port went away ({e}); was the emulator stopped or the cable pulled?")
                 return
 
+    def request_stop(self) -> None:
+        """End `run` after the bytes already read are decoded (safe to call from a signal handler)."""
+        self._stop.set()
+
     def _fail(self, why: str) -> None:
         if not self._stop.is_set():
             self.failure = why
@@ -422,13 +426,14 @@ def cmd_sniff(args: argparse.Namespace) -> int:
                      jsonl=jsonl, can_log=can_log)
         print(f"host side: {host.path} (symlink {args.host_side}) <-> device {args.device}"
               + (" [slcan]" if args.can else ""), flush=True)
-        prev = signal.signal(signal.SIGTERM, _raise_interrupt)
+        # Ctrl-C / SIGTERM only ask the loop to stop: raised asynchronously, an interrupt could land between
+        # taking bytes off the queue and decoding them, and the last reply would go missing from the log.
+        prev = _on_stop_signals(lambda *_: sn.request_stop())
         try:
             sn.run(args.duration)
-        except KeyboardInterrupt:
-            pass
         finally:
-            signal.signal(signal.SIGTERM, prev)
+            for sig, handler in prev.items():
+                signal.signal(sig, handler)
         s = sn.summary()
         print(summary_text(s), flush=True)
         if jsonl:
@@ -445,5 +450,8 @@ def cmd_sniff(args: argparse.Namespace) -> int:
     return 0
 
 
-def _raise_interrupt(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt
+def _on_stop_signals(handler) -> dict:
+    """Install `handler` for SIGINT and SIGTERM (main thread only); returns the previous handlers."""
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    return {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
