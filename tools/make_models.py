@@ -30,9 +30,10 @@ PAPER = {"particles": 300, "generations": 2400}
 PAPER_HOURS_DIGIT5 = 4.1
 # The options beyond the paper that the numbers support (see report/README.md, "Choosing the defaults").
 # Digit 5 keeps the paper's alpha: a heavier shape term there trades its pen lift for ink; 9 needs a heavier one
-# to close its loop (report/README.md, docs/evaluation.md).
+# to close its loop, and 16 noise draws per evaluation to keep it closed through the HIL loop (report/README.md,
+# docs/evaluation.md).
 CHOSEN: dict[str, str] = {"init": "labels", "fitness.shape_target": "nearest", "fitness.alpha": "0.4",
-                          "4:points": "5", "5:fitness.alpha": "0.2", "9:fitness.alpha": "0.6"}
+                          "4:points": "5", "5:fitness.alpha": "0.2", "9:fitness.alpha": "0.6", "9:draws": "16"}
 
 
 def atomic_write(path: Path, text: str) -> None:
