@@ -28,7 +28,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 PAPER = {"particles": 300, "generations": 2400}
 PAPER_HOURS_DIGIT5 = 4.1
-# The options beyond the paper that the numbers support (see report/README.md, "Choosing the defaults").
+# The options beyond the paper that the numbers support (the option tables at the end of report/README.md).
 # Digit 5 keeps the paper's alpha: a heavier shape term there trades its pen lift for ink; 9 needs a heavier one
 # to close its loop, and 16 noise draws per evaluation to keep it closed through the HIL loop (report/README.md,
 # docs/evaluation.md).
