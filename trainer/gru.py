@@ -96,16 +96,21 @@ def to_module(flat: torch.Tensor) -> GRUGenerator:
     """A GRUGenerator whose weights are the particle ``flat`` [D] (copied, float32)."""
     if flat.dim() != 1 or flat.numel() != PARAM_COUNT:
         raise ValueError(f"expected a flat particle of {PARAM_COUNT} numbers, got shape {tuple(flat.shape)}")
-    v = views(flat.detach().float())
     m = GRUGenerator()
     with torch.no_grad():
-        m.cell.weight_ih.copy_(v.w_ih[0].T)
-        m.cell.weight_hh.copy_(v.w_hh[0].T)
-        m.cell.bias_ih.copy_(v.b_ih[0])
-        m.cell.bias_hh.copy_(v.b_hh[0])
-        m.fc.weight.copy_(v.w_fc[0].T)
-        m.fc.bias.copy_(v.b_fc[0])
+        load_flat(m, flat.detach().float())
     return m
+
+
+def load_flat(m: GRUGenerator, flat: torch.Tensor) -> None:
+    """Copy the particle ``flat`` [D] into m's weights in place (the caller holds no_grad if m trains)."""
+    v = views(flat[None])
+    m.cell.weight_ih.copy_(v.w_ih[0].T)
+    m.cell.weight_hh.copy_(v.w_hh[0].T)
+    m.cell.bias_ih.copy_(v.b_ih[0])
+    m.cell.bias_hh.copy_(v.b_hh[0])
+    m.fc.weight.copy_(v.w_fc[0].T)
+    m.fc.bias.copy_(v.b_fc[0])
 
 
 def from_module(m: GRUGenerator) -> torch.Tensor:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 
 from .cso import CSO, SwarmState, stream_generator
-from .gru import GRUGenerator, from_module, views
+from .gru import GRUGenerator, from_module, load_flat
 from .writer import BatchCanvas, WriterConfig
 
 
@@ -67,13 +67,7 @@ def fit_seed(labels: torch.Tensor, h0_mean: torch.Tensor, h0_std: torch.Tensor, 
 
 def _project(m: GRUGenerator, lo: torch.Tensor, hi: torch.Tensor) -> None:
     """Clamp m's weights in place into [lo, hi] (flat layout of trainer.gru)."""
-    v = views(from_module(m).clamp(lo, hi)[None])
-    m.cell.weight_ih.copy_(v.w_ih[0].T)
-    m.cell.weight_hh.copy_(v.w_hh[0].T)
-    m.cell.bias_ih.copy_(v.b_ih[0])
-    m.cell.bias_hh.copy_(v.b_hh[0])
-    m.fc.weight.copy_(v.w_fc[0].T)
-    m.fc.bias.copy_(v.b_fc[0])
+    load_flat(m, from_module(m).clamp(lo, hi))
 
 
 def seeded_init(cso: CSO, seed_x: torch.Tensor, spread: float, fraction: float) -> SwarmState:
