@@ -145,8 +145,8 @@ def note(rec: dict) -> str:
                       for v in sorted(done, key=lambda v: v["digit"]) if set(v.get("options") or {}) - set(opts))
     return (f"{len(done)} digit(s) trained by `python -m tools.make_models` at {scale} "
             f"({'the paper scale' if paper else 'NOT the paper scale of N=300, g=2400'}), "
-            f"{done[0]['threads']} torch thread(s) per digit, two digits at a time, on a 2-core machine shared with "
-            f"other jobs; wall time per digit (trainer-measured: VAE + seed + CSO + validation): "
+            f"{done[0]['threads']} torch thread(s) per digit, beside other training runs on a 2-core machine "
+            f"shared with other jobs; wall time per digit (trainer-measured: VAE + seed + CSO + validation): "
             f"{walls} (paper: {PAPER_HOURS_DIGIT5} h for digit 5 on an i7-6850K + GTX 1080 Ti). Options beyond "
             f"the trainer defaults: {', '.join(f'{k}={v}' for k, v in opts.items()) or 'none'}"
             f"{'; per digit: ' + extra if extra else ''}.")
