@@ -75,7 +75,8 @@ def parse_metadata(meta: dict, path: Path, expect_digit: int | None = None) -> M
     if not 0 <= digit <= 9:
         raise ModelError(f"{path}: metadata digit must be 0..9, got {digit}")
     if k not in K_RANGE:
-        raise ModelError(f"{path}: metadata k must be {K_RANGE.start}..{K_RANGE.stop - 1} trajectory points, got {k}")
+        raise ModelError(f"{path}: metadata k must be {K_RANGE.start}..{K_RANGE.stop - 1} trajectory points, got {k}; "
+                         "re-export the model with cal-train export --onnx")
     T = tuple(float(t) for t in _json(meta, "T", path))
     if len(T) != 3 or T != T_SCALE:
         raise ModelError(f"{path}: metadata T={T} differs from the digit spec {T_SCALE}")
