@@ -71,6 +71,10 @@ class TrainConfig:
     init_fraction: float = 1.0
     # Trajectory points; 0 = the paper's k for the digit (runtime.digits.K_PER_DIGIT)
     points: int = 0
+    # Where h0's statistics come from (PAPER-NOTES item 3): "digit" = one Gaussian per digit (the
+    # aggregate posterior); "sample" = the VAE posterior of one training image, the one that is the
+    # draw's shape target P, so a generator can learn to write the sample its h0 encodes.
+    h0_source: str = "digit"
 
     def __post_init__(self) -> None:
         if self.digit not in range(10):
@@ -95,6 +99,8 @@ class TrainConfig:
             raise FitError(f"n_train must be >= 2, got {self.n_train}")
         if self.init not in ("uniform", "labels") or not 0 < self.init_fraction <= 1 or self.init_spread < 0:
             raise FitError("init must be 'uniform' or 'labels', init_fraction in (0, 1], init_spread >= 0")
+        if self.h0_source not in ("digit", "sample"):
+            raise FitError(f"h0_source must be 'digit' or 'sample', got {self.h0_source!r}")
         if self.points and self.points not in K_RANGE:
             raise FitError(f"points must be 0 (the paper's k) or {K_RANGE.start}..{K_RANGE.stop - 1}, "
                            f"got {self.points}")
@@ -134,6 +140,14 @@ class Problem:
     h0_std: torch.Tensor
     point_std: torch.Tensor
     T: torch.Tensor
+    h0_bank_mean: torch.Tensor | None = None  # [n_train, 28] per-image posteriors (h0_source="sample")
+    h0_bank_std: torch.Tensor | None = None
+
+    def h0_stats(self, noise: Noise) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, std) of h0: per digit [28], or per draw [R, 28] from the draw's shape-target image."""
+        if self.cfg.h0_source == "sample":
+            return self.h0_bank_mean[noise.target_idx], self.h0_bank_std[noise.target_idx]
+        return self.h0_mean, self.h0_std
 
     def noise(self, generation: int, stream: int = 2, draws: int | None = None) -> Noise:
         g = stream_generator(self.cfg.seed, generation, stream)
@@ -141,7 +155,7 @@ class Problem:
 
     def evaluate(self, X: torch.Tensor, idx: torch.Tensor, noise: Noise) -> torch.Tensor:
         """Mean fitness over the noise draws of particles X[idx]: [len(idx)]."""
-        ro = rollout(X, idx, noise, self.h0_mean, self.h0_std, self.point_std, self.T, self.cfg.k, self.writer,
+        ro = rollout(X, idx, noise, *self.h0_stats(noise), self.point_std, self.T, self.cfg.k, self.writer,
                      threads=self.cfg.threads)
         if self.cfg.fitness.shape_target == "sample":
             target = self.targets[noise.target_idx][None]  # [1, R, 784]: draw r's target, shared by all particles
@@ -167,10 +181,17 @@ def make_problem(cfg: TrainConfig, train: np.ndarray, labels: np.ndarray, stats:
     if tuple(lab.shape[1:]) != (cfg.k, 3):
         raise FitError(f"labels of digit {cfg.digit} have shape {tuple(lab.shape)}, expected [5, {cfg.k}, 3]")
     tr = torch.as_tensor(np.asarray(train, np.float32)).reshape(len(train), -1)
+    bank = None, None
+    if cfg.h0_source == "sample":
+        if len(stats.get("h0_bank_mean", [])) != len(train):
+            raise FitError("h0_source='sample' needs the per-image VAE posteriors, which this run's statistics "
+                           "lack (a checkpoint from before the option): start a new run with another --out")
+        bank = torch.tensor(stats["h0_bank_mean"]), torch.tensor(stats["h0_bank_std"])
     return Problem(cfg=cfg, writer=WriterConfig(supersample=cfg.supersample, randomisation=cfg.randomisation),
                    targets=tr, mean_target=tr.mean(0), labels=lab,
                    h0_mean=torch.tensor(stats["h0_mean"]), h0_std=torch.tensor(stats["h0_std"]),
-                   point_std=torch.tensor(stats["point_std"]), T=torch.tensor(T_SCALE))
+                   point_std=torch.tensor(stats["point_std"]), T=torch.tensor(T_SCALE),
+                   h0_bank_mean=bank[0], h0_bank_std=bank[1])
 
 
 def run_dir(out: Path, digit: int) -> Path:
@@ -212,7 +233,8 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
     if swarm is None and cfg.init == "labels":
         from .seed_labels import fit_seed, seeded_init
 
-        seed_x = fit_seed(prob.labels, prob.h0_mean, prob.h0_std, prob.T, prob.writer, cso.lo, cso.hi, cfg.seed)
+        h0m, h0s = (prob.h0_bank_mean, prob.h0_bank_std) if cfg.h0_source == "sample" else (prob.h0_mean, prob.h0_std)
+        seed_x = fit_seed(prob.labels, h0m, h0s, prob.T, prob.writer, cso.lo, cso.hi, cfg.seed)
         swarm = seeded_init(cso, seed_x, cfg.init_spread, cfg.init_fraction)
         _record(history, swarm)
     if swarm is None:

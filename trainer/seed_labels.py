@@ -38,7 +38,9 @@ def teacher_canvases(labels: torch.Tensor, writer: WriterConfig) -> torch.Tensor
 def fit_seed(labels: torch.Tensor, h0_mean: torch.Tensor, h0_std: torch.Tensor, T: torch.Tensor,
              writer: WriterConfig, lo: torch.Tensor, hi: torch.Tensor, seed: int, steps: int = 400,
              draws: int = 16, lr: float = 1e-2) -> torch.Tensor:
-    """The flat seed particle [D] (within [lo, hi]) that writes the labels on average."""
+    """The flat seed particle [D] (within [lo, hi]) that writes the labels on average.
+
+    h0_mean/h0_std are [28] (one Gaussian) or [n, 28] (per-image posteriors, one picked per draw)."""
     labels = labels.float()
     L, k, _ = labels.shape
     canv = teacher_canvases(labels, writer)  # [L, k, 784]
@@ -52,7 +54,11 @@ def fit_seed(labels: torch.Tensor, h0_mean: torch.Tensor, h0_std: torch.Tensor, 
     tgt = target[:, None].expand(L, draws, k, 3).reshape(L * draws, k, 3)
     with torch.enable_grad():
         for _ in range(steps):
-            h = h0_mean + h0_std * torch.randn(L * draws, h0_mean.numel(), generator=g)
+            if h0_mean.dim() == 2:  # a bank of per-image posteriors: each row draws from a random one
+                j = torch.randint(0, h0_mean.shape[0], (L * draws,), generator=g)
+                h = h0_mean[j] + h0_std[j] * torch.randn(L * draws, h0_mean.shape[1], generator=g)
+            else:
+                h = h0_mean + h0_std * torch.randn(L * draws, h0_mean.numel(), generator=g)
             loss = 0.0
             for i in range(k):
                 mean, h = m(x_in[:, i], h)

@@ -107,6 +107,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--points", type=i, help="trajectory points k (default 0 = the paper's k for the digit)")
     p.add_argument("--init", choices=("uniform", "labels"),
                    help="swarm start: the paper's uniform, or near a GRU cloned to the labels (default uniform)")
+    p.add_argument("--h0-source", choices=("digit", "sample"),
+                   help="h0 statistics: one Gaussian per digit, or the VAE posterior of the draw's shape-target "
+                        "image (default digit)")
     p.set_defaults(func=cmd_fit)
 
     e = sub.add_parser("export", help="export trained runs to ONNX models for the runtime")
@@ -130,7 +133,7 @@ def build_config(args: argparse.Namespace, digit: int):
     direct = {"particles": args.particles, "generations": args.generations, "phi": args.phi, "seed": args.seed,
               "draws": args.draws, "bound": args.bound, "bound_fc": args.bound_fc, "reevaluate": args.reevaluate,
               "threads": args.threads, "checkpoint_every": args.checkpoint_every, "supersample": args.supersample,
-              "points": args.points, "init": args.init}
+              "points": args.points, "init": args.init, "h0_source": args.h0_source}
     cfg = replace(cfg, **{k: v for k, v in direct.items() if v is not None})
     fit_kw = {"name": args.fitness, "label_combine": args.label_combine, "shape_target": args.shape_target,
               "alpha": args.alpha, "beta": args.beta, "gamma": args.gamma, "lam": args.lam, "eta": args.eta}
