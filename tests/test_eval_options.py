@@ -1,4 +1,4 @@
-"""The options issue 7 added to the trainer (init=labels, seq_metric, shape_blur, points) and make_models settings."""
+"""The options issue 7 added to the trainer (init=labels/styles, seq_metric, shape_blur, points) and make_models settings."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import torch
 from trainer.fit import FitError, TrainConfig
 from trainer.fitness import FitnessConfig, fitness, similarities
 from trainer.gru import PARAM_COUNT
-from trainer.seed_labels import fit_seed, teacher_canvases
+from trainer.seed_labels import _in_cell, fit_seed, style_of, teacher_canvases
 from trainer.writer import WriterConfig
 
 torch.set_num_threads(1)
@@ -68,6 +68,39 @@ def test_shape_blur_gives_signal_before_strokes_overlap():
     blurred = similarities(a.reshape(1, 784), b.reshape(1, 784), LABELS[:1], LABELS[:1],
                            FitnessConfig(shape_blur_px=1.5)).shape
     assert float(plain) == pytest.approx(0.0, abs=1e-6) and float(blurred) > 0.2
+
+
+def test_in_cell_moves_the_noise_into_the_asked_cell_by_a_swap():
+    g = torch.Generator().manual_seed(0)
+    eps = torch.randn(500, 28, generator=g)
+    cell = torch.randint(0, 5, (500,), generator=g)
+    out = _in_cell(eps, cell, 5)
+    assert torch.equal(style_of(out, 5), cell)
+    assert torch.equal(out.sort(-1).values, eps.sort(-1).values)  # the same numbers, two swapped
+    assert torch.equal(out[:, 5:], eps[:, 5:])
+
+
+def test_styles_seed_writes_the_label_of_its_h0_cell():
+    """init="styles": h0 noise in cell l makes the seed write label l, not the labels' average."""
+    lo, hi = -torch.full((PARAM_COUNT,), 0.5), torch.full((PARAM_COUNT,), 0.5)
+    h0m, h0s, T = torch.zeros(28), torch.ones(28), torch.tensor([28.0, 28.0, 5.0])
+    labels = torch.tensor([[[5.0, 5.0, 4.5], [22.0, 5.0, 1.0], [5.0, 22.0, 1.0]],
+                           [[22.0, 22.0, 4.5], [5.0, 22.0, 1.0], [22.0, 5.0, 1.0]]])
+    x = fit_seed(labels, h0m, h0s, T, WriterConfig(), lo, hi, seed=0, steps=150, draws=8, styles=True)
+    from trainer.gru import to_module
+
+    m = to_module(x)
+    g = torch.Generator().manual_seed(1)
+    canv = teacher_canvases(labels, WriterConfig())
+    with torch.no_grad():
+        for lab in range(2):
+            eps = _in_cell(torch.randn(64, 28, generator=g), torch.full((64,), lab), 2)
+            mean, _ = m(canv[lab, 0].expand(64, 784), h0m + h0s * eps)
+            first = mean.mean(0) * T
+            assert float((first[:2] - labels[lab, 0, :2]).norm()) < float((first[:2] - labels[1 - lab, 0, :2]).norm())
+    with pytest.raises(ValueError, match="styles"):
+        fit_seed(labels, h0m[None].expand(3, 28), h0s[None].expand(3, 28), T, WriterConfig(), lo, hi, seed=0,
+                 steps=1, styles=True)
 
 
 def test_paper_defaults_are_unchanged():

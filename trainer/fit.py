@@ -28,7 +28,7 @@ from runtime.digits import K_PER_DIGIT, K_RANGE, T_SCALE
 from . import checkpoint as ckpt
 from . import native
 from .cso import CSO, SwarmState, stream_generator
-from .fitness import FitnessConfig, combine_draws, fitness
+from .fitness import FitnessConfig, combine_draws, draw_spread, fitness
 from .gru import LAYOUT, PARAM_COUNT
 from .rollout import Noise, make_noise, rollout
 from .vae import VAEConfig, train_vae
@@ -36,6 +36,9 @@ from .writer import Randomisation, WriterConfig
 
 TRAINER_VERSION = "1"
 VALIDATION_STREAM = 1_000_003
+
+
+INITS = ("uniform", "labels", "styles")
 
 
 class FitError(Exception):
@@ -65,7 +68,7 @@ class TrainConfig:
     vae: VAEConfig = field(default_factory=VAEConfig)
     randomisation: Randomisation = field(default_factory=Randomisation)
     supersample: int = 2
-    # Beyond the paper (issue 7): "uniform" = the paper's start; "labels" = trainer/seed_labels.py
+    # Beyond the paper (issue 7): "uniform" = the paper's start; "labels" / "styles" = trainer/seed_labels.py
     init: str = "uniform"
     init_spread: float = 0.05
     init_fraction: float = 1.0
@@ -97,8 +100,8 @@ class TrainConfig:
             raise FitError(f"--supersample must be >= 1, got {self.supersample}")
         if self.n_train < 2:
             raise FitError(f"n_train must be >= 2, got {self.n_train}")
-        if self.init not in ("uniform", "labels") or not 0 < self.init_fraction <= 1 or self.init_spread < 0:
-            raise FitError("init must be 'uniform' or 'labels', init_fraction in (0, 1], init_spread >= 0")
+        if self.init not in INITS or not 0 < self.init_fraction <= 1 or self.init_spread < 0:
+            raise FitError(f"init must be one of {', '.join(INITS)}, init_fraction in (0, 1], init_spread >= 0")
         if self.h0_source not in ("digit", "sample"):
             raise FitError(f"h0_source must be 'digit' or 'sample', got {self.h0_source!r}")
         if self.points and self.points not in K_RANGE:
@@ -163,7 +166,9 @@ class Problem:
             target = self.targets  # [T, 784]: the best matches among all training images
         else:
             target = self.mean_target[None, None]
-        return combine_draws(fitness(ro.image, target, ro.traj, self.labels, self.cfg.fitness), self.cfg.fitness)
+        fc = self.cfg.fitness
+        f = combine_draws(fitness(ro.image, target, ro.traj, self.labels, fc), fc)
+        return f - fc.diversity * draw_spread(ro.image, fc.eta) if fc.diversity > 0 else f
 
 
 def load_inputs(cfg: TrainConfig, data_dir: str | None) -> tuple[np.ndarray, np.ndarray]:
@@ -230,11 +235,12 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
     cso = CSO(*bounds(cfg), particles=cfg.particles, phi=cfg.phi, seed=cfg.seed,
               evaluate=lambda X, idx, t: prob.evaluate(X, idx, prob.noise(t)), reevaluate=cfg.reevaluate,
               threads=cfg.threads)
-    if swarm is None and cfg.init == "labels":
+    if swarm is None and cfg.init in ("labels", "styles"):
         from .seed_labels import fit_seed, seeded_init
 
         h0m, h0s = (prob.h0_bank_mean, prob.h0_bank_std) if cfg.h0_source == "sample" else (prob.h0_mean, prob.h0_std)
-        seed_x = fit_seed(prob.labels, h0m, h0s, prob.T, prob.writer, cso.lo, cso.hi, cfg.seed)
+        seed_x = fit_seed(prob.labels, h0m, h0s, prob.T, prob.writer, cso.lo, cso.hi, cfg.seed,
+                          styles=cfg.init == "styles")
         swarm = seeded_init(cso, seed_x, cfg.init_spread, cfg.init_fraction)
         _record(history, swarm)
     if swarm is None:

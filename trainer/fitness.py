@@ -14,6 +14,10 @@ Choices (docs/training.md explains each):
   paper's "a numeral sample"), "mean" (the mean training image), or "nearest" (beyond the paper:
   psi(P, P') is the mean of the ``shape_topk`` best cosines over all training images, i.e. "looks
   like some real digit" rather than "overlaps one random digit"). The fit loop supplies P.
+- ``diversity`` (beyond the paper, default 0): the fitness of one evaluation is lowered by
+  ``diversity`` x the spread of its R written images (draw_spread: mean cosine distance of each to
+  their mean image). With shape_target="nearest" each draw must still look like some real digit, so
+  the generator is pushed to write different real-looking digits from different noise, not one.
 - ``draw_combine`` (beyond the paper): how the fitness of the noise draws of one evaluation combine:
   "mean" (default) or "worst_half" (the mean of the worse half: a generator whose unlucky draws
   write an unreadable digit scores worse than one that is reliably good).
@@ -45,6 +49,7 @@ class FitnessConfig:
     seq_sigma_px: float = 4.0  # sigma of the "distance" similarity, in paper px (z scaled by 28/5)
     shape_topk: int = 5  # shape_target="nearest": how many best-matching training images are averaged
     draw_combine: str = "mean"  # "mean" (paper) or "worst_half" over the noise draws of one evaluation
+    diversity: float = 0.0  # weight of the draws' spread (draw_spread) subtracted from the fitness; paper: 0
 
     def __post_init__(self) -> None:
         if self.name not in FITNESS_NAMES:
@@ -59,6 +64,8 @@ class FitnessConfig:
             raise ValueError(f"shape_topk must be >= 1, got {self.shape_topk}")
         if self.draw_combine not in ("mean", "worst_half"):
             raise ValueError(f"draw_combine must be 'mean' or 'worst_half', got {self.draw_combine!r}")
+        if not (self.diversity >= 0 and self.diversity == self.diversity):
+            raise ValueError(f"diversity must be >= 0, got {self.diversity}")
         if not self.eta > 0:
             raise ValueError(f"eta must be > 0, got {self.eta}")
         if self.seq_metric not in ("cosine", "distance"):
@@ -156,3 +163,9 @@ def combine_draws(f: torch.Tensor, cfg: FitnessConfig) -> torch.Tensor:
     if cfg.draw_combine == "mean" or f.shape[-1] == 1:
         return f.mean(-1)
     return f.topk((f.shape[-1] + 1) // 2, dim=-1).values.mean(-1)
+
+
+def draw_spread(images: torch.Tensor, eta: float = 1e-8) -> torch.Tensor:
+    """[P, R, 784] written images of R noise draws -> [P]: mean over r of 1 - psi(P'_r, mean_r P'_r)."""
+    centre = images.mean(-2, keepdim=True)
+    return (1.0 - cosine(images, centre, eta)).mean(-1)

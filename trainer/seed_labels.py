@@ -7,6 +7,12 @@ written so far by the simulated writer), h0 drawn as in training, Adam on the sq
 the GRU's mean output and label/T, projected into the swarm's position bounds after every step.
 The swarm is then the seed plus uniform noise of +-``spread`` (a share ``1 - fraction`` stays
 uniform random as in the paper). The CSO and the fitness are unchanged: this only moves the start.
+
+``styles=True`` (``init="styles"``): instead of one average of the five labels, the seed writes label
+l when the h0 noise falls in cell l (l = argmax of the first five standardised h0 coordinates, so each
+label has probability 1/5). The five labels are medoids of five clusters of human writers, so the
+generator starts out writing five human styles picked by its noise, not their blend; the runtime's
+sampling is unchanged (h0 ~ N(h0_mean, h0_std^2)).
 """
 
 from __future__ import annotations
@@ -37,7 +43,7 @@ def teacher_canvases(labels: torch.Tensor, writer: WriterConfig) -> torch.Tensor
 
 def fit_seed(labels: torch.Tensor, h0_mean: torch.Tensor, h0_std: torch.Tensor, T: torch.Tensor,
              writer: WriterConfig, lo: torch.Tensor, hi: torch.Tensor, seed: int, steps: int = 400,
-             draws: int = 16, lr: float = 1e-2) -> torch.Tensor:
+             draws: int = 16, lr: float = 1e-2, styles: bool = False) -> torch.Tensor:
     """The flat seed particle [D] (within [lo, hi]) that writes the labels on average.
 
     h0_mean/h0_std are [28] (one Gaussian) or [n, 28] (per-image posteriors, one picked per draw)."""
@@ -52,9 +58,14 @@ def fit_seed(labels: torch.Tensor, h0_mean: torch.Tensor, h0_std: torch.Tensor, 
     opt = torch.optim.Adam(m.parameters(), lr=lr)
     x_in = canv[:, None].expand(L, draws, k, 784).reshape(L * draws, k, 784)
     tgt = target[:, None].expand(L, draws, k, 3).reshape(L * draws, k, 3)
+    if styles and (h0_mean.shape[-1] < L or h0_mean.dim() != 1):
+        raise ValueError(f"styles needs one h0 Gaussian and at most {h0_mean.shape[-1]} labels")
     with torch.enable_grad():
         for _ in range(steps):
-            if h0_mean.dim() == 2:  # a bank of per-image posteriors: each row draws from a random one
+            if styles:  # row (l, r) gets an h0 whose first L standardised coordinates peak at l
+                eps = torch.randn(L * draws, h0_mean.numel(), generator=g)
+                h = h0_mean + h0_std * _in_cell(eps, torch.arange(L).repeat_interleave(draws), L)
+            elif h0_mean.dim() == 2:  # a bank of per-image posteriors: each row draws from a random one
                 j = torch.randint(0, h0_mean.shape[0], (L * draws,), generator=g)
                 h = h0_mean[j] + h0_std[j] * torch.randn(L * draws, h0_mean.shape[1], generator=g)
             else:
@@ -69,6 +80,21 @@ def fit_seed(labels: torch.Tensor, h0_mean: torch.Tensor, h0_std: torch.Tensor, 
             with torch.no_grad():  # keep the seed a legal swarm position
                 _project(m, lo, hi)
     return from_module(m).clamp(lo, hi)
+
+
+def style_of(eps: torch.Tensor, n_styles: int) -> torch.Tensor:
+    """Which label's cell a standardised h0 noise falls in: argmax of its first n_styles coordinates."""
+    return eps[..., :n_styles].argmax(-1)
+
+
+def _in_cell(eps: torch.Tensor, cell: torch.Tensor, n_styles: int) -> torch.Tensor:
+    """eps [B, H] ~ N(0, I) moved into the given cells by swapping coordinates (still N(0, I) given the cell)."""
+    out = eps.clone()
+    top = style_of(eps, n_styles)
+    rows = torch.arange(eps.shape[0])
+    out[rows, cell] = eps[rows, top]
+    out[rows, top] = eps[rows, cell]
+    return out
 
 
 def _project(m: GRUGenerator, lo: torch.Tensor, hi: torch.Tensor) -> None:

@@ -105,8 +105,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pixel-noise", type=f, help="domain randomisation: image noise std")
     p.add_argument("--supersample", type=i, help="writer sub-pixels per pixel side (default 2)")
     p.add_argument("--points", type=i, help="trajectory points k (default 0 = the paper's k for the digit)")
-    p.add_argument("--init", choices=("uniform", "labels"),
-                   help="swarm start: the paper's uniform, or near a GRU cloned to the labels (default uniform)")
+    p.add_argument("--init", choices=("uniform", "labels", "styles"),
+                   help="swarm start: the paper's uniform, near a GRU cloned to the labels' average, or to the "
+                        "five labels picked by the h0 noise (default uniform)")
     p.add_argument("--h0-source", choices=("digit", "sample"),
                    help="h0 statistics: one Gaussian per digit, or the VAE posterior of the draw's shape-target "
                         "image (default digit)")
