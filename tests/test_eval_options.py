@@ -1,4 +1,4 @@
-"""The options issue 7 added to the trainer (init=labels/styles, seq_metric, shape_blur, points) and make_models settings."""
+"""Options issue 7 added to the trainer (init=labels/styles, seq_metric, shape_blur, points); make_models settings."""
 
 from __future__ import annotations
 
