@@ -78,8 +78,21 @@ def hil_rows(variants: list[tuple[str, dict]]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def tradeoff_figure(variants: list[tuple[str, dict]], path: Path, title: str) -> str:
+    """Plot each variant's mean variance against its mean recognisability; returns the markdown link."""
+    from .figures import tradeoff
+
+    pts = [(name, _mean([d["diversity"]["variance"] for d in r["digits"].values()]),
+            100 * _mean([d["recognisability"] for d in r["digits"].values()])) for name, r in variants]
+    tradeoff(pts, path, title)
+    return f"Diversity against recognisability (one dot per variant): ![tradeoff]({path.name})\n"
+
+
 def from_index(ablations_dir: Path) -> str:
-    """Sections for ``<dir>/index.json``: [{"title": ..., "note": ..., "variants": [[name, subdir], ...]}, ...]."""
+    """Sections for ``<dir>/index.json``: [{"title": ..., "note": ..., "variants": [[name, subdir], ...]}, ...].
+
+    Optional per section: ``"hil": true`` adds the HIL rows; ``"tradeoff": "NAME.png"`` draws the
+    variance-against-recognisability figure into the report directory (the parent of ``<dir>``)."""
     idx = json.loads((ablations_dir / "index.json").read_text())
     parts = []
     for sec in idx:
@@ -87,6 +100,8 @@ def from_index(ablations_dir: Path) -> str:
         text = render(variants, sec["title"])
         if sec.get("hil"):
             text += "\n" + hil_rows(variants)
+        if sec.get("tradeoff"):  # a figure of diversity against recognisability, written beside the report
+            text += "\n" + tradeoff_figure(variants, ablations_dir.parent / sec["tradeoff"], sec["title"])
         if sec.get("note"):
             text = text.replace("\n\n", f"\n\n{sec['note']}\n\n", 1)
         parts.append(text)

@@ -96,3 +96,19 @@ def fitness_curves(curves: dict[int, np.ndarray], path: Path) -> None:
     ax.set_ylabel("mean particle fitness (lower is better)")
     ax.legend(fontsize=6, ncol=5)
     _save(fig, path)
+
+
+def tradeoff(points: list[tuple[str, float, float]], path: Path, title: str = "") -> None:
+    """Diversity against quality: one dot per variant (name, mean pixel variance, mean recognisability %)."""
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for i, (_name, var, rec) in enumerate(points):
+        ax.scatter([var], [rec], s=22, zorder=3)
+        ax.annotate(f"{i + 1}", (var, rec), xytext=(4, 3), textcoords="offset points", fontsize=8)
+    ax.set_xlabel("variance (Table I definition, mean over the digits)")
+    ax.set_ylabel("recognisability, %")
+    ax.grid(alpha=0.3)
+    ax.set_title(title, fontsize=8)
+    handles = [plt.Line2D([], [], ls="", marker="o", ms=4, color=f"C{i % 10}") for i in range(len(points))]
+    ax.legend(handles, [f"{i + 1}: {n}" for i, (n, _, _) in enumerate(points)], fontsize=6, loc="center left",
+              bbox_to_anchor=(1.01, 0.5))
+    _save(fig, path)

@@ -1,0 +1,37 @@
+"""Option/ablation sections of the report: tables from cal-eval results, and the diversity trade-off figure."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+
+from trainer.evaluate.ablations import from_index
+
+
+def fake_result(recog: float, variance: float) -> dict:
+    d = {"recognisability": recog, "gan_test": recog, "order": {"human_direction": 1.0, "stroke_agreement": 1.0},
+         "quality": {"fid": 300.0, "ssim": {"pairwise": 0.4}, "mae": {"pairwise": 0.12}},
+         "diversity": {"variance": variance, "entropy": 0.2}}
+    return {"digits": {"3": d, "8": {**d, "recognisability": recog - 0.1}}, "gan_train": {"accuracy": 0.6},
+            "training": {"digits": {"3": {"ok": True, "generations": 300}, "8": {"ok": True, "generations": 300}}}}
+
+
+def test_section_with_tradeoff_writes_the_figure_and_the_tables(tmp_path: Path) -> None:
+    abl = tmp_path / "report" / "ablations"
+    for name, (rec, var) in {"a": (0.95, 0.02), "b": (0.80, 0.04)}.items():
+        (abl / name).mkdir(parents=True)
+        (abl / name / "results.json").write_text(json.dumps(fake_result(rec, var)))
+    index = [{"title": "Diversity levers", "note": "why", "tradeoff": "tradeoff.png",
+              "variants": [["baseline", "a"], ["noisier", "b"]]}]
+    (abl / "index.json").write_text(json.dumps(index))
+    text = from_index(abl)
+    img = cv2.imread(str(tmp_path / "report" / "tradeoff.png"))
+    assert img is not None and img.shape[0] > 100 and img.shape[1] > 100
+    assert "![tradeoff](tradeoff.png)" in text and "## Diversity levers" in text and "why" in text
+    lines = text.splitlines()
+    base = next(ln for ln in lines if ln.startswith("| baseline |"))  # the first table: means over the digits
+    noisy = next(ln for ln in lines if ln.startswith("| noisier |"))
+    assert "| 90.0% |" in base and "| 0.020 |" in base  # mean of 95% and 85%
+    assert "| 75.0% |" in noisy and "| 0.040 |" in noisy
