@@ -51,6 +51,15 @@ def test_fives_have_a_pen_lift_before_the_bar() -> None:
     assert label_set(5).strokes == 2
     lift = np.argmax(q[:, 1:, 2] >= CONTACT_Z, axis=1) + 1
     assert np.all(q[np.arange(5), lift - 1, 1] > q[np.arange(5), lift, 1] + 8)  # air move back up to the top
+    assert len(set(lift.tolist())) == 1  # all five lift at the same vertex, so their mean z is "up" there
+
+
+def test_common_lift_pattern_prefers_the_pattern_most_clusters_can_use() -> None:
+    from trainer.data.labels import _common_lift_pattern
+
+    assert _common_lift_pattern([[(0, 5), (0, 6)], [(0, 6)], [(0, 6), (0, 5)]]) == (0, 6)
+    assert _common_lift_pattern([[(0, 5), (0, 6)], [(0, 6), (0, 5)]]) == (0, 5)  # tie: the first cluster's best
+    assert _common_lift_pattern([[(0,)], [(0,)]]) == (0,)
 
 
 def test_deterministic_for_a_seed() -> None:

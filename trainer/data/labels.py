@@ -10,7 +10,8 @@ Algorithm (docs/labels.md has the full description and the reasons):
 3. In that group (seeded subsample of at most ``POOL``), DTW distances on arc-length resampled
    paths; keep the ``CORE_FRACTION`` nearest to the group medoid (the dominant way of writing it:
    direction, start point), then k-medoids with 5 clusters. From each cluster's most central
-   members take the one whose k-vertex polyline is closest (mean DTW) to the cluster.
+   members take the one whose k-vertex polyline is closest (mean DTW) to the cluster, among those
+   that lift the pen at the vertices most clusters can (so the five labels' lifts line up).
 4. Reduce each to exactly k vertices (``polyline.reduce_to_k``, pen lifts forced), re-centre the
    rendered label on the MNIST centre of mass, and encode z: the first point and every point reached
    by an air move get ``z_up`` (>= contact_z, so that move leaves no ink), the others ``z_down``.
@@ -38,7 +39,7 @@ from .pendigits import HOW_TO_GET_PENDIGITS, PenSample, load_pendigits
 from .polyline import arc_length, densify, reduce_to_k, resample_path
 from .render import centre_of_mass, render_points
 
-ALGO_VERSION = 2  # bump when the derivation changes, so stale caches are not reused
+ALGO_VERSION = 3  # bump when the derivation changes, so stale caches are not reused
 MAX_STEP_PX = 1.5
 DOT_FRACTION = 0.05  # strokes shorter than this fraction of the sample's size are taps, not strokes
 GOOD_RMS_PX = 0.8
@@ -121,6 +122,18 @@ def _encode(vertices: np.ndarray, in_air: np.ndarray, z_down: float, z_up: float
     return q.astype(np.float32)
 
 
+def _common_lift_pattern(per_cluster: list[list[tuple[int, ...]]]) -> tuple[int, ...]:
+    """The lift pattern (vertex indices reached by air moves) available in the most clusters; ties go
+    to the pattern of the better-ranked candidates (earlier clusters are larger, earlier candidates
+    score better)."""
+    order: dict[tuple[int, ...], tuple[int, int]] = {}
+    for c, pats in enumerate(per_cluster):
+        for rank, p in enumerate(pats):
+            if p not in order:
+                order[p] = (c, rank)
+    return max(order, key=lambda p: (sum(p in pats for pats in per_cluster), -order[p][0], -order[p][1]))
+
+
 def derive_labels(digit: int, k: int | None = None, data_dir: str | os.PathLike[str] | None = None,
                   seed: int = 0, pen: Pen | None = None) -> LabelSet:
     """Run the derivation (no cache). See the module docstring."""
@@ -172,7 +185,8 @@ def derive_labels(digit: int, k: int | None = None, data_dir: str | os.PathLike[
     core_dist = dist[np.ix_(core, core)]
     _, assign = k_medoids(core_dist, LABELS_PER_DIGIT, rng)
 
-    labels, writers, indices, errors = [], [], [], []
+    # Each cluster's candidates: (score, reduction, sample) for its most central members.
+    candidates = []
     for c in range(LABELS_PER_DIGIT):
         members_c = np.flatnonzero(assign == c)
         centrality = core_dist[np.ix_(members_c, members_c)].sum(axis=1)
@@ -181,7 +195,7 @@ def derive_labels(digit: int, k: int | None = None, data_dir: str | os.PathLike[
         # is closest (mean DTW) to the whole cluster, so a good reduction beats a slightly more central
         # sample that k points cannot represent.
         member_feats = feats[core[members_c]]
-        best = None
+        cands = []
         for local in ranked:
             sample_i = int(pool[core[local]])
             red = _try_reduce(prep(sample_i), k)
@@ -189,11 +203,19 @@ def derive_labels(digit: int, k: int | None = None, data_dir: str | os.PathLike[
                 continue
             path = _dtw_features(_split_at_lifts(red[0], red[1]))
             score = float(dtw_pairs(np.repeat(path[None], len(member_feats), 0), member_feats, DTW_BAND).mean())
-            if best is None or score < best[0]:
-                best = (score, red, sample_i)
-        if best is None:
+            cands.append((score, red, sample_i))
+        if not cands:
             raise ValueError(f"no sample of cluster {c} of digit {digit} reduces to k={k} points")
-        _, red, sample_i = best
+        candidates.append(sorted(cands, key=lambda t: t[0]))
+    # Step 5b: the five labels lift the pen at the same vertices where the candidates allow it. The
+    # fitness averages the similarity to the five labels, so labels that lift at different steps ask
+    # for a z between up and down (i.e. ink) at each of those steps.
+    pattern = _common_lift_pattern([[tuple(np.flatnonzero(red[1])) for _, red, _ in cs] for cs in candidates])
+
+    labels, writers, indices, errors = [], [], [], []
+    for cands in candidates:
+        same = [t for t in cands if tuple(np.flatnonzero(t[1][1])) == pattern]
+        _, red, sample_i = (same or cands)[0]
         labels.append(_encode(red[0], red[1], z_down, z_up, pen))
         writers.append(samples[sample_i].writer)
         indices.append(samples[sample_i].index)
