@@ -8,7 +8,15 @@ import torch
 from trainer.fit import FitError, TrainConfig
 from trainer.fitness import FitnessConfig, fitness, similarities
 from trainer.gru import PARAM_COUNT
-from trainer.seed_labels import _in_cell, fit_seed, style_of, teacher_canvases
+from trainer.seed_labels import (
+    _in_cell,
+    affine_spread,
+    fit_seed,
+    shape_moments,
+    style_of,
+    teacher_canvases,
+    transformed,
+)
 from trainer.writer import WriterConfig
 
 torch.set_num_threads(1)
@@ -101,6 +109,48 @@ def test_styles_seed_writes_the_label_of_its_h0_cell():
     with pytest.raises(ValueError, match="styles"):
         fit_seed(labels, h0m[None].expand(3, 28), h0s[None].expand(3, 28), T, WriterConfig(), lo, hi, seed=0,
                  steps=1, styles=True)
+
+
+def test_affine_transform_slants_and_widens_by_the_noise_and_spread_is_measured():
+    from trainer.writer import render_batch
+
+    T = torch.tensor([28.0, 28.0, 5.0])
+    lab = torch.tensor([[[14.0, 6.0, 4.5], [14.0, 22.0, 1.0], [10.0, 22.0, 1.0]]])  # a stem and a foot
+    eps = torch.zeros(3, 28)
+    eps[1, 0], eps[2, 1] = 1.0, 1.0
+    out = transformed(lab.expand(3, 3, 3), eps, 0.25, 0.2, T)
+    assert torch.allclose(out[0], lab[0])  # zero noise: unchanged
+    assert torch.equal(out[:, :, 1:], lab.expand(3, 3, 3)[:, :, 1:])  # y and z never move
+    c = lab[0, :, :2].mean(0)
+    assert torch.allclose(out[1, 0, 0] - out[1, 1, 0], torch.tensor(0.25 * (6.0 - 22.0)))  # sheared top
+    assert torch.allclose(out[2, :, 0] - c[0], (lab[0, :, 0] - c[0]) * torch.exp(torch.tensor(0.2)))
+    sh, _ = shape_moments(render_batch(out[:2], WriterConfig()).numpy())
+    assert sh[1] > sh[0] + 0.1  # the measured shear follows
+    # the spread the labels lack: none when the "training images" are the labels themselves
+    noise = torch.randn(50, 28, generator=torch.Generator().manual_seed(0))
+    imgs = render_batch(transformed(lab.expand(50, 3, 3), noise, 0.3, 0.2, T), WriterConfig()).numpy()
+    one = render_batch(lab, WriterConfig()).numpy()
+    s_std, w_std = affine_spread(imgs, one)
+    assert 0.15 < s_std < 0.5 and 0.1 < w_std < 0.4
+    assert affine_spread(one.repeat(5, 0), one) == pytest.approx((0.0, 0.0), abs=1e-6)
+
+
+def test_affine_seed_slants_with_the_h0_noise():
+    lo, hi = -torch.full((PARAM_COUNT,), 0.5), torch.full((PARAM_COUNT,), 0.5)
+    h0m, h0s, T = torch.zeros(28), torch.ones(28), torch.tensor([28.0, 28.0, 5.0])
+    lab = torch.tensor([[[14.0, 5.0, 4.5], [14.0, 23.0, 1.0], [20.0, 23.0, 1.0]]])
+    x = fit_seed(lab, h0m, h0s, T, WriterConfig(), lo, hi, seed=0, steps=150, draws=32, affine=(0.4, 0.0))
+    from trainer.gru import to_module
+
+    m = to_module(x)
+    eps = torch.zeros(2, 28)
+    eps[0, 0], eps[1, 0] = -1.5, 1.5
+    with torch.no_grad():
+        first, _ = m(torch.zeros(2, 784), h0m + h0s * eps)
+    # a positive shear moves the top (first point, above the centre) to the left: x' = x + s (y - cy), y < cy
+    assert float(first[0, 0] - first[1, 0]) * 28 > 2.0
+    with pytest.raises(FitError, match="init_affine"):
+        TrainConfig(digit=3, init="uniform", init_affine=1.0)
 
 
 def test_paper_defaults_are_unchanged():

@@ -29,11 +29,13 @@ REPO = Path(__file__).resolve().parents[1]
 PAPER = {"particles": 300, "generations": 2400}
 PAPER_HOURS_DIGIT5 = 4.1
 # The options beyond the paper that the numbers support (the option tables at the end of report/README.md).
-# Digit 5 keeps the paper's alpha: a heavier shape term there trades its pen lift for ink; 9 needs a heavier one
-# to close its loop, and 16 noise draws per evaluation to keep it closed through the HIL loop (report/README.md,
-# docs/evaluation.md).
+# The two-stroke digits 4 and 7 need k = 5 to hold a pen lift; 5 and 7 keep the paper's alpha (a heavier
+# shape term drops 7's cross bar, which MNIST's 7s mostly lack, and is less readable for 5); 9 needs a heavier
+# one to close its loop; 8 and 9 are trained on 16 noise draws per evaluation, which keeps them readable through
+# the HIL loop (report/README.md, docs/evaluation.md).
 CHOSEN: dict[str, str] = {"init": "labels", "fitness.shape_target": "nearest", "fitness.alpha": "0.4",
-                          "4:points": "5", "5:fitness.alpha": "0.2", "9:fitness.alpha": "0.6", "9:draws": "16"}
+                          "4:points": "5", "5:fitness.alpha": "0.2", "7:points": "5", "7:fitness.alpha": "0.2",
+                          "8:draws": "16", "9:fitness.alpha": "0.6", "9:draws": "16"}
 
 
 def atomic_write(path: Path, text: str) -> None:

@@ -72,6 +72,9 @@ class TrainConfig:
     init: str = "uniform"
     init_spread: float = 0.05
     init_fraction: float = 1.0
+    # init=labels: > 0 clones the seed to slant and widen the labels by h0, this times the spread the
+    # training images have beyond the labels' (trainer/seed_labels.affine_spread); 0 = off
+    init_affine: float = 0.0
     # Trajectory points; 0 = the paper's k for the digit (runtime.digits.K_PER_DIGIT)
     points: int = 0
     # Where h0's statistics come from (PAPER-NOTES item 3): "digit" = one Gaussian per digit (the
@@ -102,6 +105,9 @@ class TrainConfig:
             raise FitError(f"n_train must be >= 2, got {self.n_train}")
         if self.init not in INITS or not 0 < self.init_fraction <= 1 or self.init_spread < 0:
             raise FitError(f"init must be one of {', '.join(INITS)}, init_fraction in (0, 1], init_spread >= 0")
+        if not self.init_affine >= 0 or (self.init_affine > 0 and self.init != "labels"):
+            raise FitError(f"init_affine must be >= 0 and needs init='labels', got {self.init_affine} "
+                           f"with init={self.init!r}")
         if self.h0_source not in ("digit", "sample"):
             raise FitError(f"h0_source must be 'digit' or 'sample', got {self.h0_source!r}")
         if self.points and self.points not in K_RANGE:
@@ -239,8 +245,15 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
         from .seed_labels import fit_seed, seeded_init
 
         h0m, h0s = (prob.h0_bank_mean, prob.h0_bank_std) if cfg.h0_source == "sample" else (prob.h0_mean, prob.h0_std)
+        affine = None
+        if cfg.init_affine > 0:
+            from .seed_labels import affine_spread
+            from .writer import render_batch
+
+            affine = affine_spread(train, render_batch(prob.labels, prob.writer).numpy(), cfg.init_affine)
+            history["init_affine"] = {"shear_std": affine[0], "log_width_std": affine[1]}
         seed_x = fit_seed(prob.labels, h0m, h0s, prob.T, prob.writer, cso.lo, cso.hi, cfg.seed,
-                          styles=cfg.init == "styles")
+                          styles=cfg.init == "styles", affine=affine)
         swarm = seeded_init(cso, seed_x, cfg.init_spread, cfg.init_fraction)
         _record(history, swarm)
     if swarm is None:

@@ -13,10 +13,16 @@ l when the h0 noise falls in cell l (l = argmax of the first five standardised h
 label has probability 1/5). The five labels are medoids of five clusters of human writers, so the
 generator starts out writing five human styles picked by its noise, not their blend; the runtime's
 sampling is unchanged (h0 ~ N(h0_mean, h0_std^2)).
+
+``affine=(shear_std, log_width_std)`` (``TrainConfig.init_affine``): the seed is cloned to write each
+label slanted by ``shear_std * eps_0`` and widened by ``exp(log_width_std * eps_1)``, where eps is the
+standardised h0 noise. Five labels show little of the slant and width people vary by; the training
+images show how much (``affine_spread``), so the generator starts out with h0 choosing them.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from .cso import CSO, SwarmState, stream_generator
@@ -43,26 +49,38 @@ def teacher_canvases(labels: torch.Tensor, writer: WriterConfig) -> torch.Tensor
 
 def fit_seed(labels: torch.Tensor, h0_mean: torch.Tensor, h0_std: torch.Tensor, T: torch.Tensor,
              writer: WriterConfig, lo: torch.Tensor, hi: torch.Tensor, seed: int, steps: int = 400,
-             draws: int = 16, lr: float = 1e-2, styles: bool = False) -> torch.Tensor:
+             draws: int = 16, lr: float = 1e-2, styles: bool = False,
+             affine: tuple[float, float] | None = None, pool_per_label: int = 64) -> torch.Tensor:
     """The flat seed particle [D] (within [lo, hi]) that writes the labels on average.
 
     h0_mean/h0_std are [28] (one Gaussian) or [n, 28] (per-image posteriors, one picked per draw)."""
     labels = labels.float()
     L, k, _ = labels.shape
-    canv = teacher_canvases(labels, writer)  # [L, k, 784]
-    target = (labels / T).clamp(1e-3, 1 - 1e-3)  # [L, k, 3]
     g = torch.Generator().manual_seed(int(seed) + 7919)
+    if styles and (h0_mean.shape[-1] < L or h0_mean.dim() != 1):
+        raise ValueError(f"styles needs one h0 Gaussian and at most {h0_mean.shape[-1]} labels")
+    if affine is not None and (styles or h0_mean.dim() != 1):
+        raise ValueError("affine needs one h0 Gaussian and cannot be combined with styles")
+    pool_eps = None
+    if affine is not None:  # a fixed pool of (h0 noise, label transformed by it) pairs
+        pool_eps = torch.randn(L * pool_per_label, h0_mean.numel(), generator=g)
+        labels = transformed(labels.repeat_interleave(pool_per_label, 0), pool_eps, *affine, T)
+    P = labels.shape[0]
+    canv = teacher_canvases(labels, writer)  # [P, k, 784]
+    target = (labels / T).clamp(1e-3, 1 - 1e-3)  # [P, k, 3]
     with torch.random.fork_rng():
         torch.manual_seed(int(seed) + 7919)
         m = GRUGenerator()
     opt = torch.optim.Adam(m.parameters(), lr=lr)
-    x_in = canv[:, None].expand(L, draws, k, 784).reshape(L * draws, k, 784)
-    tgt = target[:, None].expand(L, draws, k, 3).reshape(L * draws, k, 3)
-    if styles and (h0_mean.shape[-1] < L or h0_mean.dim() != 1):
-        raise ValueError(f"styles needs one h0 Gaussian and at most {h0_mean.shape[-1]} labels")
+    if pool_eps is None:
+        x_in = canv[:, None].expand(L, draws, k, 784).reshape(L * draws, k, 784)
+        tgt = target[:, None].expand(L, draws, k, 3).reshape(L * draws, k, 3)
     with torch.enable_grad():
         for _ in range(steps):
-            if styles:  # row (l, r) gets an h0 whose first L standardised coordinates peak at l
+            if pool_eps is not None:
+                j = torch.randint(0, P, (L * draws,), generator=g)
+                x_in, tgt, h = canv[j], target[j], h0_mean + h0_std * pool_eps[j]
+            elif styles:  # row (l, r) gets an h0 whose first L standardised coordinates peak at l
                 eps = torch.randn(L * draws, h0_mean.numel(), generator=g)
                 h = h0_mean + h0_std * _in_cell(eps, torch.arange(L).repeat_interleave(draws), L)
             elif h0_mean.dim() == 2:  # a bank of per-image posteriors: each row draws from a random one
@@ -80,6 +98,36 @@ def fit_seed(labels: torch.Tensor, h0_mean: torch.Tensor, h0_std: torch.Tensor, 
             with torch.no_grad():  # keep the seed a legal swarm position
                 _project(m, lo, hi)
     return from_module(m).clamp(lo, hi)
+
+
+def transformed(labels: torch.Tensor, eps: torch.Tensor, shear_std: float, log_width_std: float,
+                T: torch.Tensor) -> torch.Tensor:
+    """labels [B, k, 3] slanted by shear_std * eps[:, 0] and widened by exp(log_width_std * eps[:, 1])
+    about their mean vertex (x' = cx + w (x - cx + s (y - cy)), y down), clipped to the writing box."""
+    out = labels.clone()
+    c = labels[:, :, :2].mean(1, keepdim=True)
+    s = (shear_std * eps[:, 0])[:, None]
+    w = torch.exp(log_width_std * eps[:, 1])[:, None]
+    out[:, :, 0] = (c[..., 0] + w * (labels[:, :, 0] - c[..., 0] + s * (labels[:, :, 1] - c[..., 1]))).clamp(0, T[0])
+    return out
+
+
+def shape_moments(images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(shear, width) of each image [n, 28, 28]: cov(x, y) / var(y) and the std of x of the ink."""
+    ys, xs = np.mgrid[0:28, 0:28].astype(np.float64)
+    w = images.reshape(len(images), 28, 28).astype(np.float64)
+    w = w / np.maximum(w.sum((1, 2), keepdims=True), 1e-9)
+    cx, cy = (w * xs).sum((1, 2), keepdims=True), (w * ys).sum((1, 2), keepdims=True)
+    vy = (w * (ys - cy) ** 2).sum((1, 2))
+    return (w * (xs - cx) * (ys - cy)).sum((1, 2)) / np.maximum(vy, 1e-9), np.sqrt((w * (xs - cx) ** 2).sum((1, 2)))
+
+
+def affine_spread(train: np.ndarray, label_images: np.ndarray, scale: float = 1.0) -> tuple[float, float]:
+    """(shear_std, log_width_std) that the labels lack: the training images' spread minus the labels' own."""
+    (sm, wm), (sl, wl) = shape_moments(train), shape_moments(label_images)
+    shear = np.sqrt(max(0.0, sm.var() - sl.var()))
+    width = np.sqrt(max(0.0, np.log(np.maximum(wm, 1e-3)).var() - np.log(np.maximum(wl, 1e-3)).var()))
+    return float(scale * shear), float(scale * width)
 
 
 def style_of(eps: torch.Tensor, n_styles: int) -> torch.Tensor:

@@ -159,7 +159,7 @@ def goals(res: dict) -> list[str]:
              + ("met on every digit." if not low else f"not met on digits {low} "
                 f"({', '.join(pct(R[str(d)]['recognisability']) for d in low)})."),
              "- Human direction >= 95% per digit: " + ("met on every digit." if not hd else f"not met on digits {hd}.")]
-    for d in (4, 5):
+    for d in (4, 5, 7):  # the goal names 4 and 5; 7 is the other digit most people write in two strokes
         if str(d) in R and "order" in R[str(d)]:
             o = R[str(d)]["order"]
             lines.append(f"- Stroke count of {d}: {pct(o['stroke_agreement'])} of samples use the human mode of "
@@ -178,7 +178,10 @@ def goals(res: dict) -> list[str]:
                  "per-pixel variance of 0.25 for 0..1 images), so 'above the paper' cannot be checked as printed; "
                  "ours are shown beside real MNIST's. Read as images in [-1, 1] (x4; real MNIST then scores in the "
                  "range of the paper's columns), ours is above the paper's Eq. 14 column on "
-                 + (f"digits {above}." if above else "no digit: our writers are less diverse than real MNIST."))
+                 + (f"digits {above}." if above else "no digit: our writers are less diverse than real MNIST.")
+                 + " The option table 'diversity levers' below measures what raising it costs: every lever tried "
+                   "(more point noise, h0 per training sample, five-style seed, a diversity reward) trades "
+                   "recognisability for variance.")
     return lines + [""]
 
 
