@@ -84,7 +84,10 @@ def tradeoff_figure(variants: list[tuple[str, dict]], path: Path, title: str) ->
 
     pts = [(name, _mean([d["diversity"]["variance"] for d in r["digits"].values()]),
             100 * _mean([d["recognisability"] for d in r["digits"].values()])) for name, r in variants]
-    tradeoff(pts, path, title)
+    first = variants[0][1]
+    real = [first.get("baseline", {}).get(d, {}).get("diversity", {}).get("variance") for d in first["digits"]]
+    ref = ("real MNIST (the 200 training images)", _mean(real)) if all(v is not None for v in real) else None
+    tradeoff(pts, path, title, ref)
     return f"Diversity against recognisability (one dot per variant): ![tradeoff]({path.name})\n"
 
 

@@ -98,9 +98,15 @@ def fitness_curves(curves: dict[int, np.ndarray], path: Path) -> None:
     _save(fig, path)
 
 
-def tradeoff(points: list[tuple[str, float, float]], path: Path, title: str = "") -> None:
-    """Diversity against quality: one dot per variant (name, mean pixel variance, mean recognisability %)."""
+def tradeoff(points: list[tuple[str, float, float]], path: Path, title: str = "",
+             reference: tuple[str, float] | None = None) -> None:
+    """Diversity against quality: one dot per variant (name, mean pixel variance, mean recognisability %);
+    ``reference`` (label, variance) is drawn as a dashed vertical line (e.g. real MNIST's variance)."""
     fig, ax = plt.subplots(figsize=(6.5, 4))
+    if reference is not None:
+        ax.axvline(reference[1], color="0.4", ls="--", lw=1)
+        ax.annotate(reference[0], (reference[1], 0.02), xycoords=("data", "axes fraction"), xytext=(-4, 0),
+                    textcoords="offset points", rotation=90, ha="right", va="bottom", fontsize=7, color="0.3")
     for i, (_name, var, rec) in enumerate(points):
         ax.scatter([var], [rec], s=22, zorder=3)
         ax.annotate(f"{i + 1}", (var, rec), xytext=(4, 3), textcoords="offset points", fontsize=8)
