@@ -209,3 +209,21 @@ def test_heartbeat_and_error_enums_named_or_marked_unknown_and_repeats_filtered(
     bad_kind = max(int(k) for k in can_codec.ErrorKind) + 1
     err = describe_can(can_codec.encode("ERROR", {"Kind": bad_kind, "ServoId": 2, "ErrorBits": 6, "Seq": 9}))
     assert f"unknown kind {bad_kind} on" in err.text() and err.can_frame().name == "ERROR"
+
+
+def test_replay_counts_status_errors_of_replies_only():
+    """An unsolicited ERROR frame (e.g. the watchdog firing after the host left) is not a reply: the
+    error-number tally and the reply count of a replay cover the same frames."""
+    from tools.cal_proto.decode import describe_can
+    from tools.cal_proto.replay import _error_replies
+    from tools.cal_proto.sniff import can_reply_key
+
+    read = describe_can(can_codec.encode("REG_READ_RESP", {"ServoId": 1, "Address": 0, "Size": 2, "Error": 0,
+                                                           "Value": 1060}))
+    refused = describe_can(can_codec.encode("REG_WRITE_RESP", {"ServoId": 2, "Address": 116, "Size": 4, "Error": 6}))
+    watchdog = describe_can(can_codec.encode("ERROR", {"Kind": int(can_codec.ErrorKind.WATCHDOG), "ServoId": 0,
+                                                       "ErrorBits": 0, "Seq": 0}))
+    refused_setpoint = describe_can(can_codec.encode("ERROR", {"Kind": int(can_codec.ErrorKind.SETPOINT_REFUSED),
+                                                               "ServoId": 2, "ErrorBits": 6, "Seq": 9}))
+    got = _error_replies([read, refused, watchdog, refused_setpoint], can_reply_key)
+    assert dict(got) == {0: 1, 6: 2}

@@ -85,9 +85,10 @@ def _error_code(ev: Event) -> int | None:
     return f.signals["ErrorBits"] & 0x7F if f.name == "ERROR" else None
 
 
-def _error_replies(events: list[Event]) -> Counter:
-    """How many replies carried each status error number (0 = ok)."""
-    return Counter(c for c in map(_error_code, events) if c is not None)
+def _error_replies(events: list[Event], reply_key) -> Counter:
+    """How many replies carried each status error number (0 = ok). Only the events counted as replies
+    (well-formed, answering a request), so the two totals printed never disagree."""
+    return Counter(c for c in (_error_code(e) for e in events if e.ok and reply_key(e) is not None) if c is not None)
 
 
 def _show(events: list[Event], quiet: bool) -> None:
@@ -236,7 +237,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     reply_key = serial_reply_key if rec.transport == "serial" else can_reply_key
     now_n = sum(1 for e in got if e.ok and reply_key(e) is not None)
     was_n = sum(1 for e in recorded if e.ok and reply_key(e) is not None)
-    err_now, err_was = _error_replies(got), _error_replies(recorded)
+    err_now, err_was = _error_replies(got, reply_key), _error_replies(recorded, reply_key)
     print(f"-- replayed {what} at speed x{args.speed:g}; the device sent {now_n} replies (recorded: {was_n}); "
           f"{sum(1 for e in got if not e.ok and e.kind != 'slcan')} corrupt")
     if was_n and not now_n:
