@@ -14,7 +14,9 @@ def fake_result(recog: float, variance: float) -> dict:
     d = {"recognisability": recog, "gan_test": recog, "order": {"human_direction": 1.0, "stroke_agreement": 1.0},
          "quality": {"fid": 300.0, "ssim": {"pairwise": 0.4}, "mae": {"pairwise": 0.12}},
          "diversity": {"variance": variance, "entropy": 0.2}}
+    real = {"diversity": {"variance": 0.055}}  # what cal-eval stores for the real training images
     return {"digits": {"3": d, "8": {**d, "recognisability": recog - 0.1}}, "gan_train": {"accuracy": 0.6},
+            "baseline": {"3": real, "8": real},
             "training": {"digits": {"3": {"ok": True, "generations": 300}, "8": {"ok": True, "generations": 300}}}}
 
 
