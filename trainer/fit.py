@@ -79,7 +79,8 @@ class TrainConfig:
     points: int = 0
     # Where h0's statistics come from (PAPER-NOTES item 3): "digit" = one Gaussian per digit (the
     # aggregate posterior); "sample" = the VAE posterior of one training image, the one that is the
-    # draw's shape target P, so a generator can learn to write the sample its h0 encodes.
+    # draw's shape target P, so a generator can learn to write the sample its h0 encodes (pair it with
+    # fitness.shape_target="sample"; "nearest" ignores which image the draw's target is).
     h0_source: str = "digit"
 
     def __post_init__(self) -> None:

@@ -25,6 +25,7 @@ Choices (docs/training.md explains each):
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
 import torch
@@ -64,7 +65,7 @@ class FitnessConfig:
             raise ValueError(f"shape_topk must be >= 1, got {self.shape_topk}")
         if self.draw_combine not in ("mean", "worst_half"):
             raise ValueError(f"draw_combine must be 'mean' or 'worst_half', got {self.draw_combine!r}")
-        if not (self.diversity >= 0 and self.diversity == self.diversity):
+        if not (math.isfinite(self.diversity) and self.diversity >= 0):
             raise ValueError(f"diversity must be >= 0, got {self.diversity}")
         if not self.eta > 0:
             raise ValueError(f"eta must be > 0, got {self.eta}")
