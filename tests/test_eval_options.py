@@ -153,6 +153,33 @@ def test_affine_seed_slants_with_the_h0_noise():
         TrainConfig(digit=3, init="uniform", init_affine=1.0)
 
 
+def test_closed_loop_seed_steps_train_on_the_grus_own_canvas():
+    lo, hi = -torch.full((PARAM_COUNT,), 0.5), torch.full((PARAM_COUNT,), 0.5)
+    h0m, h0s, T = torch.zeros(28), torch.full((28,), 0.1), torch.tensor([28.0, 28.0, 5.0])
+    base = fit_seed(LABELS, h0m, h0s, T, WriterConfig(), lo, hi, seed=0, steps=20, draws=2)
+    again = fit_seed(LABELS, h0m, h0s, T, WriterConfig(), lo, hi, seed=0, steps=20, draws=2)
+    more = fit_seed(LABELS, h0m, h0s, T, WriterConfig(), lo, hi, seed=0, steps=20, draws=2, closed_loop_steps=10)
+    assert torch.equal(base, again)  # seeded
+    assert bool((more >= lo).all() and (more <= hi).all())
+
+    def own_canvas_error(x: torch.Tensor) -> float:  # the GRU writing on its own canvas, against the labels
+        from trainer.gru import to_module
+        from trainer.writer import BatchCanvas
+
+        m, canvas = to_module(x), BatchCanvas(2, WriterConfig())
+        img, prev, h, e = torch.zeros(2, 784), None, h0m.expand(2, 28), 0.0
+        with torch.no_grad():
+            for i in range(3):
+                mean, h = m(img, h)
+                e += float(((mean - LABELS[:, i] / T) ** 2).mean())
+                if prev is not None:
+                    img = canvas.draw(prev, mean * T).reshape(2, 784)
+                prev = mean * T
+        return e
+
+    assert own_canvas_error(more) < own_canvas_error(base)
+
+
 def test_paper_defaults_are_unchanged():
     cfg = FitnessConfig()
     assert (cfg.seq_metric, cfg.shape_blur_px, cfg.name, cfg.alpha, cfg.beta, cfg.gamma) == (

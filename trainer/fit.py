@@ -75,6 +75,7 @@ class TrainConfig:
     # init=labels: > 0 clones the seed to slant and widen the labels by h0, this times the spread the
     # training images have beyond the labels' (trainer/seed_labels.affine_spread); 0 = off
     init_affine: float = 0.0
+    init_closed_loop: int = 0  # init=labels: extra seed-fitting steps on the GRU's own canvases (0 = off)
     # Trajectory points; 0 = the paper's k for the digit (runtime.digits.K_PER_DIGIT)
     points: int = 0
     # Where h0's statistics come from (PAPER-NOTES item 3): "digit" = one Gaussian per digit (the
@@ -254,7 +255,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
             affine = affine_spread(train, render_batch(prob.labels, prob.writer).numpy(), cfg.init_affine)
             history["init_affine"] = {"shear_std": affine[0], "log_width_std": affine[1]}
         seed_x = fit_seed(prob.labels, h0m, h0s, prob.T, prob.writer, cso.lo, cso.hi, cfg.seed,
-                          styles=cfg.init == "styles", affine=affine)
+                          styles=cfg.init == "styles", affine=affine, closed_loop_steps=cfg.init_closed_loop)
         swarm = seeded_init(cso, seed_x, cfg.init_spread, cfg.init_fraction)
         _record(history, swarm)
     if swarm is None:

@@ -50,7 +50,8 @@ def teacher_canvases(labels: torch.Tensor, writer: WriterConfig) -> torch.Tensor
 def fit_seed(labels: torch.Tensor, h0_mean: torch.Tensor, h0_std: torch.Tensor, T: torch.Tensor,
              writer: WriterConfig, lo: torch.Tensor, hi: torch.Tensor, seed: int, steps: int = 400,
              draws: int = 16, lr: float = 1e-2, styles: bool = False,
-             affine: tuple[float, float] | None = None, pool_per_label: int = 64) -> torch.Tensor:
+             affine: tuple[float, float] | None = None, pool_per_label: int = 64,
+             closed_loop_steps: int = 0) -> torch.Tensor:
     """The flat seed particle [D] (within [lo, hi]) that writes the labels on average.
 
     h0_mean/h0_std are [28] (one Gaussian) or [n, 28] (per-image posteriors, one picked per draw)."""
@@ -76,7 +77,8 @@ def fit_seed(labels: torch.Tensor, h0_mean: torch.Tensor, h0_std: torch.Tensor, 
         x_in = canv[:, None].expand(L, draws, k, 784).reshape(L * draws, k, 784)
         tgt = target[:, None].expand(L, draws, k, 3).reshape(L * draws, k, 3)
     with torch.enable_grad():
-        for _ in range(steps):
+        for step in range(steps + closed_loop_steps):
+            own = step >= steps  # closed loop: the canvas is what the GRU's own points drew so far
             if pool_eps is not None:
                 j = torch.randint(0, P, (L * draws,), generator=g)
                 x_in, tgt, h = canv[j], target[j], h0_mean + h0_std * pool_eps[j]
@@ -89,9 +91,16 @@ def fit_seed(labels: torch.Tensor, h0_mean: torch.Tensor, h0_std: torch.Tensor, 
             else:
                 h = h0_mean + h0_std * torch.randn(L * draws, h0_mean.numel(), generator=g)
             loss = 0.0
+            if own:
+                canvas, img, prev = BatchCanvas(tgt.shape[0], writer), torch.zeros(tgt.shape[0], 784), None
             for i in range(k):
-                mean, h = m(x_in[:, i], h)
+                mean, h = m(img if own else x_in[:, i], h)
                 loss = loss + ((mean - tgt[:, i]) ** 2).mean()
+                if own:
+                    q = mean.detach() * T
+                    if prev is not None:
+                        img = canvas.draw(prev, q).reshape(tgt.shape[0], 784)
+                    prev = q
             opt.zero_grad()
             loss.backward()
             opt.step()
