@@ -155,14 +155,17 @@ class Policy:
     def k(self) -> int:
         return self.info.k
 
-    def initial_hidden(self, rng: np.random.Generator) -> np.ndarray:
-        """h0 ~ N(h0_mean, h0_std^2), or, with an h0 bank, the posterior of one training image drawn at random."""
+    def initial_hidden(self, rng: np.random.Generator, row: int | None = None) -> np.ndarray:
+        """h0 ~ N(h0_mean, h0_std^2), or, with an h0 bank, the posterior of one training image: ``row``,
+        or one drawn at random."""
+        mean, std = self._h0m, self._h0s
         if self.info.h0_bank is not None:
-            mean, std = self.info.h0_bank
-            j = int(rng.integers(mean.shape[0]))
-            h = mean[j] + std[j] * rng.standard_normal(HIDDEN).astype(np.float32)
-            return h.astype(np.float32).reshape(1, HIDDEN)
-        h = self._h0m + self._h0s * rng.standard_normal(HIDDEN).astype(np.float32)
+            bank_mean, bank_std = self.info.h0_bank
+            j = int(rng.integers(bank_mean.shape[0])) if row is None else row
+            mean, std = bank_mean[j], bank_std[j]
+        elif row is not None:
+            raise ModelError(f"{self.path}: this model has no h0 bank, so h0 cannot come from training image {row}")
+        h = mean + std * rng.standard_normal(HIDDEN).astype(np.float32)
         return h.astype(np.float32).reshape(1, HIDDEN)
 
     def step(self, image: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

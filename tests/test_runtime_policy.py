@@ -110,6 +110,14 @@ def test_h0_bank_draws_h0_from_one_images_posterior(tmp_path: Path) -> None:
         assert len(match) == 1
         seen.add(match[0])
     assert seen == {0, 1, 2}
+    for r in range(3):  # a chosen row, for diagnostics
+        assert np.allclose(pol.initial_hidden(rng, row=r)[0], rows[r])
+
+
+def test_choosing_an_h0_row_without_a_bank_is_refused(tmp_path: Path) -> None:
+    write_step_model(tmp_path / "digit_3.onnx", 3)
+    with pytest.raises(P.ModelError, match="no h0 bank"):
+        P.load_policy(tmp_path, 3).initial_hidden(np.random.default_rng(0), row=0)
 
 
 @pytest.mark.parametrize("bank, msg", [

@@ -154,11 +154,16 @@ class Problem:
     h0_bank_mean: torch.Tensor | None = None  # [n_train, 28] per-image posteriors (h0_source="sample")
     h0_bank_std: torch.Tensor | None = None
 
-    def h0_stats(self, noise: Noise) -> tuple[torch.Tensor, torch.Tensor]:
-        """(mean, std) of h0: per digit [28], or per draw [R, 28] from the draw's shape-target image."""
+    def h0_params(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, std) h0 is drawn from: [28] per digit, or [n_train, 28] per training image (h0_source)."""
         if self.cfg.h0_source == "sample":
-            return self.h0_bank_mean[noise.target_idx], self.h0_bank_std[noise.target_idx]
+            return self.h0_bank_mean, self.h0_bank_std
         return self.h0_mean, self.h0_std
+
+    def h0_stats(self, noise: Noise) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, std) of h0 for one noise round: [28], or [R, 28] from each draw's shape-target image."""
+        mean, std = self.h0_params()
+        return (mean[noise.target_idx], std[noise.target_idx]) if mean.dim() == 2 else (mean, std)
 
     def noise(self, generation: int, stream: int = 2, draws: int | None = None) -> Noise:
         g = stream_generator(self.cfg.seed, generation, stream)
@@ -246,7 +251,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
     if swarm is None and cfg.init in ("labels", "styles"):
         from .seed_labels import fit_seed, seeded_init
 
-        h0m, h0s = (prob.h0_bank_mean, prob.h0_bank_std) if cfg.h0_source == "sample" else (prob.h0_mean, prob.h0_std)
+        h0m, h0s = prob.h0_params()
         affine = None
         if cfg.init_affine > 0:
             from .seed_labels import affine_spread
