@@ -138,6 +138,9 @@ def test_export_parity_and_metadata(quick_run, tmp_path):
     (["fit", "--digit", "3", "--width-jitter", "1.5"], "width_jitter must be < 1"),
     (["fit", "--digit", "3", "--quick", "--data-dir", "/nonexistent/data"], "does not exist"),
     (["fit", "--digit", "3", "--resume", "--out", "/nonexistent/runs"], "no checkpoint"),
+    (["fit", "--digit", "3", "--diversity", "-1"], "diversity must be >= 0"),
+    (["fit", "--digit", "3", "--init-affine", "1"], "needs init='labels' (--init labels)"),
+    (["fit", "--digit", "3", "--init-closed-loop", "5"], "needs init='labels' (--init labels)"),
     (["export", "--digit", "3"], "--onnx"),
     (["export", "--onnx", "--digit", "3", "--runs", "/nonexistent/runs"], "no finished run for digit 3"),
 ])

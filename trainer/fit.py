@@ -108,8 +108,11 @@ class TrainConfig:
         if self.init not in INITS or not 0 < self.init_fraction <= 1 or self.init_spread < 0:
             raise FitError(f"init must be one of {', '.join(INITS)}, init_fraction in (0, 1], init_spread >= 0")
         if not self.init_affine >= 0 or (self.init_affine > 0 and self.init != "labels"):
-            raise FitError(f"init_affine must be >= 0 and needs init='labels', got {self.init_affine} "
-                           f"with init={self.init!r}")
+            raise FitError(f"init_affine must be >= 0 and needs init='labels' (--init labels), "
+                           f"got {self.init_affine} with init={self.init!r}")
+        if self.init_closed_loop < 0 or (self.init_closed_loop > 0 and self.init != "labels"):
+            raise FitError(f"init_closed_loop must be >= 0 and needs init='labels' (--init labels), "
+                           f"got {self.init_closed_loop} with init={self.init!r}")
         if self.h0_source not in ("digit", "sample"):
             raise FitError(f"h0_source must be 'digit' or 'sample', got {self.h0_source!r}")
         if self.points and self.points not in K_RANGE:

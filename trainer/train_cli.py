@@ -108,6 +108,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--init", choices=("uniform", "labels", "styles"),
                    help="swarm start: the paper's uniform, near a GRU cloned to the labels' average, or to the "
                         "five labels picked by the h0 noise (default uniform)")
+    p.add_argument("--init-affine", type=f, help="with --init labels: the seed slants/widens the labels by h0, "
+                   "this times the spread the training images have beyond the labels (default 0 = off)")
+    p.add_argument("--init-closed-loop", type=i, help="with --init labels: extra seed steps on the GRU's own canvas "
+                   "(default 0)")
+    p.add_argument("--diversity", type=f, help="weight of a reward for the spread of a particle's noise draws "
+                   "(default 0)")
     p.add_argument("--h0-source", choices=("digit", "sample"),
                    help="h0 statistics: one Gaussian per digit, or the VAE posterior of the draw's shape-target "
                         "image (default digit)")
@@ -134,10 +140,12 @@ def build_config(args: argparse.Namespace, digit: int):
     direct = {"particles": args.particles, "generations": args.generations, "phi": args.phi, "seed": args.seed,
               "draws": args.draws, "bound": args.bound, "bound_fc": args.bound_fc, "reevaluate": args.reevaluate,
               "threads": args.threads, "checkpoint_every": args.checkpoint_every, "supersample": args.supersample,
-              "points": args.points, "init": args.init, "h0_source": args.h0_source}
+              "points": args.points, "init": args.init, "h0_source": args.h0_source,
+              "init_affine": args.init_affine, "init_closed_loop": args.init_closed_loop}
     cfg = replace(cfg, **{k: v for k, v in direct.items() if v is not None})
     fit_kw = {"name": args.fitness, "label_combine": args.label_combine, "shape_target": args.shape_target,
-              "alpha": args.alpha, "beta": args.beta, "gamma": args.gamma, "lam": args.lam, "eta": args.eta}
+              "alpha": args.alpha, "beta": args.beta, "gamma": args.gamma, "lam": args.lam, "eta": args.eta,
+              "diversity": args.diversity}
     if args.center_sign is not None:
         fit_kw["center_sign"] = -1.0 if args.center_sign == "reward" else 1.0
     vae_kw = {"epochs": args.vae_epochs, "h0_mode": args.h0_mode, "h0_std_scale": args.h0_std_scale,

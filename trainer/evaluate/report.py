@@ -179,9 +179,7 @@ def goals(res: dict) -> list[str]:
                  "ours are shown beside real MNIST's. Read as images in [-1, 1] (x4; real MNIST then scores in the "
                  "range of the paper's columns), ours is above the paper's Eq. 14 column on "
                  + (f"digits {above}." if above else "no digit: our writers are less diverse than real MNIST.")
-                 + " The option table 'diversity levers' below measures what raising it costs: every lever tried "
-                   "(more point noise, h0 per training sample, five-style seed, a diversity reward) trades "
-                   "recognisability for variance.")
+                 + " The option table 'diversity levers' below measures what raising it costs, lever by lever.")
     return lines + [""]
 
 
