@@ -73,40 +73,54 @@ def fit_seed(labels: torch.Tensor, h0_mean: torch.Tensor, h0_std: torch.Tensor, 
         torch.manual_seed(int(seed) + 7919)
         m = GRUGenerator()
     opt = torch.optim.Adam(m.parameters(), lr=lr)
-    if pool_eps is None:
-        x_in = canv[:, None].expand(L, draws, k, 784).reshape(L * draws, k, 784)
-        tgt = target[:, None].expand(L, draws, k, 3).reshape(L * draws, k, 3)
+    B = L * draws
+    if pool_eps is None:  # every step: each label `draws` times, with fresh h0 noise
+        x_in = canv[:, None].expand(L, draws, k, 784).reshape(B, k, 784)
+        tgt = target[:, None].expand(L, draws, k, 3).reshape(B, k, 3)
     with torch.enable_grad():
         for step in range(steps + closed_loop_steps):
-            own = step >= steps  # closed loop: the canvas is what the GRU's own points drew so far
-            if pool_eps is not None:
-                j = torch.randint(0, P, (L * draws,), generator=g)
+            if pool_eps is not None:  # a random batch of (transformed label, its h0) pairs
+                j = torch.randint(0, P, (B,), generator=g)
                 x_in, tgt, h = canv[j], target[j], h0_mean + h0_std * pool_eps[j]
-            elif styles:  # row (l, r) gets an h0 whose first L standardised coordinates peak at l
-                eps = torch.randn(L * draws, h0_mean.numel(), generator=g)
-                h = h0_mean + h0_std * _in_cell(eps, torch.arange(L).repeat_interleave(draws), L)
-            elif h0_mean.dim() == 2:  # a bank of per-image posteriors: each row draws from a random one
-                j = torch.randint(0, h0_mean.shape[0], (L * draws,), generator=g)
-                h = h0_mean[j] + h0_std[j] * torch.randn(L * draws, h0_mean.shape[1], generator=g)
             else:
-                h = h0_mean + h0_std * torch.randn(L * draws, h0_mean.numel(), generator=g)
-            loss = 0.0
-            if own:
-                canvas, img, prev = BatchCanvas(tgt.shape[0], writer), torch.zeros(tgt.shape[0], 784), None
-            for i in range(k):
-                mean, h = m(img if own else x_in[:, i], h)
-                loss = loss + ((mean - tgt[:, i]) ** 2).mean()
-                if own:
-                    q = mean.detach() * T
-                    if prev is not None:
-                        img = canvas.draw(prev, q).reshape(tgt.shape[0], 784)
-                    prev = q
+                h = _h0_batch(h0_mean, h0_std, B, g, torch.arange(L).repeat_interleave(draws) if styles else None)
+            own = step >= steps  # closed loop: the canvas is what the GRU's own points drew so far
+            loss = _imitation_loss(m, None if own else x_in, tgt, h, T, writer)
             opt.zero_grad()
             loss.backward()
             opt.step()
             with torch.no_grad():  # keep the seed a legal swarm position
                 _project(m, lo, hi)
     return from_module(m).clamp(lo, hi)
+
+
+def _h0_batch(h0_mean: torch.Tensor, h0_std: torch.Tensor, n: int, g: torch.Generator,
+              cells: torch.Tensor | None = None) -> torch.Tensor:
+    """n initial hidden states: from one Gaussian ([28]; moved into the given style cells if any), or
+    from the posterior of a random row of a bank ([rows, 28])."""
+    if h0_mean.dim() == 2:
+        j = torch.randint(0, h0_mean.shape[0], (n,), generator=g)
+        return h0_mean[j] + h0_std[j] * torch.randn(n, h0_mean.shape[1], generator=g)
+    eps = torch.randn(n, h0_mean.numel(), generator=g)
+    return h0_mean + h0_std * (eps if cells is None else _in_cell(eps, cells, int(cells.max()) + 1))
+
+
+def _imitation_loss(m: GRUGenerator, canvases: torch.Tensor | None, tgt: torch.Tensor, h: torch.Tensor,
+                    T: torch.Tensor, writer: WriterConfig) -> torch.Tensor:
+    """Squared error of the GRU's means against the targets tgt [B, k, 3] (0..1 units) over k steps.
+    ``canvases`` [B, k, 784] is teacher forcing; None feeds back what its own (mean) points drew."""
+    B, k, _ = tgt.shape
+    canvas, img, prev = (BatchCanvas(B, writer), torch.zeros(B, 784), None) if canvases is None else (None, None, None)
+    loss = 0.0
+    for i in range(k):
+        mean, h = m(img if canvases is None else canvases[:, i], h)
+        loss = loss + ((mean - tgt[:, i]) ** 2).mean()
+        if canvases is None:
+            q = mean.detach() * T
+            if prev is not None:
+                img = canvas.draw(prev, q).reshape(B, 784)
+            prev = q
+    return loss
 
 
 def transformed(labels: torch.Tensor, eps: torch.Tensor, shear_std: float, log_width_std: float,
