@@ -10,6 +10,9 @@ Resynchronisation rules (why no valid frame is lost behind garbage):
   passes the CRC by chance cannot hide a real frame whose header overlaps its tail;
 - memory is bounded: with no header pending only the last 3-4 bytes are kept; a pending
   candidate never exceeds 7 + MAX_LENGTH bytes.
+This is the one framing rule of the project: the device (`device.py`), the emulator, the host
+links and the debugging tool (`tools/cal_proto/decode.py`, through the hooks) all use it, so the
+tool never contradicts the device about what was on the wire.
 Limits of any CRC-16 framing: garbage that happens to form a header, a length and a matching CRC
 (odds 2^-16 per complete fake candidate) is accepted as a frame, and so is a frame whose length
 field was damaged if the bytes now in the CRC position match by chance (2^-16). Every 1-3 bit error
@@ -39,9 +42,17 @@ class DecodeError(StrEnum):
 class StreamDecoder:
     """Feed bytes with `feed(chunk)`; get the packets completed by that chunk."""
 
-    def __init__(self, on_error: Callable[[DecodeError, bytes], None] | None = None,
-                 on_frame: Callable[[Packet, int, int], None] | None = None) -> None:
-        """on_error(kind, bytes); on_frame(packet, stream offset of its first byte, frame length)."""
+    def __init__(self, on_error: Callable[[DecodeError, int, bytes], None] | None = None,
+                 on_frame: Callable[[Packet, int, bytes], None] | None = None,
+                 on_garbage: Callable[[int, bytes], None] | None = None) -> None:
+        """Hooks for tools that show every byte; each gets the stream offset of the first byte it names.
+
+        on_frame(packet, offset, frame bytes); on_error(kind, offset, candidate bytes) for a rejected
+        candidate; on_garbage(offset, bytes) for bytes outside any accepted frame, each byte reported
+        once. All in stream order: garbage before an offset is reported before a frame or rejected
+        candidate at that offset, and a rejected candidate's own bytes follow it as garbage (except those
+        that turn out to belong to a later frame).
+        """
         self._buf = bytearray()
         self._base = 0  # stream offset of _buf[0]
         self._acc = 0  # _buf[:_acc] belongs to the last CRC-valid frame (kept: a header may overlap its tail)
@@ -51,15 +62,27 @@ class StreamDecoder:
         self.frames = 0
         self.frame_bytes = 0  # bytes of accepted frames; frame_bytes + garbage_bytes = all bytes fed (after flush)
         self._on_error = on_error
+        self._on_garbage = on_garbage
 
     @property
     def buffered(self) -> int:
         return len(self._buf)
 
-    def _err(self, kind: DecodeError, data: bytes | bytearray = b"") -> None:
+    @property
+    def pending(self) -> int:
+        """Bytes fed but not yet reported as frame or garbage (a partial frame, or a possible header start)."""
+        return len(self._buf) - self._acc
+
+    def _err(self, kind: DecodeError, at: int, data: bytes | bytearray = b"") -> None:
         self.errors[kind] += 1
         if self._on_error is not None:
-            self._on_error(kind, bytes(data))
+            self._on_error(kind, self._base + at, bytes(data))
+
+    def _garbage(self, start: int, stop: int) -> None:
+        self.garbage_bytes += stop - start
+        self.errors[DecodeError.GARBAGE] += stop - start
+        if self._on_garbage is not None:
+            self._on_garbage(self._base + start, bytes(self._buf[start:stop]))
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[Packet]:
         buf = self._buf
@@ -70,10 +93,9 @@ class StreamDecoder:
         n = len(buf)
 
         def skip_to(new: int) -> None:  # buf[pos:new] is garbage, minus what is already accounted
-            g = new - max(pos, acc)
-            if g > 0:
-                self.garbage_bytes += g
-                self.errors[DecodeError.GARBAGE] += g
+            start = max(pos, acc)
+            if new > start:
+                self._garbage(start, new)
 
         while True:
             i = buf.find(HEADER, pos)
@@ -89,7 +111,7 @@ class StreamDecoder:
             dev_id = buf[i + 4]
             length = buf[i + 5] | (buf[i + 6] << 8)
             if not valid_id(dev_id) or length < 3 or length > MAX_LENGTH:
-                self._err(DecodeError.BAD_HEADER, buf[i:i + 7])
+                self._err(DecodeError.BAD_HEADER, i, buf[i:i + 7])
                 skip_to(i + 1)
                 pos = i + 1
                 continue
@@ -97,7 +119,7 @@ class StreamDecoder:
             # A header may legally start only at offset total-4 (body ends FF FF, CRC = 0x00FD).
             j = buf.find(HEADER, i + 1, min(n, i + total - 1))
             if j >= 0:
-                self._err(DecodeError.INTERRUPTED, buf[i:j])
+                self._err(DecodeError.INTERRUPTED, i, buf[i:j])
                 skip_to(j)
                 pos = j
                 continue
@@ -105,7 +127,7 @@ class StreamDecoder:
                 break
             end = i + total
             if crc16(memoryview(buf)[i:end - 2]) != (buf[end - 2] | (buf[end - 1] << 8)):
-                self._err(DecodeError.CRC, buf[i:end])
+                self._err(DecodeError.CRC, i, buf[i:end])
                 skip_to(i + 1)
                 pos = i + 1
                 continue
@@ -119,7 +141,7 @@ class StreamDecoder:
                 self.frames += 1
                 self.frame_bytes += end - max(i, acc)
                 if self._on_frame is not None:
-                    self._on_frame(pkt, self._base + i, total)
+                    self._on_frame(pkt, self._base + i, bytes(buf[i:end]))
             acc = end
             pos = end - 4
         if pos:
@@ -129,16 +151,17 @@ class StreamDecoder:
         self._acc = acc
         return out
 
-    def whole_frame(self, data: bytes, instruction: int) -> bytes | None:
-        """If `feed(data)` would take exactly one CRC-valid, unstuffed frame of `instruction` from `data` and
-        nothing else, do what feed does to the decoder's state and return the frame's body (instruction +
-        params) for the caller to parse; otherwise return None and leave the decoder untouched.
+    def whole_frame(self, data: bytes, instruction: int | None = None) -> bytes | None:
+        """If `feed(data)` would take exactly one CRC-valid, unstuffed frame of `instruction` (None: any)
+        from `data` and nothing else, do what feed does to the decoder's state and return the frame's body
+        (instruction + params) for the caller to parse; otherwise return None and leave the decoder untouched.
 
         The fast path of a device that receives one whole request per chunk: no search, no packet object.
         """
         n = len(data)
-        if (n < 10 or data[7] != instruction or self._on_frame is not None or data[:4] != HEADER
-                or 7 + (data[5] | (data[6] << 8)) != n or n > 7 + MAX_LENGTH or not valid_id(data[4])):
+        if (n < 10 or (instruction is not None and data[7] != instruction) or self._on_frame is not None
+                or data[:4] != HEADER or 7 + (data[5] | (data[6] << 8)) != n or n > 7 + MAX_LENGTH
+                or not valid_id(data[4])):
             return None
         buf = self._buf
         t = len(buf)
@@ -164,24 +187,26 @@ class StreamDecoder:
         if b"\xff\xff\xfd" in body:
             raw, body = body, unstuff(body)
             if stuff(body) != raw:
-                self._err(DecodeError.BAD_STUFFING, buf[i:end])
+                self._err(DecodeError.BAD_STUFFING, i, buf[i:end])
                 return None
         try:
             return parse_body(dev_id, body)
         except PacketError:
-            self._err(DecodeError.MALFORMED, buf[i:end])
+            self._err(DecodeError.MALFORMED, i, buf[i:end])
             return None
 
     def flush(self) -> None:
         """End of stream: whatever is buffered past the last frame is a truncated frame or garbage."""
         buf = self._buf
+        cut = self._acc
         k = buf.find(HEADER)
-        if k >= 0 and k + 4 > self._acc:
-            self._err(DecodeError.TRUNCATED, buf[k:])
-        g = len(buf) - self._acc
-        if g > 0:
-            self.garbage_bytes += g
-            self.errors[DecodeError.GARBAGE] += g
+        if k >= 0 and k + 4 > cut:
+            if k > cut:  # hooks see garbage in stream order
+                self._garbage(cut, k)
+                cut = k
+            self._err(DecodeError.TRUNCATED, k, buf[k:])
+        if len(buf) > cut:
+            self._garbage(cut, len(buf))
         self._base += len(buf)
         buf.clear()
         self._acc = 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import select
 import tty
 
 import can
@@ -59,8 +60,13 @@ def test_every_corruption_is_named_and_the_next_frame_survives(capsys):
 
 def test_header_inside_a_frame_interrupts_it():
     ping = parse_hex([DOC_PING])
-    events = decode_bytes(ping[:8] + ping)
+    read = encode(Read(1, 132, 4))
+    events = decode_bytes(read[:8] + ping)  # a new header well inside the READ's announced 14 bytes
     assert [e.kind for e in events] == ["interrupted", "packet"]
+    # a header that starts where only the CRC could be is not known to interrupt: the device calls the
+    # candidate a CRC error, then finds the frame; the tool says what the device says
+    events = decode_bytes(ping[:8] + ping)
+    assert [e.kind for e in events] == ["bad_crc", "packet"]
 
 
 @settings(max_examples=200, deadline=None)
@@ -124,7 +130,9 @@ def test_dynamixel_sdk_write_decodes_to_the_field_it_meant():
         assert port.openPort()
         PacketHandler(2.0).write4ByteTxOnly(port, 2, 116, 2560)
         PacketHandler(2.0).readTx(port, 1, 132, 4)
-        raw = os.read(master, 1024)
+        raw = b""
+        while len(raw) < 30 and select.select([master], [], [], 2.0)[0]:  # 16 + 14 bytes; a pty may split them
+            raw += os.read(master, 1024)
     finally:
         port.closePort()
         os.close(master)

@@ -58,7 +58,7 @@ def test_random_splitting_yields_every_frame_in_order(pkts: list[P.Packet], cuts
 
 def decode_spans(wire: bytes, cuts: list[int]) -> tuple[list[tuple[P.Packet, int, int]], StreamDecoder]:
     accepted: list[tuple[P.Packet, int, int]] = []
-    dec = StreamDecoder(on_frame=lambda p, o, n: accepted.append((p, o, n)))
+    dec = StreamDecoder(on_frame=lambda p, o, raw: accepted.append((p, o, len(raw))))
     for c in split(wire, cuts):
         dec.feed(c)
         assert dec.buffered <= 7 + P.MAX_LENGTH

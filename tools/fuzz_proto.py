@@ -141,7 +141,7 @@ def one_case(seed: int, profile) -> Counter:
     pieces.append((rand_garbage(r), "garbage", None))
     wire, spans = build_stream(pieces)
     accepted: list[tuple[P.Packet, int, int]] = []
-    dec = StreamDecoder(on_frame=lambda p, o, n: accepted.append((p, o, n)))
+    dec = StreamDecoder(on_frame=lambda p, o, raw: accepted.append((p, o, len(raw))))
     split_feed(dec, wire, r)
     counts = check(spans, accepted)
     if dec.garbage_bytes + dec.frame_bytes != len(wire):

@@ -1,9 +1,8 @@
 """Frames -> plain words: Protocol 2.0 packets (fields by name, units, error bits, CRC verdict) and CAN frames.
 
-The production decoder (`firmware_proto.stream.StreamDecoder`) keeps only good packets and counts the
-rest. A debugging tool must show the rest too, in order and with their bytes, so `FrameScanner`
-delimits candidates itself (same resynchronisation rule: a header inside a candidate ends it) and
-lets `firmware_proto.packet.decode_frame` give the verdict on each one.
+Framing is the device's own (`firmware_proto.stream.StreamDecoder`): its hooks hand this module every
+accepted frame, every rejected candidate and every garbage byte, in order and with their bytes, so the
+tool shows exactly what the device made of the same bytes.
 """
 
 from __future__ import annotations
@@ -33,7 +32,6 @@ from firmware_proto.control_table import (
 from firmware_proto.packet import (
     ALERT_BIT,
     BROADCAST_ID,
-    HEADER,
     MAX_LENGTH,
     BulkRead,
     BulkWrite,
@@ -48,10 +46,9 @@ from firmware_proto.packet import (
     SyncWrite,
     UnknownInstruction,
     Write,
-    crc16,
     decode_frame,
-    valid_id,
 )
+from firmware_proto.stream import DecodeError, StreamDecoder
 
 from .errors import ToolError
 
@@ -203,75 +200,67 @@ class Event:
         return "\n".join(lines)
 
 
-def _header_may_start(buf: bytearray, start: int, stop: int) -> bool:
-    """Could a header begin at some k in [start, stop) whose bytes have not all arrived yet?"""
-    return any(HEADER.startswith(bytes(buf[k:])) for k in range(start, min(stop, len(buf))))
+Item = tuple[str, bytes, bytes, "Packet | None"]  # (kind, bytes shown, candidate bytes, packet)
 
 
 class FrameScanner:
-    """Split a byte stream (any chunking) into candidates and garbage, in order, keeping every byte."""
+    """One direction's bytes -> items ("packet" | "garbage" | a DecodeError value, ...) in stream order.
+
+    A thin user of the device's `StreamDecoder` (its hooks), so what the tool shows is what the device
+    accepted. The items partition the stream: a rejected candidate shows the garbage bytes from its
+    start to its end or to the next frame (which may begin inside it); every byte is in one item.
+    """
 
     def __init__(self) -> None:
-        self._buf = bytearray()
+        self._items: list[Item] = []
+        self._open: tuple[str, int, int, bytes, bytearray] | None = None  # rejected candidate taking garbage
+        self.stream = StreamDecoder(on_frame=self._frame, on_error=self._error, on_garbage=self._junk)
 
-    def feed(self, data: bytes, final: bool = False) -> list[tuple[str, bytes]]:
-        """-> ("frame", candidate) / ("garbage" | "bad_header" | "interrupted", bytes) items, in stream order."""
-        buf = self._buf
-        buf += data
-        out: list[tuple[str, bytes]] = []
-        pos = 0
-        while True:
-            i = buf.find(HEADER, pos)
-            if i < 0:
-                keep = len(buf) if final else max(pos, len(buf) - 3)  # a header may straddle two chunks
-                if keep > pos:
-                    out.append(("garbage", bytes(buf[pos:keep])))
-                pos = keep
-                break
-            if i > pos:
-                out.append(("garbage", bytes(buf[pos:i])))
-            pos = i
-            if len(buf) - i < 7:
-                break
-            length = buf[i + 5] | (buf[i + 6] << 8)
-            if not valid_id(buf[i + 4]) or length < 3 or length > MAX_LENGTH:
-                # Report the header only; what follows is rescanned (it may hold the next frame).
-                out.append(("bad_header", bytes(buf[i:i + 7])))
-                pos = i + 7
-                continue
-            end = i + 7 + length
-            j = buf.find(HEADER, i + 1, min(len(buf), end - 1))
-            if j >= 0:
-                out.append(("interrupted", bytes(buf[i:j])))
-                pos = j
-                continue
-            if len(buf) < end:
-                break
-            if crc16(memoryview(buf)[i:end - 2]) != (buf[end - 2] | buf[end - 1] << 8):
-                # A bad CRC may mean a short frame ran into the next one: a header overlapping our end wins.
-                j = buf.find(HEADER, i + 1, end + 3)
-                if 0 <= j < end:
-                    out.append(("interrupted", bytes(buf[i:j])))
-                    pos = j
-                    continue
-                if not final and len(buf) < end + 3 and _header_may_start(buf, max(i + 1, len(buf) - 3), end):
-                    break  # wait for the bytes that tell
-            out.append(("frame", bytes(buf[i:end])))
-            pos = end
-        del buf[:pos]
+    def _close(self) -> None:
+        if self._open is not None:
+            kind, _at, _end, cand, shown = self._open
+            self._items.append((kind, bytes(shown), cand, None))
+            self._open = None
+
+    def _frame(self, pkt: Packet, at: int, raw: bytes) -> None:
+        self._close()
+        self._items.append(("packet", raw, raw, pkt))
+
+    def _error(self, kind: DecodeError, at: int, raw: bytes) -> None:
+        self._close()
+        self._open = (kind.value, at, at + len(raw), raw, bytearray())
+
+    def _junk(self, at: int, raw: bytes) -> None:
+        op = self._open
+        if op is not None and op[1] <= at < op[2]:
+            take = op[2] - at
+            op[4].extend(raw[:take])
+            at, raw = at + take, raw[take:]
+        if not raw:
+            return
+        self._close()
+        last = self._items[-1] if self._items else None
+        if last is not None and last[0] == "garbage":
+            self._items[-1] = ("garbage", last[1] + raw, b"", None)  # garbage is reported contiguously
+        else:
+            self._items.append(("garbage", raw, b"", None))
+
+    def _take(self) -> list[Item]:
+        out, self._items = self._items, []
         return out
 
-    def flush(self) -> list[tuple[str, bytes]]:
-        out = self.feed(b"", final=True)
-        rest = bytes(self._buf)
-        self._buf.clear()
-        if rest:
-            out.append(("truncated" if rest.startswith(HEADER) else "garbage", rest))
-        return out
+    def feed(self, data: bytes) -> list[Item]:
+        self.stream.feed(data)
+        return self._take()
+
+    def flush(self) -> list[Item]:
+        self.stream.flush()
+        self._close()
+        return self._take()
 
     @property
     def pending(self) -> int:
-        return len(self._buf)
+        return self.stream.pending + (self._open is not None)
 
 
 class PacketDescriber:
@@ -381,39 +370,41 @@ class Decoder:
 
     def feed(self, data: bytes, direction: str | None = None, t: float | None = None) -> list[Event]:
         sc = self._scanners.setdefault(direction, FrameScanner())
-        return [self._event(kind, raw, direction, t) for kind, raw in sc.feed(data)]
+        return [self._event(item, direction, t) for item in sc.feed(data)]
 
     def flush(self, direction: str | None = None, t: float | None = None) -> list[Event]:
         sc = self._scanners.get(direction)
-        return [self._event(kind, raw, direction, t) for kind, raw in sc.flush()] if sc else []
+        return [self._event(item, direction, t) for item in sc.flush()] if sc else []
 
     def pending(self, direction: str | None = None) -> int:
         sc = self._scanners.get(direction)
         return sc.pending if sc else 0
 
-    def _event(self, kind: str, raw: bytes, direction: str | None, t: float | None) -> Event:
+    def _event(self, item: Item, direction: str | None, t: float | None) -> Event:
+        kind, raw, cand, pkt = item
         ev = Event(kind, raw, "", direction=direction, t=t)
-        if kind == "garbage":
-            ev.headline = f"GARBAGE {len(raw)} B outside any frame"
-        elif kind == "bad_header":
-            length = raw[5] | raw[6] << 8
-            ev.headline = f"BAD HEADER: id {raw[4]}, length {length} (ids 0..252/254, length 3..{MAX_LENGTH})"
-        elif kind == "interrupted":
-            ev.headline = f"INTERRUPTED FRAME: {len(raw)} B, a new header began before it ended (bytes lost)"
-        elif kind == "truncated":
-            ev.headline = f"TRUNCATED FRAME: {len(raw)} B, the input ended inside it"
-        else:
-            try:
-                pkt = decode_frame(raw)
-            except PacketError as e:
-                msg = str(e)
-                ev.kind = "bad_crc" if msg.startswith("CRC") else "malformed"
-                label = "CRC BAD" if ev.kind == "bad_crc" else "MALFORMED"
-                ev.headline = f"{label}: {msg}; frame claims {id_label(raw[4])}" + (
-                    f", instruction 0x{raw[7]:02X}" if len(raw) > 7 else "")
-                return ev
-            ev.kind, ev.packet = "packet", pkt
+        if pkt is not None:
+            ev.packet = pkt
             ev.headline, ev.details = self.describer.describe(pkt, raw[-2] | raw[-1] << 8)
+        elif kind == "garbage":
+            ev.headline = f"GARBAGE {len(raw)} B outside any frame"
+        elif kind == DecodeError.BAD_HEADER:
+            length = cand[5] | cand[6] << 8
+            ev.headline = f"BAD HEADER: id {cand[4]}, length {length} (ids 0..252/254, length 3..{MAX_LENGTH})"
+        elif kind == DecodeError.INTERRUPTED:
+            ev.headline = f"INTERRUPTED FRAME: {len(cand)} B, a new header began before it ended (bytes lost)"
+        elif kind == DecodeError.TRUNCATED:
+            ev.headline = f"TRUNCATED FRAME: {len(cand)} B, the input ended inside it"
+        else:  # CRC, BAD_STUFFING, MALFORMED: a complete candidate the device rejects; say why in its words
+            try:
+                decode_frame(cand)
+                why = kind
+            except PacketError as e:
+                why = str(e)
+            ev.kind = "bad_crc" if kind == DecodeError.CRC else "malformed"
+            label = "CRC BAD" if ev.kind == "bad_crc" else "MALFORMED"
+            ev.headline = f"{label}: {why}; frame claims {id_label(cand[4])}" + (
+                f", instruction 0x{cand[7]:02X}" if len(cand) > 7 else "")
         return ev
 
 
