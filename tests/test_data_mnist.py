@@ -12,9 +12,12 @@ import pytest
 from trainer.data import mnist
 from trainer.data.paths import DataCorruptError, DataMissingError, resolve_data_dir
 
-REAL = resolve_data_dir() / "mnist"
 IMAGES = "t10k-images-idx3-ubyte"
 LABELS = "t10k-labels-idx1-ubyte"
+
+
+def _real() -> Path:
+    return resolve_data_dir() / "mnist"
 
 
 def test_real_files_match_published_checksums_and_counts() -> None:
@@ -23,19 +26,22 @@ def test_real_files_match_published_checksums_and_counts() -> None:
     assert labels.shape == (10000,) and labels.dtype == np.uint8
     assert images.max() == 255 and images.min() == 0
     assert np.bincount(labels, minlength=10).tolist() == [980, 1135, 1032, 1010, 982, 892, 958, 1028, 974, 1009]
-    train_labels = mnist.read_idx(REAL / "train-labels-idx1-ubyte.gz")
+
+
+def test_train_labels_when_fetched(data_file) -> None:
+    train_labels = mnist.read_idx(data_file("mnist/train-labels-idx1-ubyte.gz"))
     assert train_labels.shape == (60000,) and int(train_labels.max()) == 9
 
 
 def test_raw_and_gzip_files_give_the_same_array(tmp_path: Path) -> None:
     raw = tmp_path / LABELS
-    raw.write_bytes(gzip.decompress((REAL / f"{LABELS}.gz").read_bytes()))
-    np.testing.assert_array_equal(mnist.read_idx(raw), mnist.read_idx(REAL / f"{LABELS}.gz"))
+    raw.write_bytes(gzip.decompress((_real() / f"{LABELS}.gz").read_bytes()))
+    np.testing.assert_array_equal(mnist.read_idx(raw), mnist.read_idx(_real() / f"{LABELS}.gz"))
 
 
 def test_truncated_gzip_is_reported_as_truncated(tmp_path: Path) -> None:
     bad = tmp_path / f"{IMAGES}.gz"
-    bad.write_bytes((REAL / f"{IMAGES}.gz").read_bytes()[:500_000])
+    bad.write_bytes((_real() / f"{IMAGES}.gz").read_bytes()[:500_000])
     with pytest.raises(DataCorruptError, match=r"truncated \(500000 of 1648877 bytes\)"):
         mnist.read_idx(bad)
     # Without the checksum the gzip layer itself notices.
@@ -44,7 +50,7 @@ def test_truncated_gzip_is_reported_as_truncated(tmp_path: Path) -> None:
 
 
 def test_flipped_byte_fails_the_checksum(tmp_path: Path) -> None:
-    data = bytearray((REAL / f"{LABELS}.gz").read_bytes())
+    data = bytearray((_real() / f"{LABELS}.gz").read_bytes())
     data[2000] ^= 0xFF
     bad = tmp_path / f"{LABELS}.gz"
     bad.write_bytes(bytes(data))
@@ -53,7 +59,7 @@ def test_flipped_byte_fails_the_checksum(tmp_path: Path) -> None:
 
 
 def test_raw_payload_shorter_than_header_says(tmp_path: Path) -> None:
-    raw = gzip.decompress((REAL / f"{LABELS}.gz").read_bytes())
+    raw = gzip.decompress((_real() / f"{LABELS}.gz").read_bytes())
     bad = tmp_path / "short-idx1-ubyte"  # unknown name: no checksum, the header check must catch it
     bad.write_bytes(raw[:5000])
     with pytest.raises(DataCorruptError, match=r"truncated: header says \(10000,\), needs 10008 bytes, has 5000"):
@@ -73,7 +79,7 @@ def test_not_an_idx_file(tmp_path: Path) -> None:
 
 def test_missing_file_names_it_and_how_to_get_it(tmp_path: Path) -> None:
     (tmp_path / "mnist").mkdir()
-    shutil.copy(REAL / f"{LABELS}.gz", tmp_path / "mnist")
+    shutil.copy(_real() / f"{LABELS}.gz", tmp_path / "mnist")
     with pytest.raises(DataMissingError) as ei:
         mnist.load_images("t10k", data_dir=tmp_path)
     msg = str(ei.value)
@@ -84,8 +90,8 @@ def test_missing_file_names_it_and_how_to_get_it(tmp_path: Path) -> None:
 
 def test_damaged_file_in_a_data_dir_is_caught_by_load_images(tmp_path: Path) -> None:
     (tmp_path / "mnist").mkdir()
-    shutil.copy(REAL / f"{IMAGES}.gz", tmp_path / "mnist")
-    data = bytearray((REAL / f"{LABELS}.gz").read_bytes())
+    shutil.copy(_real() / f"{IMAGES}.gz", tmp_path / "mnist")
+    data = bytearray((_real() / f"{LABELS}.gz").read_bytes())
     data[-10] ^= 0x01
     (tmp_path / "mnist" / f"{LABELS}.gz").write_bytes(bytes(data))
     with pytest.raises(DataCorruptError, match=LABELS):

@@ -13,19 +13,30 @@ from trainer.data.paths import DataMissingError, cache_dir, resolve_data_dir
 
 
 def test_resolution_order(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    explicit, env, local = tmp_path / "explicit", tmp_path / "env", tmp_path / "cwd" / "data"
-    for d in (explicit, env, local):
+    explicit, env, repo = tmp_path / "explicit", tmp_path / "env", tmp_path / "repo"
+    user = tmp_path / "xdg-data" / "cal-robot" / "data"
+    for d in (explicit, env, repo / "data", user):
         (d / "mnist").mkdir(parents=True)
-    monkeypatch.chdir(tmp_path / "cwd")
+    (repo / "pyproject.toml").write_text("")
+    monkeypatch.setattr(paths, "REPO_ROOT", repo)
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "xdg-data"))
     monkeypatch.setenv("CAL_DATA_DIR", str(env))
     assert resolve_data_dir(explicit) == explicit
     assert resolve_data_dir() == env
     monkeypatch.delenv("CAL_DATA_DIR")
-    assert resolve_data_dir() == Path("data").resolve()
-    (local / "mnist").rmdir()  # an empty ./data does not hide the shared copy
-    shared = paths.REPO_ROOT.parent / "shared" / "data"
-    if shared.is_dir():
-        assert resolve_data_dir() == shared
+    assert resolve_data_dir() == repo / "data" and paths.fetch_target() == repo / "data"
+    (repo / "data" / "mnist").rmdir()  # an empty data/ (e.g. only a cache) does not hide the user's copy
+    assert resolve_data_dir() == user
+    (repo / "pyproject.toml").unlink()  # an installed package (no checkout around it) fetches into the user dir
+    assert paths.fetch_target() == user and paths.fetch_target(explicit) == explicit
+
+
+def test_the_checkout_finds_its_own_data_without_env_or_home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("CAL_DATA_DIR", raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.delenv("XDG_DATA_HOME", raising=False)
+    monkeypatch.chdir(tmp_path)
+    assert resolve_data_dir() == paths.REPO_ROOT / "data"
 
 
 def test_missing_directories_give_one_line_messages(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -35,12 +46,13 @@ def test_missing_directories_give_one_line_messages(tmp_path: Path, monkeypatch:
     with pytest.raises(DataMissingError, match=r"from \$CAL_DATA_DIR"):
         resolve_data_dir()
     monkeypatch.delenv("CAL_DATA_DIR")
-    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "empty"))
     monkeypatch.setattr(paths, "REPO_ROOT", tmp_path / "a" / "repo")  # nothing found anywhere
     with pytest.raises(DataMissingError) as ei:
         resolve_data_dir()
     msg = str(ei.value)
-    assert "no data directory found" in msg and "--data-dir" in msg and "docs/data.md" in msg and "\n" not in msg
+    assert "no data directory found" in msg and "cal-train data fetch" in msg and "docs/data.md" in msg
+    assert "\n" not in msg and "shared" not in msg
 
 
 def test_cache_dir_falls_back_when_the_data_dir_is_read_only(tmp_path: Path,

@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+import lzma
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from trainer.data.paths import DataCorruptError, DataMissingError, resolve_data_dir
-from trainer.data.pendigits import PenSample, load_pendigits, parse_unipen
+from trainer.data.paths import DataCorruptError, DataMissingError
+from trainer.data.pendigits import PenSample, find_pendigits, load_pendigits, parse_unipen
 
-REAL = resolve_data_dir() / "pendigits" / "pendigits-orig.tra"
+
+def _real_text() -> str:
+    with lzma.open(find_pendigits("tra"), "rt", encoding="ascii") as f:
+        return f.read()
 
 
 def test_real_file_counts_match_the_readme() -> None:
@@ -43,7 +47,7 @@ def _copy_lines(tmp_path: Path, name: str, lines: list[str]) -> Path:
 
 
 def test_truncated_copy_is_reported(tmp_path: Path) -> None:
-    lines = REAL.read_text(encoding="ascii").splitlines(keepends=True)
+    lines = _real_text().splitlines(keepends=True)
     cut = next(i for i, line in enumerate(lines) if line.startswith(".PEN_DOWN") and i > 5000) + 3
     bad = _copy_lines(tmp_path, "cut.tra", lines[:cut])
     with pytest.raises(DataCorruptError, match="ends inside a stroke"):
@@ -55,7 +59,7 @@ def test_truncated_copy_is_reported(tmp_path: Path) -> None:
 
 
 def test_garbage_line_names_its_line_number(tmp_path: Path) -> None:
-    lines = REAL.read_text(encoding="ascii").splitlines(keepends=True)[:200]
+    lines = _real_text().splitlines(keepends=True)[:200]
     lines[10] = " 267  abc\n"
     bad = _copy_lines(tmp_path, "garbage.tra", lines)
     with pytest.raises(DataCorruptError, match="line 11: expected integer"):
@@ -66,3 +70,21 @@ def test_missing_file(tmp_path: Path) -> None:
     (tmp_path / "pendigits").mkdir()
     with pytest.raises(DataMissingError, match="pendigits-orig.tra.*UCI"):
         load_pendigits("tra", data_dir=tmp_path)
+
+
+def test_damaged_xz_is_reported(tmp_path: Path) -> None:
+    shipped = find_pendigits("tra").read_bytes()
+    (tmp_path / "pendigits").mkdir()
+    cut = tmp_path / "pendigits" / "pendigits-orig.tra.xz"
+    cut.write_bytes(shipped[: len(shipped) // 2])
+    with pytest.raises(DataCorruptError, match="sha256 mismatch"):  # under its real name the checksum catches it
+        load_pendigits("tra", data_dir=tmp_path)
+    other = tmp_path / "copy.tra.xz"
+    other.write_bytes(shipped[: len(shipped) // 2])
+    with pytest.raises(DataCorruptError, match="not a complete xz stream"):
+        parse_unipen(other)
+
+
+def test_the_test_writers_are_refused() -> None:
+    with pytest.raises(ValueError, match="split must be 'tra'"):
+        load_pendigits("tes")

@@ -11,11 +11,10 @@ from trainer.data import mnist
 from trainer.data.paths import resolve_data_dir
 from trainer.data.strokes_mnist import load_sequences, load_strokes, sequence_to_strokes
 
-SAMPLE = resolve_data_dir() / "mnist-stroke-sequences" / "test-sequences-sample.tar.gz"
-
 
 def _points_txt(n: int) -> list[np.ndarray]:
-    with tarfile.open(SAMPLE, "r:gz") as tf:
+    sample = resolve_data_dir() / "mnist-stroke-sequences" / "test-sequences-sample.tar.gz"
+    with tarfile.open(sample, "r:gz") as tf:
         text = tf.extractfile(f"sequences/testimg-{n}-points.txt").read().decode()
     strokes, cur = [], []
     for line in io.StringIO(text).read().splitlines()[1:]:

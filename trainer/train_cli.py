@@ -9,6 +9,8 @@ import types
 from dataclasses import replace
 from pathlib import Path
 
+from .data.paths import DATA_DIR_HELP
+
 # No torch at import: `cal-train --help` and `cal-train data` build this parser too (tests/test_train_cli.py).
 
 DEFAULT_RUNS = "runs"
@@ -78,7 +80,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quick", action="store_true", help="tiny smoke-test preset (seconds); explicit flags override")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in OUT/digit_D from its checkpoint (with --all: digits without one start)")
-    p.add_argument("--data-dir", help="data directory (default: $CAL_DATA_DIR, ./data, ../shared/data)")
+    p.add_argument("--data-dir", help=DATA_DIR_HELP)
     p.add_argument("--draws", type=i, help="noise draws per evaluation, shared by a generation (default 8)")
     p.add_argument("--bound", type=f, help="position bound of the GRU weights, +-B (default 0.5)")
     p.add_argument("--bound-fc", type=f, help="position bound of the output layer, +-B (default 0.5)")

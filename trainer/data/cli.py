@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .paths import DataError
+from .paths import DATA_DIR_HELP, DataError
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -13,7 +13,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
                               description=__doc__)
     p.add_argument("--digit", type=int, required=True, choices=range(10), metavar="D", help="digit 0..9")
     p.add_argument("--out", required=True, help="PNG file to write")
-    p.add_argument("--data-dir", default=None, help="data directory (default: $CAL_DATA_DIR, ./data, ../shared/data)")
+    p.add_argument("--data-dir", default=None, help=DATA_DIR_HELP)
     p.add_argument("--k", type=int, default=None, help="points per label (default: the digit spec's k)")
     p.add_argument("--seed", type=int, default=0, help="seed of the label derivation")
     p.set_defaults(func=run)

@@ -34,8 +34,8 @@ from runtime.digits import K_PER_DIGIT, LABELS_PER_DIGIT, T_SCALE
 
 from .cluster import dtw_matrix, dtw_pairs, k_medoids
 from .normalize import MNIST_COM, MNIST_STROKE_WIDTH_PX, normalize_strokes
-from .paths import DataMissingError, atomic_write_bytes, cache_dir, resolve_data_dir
-from .pendigits import HOW_TO_GET_PENDIGITS, PenSample, load_pendigits
+from .paths import atomic_write_bytes, cache_dir
+from .pendigits import PenSample, find_pendigits, load_pendigits
 from .polyline import arc_length, densify, reduce_to_k, resample_path
 from .render import centre_of_mass, render_points
 
@@ -225,10 +225,7 @@ def derive_labels(digit: int, k: int | None = None, data_dir: str | os.PathLike[
 
 
 def _cache_key(digit: int, k: int, seed: int, pen: Pen, data_dir: str | os.PathLike[str] | None) -> str:
-    src = resolve_data_dir(data_dir) / "pendigits" / "pendigits-orig.tra"
-    if not src.is_file():
-        raise DataMissingError(f"missing pen-digits file {src}; {HOW_TO_GET_PENDIGITS}")
-    st = src.stat()
+    st = find_pendigits("tra", data_dir).stat()
     blob = json.dumps([ALGO_VERSION, digit, k, seed, pen.contact_z, pen.width_at_contact_px,
                        pen.width_at_zero_px, st.st_size, st.st_mtime_ns])
     return hashlib.sha256(blob.encode()).hexdigest()[:16]

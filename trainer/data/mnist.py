@@ -1,8 +1,8 @@
 """MNIST idx files: reading (gzip or raw), sha256 verification, and the paper's 200-per-digit split.
 
-Only the 10k test split's images exist in the shared data (the train images are missing), so the
-paper's training set is drawn from t10k: 200 images per digit, seeded; the rest of that digit is
-held out for evaluation.
+The repository ships the 10k test split (data/mnist/); the train images are fetched on request
+(`cal-train data fetch --full`). The paper's training set is drawn from t10k: 200 images per digit,
+seeded; the rest of that digit is held out for evaluation.
 """
 
 from __future__ import annotations
@@ -11,43 +11,17 @@ import gzip
 import hashlib
 import os
 import zlib
-from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
+from .manifest import known
 from .paths import DataCorruptError, DataMissingError, resolve_data_dir
 
-HOW_TO_GET_MNIST = ("obtain it from the original MNIST distribution (LeCun, Cortes, Burges; e.g. the CVDF mirror "
-                    "https://storage.googleapis.com/cvdf-datasets/mnist/) into <data-dir>/mnist/; see docs/data.md")
+HOW_TO_GET_MNIST = ("run `cal-train data fetch --full` (it downloads the original MNIST distribution, LeCun, Cortes, "
+                    "Burges, from the CVDF mirror into <data-dir>/mnist/); see docs/data.md")
 
-
-@dataclass(frozen=True)
-class IdxFile:
-    """Known sizes and checksums of one MNIST file, as gzip and decompressed."""
-
-    gz_bytes: int
-    gz_sha256: str
-    raw_bytes: int
-    raw_sha256: str | None
-
-
-# From ../shared/data/README.md (the published checksums of the original download).
-KNOWN: dict[str, IdxFile] = {
-    "t10k-images-idx3-ubyte": IdxFile(
-        1648877, "8d422c7b0a1c1c79245a5bcf07fe86e33eeafee792b84584aec276f5a2dbc4e6",
-        7840016, "0fa7898d509279e482958e8ce81c8e77db3f2f8254e26661ceb7762c4d494ce7"),
-    "t10k-labels-idx1-ubyte": IdxFile(
-        4542, "f7ae60f92e00ec6debd23a6088c31dbd2371eca3ffa0defaefb259924204aec6",
-        10008, "ff7bcfd416de33731a308c3f266cc351222c34898ecbeaf847f06e48f7ec33f2"),
-    "train-labels-idx1-ubyte": IdxFile(
-        28881, "3552534a0a558bbed6aed32b30c495cca23d567ec52cac8be1a0730e8010255c",
-        60008, "65a50cbbf4e906d70832878ad85ccda5333a97f0f4c3dd2ef09a8a9eef7101c5"),
-    "train-images-idx3-ubyte": IdxFile(
-        9912422, "440fcabf73cc546fa21475e81ea370265605f56be210a4024d2ca8f203523609",
-        47040016, None),
-}
 
 IMAGE_MAGIC = 2051
 LABEL_MAGIC = 2049
@@ -72,21 +46,17 @@ def find_idx(name: str, data_dir: str | os.PathLike[str] | None = None) -> Path:
 
 def verify(path: Path, name: str) -> None:
     """Check size and sha256 of a known MNIST file (gzip or raw); DataCorruptError on mismatch."""
-    known = KNOWN.get(name)
-    if known is None:
+    entry = known(f"mnist/{name}.gz" if path.suffix == ".gz" else f"mnist/{name}")
+    if entry is None:
         return
-    gz = path.suffix == ".gz"
-    want_size = known.gz_bytes if gz else known.raw_bytes
-    want_sha = known.gz_sha256 if gz else known.raw_sha256
     size = path.stat().st_size
-    if size < want_size:
-        raise DataCorruptError(f"MNIST file {path} is truncated ({size} of {want_size} bytes); "
+    if size < entry.size:
+        raise DataCorruptError(f"MNIST file {path} is truncated ({size} of {entry.size} bytes); "
                                f"re-download it: {HOW_TO_GET_MNIST}")
-    if want_sha is not None:
-        got = sha256_of(path)
-        if got != want_sha:
-            raise DataCorruptError(f"MNIST file {path} is corrupt (sha256 {got[:12]}..., expected {want_sha[:12]}...); "
-                                   f"re-download it: {HOW_TO_GET_MNIST}")
+    got = sha256_of(path)
+    if got != entry.sha256:
+        raise DataCorruptError(f"MNIST file {path} is corrupt (sha256 {got[:12]}..., expected {entry.sha256[:12]}...); "
+                               f"re-download it: {HOW_TO_GET_MNIST}")
 
 
 def _read_bytes(path: Path) -> bytes:
@@ -155,8 +125,9 @@ def _load(name: str, data_dir: str | os.PathLike[str] | None) -> np.ndarray:
 def load_images(split: str = "t10k", data_dir: str | os.PathLike[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """MNIST images uint8 [N,28,28] (0 background, 255 ink) and labels uint8 [N] of ``split``.
 
-    ``split`` is "t10k" or "train"; the train images are not in the shared data, so "train" raises
-    DataMissingError unless you add them. Returned arrays are fresh copies (safe to modify).
+    ``split`` is "t10k" or "train"; the train images are not shipped, so "train" raises
+    DataMissingError until `cal-train data fetch --full` has fetched them. Returned arrays are fresh
+    copies (safe to modify).
     """
     if split not in ("t10k", "train"):
         raise ValueError(f"split must be 't10k' or 'train', got {split!r}")

@@ -1,4 +1,4 @@
-"""UCI pen-digits (id 81) original trajectories, UNIPEN 1.0 text (pendigits-orig.tra / .tes).
+"""UCI pen-digits (id 81) original trajectories, UNIPEN 1.0 text (pendigits-orig.tra, shipped as .tra.xz).
 
 Each sample is ``.SEGMENT DIGIT <range> ? "<label>"``, ``.COMMENT <label> <writer> <sample-no>``, then
 strokes ``.PEN_DOWN``, ``x y`` lines, ``.PEN_UP`` (+ ``.DT 100``). Tablet y points up; we flip it so
@@ -7,6 +7,7 @@ strokes are in image orientation (x right, y down), still in tablet units.
 
 from __future__ import annotations
 
+import lzma
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -15,14 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
+from .manifest import known
 from .mnist import sha256_of
 from .paths import DataCorruptError, DataMissingError, resolve_data_dir
 
 TABLET_SIZE = 500  # raw coordinates lie inside a 500x500 box; y_image = TABLET_SIZE - y_tablet
-HOW_TO_GET_PENDIGITS = ("obtain pendigits-orig.tra.Z from the UCI ML Repository (dataset id 81, "
-                        "'Pen-Based Recognition of Handwritten Digits'), decompress it with gzip -d into "
-                        "<data-dir>/pendigits/; see docs/data.md")
-KNOWN_SHA256 = {"pendigits-orig.tra": "a66225d68d7d68591e62944df1ad33b3f5aa608e2df2505844b41f5568a80da4"}
+HOW_TO_GET_PENDIGITS = ("a checkout carries data/pendigits/pendigits-orig.tra.xz; otherwise obtain "
+                        "pendigits-orig.tra.Z from the UCI ML Repository (dataset id 81, 'Pen-Based Recognition of "
+                        "Handwritten Digits') and decompress it with gzip -d into <data-dir>/pendigits/; "
+                        "see docs/data.md")
 
 
 @dataclass(frozen=True)
@@ -128,19 +130,24 @@ def _parse(path: Path, lines: Iterator[str]) -> list[PenSample]:
 
 
 def parse_unipen(path: str | os.PathLike[str], check: bool = True) -> list[PenSample]:
-    """Parse a pen-digits UNIPEN file. With ``check``, a known file's sha256 is verified first."""
+    """Parse a pen-digits UNIPEN file (plain or ``.xz``). With ``check``, a known file's sha256 is verified first."""
     path = Path(path)
     if not path.is_file():
         raise DataMissingError(f"missing pen-digits file {path}; {HOW_TO_GET_PENDIGITS}")
-    want = KNOWN_SHA256.get(path.name)
-    if check and want is not None and sha256_of(path) != want:
+    entry = known(f"pendigits/{path.name}")
+    if check and entry is not None and sha256_of(path) != entry.sha256:
         raise DataCorruptError(f"pen-digits file {path} is corrupt (sha256 mismatch); re-obtain it: "
                                f"{HOW_TO_GET_PENDIGITS}")
     try:
-        with open(path, encoding="ascii") as f:
+        # the xz form is read as a stream: the decompressed text never touches the disk
+        with (lzma.open(path, "rt", encoding="ascii") if path.suffix == ".xz" else
+              open(path, encoding="ascii")) as f:
             samples = _parse(path, f)
     except UnicodeDecodeError as e:
         raise DataCorruptError(f"pen-digits file {path} is not ASCII text ({e}); re-obtain it: "
+                               f"{HOW_TO_GET_PENDIGITS}") from e
+    except (lzma.LZMAError, EOFError) as e:
+        raise DataCorruptError(f"pen-digits file {path} is not a complete xz stream ({e}); re-obtain it: "
                                f"{HOW_TO_GET_PENDIGITS}") from e
     if not samples:
         raise DataCorruptError(f"pen-digits file {path} holds no samples; re-obtain it: {HOW_TO_GET_PENDIGITS}")
@@ -154,9 +161,17 @@ def _load_cached(path: str, mtime_ns: int) -> tuple[PenSample, ...]:
 
 def load_pendigits(split: str = "tra", data_dir: str | os.PathLike[str] | None = None) -> list[PenSample]:
     """All samples of ``pendigits-orig.<split>`` (only "tra", the 30 training writers, is shipped)."""
-    if split not in ("tra", "tes"):
-        raise ValueError(f"split must be 'tra' or 'tes', got {split!r}")
-    p = resolve_data_dir(data_dir) / "pendigits" / f"pendigits-orig.{split}"
-    if not p.is_file():
-        raise DataMissingError(f"missing pen-digits file {p}; {HOW_TO_GET_PENDIGITS}")
+    p = find_pendigits(split, data_dir)
     return list(_load_cached(str(p.resolve()), p.stat().st_mtime_ns))
+
+
+def find_pendigits(split: str = "tra", data_dir: str | os.PathLike[str] | None = None) -> Path:
+    """``<data-dir>/pendigits/pendigits-orig.<split>.xz`` (as shipped) or the plain file; DataMissingError."""
+    if split != "tra":  # the test writers (.tes) are kept out of the project for an independent check
+        raise ValueError(f"split must be 'tra' (the 30 training writers), got {split!r}; the test writers are not "
+                         "read by the project (parse_unipen reads any UNIPEN file)")
+    root = resolve_data_dir(data_dir) / "pendigits"
+    for p in (root / f"pendigits-orig.{split}.xz", root / f"pendigits-orig.{split}"):
+        if p.is_file():
+            return p
+    raise DataMissingError(f"missing pen-digits file {root / f'pendigits-orig.{split}.xz'}; {HOW_TO_GET_PENDIGITS}")

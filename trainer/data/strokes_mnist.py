@@ -17,26 +17,21 @@ from pathlib import Path
 
 import numpy as np
 
+from .manifest import known
 from .mnist import sha256_of
 from .paths import DataCorruptError, DataMissingError, resolve_data_dir
 
-HOW_TO_GET_STROKES = ("obtain numpy-encoded/<split>-padded-leading.tar.gz and <split>-labels.tar.gz from "
-                      "github.com/edwin-de-jong/mnist-digits-stroke-sequence-data (PR #1, commit 7724f8e) into "
-                      "<data-dir>/mnist-stroke-sequences/; see docs/data.md")
-KNOWN_SHA256 = {
-    "test-padded-leading.tar.gz": "0beaf9be441f4efa5497f0accd0c0423eaad9f6ad353f991a28ec99f5c71b404",
-    "test-labels.tar.gz": "2fe59743940ee6dc3c69c847504d380f603666a621bb81235b900f8c4f4dba86",
-    "train-padded-leading.tar.gz": "7ad3a368e3608d9adf3e7bd6105ff609f760c5d8a60a6cc74bcf79d84db28250",
-    "train-labels.tar.gz": "7f9d2c4c69dcb98ce0cdbc9b7255e8e660ad005ef3fe286efae8315c593e3b61",
-}
+HOW_TO_GET_STROKES = ("run `cal-train data fetch` (the train split: `--full`); it downloads numpy-encoded/"
+                      "<split>-padded-leading.tar.gz and <split>-labels.tar.gz of github.com/edwin-de-jong/"
+                      "mnist-digits-stroke-sequence-data (PR #1, commit 7724f8e); see docs/data.md")
 SEQ_LEN = 117
 
 
 def _read_npy_from_tar(path: Path, member: str) -> np.ndarray:
     if not path.is_file():
         raise DataMissingError(f"missing stroke-sequence file {path}; {HOW_TO_GET_STROKES}")
-    want = KNOWN_SHA256.get(path.name)
-    if want is not None and sha256_of(path) != want:
+    entry = known(f"mnist-stroke-sequences/{path.name}")
+    if entry is not None and sha256_of(path) != entry.sha256:
         raise DataCorruptError(f"stroke-sequence file {path} is corrupt (sha256 mismatch); re-obtain it: "
                                f"{HOW_TO_GET_STROKES}")
     try:
