@@ -27,8 +27,10 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
+# JOBS=2 trains two digits at once (one torch thread each), as the shipped models were on 2 cores.
+JOBS ?= 1
 models: $(STAMP)
-	$(BIN)/python -m tools.make_models
+	$(BIN)/python -m tools.make_models --recipe shipped --jobs $(JOBS)
 
 report: $(STAMP)
 	$(BIN)/cal-eval --models runtime/models --out report --samples 100 --through hil --hil-samples 30 --threads 2

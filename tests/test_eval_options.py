@@ -1,4 +1,4 @@
-"""Options issue 7 added to the trainer (init=labels/styles, seq_metric, shape_blur, points); make_models settings."""
+"""Options issue 7 added to the trainer (init=labels/styles, seq_metric, shape_blur, points); --set overrides."""
 
 from __future__ import annotations
 
@@ -194,29 +194,15 @@ def test_paper_defaults_are_unchanged():
     assert f.shape == (2,)
 
 
-def test_make_models_settings_apply_and_reject_unknown_keys():
-    from tools.make_models import apply_sets, parse_sets
+def test_set_overrides_apply_and_reject_unknown_keys():
+    from trainer.recipe import RecipeError, apply_sets
 
-    cfg = apply_sets(TrainConfig(digit=2), {"init": "labels", "fitness.seq_metric": "distance", "draws": "4",
-                                            "fitness.center_sign": "1.0"})
+    cfg = apply_sets(TrainConfig(digit=2), ["init=labels", "fitness.seq_metric=distance", "draws=4",
+                                            "fitness.center_sign=1.0"])
     assert cfg.init == "labels" and cfg.fitness.seq_metric == "distance" and cfg.draws == 4
     assert cfg.fitness.center_sign == 1.0
-    with pytest.raises(ValueError, match="unknown option"):
-        apply_sets(TrainConfig(digit=2), {"fitness.nope": "1"})
-    assert parse_sets([], paper=True) == {}
-    assert parse_sets(["a.b=1"], paper=True) == {"a.b": "1"}
-
-
-def test_per_digit_settings_apply_only_to_their_digit():
-    from tools.make_models import CHOSEN, parse_sets, sets_for_digit
-
-    sets = parse_sets(["fitness.alpha=0.4", "4:points=5", "5:fitness.alpha=0.2"], paper=True)
-    assert sets_for_digit(sets, 4) == {"fitness.alpha": "0.4", "points": "5"}
-    assert sets_for_digit(sets, 5) == {"fitness.alpha": "0.2"}  # the digit's own value wins
-    assert sets_for_digit(sets, 7) == {"fitness.alpha": "0.4"}
-    with pytest.raises(ValueError, match="D:KEY"):
-        sets_for_digit({"x:points": "5"}, 4)
-    assert all(":" not in k or k.split(":")[0].isdigit() for k in CHOSEN)
+    with pytest.raises(RecipeError, match="unknown key 'fitness.nope'"):
+        apply_sets(TrainConfig(digit=2), ["fitness.nope=1"])
 
 
 def test_points_option_sets_k_and_is_validated():

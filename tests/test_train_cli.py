@@ -23,7 +23,7 @@ from trainer.gru import to_module
 REPO = Path(__file__).resolve().parents[1]
 DIGIT = 1
 # a short quick run with frequent checkpoints, so that a kill lands mid-run
-QUICK = ["--quick", "--generations", "150", "--checkpoint-every", "3", "--no-progress", "--seed", "4"]
+QUICK = ["--quick", "--set", "generations=150", "--set", "checkpoint_every=3", "--no-progress", "--seed", "4"]
 
 
 def cal_train(*args: str, **kw) -> subprocess.Popen:
@@ -89,7 +89,7 @@ def test_resume_after_sigkill_reproduces_the_uninterrupted_run(quick_run, tmp_pa
 @pytest.mark.hil
 @pytest.mark.slow
 def test_resume_refuses_a_checkpoint_of_another_config(quick_run, capsys):
-    code = main(["fit", "--digit", str(DIGIT), "--out", str(quick_run), *QUICK, "--resume", "--phi", "0.3"])
+    code = main(["fit", "--digit", str(DIGIT), "--out", str(quick_run), *QUICK, "--resume", "--set", "phi=0.3"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and err.startswith("error: ") and "\n" not in err
     assert "another config" in err and "phi" in err
@@ -130,17 +130,20 @@ def test_export_parity_and_metadata(quick_run, tmp_path):
     (["fit", "--digit", "12"], "digit must be 0..9"),
     (["fit", "--digit", "3", "--all"], "not allowed with"),
     (["fit"], "one of the arguments"),
-    (["fit", "--digit", "3", "--particles", "many"], "expected a int"),
-    (["fit", "--digit", "3", "--phi", "nan"], "finite"),
-    (["fit", "--digit", "3", "--particles", "1"], "--particles must be >= 2"),
-    (["fit", "--digit", "3", "--generations", "-5"], "--generations must be >= 0"),
-    (["fit", "--digit", "3", "--fitness", "eq99"], "invalid choice"),
-    (["fit", "--digit", "3", "--width-jitter", "1.5"], "width_jitter must be < 1"),
+    (["fit", "--digit", "3", "--set", "particles=many"], "particles must be int, got 'many'"),
+    (["fit", "--digit", "3", "--set", "phi=nan"], "phi must be a finite number"),
+    (["fit", "--digit", "3", "--set", "particles=1"], "particles must be >= 2"),
+    (["fit", "--digit", "3", "--set", "generations=-5"], "generations must be >= 0"),
+    (["fit", "--digit", "3", "--set", "fitness.name=eq99"], "fitness.name must be one of eq14, eq20"),
+    (["fit", "--digit", "3", "--set", "randomisation.width_jitter=1.5"], "randomisation.width_jitter must be < 1"),
+    (["fit", "--digit", "3", "--set", "fitness.alpah=0.3"], "unknown key 'fitness.alpah'"),
+    (["fit", "--digit", "3", "--set", "alpha"], "--set takes KEY=VALUE"),
+    (["fit", "--digit", "3", "--recipe", "nosuch"], "recipe 'nosuch' not found"),
     (["fit", "--digit", "3", "--quick", "--data-dir", "/nonexistent/data"], "does not exist"),
     (["fit", "--digit", "3", "--resume", "--out", "/nonexistent/runs"], "no checkpoint"),
-    (["fit", "--digit", "3", "--diversity", "-1"], "diversity must be >= 0"),
-    (["fit", "--digit", "3", "--init-affine", "1"], "needs init='labels' (--init labels)"),
-    (["fit", "--digit", "3", "--init-closed-loop", "5"], "needs init='labels' (--init labels)"),
+    (["fit", "--digit", "3", "--set", "fitness.diversity=-1"], "diversity must be >= 0"),
+    (["fit", "--digit", "3", "--set", "init_affine=1"], "needs init='labels'"),
+    (["fit", "--digit", "3", "--set", "init_closed_loop=5"], "needs init='labels'"),
     (["export", "--digit", "3"], "--onnx"),
     (["export", "--onnx", "--digit", "3", "--runs", "/nonexistent/runs"], "no finished run for digit 3"),
 ])

@@ -31,7 +31,7 @@ def test_parser_and_data_do_not_import_torch(argv: list[str]) -> None:
 
 @pytest.mark.hil
 def test_fit_still_loads_torch_when_it_runs() -> None:
-    """The probe can see torch: a bad --fitness is checked against trainer.fitness (which imports it)."""
-    p = subprocess.run([sys.executable, "-c", PROBE, "fit", "--digit", "3", "--fitness", "eq99"], cwd=REPO,
+    """The probe can see torch: a bad fitness name is checked by trainer.fitness (which imports it)."""
+    p = subprocess.run([sys.executable, "-c", PROBE, "fit", "--digit", "3", "--set", "fitness.name=eq99"], cwd=REPO,
                        capture_output=True, text=True, timeout=120)
-    assert "invalid choice" in p.stderr and "TORCH True" in p.stdout, (p.stdout, p.stderr)
+    assert "fitness.name must be one of" in p.stderr and "TORCH True" in p.stdout, (p.stdout, p.stderr)

@@ -88,21 +88,21 @@ class TrainConfig:
         if self.digit not in range(10):
             raise FitError(f"digit must be 0..9, got {self.digit}")
         if self.particles < 2:
-            raise FitError(f"--particles must be >= 2, got {self.particles}")
+            raise FitError(f"particles must be >= 2, got {self.particles}")
         if self.generations < 0:
-            raise FitError(f"--generations must be >= 0, got {self.generations}")
+            raise FitError(f"generations must be >= 0, got {self.generations}")
         if not (math.isfinite(self.phi) and self.phi >= 0):
-            raise FitError(f"--phi must be a finite number >= 0, got {self.phi}")
+            raise FitError(f"phi must be a finite number >= 0, got {self.phi}")
         if self.draws < 1 or self.validation_draws < 1:
-            raise FitError("--draws and validation draws must be >= 1")
+            raise FitError(f"draws and validation_draws must be >= 1, got {self.draws} and {self.validation_draws}")
         if not (self.bound > 0 and self.bound_fc > 0):
-            raise FitError("--bound and --bound-fc must be > 0")
+            raise FitError(f"bound and bound_fc must be > 0, got {self.bound} and {self.bound_fc}")
         if self.checkpoint_every < 1:
-            raise FitError(f"--checkpoint-every must be >= 1, got {self.checkpoint_every}")
+            raise FitError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
         if self.threads < 1:
-            raise FitError(f"--threads must be >= 1, got {self.threads}")
+            raise FitError(f"threads must be >= 1, got {self.threads}")
         if self.supersample < 1:
-            raise FitError(f"--supersample must be >= 1, got {self.supersample}")
+            raise FitError(f"supersample must be >= 1, got {self.supersample}")
         if self.n_train < 2:
             raise FitError(f"n_train must be >= 2, got {self.n_train}")
         if self.init not in INITS or not 0 < self.init_fraction <= 1 or self.init_spread < 0:

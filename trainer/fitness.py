@@ -54,7 +54,7 @@ class FitnessConfig:
 
     def __post_init__(self) -> None:
         if self.name not in FITNESS_NAMES:
-            raise ValueError(f"fitness must be one of {', '.join(FITNESS_NAMES)}, got {self.name!r}")
+            raise ValueError(f"name must be one of {', '.join(FITNESS_NAMES)}, got {self.name!r}")
         if self.center_sign not in (-1.0, 1.0):
             raise ValueError(f"center_sign must be -1 (reward similarity) or +1 (as printed), got {self.center_sign}")
         if self.label_combine not in ("mean", "max"):

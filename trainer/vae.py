@@ -80,10 +80,13 @@ class VAEConfig:
             raise ValueError(f"h0_mode must be 'aggregate' or 'mean-posterior', got {self.h0_mode!r}")
         if self.point_std_mode not in ("vae-scaled", "fixed"):
             raise ValueError(f"point_std_mode must be 'vae-scaled' or 'fixed', got {self.point_std_mode!r}")
-        if self.epochs < 1 or self.batch < 1 or not self.lr > 0:
-            raise ValueError("VAE epochs and batch must be >= 1 and lr > 0")
-        if not (self.h0_std_scale >= 0 and self.point_std_scale >= 0):
-            raise ValueError("h0_std_scale and point_std_scale must be >= 0")
+        for name in ("epochs", "batch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("lr", "h0_std_scale", "point_std_scale"):
+            v = getattr(self, name)
+            if not (v > 0 if name == "lr" else v >= 0):
+                raise ValueError(f"{name} must be {'> 0' if name == 'lr' else '>= 0'}, got {v}")
 
 
 @dataclass

@@ -58,9 +58,9 @@ class Randomisation:
     def __post_init__(self) -> None:
         for k, v in asdict(self).items():
             if not (v >= 0.0 and math.isfinite(v)):
-                raise ValueError(f"writer randomisation {k} must be a finite number >= 0, got {v}")
+                raise ValueError(f"{k} must be a finite number >= 0, got {v}")
         if self.width_jitter >= 1.0:
-            raise ValueError(f"writer randomisation width_jitter must be < 1, got {self.width_jitter}")
+            raise ValueError(f"width_jitter must be < 1, got {self.width_jitter}")
 
     @property
     def active(self) -> bool:
