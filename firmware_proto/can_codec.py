@@ -12,7 +12,6 @@ import functools
 from dataclasses import dataclass
 from enum import IntEnum
 from importlib import resources
-from typing import Any
 
 import can
 import cantools
@@ -151,13 +150,3 @@ def describe(msg: can.Message) -> str:
         return f"{msg.arbitration_id:03X}#{bytes(msg.data).hex().upper()} ({e})"
     sig = " ".join(f"{k}={v}" for k, v in f.signals.items())
     return f"{f.name}[node {f.node}] {sig}"
-
-
-def __getattr__(name: str) -> Any:
-    # The device-side adapter lives in can_device.py (it needs the control table); re-exported
-    # lazily here so `from firmware_proto.can_codec import CanDeviceAdapter` works without a cycle.
-    if name == "CanDeviceAdapter":
-        from firmware_proto.can_device import CanDeviceAdapter
-
-        return CanDeviceAdapter
-    raise AttributeError(name)

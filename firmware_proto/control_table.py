@@ -14,21 +14,15 @@ from enum import IntFlag, StrEnum
 
 from firmware_proto.profile import DeviceProfile, Joint
 
-TICKS_PER_REV = 4096
-TICK_CENTER = 2048  # 0 deg of a profile joint
+# the table speaks ticks: the unit helpers are re-exported here (defined once, in units.py)
+from firmware_proto.units import TICK_CENTER as TICK_CENTER
+from firmware_proto.units import TICKS_PER_REV, deg_to_ticks
+from firmware_proto.units import ticks_to_deg as ticks_to_deg
+
 XL430_MODEL_NUMBER = 1060
 SERVO_FIRMWARE_VERSION = 46
 DEFAULT_BRIDGE_ID = 200
 DEFAULT_SERVO_IDS = {"shoulder": 1, "elbow": 2, "pen": 3}
-
-
-def deg_to_ticks(deg: float) -> int:
-    """Profile joint degrees -> servo position ticks (0 deg = tick 2048, 4096 ticks per turn)."""
-    return int(round(TICK_CENTER + deg * TICKS_PER_REV / 360.0))
-
-
-def ticks_to_deg(ticks: int) -> float:
-    return (ticks - TICK_CENTER) * 360.0 / TICKS_PER_REV
 
 
 class Access(StrEnum):
@@ -48,6 +42,27 @@ class StatusWord(IntFlag):
     HW_ERROR = 0x0020  # a servo reports a nonzero hardware_error_status
     LIMIT_REJECT = 0x0040  # the latest goal-position write was rejected (DATA_LIMIT / DATA_RANGE)
     CAMERA_OK = 0x0080  # the camera endpoint is serving frames (set by the emulator / firmware)
+
+
+class HardwareError(IntFlag):
+    """Bits of a servo's hardware_error_status (address 70), as on the XL430 (ROBOTIS e-manual)."""
+
+    INPUT_VOLTAGE = 0x01
+    OVERHEATING = 0x04
+    MOTOR_ENCODER = 0x08
+    ELECTRICAL_SHOCK = 0x10
+    OVERLOAD = 0x20
+
+
+# what each bit means to a maker; the runtime's fault messages and cal-proto both print these
+HARDWARE_ERROR_TEXT = {HardwareError.INPUT_VOLTAGE: "input voltage out of range (brownout?)",
+                       HardwareError.OVERHEATING: "overheating", HardwareError.MOTOR_ENCODER: "motor encoder",
+                       HardwareError.ELECTRICAL_SHOCK: "electrical shock", HardwareError.OVERLOAD: "overload"}
+
+
+def hardware_error_text(value: int) -> list[str]:
+    """The bits set in a hardware_error_status value, in words (a bit we do not know as 'bit N')."""
+    return [HARDWARE_ERROR_TEXT.get(1 << b, f"bit {b}") for b in range(8) if value >> b & 1]
 
 
 DEVICE_MANAGED_BITS = (StatusWord.READY | StatusWord.TORQUE_ON | StatusWord.MOVING | StatusWord.ESTOP
@@ -259,6 +274,11 @@ _BRIDGE_FIELDS = (
     Field("setpoints_rejected", 188, 4, R, "count", 0, 2**32 - 1, 0),
 )
 BRIDGE_TABLE = ControlTable("bridge", _BRIDGE_FIELDS, 192)
+
+
+def table_for(dev_id: int, bridge_id: int = DEFAULT_BRIDGE_ID) -> ControlTable:
+    """The layout an id answers with: the bridge's at `bridge_id` (the profile may move it), else a servo's."""
+    return BRIDGE_TABLE if dev_id == bridge_id else SERVO_TABLE
 
 # Joint degrees are stored as 0.1 deg, lengths as 0.1 mm, pen geometry as 1/1000.
 SCALE_0_1 = 10

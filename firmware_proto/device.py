@@ -14,7 +14,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from firmware_proto.control_table import (
+    BRIDGE_TABLE,
     DEVICE_MANAGED_BITS,
+    SERVO_TABLE,
     Access,
     ControlTable,
     Field,
@@ -51,7 +53,9 @@ from firmware_proto.profile import DeviceProfile
 from firmware_proto.stream import StreamDecoder
 
 _SYNC_WRITE = int(Instruction.SYNC_WRITE)
-_GOAL_ADDRESS = 116  # XL430 goal_position (4 bytes): the one write of every setpoint has its own path
+_GOAL = SERVO_TABLE["goal_position"]  # the one write of every setpoint has its own path
+_GOAL_ADDRESS = _GOAL.address
+_STATUS_WORD = BRIDGE_TABLE["status_word"]  # computed on read
 
 GoalHook = Callable[[int, int], None]  # (id, goal ticks)
 TorqueHook = Callable[[int, bool], None]  # (id, enabled)
@@ -338,7 +342,7 @@ class ControlTableDevice:
         rt = u.table.by_name["realtime_tick"]
         if addr < rt.end and addr + n > rt.address:
             u.put(rt, int(self._now * 1000) & 0x7FFF)
-        if i == self.bridge_id and addr < 182 and addr + n > 180:
+        if i == self.bridge_id and addr < _STATUS_WORD.end and addr + n > _STATUS_WORD.address:
             u.put(u.table["status_word"], self._status_word())
         return bytes(u.mem[addr:addr + n])
 
@@ -541,7 +545,7 @@ class ControlTableDevice:
         if u.role != "bridge":
             pos = u.get("present_position")
             lo, hi = int(u.get("min_position_limit")), int(u.get("max_position_limit"))
-            fresh[116:120] = int(min(max(int(pos), lo), hi)).to_bytes(4, "little", signed=True)
+            fresh[_GOAL_ADDRESS:_GOAL.end] = _GOAL.encode(min(max(int(pos), lo), hi))
         u.mem[:] = fresh
         u.pending = None
         u.internal.clear()

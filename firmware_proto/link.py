@@ -14,7 +14,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Iterable
 from types import TracebackType
 
-from firmware_proto.control_table import BRIDGE_TABLE, DEFAULT_BRIDGE_ID, SERVO_TABLE, ControlTable, Field
+from firmware_proto.control_table import DEFAULT_BRIDGE_ID, SERVO_TABLE, Field, table_for
 from firmware_proto.packet import (
     BROADCAST_ID,
     BulkRead,
@@ -70,10 +70,6 @@ class DeviceStatusError(LinkError):
 
 class VersionMismatch(LinkError):
     """The device's protocol or firmware version is not one this host supports."""
-
-
-def table_for(dev_id: int, bridge_id: int = DEFAULT_BRIDGE_ID) -> ControlTable:
-    return BRIDGE_TABLE if dev_id == bridge_id else SERVO_TABLE
 
 
 class Link(ABC):

@@ -28,7 +28,7 @@ from pathlib import Path
 import can
 
 from firmware_proto import can_codec as cc
-from firmware_proto.control_table import ControlTable
+from firmware_proto.control_table import ControlTable, table_for
 from firmware_proto.link import (
     CorruptFrame,
     DeviceStatusError,
@@ -36,7 +36,6 @@ from firmware_proto.link import (
     LinkError,
     LinkTimeout,
     PortError,
-    table_for,
 )
 from firmware_proto.packet import StatusError
 

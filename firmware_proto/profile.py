@@ -12,6 +12,8 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from firmware_proto.units import TICK_MAX, deg_to_ticks
+
 PROFILES_DIR = Path(__file__).parent / "profiles"
 DEFAULT_PROFILE = PROFILES_DIR / "scara_hobby_v1.toml"
 
@@ -185,9 +187,7 @@ def load_profile(path: str | Path | None = None) -> DeviceProfile:
                   float(spec["home_deg"]))
         if not j.min_deg < j.max_deg or not j.within(j.home_deg):
             raise ProfileError(f"device profile: joint {name} limits/home inconsistent")
-        from firmware_proto.control_table import deg_to_ticks  # late: control_table imports this module
-
-        if not 0 <= deg_to_ticks(j.min_deg) < deg_to_ticks(j.max_deg) <= 4095:
+        if not 0 <= deg_to_ticks(j.min_deg) < deg_to_ticks(j.max_deg) <= TICK_MAX:
             raise ProfileError(f"device profile: joint {name} limits {j.min_deg}..{j.max_deg} deg fall outside the "
                                "servo's tick range (-180 .. +179.9 deg); narrow them")
         return j

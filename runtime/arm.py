@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from firmware_proto.control_table import BRIDGE_TABLE, SERVO_TABLE, StatusWord, ticks_to_deg
+from firmware_proto.control_table import BRIDGE_TABLE, SERVO_TABLE, StatusWord, hardware_error_text, ticks_to_deg
 from firmware_proto.link import (
     HOST_PROTOCOL_VERSION,
     MIN_FIRMWARE_MAJOR,
@@ -27,9 +27,6 @@ from firmware_proto.profile import Pen, WritingBox
 from runtime import kinematics as K
 from runtime.planner import PEN_UP_Z, STREAM_PERIOD_S, Motion, Planner
 
-# XL430 hardware_error_status bits (e-manual): what each means to a maker.
-HW_ERROR_BITS = {0x01: "input voltage out of range (brownout?)", 0x04: "overheating", 0x08: "motor encoder",
-                 0x10: "electrical shock", 0x20: "overload"}
 STATUS_FAULTS = (StatusWord.ESTOP, StatusWord.WATCHDOG, StatusWord.HW_ERROR, StatusWord.LIMIT_REJECT)
 FAULT_TEXT = {StatusWord.ESTOP: "e-stop latched", StatusWord.WATCHDOG: "watchdog dropped torque (host went silent)",
               StatusWord.HW_ERROR: "servo hardware error", StatusWord.LIMIT_REJECT: "device rejected a goal position"}
@@ -136,9 +133,7 @@ def describe_status(word: int, servos: dict[int, dict]) -> list[str]:
     out = [FAULT_TEXT[b] for b in STATUS_FAULTS if word & b]
     for sid, s in servos.items():
         hw = int(s.get("hardware_error_status", 0))
-        for bit, text in HW_ERROR_BITS.items():
-            if hw & bit:
-                out.append(f"servo {sid}: {text}")
+        out += [f"servo {sid}: {text}" for text in hardware_error_text(hw)]
     return out
 
 

@@ -9,7 +9,7 @@ from firmware_proto.control_table import deg_to_ticks
 from firmware_proto.device import ControlTableDevice
 from firmware_proto.profile import load_profile
 from firmware_proto.pty_serve import PtyServer
-from tools.cal_proto import main
+from tools.cal_proto.cli import main
 
 
 @pytest.fixture

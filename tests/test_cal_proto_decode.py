@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from firmware_proto import can_codec
 from firmware_proto.packet import Read, Status, SyncWrite, Write, encode
-from tools.cal_proto import main
+from tools.cal_proto.cli import main
 from tools.cal_proto.decode import decode_bytes, parse_hex
 
 # From the ROBOTIS Protocol 2.0 e-manual: "Ping instruction to ID 1" and its status packet (XM430-W210: 1030, fw 38).
@@ -201,7 +201,7 @@ def test_usage_error_is_one_line_and_exit_2(capsys):
 
 
 def test_heartbeat_and_error_enums_named_or_marked_unknown_and_repeats_filtered():
-    from tools.cal_proto.decode import HeartbeatFilter, describe_can
+    from tools.cal_proto.can_words import HeartbeatFilter, describe_can
 
     def hb(counter: int, state: int) -> can.Message:
         return can_codec.encode("DEVICE_HEARTBEAT", {"Counter": counter, "State": state, "StatusWord": 0,
@@ -222,7 +222,7 @@ def test_heartbeat_and_error_enums_named_or_marked_unknown_and_repeats_filtered(
 def test_replay_counts_status_errors_of_replies_only():
     """An unsolicited ERROR frame (e.g. the watchdog firing after the host left) is not a reply: the
     error-number tally and the reply count of a replay cover the same frames."""
-    from tools.cal_proto.decode import describe_can
+    from tools.cal_proto.can_words import describe_can
     from tools.cal_proto.replay import _error_replies
     from tools.cal_proto.sniff import can_reply_key
 

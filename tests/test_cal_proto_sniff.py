@@ -15,7 +15,7 @@ from firmware_proto.device import ControlTableDevice
 from firmware_proto.packet import Ping, Read, encode
 from firmware_proto.profile import load_profile
 from firmware_proto.pty_serve import PtyServer
-from tools.cal_proto import main
+from tools.cal_proto.cli import main
 from tools.cal_proto.ports import HostPty, open_serial
 from tools.cal_proto.sniff import JsonlLog, Sniffer
 

@@ -1,16 +1,7 @@
 """cal-proto: the servo-protocol debugging tool (decode, sniff, monitor, one-shot commands, replay).
 
-Modules: decode (frames -> plain words), sniff (pty man-in-the-middle), monitor (live table),
-commands (ping/scan/read/write/...), replay (resend a recorded host side), cli (argparse + main).
+Modules: words (packets and table values in plain words), can_words (CAN frames and slcan lines),
+decode (byte streams -> events, on the device's own framing), sniff (pty man-in-the-middle), monitor
+(live table), commands (ping/scan/read/write/...), check, replay (resend a recorded host side),
+cli (argparse + `main`, the `cal-proto` entry point; `python -m tools.cal_proto` runs it too).
 """
-
-from __future__ import annotations
-
-import sys
-
-from .cli import build_parser, main
-
-__all__ = ["build_parser", "main"]
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -14,7 +14,7 @@ from firmware_proto.control_table import SCALE_0_1, StatusWord, deg_to_ticks, ti
 from firmware_proto.link import DeviceStatusError, LinkError, PortError, VersionMismatch
 
 from .commands import ALL_IDS, JOINTS, connect, read_fields
-from .decode import HW_ERROR_BITS, bit_names, id_label, status_error_text
+from .words import hw_error_names, id_label, status_error_text
 
 STATUS_ADVICE = {
     StatusWord.ESTOP: "the e-stop is latched: `cal-proto write 200 estop 0` (or `cal-proto reboot`)",
@@ -71,7 +71,7 @@ def cmd_check(args: argparse.Namespace) -> int:
                 oks.append(f"{j} (id {sid}): servo limits cover the bridge's {lo:+.1f}..{hi:+.1f} deg")
             hw = int(s["hardware_error_status"])
             if hw:
-                problems.append(f"{j} (id {sid}): hardware error {bit_names(hw, HW_ERROR_BITS)}; "
+                problems.append(f"{j} (id {sid}): hardware error {hw_error_names(hw)}; "
                                 f"`cal-proto reboot --id {sid}` clears it once the cause is gone")
         sw = int(b["status_word"])
         for bit, advice in STATUS_ADVICE.items():

@@ -20,14 +20,15 @@ from firmware_proto.control_table import (
     ControlTable,
     Field,
     deg_to_ticks,
+    table_for,
     ticks_to_deg,
 )
-from firmware_proto.link import DeviceStatusError, Link, LinkError, PortError, SerialLink, open_link, table_for
+from firmware_proto.link import DeviceStatusError, Link, LinkError, PortError, SerialLink, open_link
 from firmware_proto.packet import MAX_ID
 from firmware_proto.profile import Z_MAX
 
-from .decode import describe_bytes, format_value, id_label, status_error_text
 from .errors import ToolError
+from .words import describe_bytes, format_value, id_label, status_error_text
 
 SERVO_IDS = (1, 2, 3)
 ALL_IDS = (*SERVO_IDS, DEFAULT_BRIDGE_ID)
@@ -254,7 +255,7 @@ def cmd_read(args: argparse.Namespace) -> int:
         except DeviceStatusError as e:
             raise refusal(e, f"the read of {size} B at {addr}") from None
     print(f"{id_label(args.id)}:")
-    for line in describe_bytes(args.id, addr, data):
+    for line in describe_bytes(args.id, addr, data, link.bridge_id):
         print(line)
     return 0
 
@@ -307,7 +308,7 @@ def cmd_write(args: argparse.Namespace) -> int:
         except DeviceStatusError as e:
             raise refusal(e, f"the write {what}", _write_hint(link, args.id, f, e)) from None
     print(f"{id_label(args.id)}: wrote")
-    for line in describe_bytes(args.id, addr, data):
+    for line in describe_bytes(args.id, addr, data, link.bridge_id):
         print(line)
     return 0
 

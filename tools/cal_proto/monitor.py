@@ -16,7 +16,7 @@ from firmware_proto.control_table import BRIDGE_TABLE, ticks_to_deg
 from firmware_proto.link import Link, LinkError, PortError
 
 from .commands import connect, parse_ids, read_fields
-from .decode import HW_ERROR_BITS, ID_NAMES, bit_names, format_value
+from .words import ID_NAMES, format_value, hw_error_names
 
 SERVO_FIELDS = ("torque_enable", "hardware_error_status", "goal_position", "moving", "present_load",
                 "present_velocity", "present_position", "present_input_voltage", "present_temperature")
@@ -36,7 +36,7 @@ def servo_row(link: Link, sid: int) -> tuple[str, bool]:
         return f"{sid:>3}  {name:<9} -- {e}", False
     hw = int(v["hardware_error_status"])
     alert = link.alerts.get(sid, False)
-    err = "none" if not hw else bit_names(hw, HW_ERROR_BITS)
+    err = "none" if not hw else hw_error_names(hw)
     if alert and not hw:
         err = "ALERT bit set"
     row = (f"{sid:>3}  {name:<9} {'on' if v['torque_enable'] else 'off':<6} "

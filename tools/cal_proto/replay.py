@@ -23,10 +23,12 @@ import serial
 
 from firmware_proto.packet import Status
 
-from .decode import Decoder, Event, HeartbeatFilter, describe_can, print_events
+from .can_words import HeartbeatFilter, SlcanDecoder, describe_can
+from .decode import Decoder, print_events
 from .errors import ToolError
 from .ports import open_serial
-from .sniff import CAN_LOG_SUFFIXES, SlcanDecoder, can_reply_key, serial_reply_key
+from .sniff import CAN_LOG_SUFFIXES, can_reply_key, serial_reply_key
+from .words import Event
 
 DRAIN_S = 0.3  # how long to keep listening for replies after the last resent byte
 

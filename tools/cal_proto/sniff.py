@@ -31,95 +31,16 @@ import serial
 
 from firmware_proto.packet import BROADCAST_ID, BulkRead, BulkWrite, FastSyncRead, Status, SyncRead, SyncWrite
 
-from .decode import Decoder, Event, HeartbeatFilter, describe_can
+from .can_words import HeartbeatFilter, SlcanDecoder
+from .decode import Decoder
 from .errors import ToolError
 from .ports import HostPty, open_serial
+from .words import Event
 
 LOG_VERSION = 1
 IDLE_FLUSH_S = 0.1  # a partial frame that sees no new byte for this long is reported as truncated
 RETRY_WINDOW_S = 0.5  # the same request resent unanswered within this is a retry; later, a new request
 CAN_LOG_SUFFIXES = (".log", ".asc", ".blf")
-SLCAN_COMMANDS = {"O": "open channel", "C": "close channel", "L": "open listen-only", "V": "version?",
-                  "N": "serial number?", "F": "status flags?", "Z": "timestamps on/off", "S": "set bitrate",
-                  "s": "set bit timing", "M": "acceptance code", "m": "acceptance mask"}
-
-
-# ------------------------------------------------------------------ slcan (Lawicel ASCII) lines
-
-
-def parse_slcan_frame(line: str) -> can.Message | None:
-    """A t/T/r/R line (no CR) -> can.Message, or None if it is not a well-formed frame line."""
-    if not line or line[0] not in "tTrR":
-        return None
-    ext = line[0] in "TR"
-    n = 8 if ext else 3
-    try:
-        ident = int(line[1:1 + n], 16)
-        dlc = int(line[1 + n], 16)
-        remote = line[0] in "rR"
-        data = b"" if remote else bytes.fromhex(line[2 + n:2 + n + 2 * dlc])
-    except (ValueError, IndexError):
-        return None
-    if dlc > 8 or (not remote and len(data) != dlc):
-        return None
-    return can.Message(arbitration_id=ident, is_extended_id=ext, is_remote_frame=remote, data=data, dlc=dlc)
-
-
-class SlcanDecoder:
-    """slcan bytes -> Events: CAN frames through the DBC, adapter commands and acks in words."""
-
-    def __init__(self) -> None:
-        self._bufs: dict[str | None, bytearray] = {}
-
-    def feed(self, data: bytes, direction: str | None = None, t: float | None = None) -> list[Event]:
-        buf = self._bufs.setdefault(direction, bytearray())
-        buf += data
-        out: list[Event] = []
-        while True:
-            cut = [k for k in (buf.find(b"\r"), buf.find(b"\a")) if k >= 0]
-            if not cut:
-                break
-            k = min(cut)
-            raw, term = bytes(buf[:k + 1]), buf[k:k + 1]
-            del buf[:k + 1]
-            out.append(self._line(raw[:-1].decode("ascii", "replace"), raw, term == b"\a", direction, t))
-        if len(buf) > 64:  # no terminator in sight: a line this long is garbage, not slcan
-            out.append(Event("garbage", bytes(buf), f"GARBAGE {len(buf)} B without a CR", direction=direction, t=t))
-            buf.clear()
-        return out
-
-    def flush(self, direction: str | None = None, t: float | None = None) -> list[Event]:
-        buf = self._bufs.get(direction)
-        if not buf:
-            return []
-        ev = Event("truncated", bytes(buf), f"TRUNCATED slcan line {bytes(buf)!r}", direction=direction, t=t)
-        buf.clear()
-        return [ev]
-
-    def pending(self, direction: str | None = None) -> int:
-        return len(self._bufs.get(direction, b""))
-
-    def _line(self, line: str, raw: bytes, bel: bool, direction: str | None, t: float | None) -> Event:
-        if bel:
-            return Event("slcan", raw, "slcan: BEL (the adapter refused the command)" + (f" {line!r}" if line else ""),
-                         direction=direction, t=t)
-        msg = parse_slcan_frame(line)
-        if msg is not None:
-            msg.is_rx = direction == "device"
-            ev = describe_can(msg)
-            ev.raw, ev.direction, ev.t = raw, direction, t
-            return ev
-        if line[:1] in "tTrR" and line:
-            return Event("malformed", raw, f"MALFORMED slcan frame line {line!r}", direction=direction, t=t)
-        if line in ("z", "Z"):
-            return Event("slcan", raw, "slcan: ack, frame sent on the bus", direction=direction, t=t)
-        if not line:
-            text = "slcan: OK" if direction == "device" else "slcan: empty line (flushes the adapter's input)"
-            return Event("slcan", raw, text, direction=direction, t=t)
-        what = SLCAN_COMMANDS.get(line[0], "") if direction != "device" else "reply"
-        return Event("slcan", raw, f"slcan: {line!r}" + (f" ({what})" if what else ""), direction=direction, t=t)
-
-
 # ------------------------------------------------------------------ request/reply bookkeeping
 
 
