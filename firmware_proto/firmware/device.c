@@ -1,0 +1,723 @@
+/* The bridge and its three servos: firmware_proto/device.py's ControlTableDevice in C.
+ *
+ * Every rule is device.py's, in the same order, so both answer a request with the same bytes and
+ * leave the same tables: access (R, RW, EEPROM only with torque off), static ranges from the
+ * generated tables, the live limits (goal within min/max_position_limit, |goal_velocity| <=
+ * velocity_limit, |goal_pwm| <= pwm_limit, no duplicate id, no torque while the e-stop is latched),
+ * status_return_level, the REG_WRITE / ACTION pair, reboot and factory reset, the e-stop latch, the
+ * watchdog, and the status word. A goal outside the limits is refused before it reaches the servo
+ * output: fw_hal.servo_goal only ever sees accepted values. */
+#include "fw.h"
+
+typedef struct {
+    const uint8_t *data; /* the write's bytes, addressed from its first field */
+    uint32_t addr;
+    uint32_t n;
+} wr;
+
+static int is_bridge(int u) { return u == FW_BRIDGE_UNIT; }
+
+static int field_at(int u, uint32_t a)
+{
+    if (a >= fw_table_size[u])
+        return -1;
+    return (int)(is_bridge(u) ? fw_bridge_field_at[a] : fw_servo_field_at[a]) - 1;
+}
+
+static int64_t decode(const uint8_t *p, uint8_t size, int sgn)
+{
+    uint32_t v = 0;
+    for (uint8_t k = 0; k < size && k < 4; k++)
+        v |= (uint32_t)p[k] << (8 * k);
+    if (sgn && size < 4 && (v >> (8 * size - 1)) & 1u)
+        v |= 0xFFFFFFFFu << (8 * size);
+    return sgn ? (int64_t)(int32_t)v : (int64_t)v;
+}
+
+static void put_le(uint8_t *p, uint8_t size, int64_t v)
+{
+    for (uint8_t k = 0; k < size; k++)
+        p[k] = (uint8_t)((uint64_t)v >> (8 * k));
+}
+
+int64_t fw_get(const fw_device *d, int u, uint8_t addr)
+{
+    const fw_field *f = &fw_fields[u][field_at(u, addr)];
+    return decode(d->units[u].mem + f->addr, f->size, f->flags & FW_SIGNED);
+}
+
+void fw_set_internal(fw_device *d, int u, uint8_t addr, const uint8_t *bytes, uint8_t n)
+{
+    for (uint8_t k = 0; k < n && addr + k < fw_table_size[u]; k++)
+        d->units[u].mem[addr + k] = bytes[k];
+}
+
+int fw_unit_of(const fw_device *d, uint8_t id)
+{
+    for (int u = 0; u < FW_NUM_UNITS; u++)
+        if (d->units[u].key == id)
+            return u;
+    return -1;
+}
+
+static int estop_latched(const fw_device *d) { return d->units[FW_BRIDGE_UNIT].mem[FW_B_ESTOP] != 0; }
+
+uint16_t fw_status_word(const fw_device *d)
+{
+    uint16_t bits = FW_SW_READY;
+    int all_on = 1, moving = 0, hw = 0;
+    for (int u = 0; u < FW_BRIDGE_UNIT; u++) {
+        const uint8_t *m = d->units[u].mem;
+        all_on &= m[FW_S_TORQUE_ENABLE] != 0;
+        moving |= m[FW_S_MOVING] != 0;
+        hw |= m[FW_S_HARDWARE_ERROR_STATUS] != 0;
+    }
+    if (all_on)
+        bits |= FW_SW_TORQUE_ON;
+    if (moving)
+        bits |= FW_SW_MOVING;
+    if (estop_latched(d))
+        bits |= FW_SW_ESTOP;
+    if (d->watchdog_flag)
+        bits |= FW_SW_WATCHDOG;
+    if (hw)
+        bits |= FW_SW_HW_ERROR;
+    if (d->limit_reject_flag)
+        bits |= FW_SW_LIMIT_REJECT;
+    const uint8_t *b = d->units[FW_BRIDGE_UNIT].mem + FW_B_STATUS_WORD;
+    uint16_t stored = (uint16_t)(b[0] | (b[1] << 8));
+    return (uint16_t)((stored & ~FW_SW_DEVICE_MANAGED & 0xFFFFu) | bits);
+}
+
+/* ------------------------------------------------------------------ replies */
+
+static uint8_t error_byte(const fw_device *d, int u, uint8_t code)
+{
+    int alert = is_bridge(u) ? (estop_latched(d) || d->watchdog_flag)
+                             : d->units[u].mem[FW_S_HARDWARE_ERROR_STATUS] != 0;
+    return (uint8_t)(code | (alert ? FW_ALERT_BIT : 0));
+}
+
+static void emit(fw_device *d, const uint8_t *b, size_t n)
+{
+    if (!d->capture && d->hal.uart_write)
+        d->hal.uart_write(d->hal.ctx, b, n);
+}
+
+/* A status packet from unit u, unless its status_return_level is below `level`; mute: built, not sent. */
+static void reply(fw_device *d, int u, uint8_t code, const uint8_t *data, uint32_t n, int level, int mute)
+{
+    if (!is_bridge(u) && d->units[u].mem[FW_S_STATUS_RETURN_LEVEL] < level)
+        return;
+    uint8_t err = error_byte(d, u, code);
+    if (mute)
+        return;
+    if (d->capture && !d->cap_got) {
+        d->cap_got = 1, d->cap_err = err, d->cap_len = (uint8_t)(n > 255 ? 255 : n);
+        for (uint32_t k = 0; k < n && k < 4; k++)
+            d->cap_data[k] = data[k];
+    }
+    uint8_t *t = d->tx;
+    uint32_t m = 7;
+    t[0] = 0xFF, t[1] = 0xFF, t[2] = 0xFD, t[3] = 0x00, t[4] = d->units[u].key;
+    t[m++] = FW_INS_STATUS;
+    t[m++] = err;
+    for (uint32_t k = 0; k < n; k++) {
+        t[m++] = data[k];
+        if (m >= 10 && t[m - 3] == 0xFF && t[m - 2] == 0xFF && t[m - 1] == 0xFD)
+            t[m++] = 0xFD; /* stuffing: a header never appears inside a body */
+    }
+    uint32_t length = m - 7 + 2;
+    t[5] = (uint8_t)length, t[6] = (uint8_t)(length >> 8);
+    uint16_t crc = fw_crc16(0, t, m);
+    t[m++] = (uint8_t)crc, t[m++] = (uint8_t)(crc >> 8);
+    emit(d, t, m);
+}
+
+static void read_bytes(fw_device *d, int u, uint32_t addr, uint32_t n)
+{
+    uint8_t *m = d->units[u].mem;
+    uint32_t rt = is_bridge(u) ? FW_B_REALTIME_TICK : FW_S_REALTIME_TICK;
+    if (addr < rt + 2 && addr + n > rt)
+        put_le(m + rt, 2, d->now_ms & 0x7FFFu);
+    if (is_bridge(u) && addr < FW_B_STATUS_WORD + 2 && addr + n > FW_B_STATUS_WORD)
+        put_le(m + FW_B_STATUS_WORD, 2, fw_status_word(d));
+}
+
+static void read_reply(fw_device *d, int u, uint32_t addr, uint32_t n, int mute)
+{
+    if (addr + n > fw_table_size[u]) {
+        reply(d, u, FW_ERR_ACCESS, 0, 0, 1, mute);
+        return;
+    }
+    read_bytes(d, u, addr, n);
+    reply(d, u, FW_ERR_NONE, d->units[u].mem + addr, n, 1, mute);
+}
+
+static void ping_reply(fw_device *d, int u)
+{
+    const uint8_t *m = d->units[u].mem;
+    uint8_t data[3] = {m[0], m[1], m[6]}; /* model_number, firmware_version */
+    reply(d, u, FW_ERR_NONE, data, 3, 0, 0);
+}
+
+/* ------------------------------------------------------------------ hooks */
+
+static void hook_torque(fw_device *d, uint8_t id, uint8_t on)
+{
+    if (d->hal.servo_torque)
+        d->hal.servo_torque(d->hal.ctx, id, on);
+}
+
+static void all_torque_off(fw_device *d)
+{
+    for (int k = 0; k < FW_NUM_UNITS; k++) {
+        int u = d->order[k];
+        if (!is_bridge(u) && d->units[u].mem[FW_S_TORQUE_ENABLE]) {
+            d->units[u].mem[FW_S_TORQUE_ENABLE] = 0;
+            hook_torque(d, d->units[u].key, 0);
+        }
+    }
+}
+
+static void count(fw_device *d, uint32_t addr)
+{
+    uint8_t *p = d->units[FW_BRIDGE_UNIT].mem + addr;
+    put_le(p, 4, (int64_t)(uint32_t)(decode(p, 4, 0) + 1));
+}
+
+/* ------------------------------------------------------------------ writes */
+
+/* The fields a write covers, in order (idx), or the status error its layout earns. */
+static uint8_t layout(int u, const wr *w, uint8_t *idx, uint32_t *cnt)
+{
+    uint32_t end = w->addr + w->n;
+    if (!w->n || end > fw_table_size[u])
+        return FW_ERR_ACCESS;
+    uint32_t a = w->addr, c = 0;
+    while (a < end) {
+        int k = field_at(u, a);
+        if (k < 0)
+            return FW_ERR_ACCESS;
+        const fw_field *f = &fw_fields[u][k];
+        if (f->addr != a || (uint32_t)f->addr + f->size > end)
+            return FW_ERR_DATA_LENGTH;
+        idx[c++] = (uint8_t)k;
+        a = (uint32_t)f->addr + f->size;
+    }
+    *cnt = c;
+    return FW_ERR_NONE;
+}
+
+static int covers(const wr *w, uint32_t addr) { return w->addr <= addr && addr < w->addr + w->n; }
+
+/* the field at addr after the write: the write's value if it covers it, else the table's */
+static int64_t after(const fw_device *d, int u, const wr *w, uint8_t addr)
+{
+    const fw_field *f = &fw_fields[u][field_at(u, addr)];
+    const uint8_t *p = covers(w, addr) ? w->data + (addr - w->addr) : d->units[u].mem + addr;
+    return decode(p, f->size, f->flags & FW_SIGNED);
+}
+
+static int in_range(const fw_field *f, int64_t v)
+{
+    if (f->flags & FW_ASCII)
+        return 1;
+    if (f->flags & FW_CHOICE)
+        return v == (int64_t)f->min;
+    if (f->flags & FW_SIGNED)
+        return (int64_t)(int32_t)f->min <= v && v <= (int64_t)(int32_t)f->max;
+    return (int64_t)f->min <= v && v <= (int64_t)f->max;
+}
+
+static int64_t abs64(int64_t v) { return v < 0 ? -v : v; }
+
+static uint8_t check_write(const fw_device *d, int u, const wr *w, uint8_t *idx, uint32_t *cnt)
+{
+    uint8_t code = layout(u, w, idx, cnt);
+    if (code)
+        return code;
+    const uint8_t *m = d->units[u].mem;
+    int torque_on = !is_bridge(u) && m[FW_S_TORQUE_ENABLE];
+    for (uint32_t k = 0; k < *cnt; k++) {
+        const fw_field *f = &fw_fields[u][idx[k]];
+        uint8_t acc = f->flags & FW_ACCESS_MASK;
+        if (acc == FW_R)
+            return FW_ERR_ACCESS;
+        if (acc == FW_EEPROM && torque_on)
+            return FW_ERR_ACCESS;
+        if (!in_range(f, decode(w->data + (f->addr - w->addr), f->size, f->flags & FW_SIGNED)))
+            return FW_ERR_DATA_RANGE;
+    }
+    if (is_bridge(u))
+        return FW_ERR_NONE;
+    if ((covers(w, FW_S_MIN_POSITION_LIMIT) || covers(w, FW_S_MAX_POSITION_LIMIT))
+        && after(d, u, w, FW_S_MIN_POSITION_LIMIT) > after(d, u, w, FW_S_MAX_POSITION_LIMIT))
+        return FW_ERR_DATA_LIMIT;
+    if (covers(w, FW_S_GOAL_POSITION)) {
+        int64_t g = after(d, u, w, FW_S_GOAL_POSITION);
+        if (g < after(d, u, w, FW_S_MIN_POSITION_LIMIT) || g > after(d, u, w, FW_S_MAX_POSITION_LIMIT))
+            return FW_ERR_DATA_LIMIT;
+    }
+    if (covers(w, FW_S_GOAL_VELOCITY)
+        && abs64(after(d, u, w, FW_S_GOAL_VELOCITY)) > after(d, u, w, FW_S_VELOCITY_LIMIT))
+        return FW_ERR_DATA_LIMIT;
+    if (covers(w, FW_S_GOAL_PWM) && abs64(after(d, u, w, FW_S_GOAL_PWM)) > after(d, u, w, FW_S_PWM_LIMIT))
+        return FW_ERR_DATA_LIMIT;
+    if (covers(w, FW_S_ID)) {
+        uint8_t id = w->data[FW_S_ID - w->addr];
+        if (id != m[FW_S_ID] && fw_unit_of(d, id) >= 0)
+            return FW_ERR_DATA_RANGE;
+    }
+    if (covers(w, FW_S_TORQUE_ENABLE) && w->data[FW_S_TORQUE_ENABLE - w->addr] == 1 && estop_latched(d))
+        return FW_ERR_RESULT_FAIL;
+    return FW_ERR_NONE;
+}
+
+/* device.py queues a renumbering and applies it after the packet; replay that queue as it comes */
+static void rekey(fw_device *d, uint8_t old, uint8_t id)
+{
+    int found = -1;
+    for (int u = 0; u < FW_NUM_UNITS; u++) {
+        if (d->units[u].next_key == id)
+            return;
+        if (d->units[u].next_key == old)
+            found = u;
+    }
+    if (found >= 0) {
+        d->units[found].next_key = id;
+        d->moved[d->n_moved++] = (uint8_t)found;
+    }
+}
+
+static void move_last(fw_device *d, int u)
+{
+    int k = 0;
+    while (d->order[k] != u)
+        k++;
+    for (; k + 1 < FW_NUM_UNITS; k++)
+        d->order[k] = d->order[k + 1];
+    d->order[FW_NUM_UNITS - 1] = (uint8_t)u;
+}
+
+void fw_after_packet(fw_device *d)
+{
+    for (int k = 0; k < d->n_moved; k++)
+        move_last(d, d->moved[k]);
+    d->n_moved = 0;
+    for (int u = 0; u < FW_NUM_UNITS; u++)
+        d->units[u].key = d->units[u].next_key;
+}
+
+static void apply(fw_device *d, int u, const fw_field *f, const uint8_t *src)
+{
+    fw_unit *un = &d->units[u];
+    int sgn = f->flags & FW_SIGNED;
+    int64_t old = decode(un->mem + f->addr, f->size, sgn), v = decode(src, f->size, sgn);
+    for (uint8_t k = 0; k < f->size; k++)
+        un->mem[f->addr + k] = src[k];
+    if (!is_bridge(u) && f->addr == FW_S_ID && v != un->key)
+        rekey(d, un->key, (uint8_t)v);
+    if (is_bridge(u)) {
+        if (f->addr == FW_B_ESTOP && v == 1)
+            all_torque_off(d);
+        if (f->addr == FW_B_ESTOP && v != old && d->hal.estop_changed)
+            d->hal.estop_changed(d->hal.ctx, v != 0);
+    } else {
+        if (f->addr == FW_S_GOAL_POSITION) {
+            count(d, FW_B_SETPOINTS_ACCEPTED);
+            d->limit_reject_flag = 0;
+            if (d->hal.servo_goal)
+                d->hal.servo_goal(d->hal.ctx, un->key, (int32_t)v);
+        }
+        if (f->addr == FW_S_TORQUE_ENABLE) {
+            if (v)
+                d->watchdog_flag = 0;
+            if (v != old)
+                hook_torque(d, un->key, (uint8_t)(v != 0));
+        }
+        if ((f->flags & FW_ACCESS_MASK) == FW_EEPROM && d->hal.storage_save)
+            d->hal.storage_save(d->hal.ctx, (uint8_t)u, un->mem, FW_S_TORQUE_ENABLE);
+    }
+    if (d->hal.field_written)
+        d->hal.field_written(d->hal.ctx, un->key, f->addr, (int32_t)v);
+}
+
+static uint8_t try_write(fw_device *d, int u, const wr *w)
+{
+    uint8_t idx[64];
+    uint32_t cnt = 0;
+    uint8_t code = check_write(d, u, w, idx, &cnt);
+    if (code) {
+        if (!is_bridge(u) && w->addr >= FW_S_GOAL_POSITION && w->addr < FW_S_GOAL_POSITION + 4) {
+            count(d, FW_B_SETPOINTS_REJECTED);
+            d->limit_reject_flag = 1;
+        }
+        return code;
+    }
+    for (uint32_t k = 0; k < cnt; k++) {
+        const fw_field *f = &fw_fields[u][idx[k]];
+        apply(d, u, f, w->data + (f->addr - w->addr));
+    }
+    return FW_ERR_NONE;
+}
+
+/* ------------------------------------------------------------------ reboot */
+
+static void reboot(fw_device *d, int u, int keep_eeprom)
+{
+    fw_unit *un = &d->units[u];
+    uint8_t fresh[FW_MAX_TABLE_SIZE];
+    uint32_t size = fw_table_size[u];
+    for (uint32_t a = 0; a < size; a++)
+        fresh[a] = fw_defaults[u][a];
+    int was_on = !is_bridge(u) && un->mem[FW_S_TORQUE_ENABLE];
+    if (keep_eeprom && !is_bridge(u))
+        for (uint32_t a = 0; a < FW_S_TORQUE_ENABLE; a++)
+            fresh[a] = un->mem[a];
+    for (int k = 0; k < fw_num_fields[u]; k++) { /* measured values belong to the world: kept */
+        const fw_field *f = &fw_fields[u][k];
+        if (f->flags & FW_MEASURED)
+            for (uint8_t b = 0; b < f->size; b++)
+                fresh[f->addr + b] = un->mem[f->addr + b];
+    }
+    if (!is_bridge(u)) {
+        int64_t pos = fw_get(d, u, FW_S_PRESENT_POSITION);
+        int64_t lo = fw_get(d, u, FW_S_MIN_POSITION_LIMIT), hi = fw_get(d, u, FW_S_MAX_POSITION_LIMIT);
+        int64_t g = pos > lo ? pos : lo;
+        put_le(fresh + FW_S_GOAL_POSITION, 4, g < hi ? g : hi);
+    }
+    for (uint32_t a = 0; a < size; a++)
+        un->mem[a] = fresh[a];
+    un->pending = 0;
+    if (is_bridge(u))
+        d->watchdog_flag = 0, d->limit_reject_flag = 0;
+    uint8_t id = un->mem[is_bridge(u) ? FW_B_ID : FW_S_ID];
+    if (id != un->key && fw_unit_of(d, id) < 0) {
+        un->key = un->next_key = id;
+        move_last(d, u);
+    }
+    if (was_on)
+        hook_torque(d, un->key, 0);
+    if (is_bridge(u) && d->hal.estop_changed)
+        d->hal.estop_changed(d->hal.ctx, 0);
+    if (d->hal.rebooted)
+        d->hal.rebooted(d->hal.ctx, un->key);
+}
+
+/* ------------------------------------------------------------------ instructions */
+
+static uint16_t u16(const uint8_t *p) { return (uint16_t)(p[0] | (p[1] << 8)); }
+
+static void unknown(fw_device *d, uint8_t id)
+{
+    int u = fw_unit_of(d, id);
+    if (u >= 0)
+        reply(d, u, FW_ERR_INSTRUCTION, 0, 0, 0, 0);
+}
+
+static void handle_one(fw_device *d, int u, uint8_t ins, const uint8_t *p, uint32_t pl, int mute)
+{
+    fw_unit *un = &d->units[u];
+    switch (ins) {
+    case FW_INS_READ:
+        read_reply(d, u, u16(p), u16(p + 2), mute);
+        return;
+    case FW_INS_REG_WRITE: {
+        wr w = {p + 2, u16(p), pl - 2};
+        uint8_t idx[64];
+        uint32_t cnt;
+        uint8_t code = check_write(d, u, &w, idx, &cnt);
+        if (code) {
+            reply(d, u, code, 0, 0, 2, mute);
+            return;
+        }
+        un->pending = 1, un->pend_addr = (uint8_t)w.addr, un->pend_len = (uint8_t)w.n;
+        for (uint32_t k = 0; k < w.n; k++)
+            un->pend_data[k] = w.data[k];
+        if (!is_bridge(u))
+            un->mem[FW_S_REGISTERED_INSTRUCTION] = 1;
+        reply(d, u, FW_ERR_NONE, 0, 0, 2, mute);
+        return;
+    }
+    case FW_INS_WRITE: {
+        wr w = {p + 2, u16(p), pl - 2};
+        reply(d, u, try_write(d, u, &w), 0, 0, 2, mute);
+        return;
+    }
+    case FW_INS_ACTION: {
+        if (!un->pending) {
+            reply(d, u, FW_ERR_INSTRUCTION, 0, 0, 2, mute);
+            return;
+        }
+        un->pending = 0;
+        if (!is_bridge(u))
+            un->mem[FW_S_REGISTERED_INSTRUCTION] = 0;
+        wr w = {un->pend_data, un->pend_addr, un->pend_len};
+        reply(d, u, try_write(d, u, &w), 0, 0, 2, mute);
+        return;
+    }
+    case FW_INS_REBOOT:
+        reply(d, u, FW_ERR_NONE, 0, 0, 2, mute);
+        reboot(d, u, 1);
+        return;
+    case FW_INS_FACTORY_RESET: {
+        uint8_t opt = p[0];
+        if (opt != 0x01 && opt != 0x02 && opt != 0xFF) {
+            reply(d, u, FW_ERR_DATA_RANGE, 0, 0, 2, mute);
+            return;
+        }
+        if (!is_bridge(u) && un->mem[FW_S_TORQUE_ENABLE]) {
+            reply(d, u, FW_ERR_ACCESS, 0, 0, 2, mute);
+            return;
+        }
+        reply(d, u, FW_ERR_NONE, 0, 0, 2, mute);
+        uint8_t id = un->mem[FW_S_ID], baud = un->mem[FW_S_BAUD_RATE]; /* bridge id is at 7 too */
+        reboot(d, u, 0);
+        if (opt != 0xFF)
+            un->mem[FW_S_ID] = id;
+        if (opt == 0x02 && !is_bridge(u))
+            un->mem[FW_S_BAUD_RATE] = baud;
+        if (!is_bridge(u) && d->hal.storage_save)
+            d->hal.storage_save(d->hal.ctx, (uint8_t)u, un->mem, FW_S_TORQUE_ENABLE);
+        return;
+    }
+    default:
+        return;
+    }
+}
+
+/* READ, WRITE, REG_WRITE, ACTION, REBOOT, FACTORY_RESET: one id, or every id in order (no replies) */
+static void addressed(fw_device *d, uint8_t id, uint8_t ins, const uint8_t *p, uint32_t pl)
+{
+    if (id != FW_BROADCAST_ID) {
+        int u = fw_unit_of(d, id);
+        if (u >= 0)
+            handle_one(d, u, ins, p, pl, 0);
+        return;
+    }
+    int order[FW_NUM_UNITS];
+    for (int u = 0; u < FW_NUM_UNITS; u++) { /* sorted by the id each answers to */
+        int k = u;
+        while (k > 0 && d->units[order[k - 1]].key > d->units[u].key) {
+            order[k] = order[k - 1];
+            k--;
+        }
+        order[k] = u;
+    }
+    for (int k = 0; k < FW_NUM_UNITS; k++)
+        handle_one(d, order[k], ins, p, pl, 1);
+}
+
+static void ping(fw_device *d, uint8_t id)
+{
+    if (id != FW_BROADCAST_ID) {
+        int u = fw_unit_of(d, id);
+        if (u >= 0)
+            ping_reply(d, u);
+        return;
+    }
+    for (uint32_t key = 0; key < 256; key++) {
+        int u = fw_unit_of(d, (uint8_t)key);
+        if (u >= 0)
+            ping_reply(d, u);
+    }
+}
+
+static void fast_sync_read(fw_device *d, uint32_t addr, uint32_t len, const uint8_t *ids, uint32_t n)
+{
+    int units[FW_NUM_UNITS], cnt = 0;
+    for (uint32_t k = 0; k < n; k++) { /* each device answers once, in request order */
+        int u = fw_unit_of(d, ids[k]), seen = 0;
+        for (int j = 0; j < cnt; j++)
+            seen |= units[j] == u;
+        if (u >= 0 && !seen)
+            units[cnt++] = u;
+    }
+    uint32_t length = 1 + (uint32_t)cnt * (len + 4);
+    if (!cnt || length > 0xFFFFu)
+        return; /* the length field cannot say it (device.py raises here): no reply */
+    uint8_t hdr[8] = {0xFF, 0xFF, 0xFD, 0x00, FW_BROADCAST_ID, (uint8_t)length, (uint8_t)(length >> 8),
+                      FW_INS_STATUS};
+    uint16_t crc = fw_crc16(0, hdr, 8);
+    emit(d, hdr, 8);
+    for (int j = 0; j < cnt; j++) { /* one CRC per device over the packet so far; not stuffed */
+        int u = units[j];
+        int ok = addr + len <= fw_table_size[u];
+        uint8_t head[2] = {error_byte(d, u, ok ? FW_ERR_NONE : FW_ERR_ACCESS), d->units[u].key};
+        crc = fw_crc16(crc, head, 2);
+        emit(d, head, 2);
+        if (ok) {
+            read_bytes(d, u, addr, len);
+            crc = fw_crc16(crc, d->units[u].mem + addr, len);
+            emit(d, d->units[u].mem + addr, len);
+        } else {
+            static const uint8_t zeros[64];
+            for (uint32_t left = len; left;) {
+                uint32_t step = left < sizeof zeros ? left : sizeof zeros;
+                crc = fw_crc16(crc, zeros, step);
+                emit(d, zeros, step);
+                left -= step;
+            }
+        }
+        uint8_t c[2] = {(uint8_t)crc, (uint8_t)(crc >> 8)};
+        crc = fw_crc16(crc, c, 2);
+        emit(d, c, 2);
+    }
+}
+
+static void sync_write(fw_device *d, const uint8_t *p, uint32_t pl)
+{
+    uint32_t addr = u16(p), len = u16(p + 2), step = len + 1;
+    uint8_t done = 0;
+    /* device.py parses the entries into a dict: an id keeps its first place and its last data */
+    for (uint32_t k = 4; k < pl; k += step) {
+        int u = fw_unit_of(d, p[k]);
+        if (u < 0 || (done >> u) & 1)
+            continue;
+        done |= (uint8_t)(1u << u);
+        uint32_t last = k;
+        for (uint32_t j = k + step; j < pl; j += step)
+            if (p[j] == p[k])
+                last = j;
+        wr w = {p + last + 1, addr, len};
+        try_write(d, u, &w);
+    }
+}
+
+static int bulk_write_ok(const uint8_t *p, uint32_t pl)
+{
+    for (uint32_t k = 0; k < pl;) {
+        if (pl - k < 5 || pl - k - 5 < u16(p + k + 3))
+            return 0;
+        k += 5 + u16(p + k + 3);
+    }
+    return 1;
+}
+
+void fw_handle_body(fw_device *d, uint8_t id, const uint8_t *body, uint16_t n)
+{
+    uint8_t ins = body[0];
+    const uint8_t *p = body + 1;
+    uint32_t pl = (uint32_t)n - 1;
+    switch (ins) {
+    case FW_INS_SYNC_WRITE:
+        if (pl >= 4 && (pl - 4) % ((uint32_t)u16(p + 2) + 1) == 0)
+            sync_write(d, p, pl);
+        else
+            unknown(d, id);
+        break;
+    case FW_INS_PING:
+        pl == 0 ? ping(d, id) : unknown(d, id);
+        break;
+    case FW_INS_READ:
+        pl == 4 ? addressed(d, id, ins, p, pl) : unknown(d, id);
+        break;
+    case FW_INS_WRITE:
+    case FW_INS_REG_WRITE:
+        pl >= 2 ? addressed(d, id, ins, p, pl) : unknown(d, id);
+        break;
+    case FW_INS_ACTION:
+    case FW_INS_REBOOT:
+        pl == 0 ? addressed(d, id, ins, p, pl) : unknown(d, id);
+        break;
+    case FW_INS_FACTORY_RESET:
+        if (pl != 1)
+            unknown(d, id);
+        else if (!(id == FW_BROADCAST_ID && p[0] == 0xFF)) /* broadcast "reset all": ignored, as on X-series */
+            addressed(d, id, ins, p, pl);
+        break;
+    case FW_INS_SYNC_READ:
+        if (pl < 4) {
+            unknown(d, id);
+            break;
+        }
+        for (uint32_t k = 4; k < pl; k++) {
+            int u = fw_unit_of(d, p[k]);
+            if (u >= 0)
+                read_reply(d, u, u16(p), u16(p + 2), 0);
+        }
+        break;
+    case FW_INS_FAST_SYNC_READ:
+        pl >= 4 ? fast_sync_read(d, u16(p), u16(p + 2), p + 4, pl - 4) : unknown(d, id);
+        break;
+    case FW_INS_BULK_READ:
+        if (pl % 5) {
+            unknown(d, id);
+            break;
+        }
+        for (uint32_t k = 0; k < pl; k += 5) {
+            int u = fw_unit_of(d, p[k]);
+            if (u >= 0)
+                read_reply(d, u, u16(p + k + 1), u16(p + k + 3), 0);
+        }
+        break;
+    case FW_INS_BULK_WRITE:
+        if (!bulk_write_ok(p, pl)) {
+            unknown(d, id);
+            break;
+        }
+        for (uint32_t k = 0; k < pl; k += 5 + u16(p + k + 3)) {
+            int u = fw_unit_of(d, p[k]);
+            wr w = {p + k + 5, u16(p + k + 1), u16(p + k + 3)};
+            if (u >= 0)
+                try_write(d, u, &w);
+        }
+        break;
+    default:
+        unknown(d, id);
+    }
+    fw_after_packet(d);
+}
+
+/* ------------------------------------------------------------------ board side */
+
+void fw_init(fw_device *d, const fw_hal *hal, uint32_t now_ms)
+{
+    static const uint8_t keys[FW_NUM_UNITS] = FW_DEFAULT_KEYS;
+    uint8_t *raw = (uint8_t *)d;
+    for (size_t k = 0; k < sizeof *d; k++)
+        raw[k] = 0;
+    if (hal)
+        d->hal = *hal;
+    for (int u = 0; u < FW_NUM_UNITS; u++) {
+        fw_unit *un = &d->units[u];
+        for (uint32_t a = 0; a < fw_table_size[u]; a++)
+            un->mem[a] = fw_defaults[u][a];
+        un->key = un->next_key = keys[u];
+        d->order[u] = (uint8_t)u;
+        if (!is_bridge(u) && d->hal.storage_load && d->hal.storage_load(d->hal.ctx, (uint8_t)u, un->mem,
+                                                                         FW_S_TORQUE_ENABLE)) {
+            uint8_t id = un->mem[FW_S_ID];
+            if (fw_unit_of(d, id) < 0)
+                un->key = un->next_key = id;
+        }
+    }
+    d->now_ms = d->last_rx_ms = d->feed_ms = now_ms;
+    fw_can_init(d, FW_CAN_DEFAULT_NODE);
+}
+
+void fw_tick(fw_device *d, uint32_t now_ms)
+{
+    uint32_t timeout = (uint32_t)fw_get(d, FW_BRIDGE_UNIT, FW_B_WATCHDOG_TIMEOUT);
+    if (timeout == 0 || (uint32_t)(now_ms - d->last_rx_ms) <= timeout)
+        return;
+    int any = 0;
+    for (int u = 0; u < FW_BRIDGE_UNIT; u++)
+        any |= d->units[u].mem[FW_S_TORQUE_ENABLE] != 0;
+    if (!any)
+        return;
+    all_torque_off(d);
+    d->watchdog_flag = 1;
+    if (d->hal.watchdog)
+        d->hal.watchdog(d->hal.ctx);
+}
+
+void fw_estop_input(fw_device *d)
+{
+    static const uint8_t one = 1;
+    if (estop_latched(d))
+        return;
+    const fw_field *f = &fw_fields[FW_BRIDGE_UNIT][field_at(FW_BRIDGE_UNIT, FW_B_ESTOP)];
+    apply(d, FW_BRIDGE_UNIT, f, &one);
+}

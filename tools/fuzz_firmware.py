@@ -1,0 +1,215 @@
+"""Differential fuzzer: the C firmware (host build) against the Python device, byte for byte.
+
+    python -m tools.fuzz_firmware --frames 1000000 [--seed 1] [--sanitize]
+
+Both devices get the same byte stream in the same random chunks, the same ticks and the same
+measured values (set_internal). The stream mixes the project's protocol fuzzer corpus
+(tools/fuzz_proto.py: random packets of every instruction, garbage, fake headers, truncated frames,
+bit flips) with requests aimed at the real tables (field writes at and beyond their ranges, torque,
+e-stop, renumbering, REG_WRITE/ACTION, reboots, factory resets, status_return_level, the watchdog).
+After every chunk, tick and set_internal the replies, the hook calls and the whole state (ids,
+tables, pending writes, internal flags, status word) must be identical. Prints
+`frames=N divergences=D` and exits 1 at the first divergence with the seed and step that reproduce it.
+--sanitize loads the ASan + UBSan build (run it under the sanitizer runtime: tests do; see docs/firmware.md).
+One boundary is a float question in the Python model, not behaviour: a tick at exactly the watchdog
+timeout after the last request; the fuzzer moves such a tick 1 ms later.
+"""
+
+from __future__ import annotations
+
+import argparse
+import random
+import sys
+import time
+
+from firmware_proto import packet as P
+from firmware_proto.control_table import SERVO_TABLE
+from firmware_proto.device import ControlTableDevice
+from firmware_proto.firmware.cdevice import CFirmwareDevice
+from firmware_proto.profile import load_profile
+from tools.fuzz_proto import rand_garbage, rand_packet
+
+_MEASURED = ("present_position", "present_velocity", "present_load", "moving", "moving_status",
+             "hardware_error_status", "present_temperature", "present_input_voltage")
+IDS = (1, 2, 3, 200)
+
+
+def _value(r: random.Random, f, edges: tuple[int, ...] = ()) -> int:
+    if f.choices:
+        return r.choice((*f.choices, r.randrange(256)))
+    edge = r.choice((f.min, f.max, f.min - 1, f.max + 1, r.randint(f.min, f.max), f.default, *edges))
+    lo, hi = (-(2 ** (8 * f.size - 1)), 2 ** (8 * f.size - 1) - 1) if f.signed else (0, 2 ** (8 * f.size) - 1)
+    return min(max(int(edge), lo), hi)
+
+
+def aimed_packet(r: random.Random, ids: tuple[int, ...], limits: tuple[int, ...]) -> P.Packet:
+    """A request at a real field of a real id (or a neighbour of one), most of them plausible; `limits`:
+    the live position limits (goals and limits are also drawn at and beside them)."""
+    i = r.choice((*ids, *ids, P.BROADCAST_ID, r.randrange(253)))
+    t = SERVO_TABLE if i != 200 else None
+    k = r.randrange(16)
+    if t is None or k == 0:
+        from firmware_proto.control_table import BRIDGE_TABLE
+
+        f = r.choice(BRIDGE_TABLE.fields if r.random() < 0.7 else SERVO_TABLE.fields)
+    else:
+        f = r.choice(t.fields)
+    name = r.choice(("torque_enable", "goal_position", "id", "status_return_level", "min_position_limit",
+                     "max_position_limit", "goal_velocity", "goal_pwm", "velocity_limit", "led", f.name))
+    if name in SERVO_TABLE and i != 200:
+        f = SERVO_TABLE[name]
+    edges = tuple(v + e for v in limits for e in (-1, 0, 1)) if f.name.endswith("position_limit") or \
+        f.name == "goal_position" else ()
+    data = f.encode(_value(r, f, edges)) if not f.ascii else bytes(f.size)
+    if k <= 6:
+        return P.Write(i, f.address, data)
+    if k == 7:
+        return P.RegWrite(i, f.address, data)
+    if k == 8:
+        return P.Action(i)
+    if k == 9:
+        return P.Read(i, f.address, r.choice((f.size, r.randrange(8), 200 - f.address)))
+    if k == 10:
+        goal = SERVO_TABLE["goal_position"]
+        edges = tuple(v + e for v in limits for e in (-1, 0, 1))
+        return P.SyncWrite(116, 4, {j: goal.encode(_value(r, goal, edges))
+                                    for j in r.sample((1, 2, 3, 4), r.randrange(1, 4))})
+    if k == 11:
+        return P.Write(200, 176, bytes((r.choice((0, 1, 1, 2)),)))  # e-stop
+    if k == 12:
+        return r.choice((P.Reboot(i), P.FactoryReset(i, r.choice((1, 2, 0xFF, 3)))))
+    if k == 13:
+        return P.SyncRead(f.address, f.size, tuple(r.choice(ids) for _ in range(r.randrange(1, 5))))
+    if k == 14:
+        return P.BulkRead(tuple((r.choice(ids), f.address, f.size) for _ in range(r.randrange(1, 4))))
+    return P.FastSyncRead(f.address, f.size, tuple(r.choice(ids) for _ in range(r.randrange(1, 5))))
+
+
+def wire(r: random.Random, ids: tuple[int, ...], limits: tuple[int, ...]) -> tuple[bytes, int]:
+    """A stretch of host bytes and the number of frames in it."""
+    out = bytearray()
+    n = r.randrange(1, 5)
+    for _ in range(n):
+        if r.random() < 0.15:
+            out += rand_garbage(r)
+        p = aimed_packet(r, ids, limits) if r.random() < 0.6 else rand_packet(r)
+        if isinstance(p, P.FastSyncRead) and p.length > 4096:
+            p = P.FastSyncRead(p.address, 4096, p.ids)  # device.py cannot frame a longer reply (raises)
+        try:
+            f = bytearray(P.encode(p))
+        except P.PacketError:
+            continue
+        if r.random() < 0.05:
+            for _ in range(r.randrange(1, 3)):
+                bit = r.randrange(len(f) * 8)
+                f[bit // 8] ^= 1 << (bit % 8)
+        out += f
+    return bytes(out), n
+
+
+class Divergence(AssertionError):
+    pass
+
+
+def py_state(d: ControlTableDevice) -> dict:
+    b = d.units[d.bridge_id]
+    return {"units": {i: (u.role, bytes(u.mem), u.pending is not None) for i, u in d.units.items()},
+            "watchdog": bool(b.internal.get("watchdog")), "limit_reject": bool(b.internal.get("limit_reject")),
+            "status_word": int(d.get(d.bridge_id, "status_word")), "packets": d.packets_handled}
+
+
+def c_state(c: CFirmwareDevice) -> dict:
+    s = c.state()
+    s.pop("last_rx_ms")
+    return s
+
+
+def _recorder(log: list):
+    return {"on_goal": lambda i, t: log.append(("goal", i, t)), "on_torque": lambda i, e: log.append(("torque", i, e)),
+            "on_estop": lambda e: log.append(("estop", e)), "on_reboot": lambda i: log.append(("reboot", i)),
+            "on_write": lambda i, n, v: log.append(("write", i, n, v))}
+
+
+def run(seed: int, frames: int, sanitize: bool = False, profile=None) -> int:
+    """Fuzz until `frames` frames were sent; return the number sent. Raises Divergence."""
+    profile = profile or load_profile()
+    r = random.Random(seed)
+    sent = 0
+    while sent < frames:
+        plog: list = []
+        clog: list = []
+        py = ControlTableDevice(profile, clock=lambda: 0.00025, **_recorder(plog))
+        py.on_watchdog = lambda: plog.append(("watchdog",))
+        c = CFirmwareDevice(profile, clock=lambda: 0.0, sanitize=sanitize, **_recorder(clog))
+        c.on_watchdog = lambda: clog.append(("watchdog",))
+        t = 0
+        for step in range(r.randrange(20, 200)):
+            t += r.choice((0, 1, 3, 10, 50, 200, 600))
+            k = r.random()
+            where = f"seed={seed} step={step}"
+            if k < 0.8:
+                limits = tuple(int(py.get(i, n)) for i in py.servo_ids()
+                               for n in ("min_position_limit", "max_position_limit"))
+                data, n = wire(r, tuple(py.ids), limits)
+                sent += n
+                pos = 0
+                while pos < len(data):
+                    m = r.choice((1, 2, 7, 64, 1 << 12, r.randrange(1, 40)))
+                    chunk = data[pos:pos + m]
+                    pos += m
+                    a, b = py.feed(chunk, now_s=(t + 0.25) / 1000), c.feed(chunk, now_s=t / 1000)
+                    if a != b:
+                        raise Divergence(f"{where}: reply to {chunk.hex(' ')}\n python {a.hex(' ')}\n c      {b.hex(' ')}")
+            elif k < 0.9:
+                timeout = int(py.get(py.bridge_id, "watchdog_timeout"))
+                if t - c.state()["last_rx_ms"] == timeout:
+                    t += 1  # the float boundary (see the module docstring)
+                py.tick((t + 0.25) / 1000)
+                c.tick(t / 1000)
+            else:
+                i = r.choice(py.servo_ids())
+                name = r.choice(_MEASURED)
+                f = py.unit(i).table[name]
+                v = r.choice((0, 1, min(2048, f.max), r.randint(max(f.min, -40000), min(f.max, 40000))))
+                py.set_internal(i, name, v)
+                c.set_internal(i, name, v)
+            if plog != clog:
+                raise Divergence(f"{where}: hook calls\n python {plog}\n c      {clog}")
+            ps, cs = py_state(py), c_state(c)
+            if ps != cs:
+                raise Divergence(f"{where}: state\n python {ps}\n c      {cs}")
+            plog.clear()
+            clog.clear()
+            if sent >= frames:
+                break
+    return sent
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=100_000, help="frames to send (default 100000)")
+    ap.add_argument("--seed", type=int, default=None, help="seed (default: from the clock)")
+    ap.add_argument("--sanitize", action="store_true", help="use the ASan + UBSan build")
+    args = ap.parse_args(argv)
+    if args.frames <= 0:
+        print("error: --frames must be > 0", file=sys.stderr)
+        return 2
+    seed = args.seed if args.seed is not None else int(time.time())
+    t0 = time.monotonic()
+    print(f"fuzz_firmware: seed={seed} frames={args.frames}", flush=True)
+    sent = 0
+    try:
+        while sent < args.frames:
+            sent += run(seed, min(10_000, args.frames - sent), sanitize=args.sanitize)
+            seed += 1
+            print(f"  {sent} frames, {time.monotonic() - t0:.0f} s", flush=True)
+    except Divergence as e:
+        print(f"DIVERGENCE {e}", flush=True)
+        print(f"frames={sent} divergences=1")
+        return 1
+    print(f"frames={sent} divergences=0 ({time.monotonic() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
