@@ -1,6 +1,6 @@
 """Differential fuzzer: the C firmware (host build) against the Python device, byte for byte.
 
-    python -m tools.fuzz_firmware --frames 1000000 [--seed 1] [--sanitize]
+    python -m tools.fuzz_firmware --frames 1000000 [--seed 1] [--sanitize] [--can]
 
 Both devices get the same byte stream in the same random chunks, the same ticks and the same
 measured values (set_internal). The stream mixes the project's protocol fuzzer corpus
@@ -139,9 +139,9 @@ def run(seed: int, frames: int, sanitize: bool = False, profile=None) -> int:
         plog: list = []
         clog: list = []
         py = ControlTableDevice(profile, clock=lambda: 0.00025, **_recorder(plog))
-        py.on_watchdog = lambda: plog.append(("watchdog",))
+        py.on_watchdog = lambda log=plog: log.append(("watchdog",))
         c = CFirmwareDevice(profile, clock=lambda: 0.0, sanitize=sanitize, **_recorder(clog))
-        c.on_watchdog = lambda: clog.append(("watchdog",))
+        c.on_watchdog = lambda log=clog: log.append(("watchdog",))
         t = 0
         for step in range(r.randrange(20, 200)):
             t += r.choice((0, 1, 3, 10, 50, 200, 600))
@@ -159,7 +159,8 @@ def run(seed: int, frames: int, sanitize: bool = False, profile=None) -> int:
                     pos += m
                     a, b = py.feed(chunk, now_s=(t + 0.25) / 1000), c.feed(chunk, now_s=t / 1000)
                     if a != b:
-                        raise Divergence(f"{where}: reply to {chunk.hex(' ')}\n python {a.hex(' ')}\n c      {b.hex(' ')}")
+                        raise Divergence(f"{where}: reply to {chunk.hex(' ')}\n python {a.hex(' ')}\n"
+                                         f" c      {b.hex(' ')}")
             elif k < 0.9:
                 timeout = int(py.get(py.bridge_id, "watchdog_timeout"))
                 if t - c.state()["last_rx_ms"] == timeout:
@@ -185,11 +186,111 @@ def run(seed: int, frames: int, sanitize: bool = False, profile=None) -> int:
     return sent
 
 
+def can_frame(r: random.Random, py: ControlTableDevice):
+    """A CAN frame a host (or a confused one) might send: our requests, other nodes, wrong lengths."""
+    import can
+
+    from firmware_proto import can_codec as cc
+
+    name = r.choice(sorted(cc.HOST_MESSAGES) + ["STATUS", "SETPOINT", "SETPOINT", "REG_READ_REQ", "REG_WRITE_REQ"])
+    node = r.choice((1, 1, 1, 1, 0, 2, 15))
+    limits = [int(py.get(i, n)) for i in py.servo_ids() for n in ("min_position_limit", "max_position_limit")]
+
+    def goal() -> int:
+        g = r.choice(limits) + r.choice((-1, 0, 1)) if r.random() < 0.7 else r.randrange(4096)
+        return min(max(g, 0), 4095)
+
+    field = r.choice(SERVO_TABLE.fields)
+    sid = r.choice((*py.ids, 0, 254, r.randrange(253)))
+    sig = {"ESTOP": {"Engage": r.randrange(2)},
+           "SETPOINT": {"ShoulderGoal": goal(), "ElbowGoal": goal(), "PenGoal": goal(), "Seq": r.randrange(256)},
+           "PEN": {"PenGoal": goal(), "Seq": r.randrange(256)},
+           "REG_READ_REQ": {"ServoId": sid, "Address": r.choice((field.address, r.randrange(4096))),
+                            "Size": r.choice((field.size, 1, 4))},
+           "REG_WRITE_REQ": {"ServoId": sid, "Address": r.choice((field.address, 64, 176, 178)),
+                             "Size": r.choice((field.size, 1, 2, 4)),
+                             "Value": r.choice((0, 1, 2, 500, r.randrange(2**32)))},
+           "REBOOT_REQ": {"ServoId": sid}, "HOST_HEARTBEAT": {"Counter": r.randrange(256)},
+           "STATUS": {k: 0 for k in ("ShoulderPos", "ElbowPos", "PenPos", "SeqEcho", "ShoulderMoving", "ElbowMoving",
+                                     "PenMoving", "TorqueOn", "EstopActive")}}[name]
+    msg = cc.encode(name, sig, node=node)
+    data = bytes(msg.data)
+    if r.random() < 0.1:
+        data = data[:r.randrange(len(data))] if r.random() < 0.5 else data + b"\x00"
+    if r.random() < 0.05:
+        data = bytes(r.randrange(256) for _ in range(len(data)))
+    if name in ("REG_READ_REQ", "REG_WRITE_REQ", "REBOOT_REQ") and data and data[0] in (253, 255):
+        data = b"\x01" + data[1:]  # can_device.py raises on these ids (its encoder refuses them); C stays silent
+    return can.Message(arbitration_id=msg.arbitration_id, is_extended_id=False, data=data, dlc=len(data))
+
+
+def _frames(msgs) -> list[tuple[int, bytes]]:
+    return [(m.arbitration_id, bytes(m.data)) for m in msgs]
+
+
+def run_can(seed: int, frames: int, sanitize: bool = False, profile=None) -> int:
+    """The CAN side: same frames, polls, ticks and measured values into both; replies must match."""
+    from firmware_proto.can_device import CanDeviceAdapter
+    from firmware_proto.firmware.cdevice import CCanAdapter
+
+    profile = profile or load_profile()
+    r = random.Random(seed)
+    sent = 0
+    while sent < frames:
+        now = [0]
+
+        def py_clock(now=now) -> float:
+            return (now[0] + 0.25) / 1000
+
+        py = ControlTableDevice(profile, clock=py_clock)
+        c = CFirmwareDevice(profile, clock=lambda now=now: now[0] / 1000, sanitize=sanitize)
+        pa, ca = CanDeviceAdapter(py, clock=py_clock), CCanAdapter(c)
+        for step in range(r.randrange(20, 200)):
+            now[0] += r.choice((0, 1, 7, 30, 99, 100, 101, 250, 700))
+            where = f"can seed={seed} step={step}"
+            k = r.random()
+            if k < 0.7:
+                m = can_frame(r, py)
+                sent += 1
+                a, b = _frames(pa.handle(m)), _frames(ca.handle(m))
+                what = f"{m.arbitration_id:03X}#{bytes(m.data).hex()}"
+            elif k < 0.85:
+                nxt = ca.next_heartbeat_ms()
+                if nxt is not None and now[0] - nxt in (0, 100):
+                    now[0] += 1  # float boundaries of the Python adapter's heartbeat clock
+                a, b = _frames(pa.poll((now[0] + 0.25) / 1000)), _frames(ca.poll(now[0] / 1000))
+                what = "poll"
+            elif k < 0.92:
+                if now[0] - c.state()["last_rx_ms"] == int(py.get(py.bridge_id, "watchdog_timeout")):
+                    now[0] += 1
+                py.tick()
+                c.tick()
+                a = b = []
+                what = "tick"
+            else:
+                i = r.choice(py.servo_ids())
+                name = r.choice(("hardware_error_status", "moving", "present_position"))
+                v = r.choice((0, 0, 1, 4, 2048, 40000)) if name == "present_position" else r.choice((0, 0, 1, 4))
+                py.set_internal(i, name, v)
+                c.set_internal(i, name, v)
+                a = b = []
+                what = f"set {name}"
+            if a != b:
+                raise Divergence(f"{where}: {what}\n python {a}\n c      {b}")
+            ps, cs = py_state(py), c_state(c)
+            if ps != cs:
+                raise Divergence(f"{where}: state after {what}\n python {ps}\n c      {cs}")
+            if sent >= frames:
+                break
+    return sent
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=100_000, help="frames to send (default 100000)")
     ap.add_argument("--seed", type=int, default=None, help="seed (default: from the clock)")
     ap.add_argument("--sanitize", action="store_true", help="use the ASan + UBSan build")
+    ap.add_argument("--can", action="store_true", help="fuzz the CAN side (DBC frames) instead of the serial side")
     args = ap.parse_args(argv)
     if args.frames <= 0:
         print("error: --frames must be > 0", file=sys.stderr)
@@ -200,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
     sent = 0
     try:
         while sent < args.frames:
-            sent += run(seed, min(10_000, args.frames - sent), sanitize=args.sanitize)
+            sent += (run_can if args.can else run)(seed, min(10_000, args.frames - sent), sanitize=args.sanitize)
             seed += 1
             print(f"  {sent} frames, {time.monotonic() - t0:.0f} s", flush=True)
     except Divergence as e:

@@ -25,7 +25,7 @@ from firmware_proto.control_table import (
     bridge_table,
     servo_table,
 )
-from firmware_proto.profile import DeviceProfile, load_profile
+from firmware_proto.profile import DeviceProfile
 
 OUT_DIR = Path(__file__).resolve().parent
 ROLES = ("shoulder", "elbow", "pen", "bridge")
