@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
@@ -25,6 +26,7 @@ import numpy as np
 from firmware_proto.profile import DeviceProfile
 
 from .board import PX_PER_MM, Whiteboard
+from .faults import FaultSet
 
 TEXTURE_PX_PER_MM = 5.0  # half the ink raster's density: an exact 2x INTER_AREA
 BOARD_BGR = (226, 230, 232)  # a slightly warm whiteboard
@@ -196,6 +198,49 @@ class VirtualCamera:
         if not ok:  # pragma: no cover - cv2 only fails on an empty frame
             raise RuntimeError("JPEG encoding failed")
         return buf.tobytes()
+
+
+class CameraFeed:
+    """The camera as the host gets it: the board as it is now, through the camera faults (drop, freeze).
+
+    The VirtualCamera is built on first use (its maps cost ~0.3 s). The board is copied under the
+    emulator's lock; rendering and JPEG run outside it.
+    """
+
+    def __init__(self, profile: DeviceProfile, board: Whiteboard, seed: int, effects: CameraEffects | None,
+                 faults: FaultSet, now_s: Callable[[], float], lock: threading.RLock) -> None:
+        self._args = (profile, board, seed, effects)
+        self._camera: VirtualCamera | None = None
+        self._board, self._faults, self._now_s, self._lock = board, faults, now_s, lock
+        self._frozen_jpeg: bytes | None = None
+
+    @property
+    def camera(self) -> VirtualCamera:
+        if self._camera is None:
+            self._camera = VirtualCamera(*self._args)
+        return self._camera
+
+    def frame(self) -> np.ndarray:
+        """The camera's view of the board right now (uint8 BGR), no faults."""
+        with self._lock:
+            ink = self._board.snapshot()
+        return self.camera.render(ink)
+
+    def snapshot_jpeg(self) -> bytes | None:
+        """JPEG of the board as it is now; None when a camera fault drops the frame."""
+        with self._lock:
+            dropped = self._faults.camera_frame_dropped()
+            freeze = self._faults.camera_freeze
+            frozen = freeze is not None and self._now_s() >= freeze.at_s
+            if frozen and self._frozen_jpeg is not None:
+                return self._frozen_jpeg
+            ink = self._board.snapshot()
+        if dropped:
+            return None
+        jpg = self.camera.jpeg(self.camera.render(ink))
+        if frozen:
+            self._frozen_jpeg = jpg
+        return jpg
 
 
 # ---- the IP-camera server ------------------------------------------------------------------------

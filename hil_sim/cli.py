@@ -17,6 +17,7 @@ import threading
 
 from firmware_proto.profile import ProfileError, load_profile
 
+from .backend import BACKENDS, BackendError, backend_class
 from .faults import FAULTS, FaultError, FaultSet
 
 
@@ -37,6 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--faults", metavar="SPEC", default="",
                     help="comma-separated faults, e.g. corrupt=0.01,latency=5ms,stall=elbow@2.0s\nknown: "
                          + ", ".join(FAULTS))
+    ap.add_argument("--firmware", metavar="NAME", default="python",
+                    help="firmware backend behind the wire (default: python); known: " + ", ".join(BACKENDS))
     ap.add_argument("--seed", type=int, default=0, help="seed of every random stream (default 0)")
     ap.add_argument("--record", metavar="DIR", help="at exit write board.png, tip_path.csv and writing.gif here")
     return ap
@@ -47,12 +50,14 @@ def main(argv: list[str] | None = None) -> int:
     try:  # check the inputs before the heavy imports, so a typo fails fast
         profile = load_profile(args.profile)
         faults = FaultSet.from_spec(args.faults, args.seed)
-    except (ProfileError, FaultError) as e:
+        backend_class(args.firmware)
+    except (ProfileError, FaultError, BackendError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     from .emulator import Emulator
 
-    emu = Emulator(profile, mode=args.mode, seed=args.seed, faults=faults, record_frames=bool(args.record))
+    emu = Emulator(profile, mode=args.mode, seed=args.seed, faults=faults, record_frames=bool(args.record),
+                   firmware=args.firmware)
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())

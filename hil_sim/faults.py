@@ -2,7 +2,9 @@
 
 `FAULTS[name]` is a Fault subclass; `parse_faults("corrupt=0.01,latency=5ms,stall=elbow@2.0s")`
 turns a CLI spec into instances; `FaultSet` holds them and is what the emulator asks ("mangle
-these host bytes", "how long to delay this reply", "what happens at t = 2.0 s"). Every fault is
+these host bytes", "how long to delay this reply", "what happens at t = 2.0 s"). A fault that acts
+at a simulated time does so through its own `fire(target)`, on the small `FaultTarget` interface
+the emulator implements, so a new one is one class plus one row of the table. Every fault is
 deterministic for the emulator's seed: all randomness comes from one numpy Generator.
 
 Value syntax (docs/hil.md):
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -67,14 +70,27 @@ def parse_joint_at(text: str, what: str, need_joint: bool = True) -> tuple[int |
     return idx, parse_duration(at, what)
 
 
+class FaultTarget(Protocol):
+    """What a timed fault can do to the emulated arm (joint = 0 shoulder, 1 elbow, 2 pen)."""
+
+    def stall(self, joint: int) -> None: ...
+    def overload(self, joint: int) -> None: ...
+    def heat(self, joint: int, watts: float) -> None: ...
+    def brownout(self) -> None: ...
+
+
 class Fault:
-    """Base: a fault is parsed from its spec value and acts through some of these hooks."""
+    """Base: a fault is parsed from its spec value; a timed one (`at_s` set) fires once at that time."""
 
     name = ""
     help = ""
+    at_s: float | None = None  # simulated time at which `fire` is called; None = not a timed fault
 
     def __init__(self, value: str) -> None:
         self.value = value
+
+    def fire(self, target: FaultTarget) -> None:
+        """Act at `at_s` (transport and camera faults act through FaultSet's queries instead)."""
 
     def __repr__(self) -> str:
         return f"{self.name}={self.value}"
@@ -123,17 +139,30 @@ class Latency(Fault):
 class Stall(TimedJointFault):
     name, help = "stall", "jam a joint at a simulated time: it stops, load saturates, overload trips after 1 s"
 
+    def fire(self, target: FaultTarget) -> None:
+        target.stall(self.joint)
+
 
 class Overload(TimedJointFault):
     name, help = "overload", "raise the overload hardware error (bit 5) at a time: that servo's torque drops"
 
+    def fire(self, target: FaultTarget) -> None:
+        target.overload(self.joint)
+
 
 class Overheat(TimedJointFault):
     name, help = "overheat", "heat a servo from a time until it passes its temperature limit (bit 2)"
+    HEATER_W = 160.0  # ~80 K/s: past the 72 degC limit about 0.6 s later
+
+    def fire(self, target: FaultTarget) -> None:
+        target.heat(self.joint, self.HEATER_W)
 
 
 class Brownout(TimedFault):
     name, help = "brownout", "supply sags at a time: voltage error, then the bridge and servos reboot (silent 300 ms)"
+
+    def fire(self, target: FaultTarget) -> None:
+        target.brownout()
 
 
 class CameraDrop(RateFault):
@@ -181,20 +210,18 @@ class FaultSet:
         self.faults = list(faults or [])
         self.rng = np.random.default_rng(seed + 31337)
         self.stats = TransportStats()
-
-        def first(cls):
-            return next((f for f in self.faults if isinstance(f, cls)), None)
-
-        self.corrupt: Corrupt | None = first(Corrupt)
-        self.drop_bytes: DropBytes | None = first(DropBytes)
-        self.drop_frames: DropFrames | None = first(DropFrames)
-        self.latency: Latency | None = first(Latency)
-        self.camera_drop: CameraDrop | None = first(CameraDrop)
-        self.camera_freeze: CameraFreeze | None = first(CameraFreeze)
+        first: dict[str, Fault] = {}
+        for f in self.faults:
+            first.setdefault(f.name, f)
+        self.corrupt: Corrupt | None = first.get(Corrupt.name)  # type: ignore[assignment]
+        self.drop_bytes: DropBytes | None = first.get(DropBytes.name)  # type: ignore[assignment]
+        self.drop_frames: DropFrames | None = first.get(DropFrames.name)  # type: ignore[assignment]
+        self.latency: Latency | None = first.get(Latency.name)  # type: ignore[assignment]
+        self.camera_drop: CameraDrop | None = first.get(CameraDrop.name)  # type: ignore[assignment]
+        self.camera_freeze: CameraFreeze | None = first.get(CameraFreeze.name)  # type: ignore[assignment]
         self.mangles_bytes = self.corrupt is not None or self.drop_bytes is not None
         self.drops_replies = self.drop_frames is not None
-        self.timed = sorted((f for f in self.faults if isinstance(f, TimedJointFault | TimedFault)),
-                            key=lambda f: f.at_s)
+        self.timed = sorted((f for f in self.faults if f.at_s is not None), key=lambda f: f.at_s)
 
     @classmethod
     def from_spec(cls, spec: str | None, seed: int = 0) -> FaultSet:

@@ -6,6 +6,8 @@ import dataclasses
 
 import pytest
 
+from hil_sim.backend import BACKENDS
+from hil_sim.backend_python import PythonBackend
 from hil_sim.board import Whiteboard
 from hil_sim.checker import ContractViolation, assert_contract, check_emulator
 from hil_sim.emulator import Emulator
@@ -25,7 +27,7 @@ class _DrawsInTheAir(Whiteboard):
         self.max_inked_z = max(self.max_inked_z, z)
 
 
-class _NeverLetsGo(Emulator):
+class _NeverLetsGo(PythonBackend):
     """A broken firmware: torque-off writes are acknowledged but the servos keep driving."""
 
     def _on_torque(self, dev_id: int, enabled: bool) -> None:
@@ -43,6 +45,7 @@ def test_checker_catches_ink_above_contact() -> None:
         assert_contract(emu, actions=60, seed=3)
 
 
-def test_checker_catches_motion_with_torque_off() -> None:
-    rep = check_emulator(_NeverLetsGo(seed=1), actions=150, seed=3)
+def test_checker_catches_motion_with_torque_off(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(BACKENDS, "never-lets-go", _NeverLetsGo)  # a firmware backend is one table row
+    rep = check_emulator(Emulator(seed=1, firmware="never-lets-go"), actions=150, seed=3)
     assert not rep.ok and any("with torque off" in v for v in rep.violations), rep.violations[:3]

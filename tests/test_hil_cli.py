@@ -63,6 +63,7 @@ def test_host_can_close_and_reopen_the_serial_port(hil) -> None:
 @pytest.mark.parametrize("args,message", [
     (["--profile", "/nonexistent/arm.toml"], "device profile not found"),
     (["--faults", "stall=wrist@1s"], "unknown joint 'wrist'"),
+    (["--firmware", "nosuch"], "unknown firmware backend 'nosuch'; known: python"),
 ])
 def test_bad_input_is_one_clear_line_and_exit_2(args: list[str], message: str) -> None:
     r = subprocess.run([sys.executable, "-m", "hil_sim.cli", *args], capture_output=True, text=True, timeout=60)

@@ -1,0 +1,128 @@
+"""What a host request means to the clock: which goals it sets, whether it polls `moving`, whether it reads.
+
+Only fast mode's clock rule looks at this (hil_sim/clock.py); the firmware backend still decodes
+and checks every frame itself. Addresses come from the control tables.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import TYPE_CHECKING, NamedTuple
+
+from firmware_proto.control_table import BRIDGE_TABLE, SERVO_TABLE
+from firmware_proto.packet import (
+    HEADER,
+    BulkRead,
+    BulkWrite,
+    Instruction,
+    Packet,
+    Read,
+    RegWrite,
+    SyncRead,
+    SyncWrite,
+    Write,
+)
+
+if TYPE_CHECKING:
+    import can
+
+GOAL_ADDRESS = SERVO_TABLE["goal_position"].address
+MOVING_ADDRESS = SERVO_TABLE["moving"].address
+STATUS_WORD_ADDRESS = BRIDGE_TABLE["status_word"].address
+_NONE: frozenset[int] = frozenset()
+
+
+class Request(NamedTuple):
+    goal_ids: frozenset[int]  # servos whose goal it writes; ALL_GOALS = one whole setpoint
+    reads_moving: bool  # polls a `moving` flag or the bridge status word
+    is_read: bool  # its answer carries measured state
+
+
+OTHER = Request(_NONE, False, False)
+
+
+def _covers(addr: int, size: int, target: int) -> bool:
+    return addr <= target < addr + size
+
+
+def _moving_addr(dev_id: int, bridge_id: int) -> int:
+    return STATUS_WORD_ADDRESS if dev_id == bridge_id else MOVING_ADDRESS
+
+
+def classify(p: Packet, bridge_id: int) -> Request:
+    """A decoded instruction packet's meaning to the clock."""
+    if isinstance(p, SyncWrite):
+        return Request(frozenset(p.data) if _covers(p.address, p.length, GOAL_ADDRESS) else _NONE, False, False)
+    if isinstance(p, Write) and not isinstance(p, RegWrite):
+        return Request(frozenset((p.id,)) if _covers(p.address, len(p.data), GOAL_ADDRESS) else _NONE, False, False)
+    if isinstance(p, BulkWrite):
+        return Request(frozenset(i for i, a, d in p.items if _covers(a, len(d), GOAL_ADDRESS)), False, False)
+    if isinstance(p, SyncRead):
+        return Request(_NONE, _covers(p.address, p.length, MOVING_ADDRESS), True)
+    if isinstance(p, BulkRead):
+        return Request(_NONE, any(_covers(a, n, _moving_addr(i, bridge_id)) for i, a, n in p.items), True)
+    if isinstance(p, Read):
+        return Request(_NONE, _covers(p.address, p.length, _moving_addr(p.id, bridge_id)), True)
+    return OTHER
+
+
+_I_READ, _I_WRITE, _I_REG_WRITE = int(Instruction.READ), int(Instruction.WRITE), int(Instruction.REG_WRITE)
+_I_SYNC_READ, _I_SYNC_WRITE = int(Instruction.SYNC_READ), int(Instruction.SYNC_WRITE)
+_I_FAST_SYNC_READ, _I_BULK_READ, _I_BULK_WRITE = (int(Instruction.FAST_SYNC_READ), int(Instruction.BULK_READ),
+                                                  int(Instruction.BULK_WRITE))
+_DECODE_INSTRUCTIONS = frozenset((_I_BULK_READ, _I_BULK_WRITE, _I_REG_WRITE, _I_READ, _I_SYNC_READ, _I_FAST_SYNC_READ,
+                                  _I_SYNC_WRITE))
+
+
+def peek_frame(data: bytes, bridge_id: int) -> Request | None:
+    """Classify a chunk that is exactly one unstuffed instruction frame from its bytes; else None."""
+    n = len(data)
+    if n < 10 or data[:4] != HEADER or 7 + (data[5] | data[6] << 8) != n or b"\xff\xff\xfd" in data[7:-2]:
+        return None
+    ins = data[7]
+    if ins == _I_WRITE:
+        addr, size = data[8] | data[9] << 8, n - 12
+        return Request(frozenset((data[4],)) if size > 0 and addr <= GOAL_ADDRESS < addr + size else _NONE,
+                       False, False)
+    if n < 14:
+        return None if ins in _DECODE_INSTRUCTIONS else OTHER
+    addr, size = data[8] | data[9] << 8, data[10] | data[11] << 8
+    if ins == _I_SYNC_WRITE:
+        if not addr <= GOAL_ADDRESS < addr + size:
+            return OTHER
+        return Request(frozenset(data[12:-2:size + 1]), False, False)
+    if ins == _I_READ:
+        return Request(_NONE, addr <= _moving_addr(data[4], bridge_id) < addr + size, True)
+    if ins in (_I_SYNC_READ, _I_FAST_SYNC_READ):
+        return Request(_NONE, addr <= MOVING_ADDRESS < addr + size, True)
+    if ins in _DECODE_INSTRUCTIONS:
+        return None  # rare: take the decoding path
+    return OTHER
+
+
+# ---- CAN: every frame's answer carries the tables' state; SETPOINT and PEN are one whole setpoint each
+@functools.cache
+def _can_codes() -> tuple[frozenset[int], int]:
+    from firmware_proto import can_codec as cc
+
+    return (frozenset(cc.function_code(cc.arbitration_id(n)) for n in ("SETPOINT", "PEN")),
+            cc.function_code(cc.arbitration_id("REG_READ_REQ")))
+
+
+def classify_can(msg: can.Message, bridge_id: int, all_goals: frozenset[int]) -> Request:
+    """A host CAN frame's meaning to the clock (`all_goals`: the three servo ids)."""
+    setpoint_codes, read_code = _can_codes()
+    code = msg.arbitration_id >> 4  # cal_robot.dbc: function code << 4 | node
+    if code in setpoint_codes:
+        return Request(all_goals, False, True)
+    return Request(_NONE, code == read_code and _can_reads_moving(msg, bridge_id), True)
+
+
+def _can_reads_moving(msg: can.Message, bridge_id: int) -> bool:
+    from firmware_proto import can_codec as cc
+
+    try:
+        s = cc.decode(msg).signals
+    except cc.CanCodecError:
+        return False
+    return _covers(s["Address"], s["Size"], _moving_addr(s["ServoId"], bridge_id))
