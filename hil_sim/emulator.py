@@ -25,7 +25,7 @@ import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
-from firmware_proto.control_table import ticks_to_deg
+from firmware_proto.control_table import HardwareError, ticks_to_deg
 from firmware_proto.packet import Status, encode
 from firmware_proto.profile import DeviceProfile, load_profile
 from firmware_proto.stream import StreamDecoder
@@ -39,7 +39,7 @@ from .faults import Fault, FaultSet
 from .record import PathSample, Recorder
 from .requests import Request, classify, classify_can, peek_frame
 from .serve import Services
-from .servos import HW_INPUT_VOLTAGE, HW_OVERHEATING, HW_OVERLOAD, Servos
+from .servos import Servos
 
 if TYPE_CHECKING:  # python-can (and cantools) load only when a CAN host appears
     import can
@@ -148,18 +148,18 @@ class Emulator:
     def _publish(self) -> None:
         self.device.sense(self.servos.feedback(self._brownout_at is not None), self.camera_server is not None)
 
-    def _latch(self, i: int, bit: int) -> None:
+    def _latch(self, i: int, bit: HardwareError) -> None:
         """An XL430 shutdown: the error bit latches, torque drops, the status alert bit rises."""
         s = self.servos[i]
-        s.hw_error |= bit
+        s.hw_error = int(s.hw_error | bit)
         if self.arm.torque_on[i]:
             self.events.torque_off_at[i] = self.time_s
         self.arm.torque_on[i] = False
         self.device.shutdown(i, s.hw_error)
         self._obey()
-        if bit & HW_OVERLOAD:
+        if bit & HardwareError.OVERLOAD:
             self.events.overloads += 1
-        if bit & HW_OVERHEATING:
+        if bit & HardwareError.OVERHEATING:
             self.events.overheats += 1
 
     # ---- FaultTarget: what a timed fault does (hil_sim/faults.py)
@@ -167,7 +167,7 @@ class Emulator:
         self.arm.set_stalled(joint, True)
 
     def overload(self, joint: int) -> None:
-        self._latch(joint, HW_OVERLOAD)
+        self._latch(joint, HardwareError.OVERLOAD)
 
     def heat(self, joint: int, watts: float) -> None:
         self.servos[joint].heater_w = watts
@@ -175,7 +175,7 @@ class Emulator:
     def brownout(self) -> None:
         self._brownout_at = self.time_s
         for s in self.servos.state:
-            s.hw_error |= HW_INPUT_VOLTAGE
+            s.hw_error = int(s.hw_error | HardwareError.INPUT_VOLTAGE)
 
     # ================================================================ simulated time
     @property

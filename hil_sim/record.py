@@ -16,17 +16,15 @@ from __future__ import annotations
 import csv
 import io
 import os
+import threading
 from pathlib import Path
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple, Protocol
 
 import cv2
 import numpy as np
 
 from .arm import DT, ArmPhysics
 from .board import Whiteboard
-
-if TYPE_CHECKING:
-    from .emulator import Emulator
 
 PATH_PERIOD_S = 0.010  # tip path sample period
 FRAME_PERIOD_S = 0.05  # board frames for the GIF, at most this often
@@ -101,7 +99,16 @@ def _atomic_bytes(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def write_record(emu: Emulator, out_dir: str | Path) -> list[Path]:
+class Recorded(Protocol):
+    """What write_record reads of an emulator."""
+
+    lock: threading.RLock
+    board: Whiteboard
+    path: list[PathSample]
+    frames: list[tuple[float, np.ndarray]]
+
+
+def write_record(emu: Recorded, out_dir: str | Path) -> list[Path]:
     """Write board.png, tip_path.csv and writing.gif into out_dir; returns the paths written."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -133,7 +140,7 @@ def write_record(emu: Emulator, out_dir: str | Path) -> list[Path]:
     return written
 
 
-def _gif(frames: list, final_ink: np.ndarray, emu: Emulator) -> bytes | None:
+def _gif(frames: list, final_ink: np.ndarray, emu: Recorded) -> bytes | None:
     try:
         from PIL import Image
     except ImportError:  # pragma: no cover - PIL comes with matplotlib in the dev venv

@@ -7,18 +7,34 @@ import contextlib
 import threading
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
+
+from firmware_proto.profile import DeviceProfile
 
 from .camera import CameraServer
+from .clock import Clock
 
 if TYPE_CHECKING:
-    from .emulator import Emulator
+    import can
 
 CAN_POLL_PERIOD_S = 0.01  # periodic CAN frames (heartbeat, error onsets) are looked for this often
 
 
+class Served(Protocol):
+    """What the services need of the emulator (hil_sim/emulator.py)."""
+
+    profile: DeviceProfile
+    lock: threading.RLock
+    clock: Clock
+
+    def feed(self, data: bytes) -> bytes: ...
+    def can_handle(self, msg: can.Message) -> list[can.Message]: ...
+    def can_poll(self) -> list[can.Message]: ...
+    def snapshot_jpeg(self) -> bytes | None: ...
+
+
 class Services:
-    def __init__(self, emu: Emulator) -> None:
+    def __init__(self, emu: Served) -> None:
         self.emu = emu
         self.stop = threading.Event()
         self._threads: list[threading.Thread] = []

@@ -10,16 +10,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from firmware_proto.control_table import deg_to_ticks
+from firmware_proto.control_table import HardwareError, deg_to_ticks
 from firmware_proto.profile import DeviceProfile
 
 from .arm import ArmPhysics
 from .backend import ServoCommand, ServoFeedback
-
-# XL430 hardware_error_status bits
-HW_INPUT_VOLTAGE = 0x01
-HW_OVERHEATING = 0x04
-HW_OVERLOAD = 0x20
 
 OVERLOAD_LOAD = 0.95  # fraction of stall torque ...
 OVERLOAD_AFTER_S = 1.0  # ... held this long with the joint not moving -> overload error, torque off
@@ -80,7 +75,7 @@ class Servos:
         st = self.arm.state()
         return self.moving(0, st) or self.moving(1, st) or self.moving(2, st)
 
-    def warm(self, dt: float) -> list[tuple[int, int]]:
+    def warm(self, dt: float) -> list[tuple[int, HardwareError]]:
         """Advance heat and the overload timers by dt; the (servo, error bit) shutdowns now due, in order."""
         arm = self.arm
         vel = None
@@ -91,12 +86,12 @@ class Servos:
             s.temperature_c += dt * (2.0 * ld * ld + s.heater_w - (s.temperature_c - AMBIENT_C) / 30.0) / 2.0
             if torque_on[i] and not s.hw_error:
                 if s.temperature_c > s.temperature_limit_c:
-                    trips.append((i, HW_OVERHEATING))
+                    trips.append((i, HardwareError.OVERHEATING))
                 elif abs(ld) >= OVERLOAD_LOAD:
                     vel = vel or arm.velocity_dps()
                     s.stall_s = s.stall_s + dt if abs(vel[i]) < STILL_DPS else 0.0
                     if s.stall_s >= OVERLOAD_AFTER_S:
-                        trips.append((i, HW_OVERLOAD))
+                        trips.append((i, HardwareError.OVERLOAD))
                 else:
                     s.stall_s = 0.0
         return trips
