@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --upgrade pip
 	# torch first and pinned, so nothing can resolve an unpinned (CUDA) torch.
 	$(BIN)/pip install "torch==2.13.0"
-	$(BIN)/pip install -e ".[train,dev]"
+	$(BIN)/pip install -e ".[train,dev,cluster]"
 	touch $(STAMP)
 
 venv: $(STAMP)

@@ -15,6 +15,9 @@ def build_parser() -> argparse.ArgumentParser:
     from trainer.train_cli import add_parsers as add_train_parsers
 
     add_train_parsers(sub)
+    from trainer.sweep.cli import add_parser as add_sweep_parser
+
+    add_sweep_parser(sub)
     return ap
 
 

@@ -17,6 +17,7 @@ import json
 import math
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -220,10 +221,12 @@ def run_dir(out: Path, digit: int) -> Path:
 
 
 def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None = None,
-        inputs: tuple[np.ndarray, np.ndarray] | None = None, plots: bool = True) -> dict:
+        inputs: tuple[np.ndarray, np.ndarray] | None = None, plots: bool = True,
+        on_generation: Callable[[int, float], None] | None = None) -> dict:
     """Train one digit into ``out/digit_D``; returns the result summary.
 
-    ``inputs`` (train images, labels) bypasses the data layer; ``plots=False`` skips the two figures.
+    ``inputs`` (train images, labels) bypasses the data layer; ``plots=False`` skips the two figures;
+    ``on_generation(generation, best_f)`` is called after every generation (a sweep's progress view).
     """
     torch.set_num_threads(1)  # torch ops here are small; `threads` drives the kernels and the update pipeline
     rd = run_dir(out, cfg.digit)
@@ -284,6 +287,8 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
                 raise KeyboardInterrupt
             cso.step(swarm)
             _record(history, swarm)
+            if on_generation is not None:
+                on_generation(swarm.generation, swarm.best_f)
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(best=f"{swarm.best_f:.4f}", mean=f"{history['mean'][-1]:.4f}", refresh=False)

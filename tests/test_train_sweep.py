@@ -1,0 +1,126 @@
+"""cal-train sweep without a cluster: bad specs fail in one line before any task starts; --local runs,
+matches the fits run alone, skips finished tasks on a re-run; --eval adds cal-eval's headline numbers."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from trainer.cli import main
+from trainer.fit import fit
+from trainer.recipe import load_recipe
+from trainer.sweep import SweepError, load_spec
+from trainer.sweep.backends import LocalBackend
+from trainer.sweep.run import run_sweep, table
+
+# a quick-scale fit (seconds): the recipe's settings with a tiny swarm, few generations, a short VAE
+TINY = {"particles": 16, "generations": 12, "draws": 2, "validation_draws": 8, "checkpoint_every": 5, "n_train": 30,
+        "vae.epochs": 3}
+
+
+def write_spec(path: Path, storage: Path | None, digits=(1, 2), seeds=(0,), extra: str = "", sets=TINY) -> Path:
+    lines = [f'storage = "{storage}"'] if storage is not None else []
+    lines += ['recipes = ["paper"]', f"digits = {list(digits)}", f"seeds = {list(seeds)}", extra, "[set]"]
+    lines += [f'"{k}" = {json.dumps(v)}' for k, v in sets.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def alone(task, out: Path, sets: dict = TINY) -> dict:
+    """The task's fit run on its own, in this process, from the recipe loader (not from the sweep's config)."""
+    cfg = load_recipe("paper", task.digit, [f"{k}={v}" for k, v in sets.items()] + [f"seed={task.seed}"])
+    fit(replace(cfg, progress=False), out, plots=False)
+    return torch.load(out / f"digit_{task.digit}" / "result.pt", weights_only=False)
+
+
+def assert_same_run(run_dir: Path, result: dict, history_dir: Path) -> None:
+    got = torch.load(run_dir / "result.pt", weights_only=False)
+    assert torch.equal(got["particle"], result["particle"])
+    assert got["fitness_validation"] == result["fitness_validation"]
+    a = json.loads((run_dir / "history.json").read_text())
+    b = json.loads((history_dir / "history.json").read_text())
+    assert a["best"] == b["best"] and a["mean"] == b["mean"]
+
+
+@pytest.mark.parametrize("extra, sets, expect", [
+    ("", {**TINY, "fitness.alpah": 0.3}, "alpah"),                      # unknown recipe key
+    ("", {**TINY, "particels": 20}, "particels"),
+    ("[grid]\n\"fitness.alpah\" = [0.2, 0.4]", TINY, "alpah"),          # ... in the grid
+    ("digts = [1]", TINY, "digts"),                                      # unknown spec key
+])
+def test_unknown_key_fails_in_one_line_before_any_task(tmp_path, capsys, extra, sets, expect):
+    storage = tmp_path / "store"
+    spec = write_spec(tmp_path / "s.toml", storage, extra=extra, sets=sets)
+    code = main(["sweep", str(spec)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and err.startswith("error: ") and "\n" not in err and expect in err, err
+    assert not storage.exists() or not any(storage.iterdir())  # nothing ran, nothing was written
+
+
+@pytest.mark.parametrize("digits, expect", [((1, 11), "11"), ((-1,), "-1"), ((), "non-empty")])
+def test_bad_digit_fails_in_one_line(tmp_path, capsys, digits, expect):
+    spec = write_spec(tmp_path / "s.toml", tmp_path / "store", digits=digits)
+    assert main(["sweep", str(spec)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err and "digits" in err and expect in err, err
+    assert not (tmp_path / "store").exists()
+
+
+def test_missing_checkpoint_storage_fails_in_one_line(tmp_path, capsys):
+    spec = write_spec(tmp_path / "s.toml", None)
+    assert main(["sweep", str(spec)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err and "no checkpoint storage" in err and "storage =" in err
+    for where in (tmp_path / "no" / "such" / "mount", "s3://bucket/runs"):  # an unmounted share; no object stores
+        with pytest.raises(SweepError, match="does not exist|not supported"):
+            load_spec(spec, storage=str(where))
+    assert not (tmp_path / "no").exists()
+
+
+def test_spec_expands_recipes_digits_seeds_and_grid(tmp_path):
+    spec = load_spec(write_spec(tmp_path / "s.toml", f"file://{tmp_path}/store", digits=(3, 4), seeds=(0, 5),
+                                extra='[grid]\n"fitness.alpha" = [0.2, 0.6]\nphi = [0.25, 0.3]'))
+    assert len(spec.tasks) == 2 * 2 * 2 * 2 and spec.storage == tmp_path / "store"
+    t = next(t for t in spec.tasks if t.name == "paper/fitness.alpha=0.6_phi=0.3/seed_5/digit_4")
+    assert (t.cfg.digit, t.cfg.seed, t.cfg.phi, t.cfg.fitness.alpha, t.cfg.particles) == (4, 5, 0.3, 0.6, 16)
+    assert t.run_dir == tmp_path / "store" / t.name and not t.cfg.progress
+
+
+def test_local_pool_matches_the_fits_alone_and_a_rerun_skips_them(tmp_path, capsys):
+    spec = load_spec(write_spec(tmp_path / "s.toml", tmp_path / "store", digits=(1, 2)))
+    res = run_sweep(spec, lambda: LocalBackend(2))
+    assert [r["status"] for r in res["tasks"]] == ["done", "done"] and res["ran"] == 2
+    for t in spec.tasks:
+        assert_same_run(t.run_dir, alone(t, tmp_path / "alone" / t.name), tmp_path / "alone" / t.name /
+                        f"digit_{t.digit}")
+    stamp = {t.name: (t.run_dir / "result.pt").stat().st_mtime_ns for t in spec.tasks}
+    again = run_sweep(load_spec(spec.path), lambda: pytest.fail("a re-run of a finished sweep made a backend"))
+    assert [r["status"] for r in again["tasks"]] == ["skipped", "skipped"] and again["ran"] == 0
+    assert [r["fitness"] for r in again["tasks"]] == [r["fitness"] for r in res["tasks"]]
+    assert stamp == {t.name: (t.run_dir / "result.pt").stat().st_mtime_ns for t in spec.tasks}
+    text = table(again)
+    assert "paper/seed_0/digit_1" in text and "skipped" in text and f"{res['tasks'][0]['fitness']:.4f}" in text
+    assert json.loads((tmp_path / "store" / "results.json").read_text())["tasks"] == again["tasks"]
+
+
+def test_changed_spec_under_a_finished_task_is_refused(tmp_path):
+    spec_path = write_spec(tmp_path / "s.toml", tmp_path / "store", digits=(1,))
+    run_sweep(load_spec(spec_path), lambda: LocalBackend(1))
+    write_spec(spec_path, tmp_path / "store", digits=(1,), sets={**TINY, "phi": 0.3})
+    with pytest.raises(SweepError, match="another config.*phi"):
+        load_spec(spec_path)
+
+
+def test_eval_adds_the_headline_numbers(tmp_path, capsys):
+    spec = write_spec(tmp_path / "s.toml", tmp_path / "store", digits=(1,))
+    assert main(["sweep", str(spec), "--local", "--workers", "1", "--eval", "--eval-samples", "8"]) == 0
+    out = capsys.readouterr().out
+    assert "recognisability" in out and "human_direction" in out
+    rec = json.loads((tmp_path / "store" / "paper" / "seed_0" / "digit_1" / "sweep_task.json").read_text())
+    ev = rec["eval"]
+    assert ev["samples"] == 8 and 0 <= ev["recognisability"] <= 1 and 0 <= ev["human_direction"] <= 1
+    assert (tmp_path / "store" / "paper" / "seed_0" / "digit_1" / "model" / "digit_1.onnx").stat().st_size > 0
