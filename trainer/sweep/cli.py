@@ -63,7 +63,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             return LocalBackend(args.workers) if args.local else RayBackend(args.address, args.num_cpus, args.retries)
 
         res = run_sweep(spec, backend, eval_samples=args.eval_samples if args.eval else 0, data_dir=args.data_dir,
-                        progress=not args.no_progress and sys.stderr.isatty())
+                        progress="lines" if args.no_progress or not sys.stderr.isatty() else "bars")
     except SweepError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -20,13 +20,19 @@ COLUMNS = ("task", "recipe", "digit", "seed", "status", "attempts", "wall_s", "f
 EVAL_COLUMNS = ("recognisability", "gan_test", "human_direction", "variance")
 
 
-class ProgressView:
-    """One tqdm line per running task (from its progress.json) under one line for the whole sweep."""
+PROGRESS_MODES = ("bars", "lines", "quiet")
 
-    def __init__(self, total: int, enabled: bool) -> None:
-        self.enabled = enabled
+
+class ProgressView:
+    """bars: one tqdm line per running task (from its progress.json) under one for the whole sweep;
+    lines: one line per finished task; quiet: nothing."""
+
+    def __init__(self, total: int, mode: str) -> None:
+        if mode not in PROGRESS_MODES:
+            raise ValueError(f"progress must be one of {PROGRESS_MODES}, got {mode!r}")
+        self.mode, self.enabled = mode, mode == "bars"
         self.bars: dict[str, object] = {}
-        if enabled:
+        if self.enabled:
             from tqdm import tqdm
 
             self._tqdm = tqdm
@@ -48,7 +54,8 @@ class ProgressView:
 
     def finished(self, task: Task, line: str) -> None:
         if not self.enabled:
-            print(line, file=sys.stderr, flush=True)
+            if self.mode == "lines":
+                print(line, file=sys.stderr, flush=True)
             return
         bar = self.bars.pop(task.name, None)
         if bar is not None:
@@ -67,8 +74,9 @@ def row(task: Task, rec: dict | None, status: str) -> dict:
     r = {"task": task.name, "recipe": task.recipe, "digit": task.digit, "seed": task.seed,
          "overrides": dict(task.overrides), "status": status}
     if rec is not None:
+        # wall_s: the trainer's own clock, summed over resumes; task_s: the last attempt's fit() call, data included
         r.update(attempts=rec["attempts"], wall_s=rec["elapsed_s"], fitness=rec["fitness_validation"],
-                 resumed_from=rec["resumed_from"], host=rec["host"])
+                 task_s=rec["wall_s"], resumed_from=rec["resumed_from"], host=rec["host"])
         if status != "skipped" and rec["resumed_from"]:
             r["status"] = f"resumed@{rec['resumed_from']}"
         for k in EVAL_COLUMNS:
@@ -78,7 +86,7 @@ def row(task: Task, rec: dict | None, status: str) -> dict:
 
 
 def run_sweep(spec: Spec, make_backend: Callable[[], Backend], eval_samples: int = 0, data_dir: str | None = None,
-              progress: bool = False) -> dict:
+              progress: str = "lines") -> dict:
     """Run every unfinished task of ``spec`` on the backend ``make_backend()`` returns (made, and closed again,
     only if a task is left to run); returns the results, also written to <storage>/results.json."""
     t0 = time.perf_counter()
