@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import csv
 import io
-import os
 import threading
 from pathlib import Path
 from typing import NamedTuple, Protocol
 
 import cv2
 import numpy as np
+
+from firmware_proto.atomic import atomic_write_bytes
 
 from .arm import DT, ArmPhysics
 from .board import Whiteboard
@@ -93,12 +94,6 @@ def _box_view(board: Whiteboard, ink: np.ndarray) -> np.ndarray:
     return cv2.resize(roi, (FRAME_PX, FRAME_PX), interpolation=cv2.INTER_AREA)
 
 
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 class Recorded(Protocol):
     """What write_record reads of an emulator."""
 
@@ -119,7 +114,7 @@ def write_record(emu: Recorded, out_dir: str | Path) -> list[Path]:
         frames = list(emu.frames)
     ok, png = cv2.imencode(".png", 255 - ink)
     if ok:
-        _atomic_bytes(out / "board.png", png.tobytes())
+        atomic_write_bytes(out / "board.png", png.tobytes())
         written.append(out / "board.png")
 
     buf = io.StringIO()
@@ -130,12 +125,12 @@ def write_record(emu: Recorded, out_dir: str | Path) -> list[Path]:
         w.writerow([f"{s.t:.3f}", f"{s.x_mm:.3f}", f"{s.y_mm:.3f}", f"{s.z:.4f}", f"{s.shoulder_deg:.3f}",
                     f"{s.elbow_deg:.3f}", f"{s.pen_deg:.3f}", f"{s.goal_shoulder_deg:.3f}",
                     f"{s.goal_elbow_deg:.3f}", f"{s.goal_pen_deg:.3f}"])
-    _atomic_bytes(out / "tip_path.csv", buf.getvalue().encode())
+    atomic_write_bytes(out / "tip_path.csv", buf.getvalue().encode())
     written.append(out / "tip_path.csv")
 
     gif = _gif(frames, ink, emu)
     if gif is not None:
-        _atomic_bytes(out / "writing.gif", gif)
+        atomic_write_bytes(out / "writing.gif", gif)
         written.append(out / "writing.gif")
     return written
 

@@ -3,36 +3,22 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from firmware_proto.atomic import atomic_write_bytes
 from runtime.loop import SampleRecord
 
 SCHEMA = "cal-runtime/sample/1"
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def write_png(path: Path, img: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", img)
     if not ok:
         raise OSError(f"cannot encode {path}")
-    _atomic_write(path, buf.tobytes())
+    atomic_write_bytes(path, buf.tobytes())
 
 
 def canvas_to_png(image: np.ndarray) -> np.ndarray:
@@ -82,7 +68,7 @@ def save_sample(out_dir: str | Path, rec: SampleRecord, context: dict) -> dict[s
         write_png(paths["board"], rec.final.board)
     doc = sample_json(rec, context)
     doc["files"] = {k: p.name for k, p in paths.items()}
-    _atomic_write(paths["json"], (json.dumps(doc, indent=1) + "\n").encode())
+    atomic_write_bytes(paths["json"], (json.dumps(doc, indent=1) + "\n").encode())
     return paths
 
 

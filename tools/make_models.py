@@ -22,7 +22,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from trainer.atomic import atomic_write_text
+from firmware_proto.atomic import atomic_write_text
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER = {"particles": 300, "generations": 2400}

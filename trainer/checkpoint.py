@@ -14,8 +14,8 @@ from typing import Any
 
 import torch
 
-from .atomic import atomic_open
-from .atomic import atomic_write_text as atomic_write_text  # fit.py writes history.json via ckpt
+from firmware_proto.atomic import atomic_open
+from firmware_proto.atomic import atomic_write_text as atomic_write_text  # fit.py writes history.json via ckpt
 
 CHECKPOINT_FORMAT = 1
 # Config fields that may differ between a checkpoint and the resuming run (they do not change results).
@@ -27,7 +27,7 @@ class CheckpointError(Exception):
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:
-    with atomic_open(path, "wb", fsync=True) as f:  # fsync: a checkpoint must survive a crash right after
+    with atomic_open(path, "wb") as f:  # fsynced: a checkpoint must survive a crash right after
         torch.save(obj, f)
 
 

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from firmware_proto.atomic import atomic_write_bytes
 from runtime.digits import T_SCALE
 
-from .atomic import atomic_write_bytes
 from .fit import TRAINER_VERSION, run_dir
 from .gru import to_module
 

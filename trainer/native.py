@@ -21,6 +21,8 @@ from pathlib import Path
 
 import torch
 
+from firmware_proto.atomic import atomic_path
+
 SOURCE = Path(__file__).with_name("kernels.c")
 FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fopenmp", "-shared", "-fPIC", "-std=c11"]
 MASK32 = 0xFFFFFFFF
@@ -76,17 +78,12 @@ def _build(cc: str) -> Path:
     lib = _cache_dir() / f"cal_kernels_{key}.so"
     if lib.exists():
         return lib
-    fd, tmp = tempfile.mkstemp(dir=lib.parent, suffix=".so")
-    os.close(fd)
-    try:
+    with atomic_path(lib, ".so") as tmp:  # concurrent builders never load a half-written library
         try:
             subprocess.run([cc, *FLAGS, "-o", tmp, str(SOURCE), "-lm"], check=True, capture_output=True, text=True)
         except subprocess.CalledProcessError:
             flags = [f for f in FLAGS if f != "-fopenmp"]
             subprocess.run([cc, *flags, "-o", tmp, str(SOURCE), "-lm"], check=True, capture_output=True, text=True)
-        os.replace(tmp, lib)  # atomic: concurrent builders never load a half-written library
-    finally:
-        Path(tmp).unlink(missing_ok=True)
     return lib
 
 

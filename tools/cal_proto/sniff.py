@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
 import queue
 import signal
 import statistics
@@ -29,6 +28,7 @@ from typing import TextIO
 import can
 import serial
 
+from firmware_proto.atomic import publish
 from firmware_proto.packet import BROADCAST_ID, BulkRead, BulkWrite, FastSyncRead, Status, SyncRead, SyncWrite
 
 from .can_words import HeartbeatFilter, SlcanDecoder
@@ -139,7 +139,7 @@ class JsonlLog:
 
     def __init__(self, path: Path, header: dict) -> None:
         self.path = path
-        self._tmp = path.with_name(path.name + ".part")
+        self._tmp = path.with_name(path.name + ".part")  # a fixed name: one can follow it while sniffing
         try:
             self._f = self._tmp.open("w")
         except OSError as e:
@@ -152,7 +152,7 @@ class JsonlLog:
 
     def close(self) -> None:
         self._f.close()
-        os.replace(self._tmp, self.path)
+        publish(self._tmp, self.path)
 
 
 class CanLog:
@@ -160,7 +160,7 @@ class CanLog:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self._tmp = path.with_name(f".{path.stem}.part{path.suffix}")
+        self._tmp = path.with_name(f".{path.stem}.part{path.suffix}")  # the suffix picks the python-can writer
         try:
             self._w = can.Logger(str(self._tmp))
         except (OSError, ValueError) as e:
@@ -171,7 +171,7 @@ class CanLog:
 
     def close(self) -> None:
         self._w.stop()
-        os.replace(self._tmp, self.path)
+        publish(self._tmp, self.path)
 
 
 # ------------------------------------------------------------------ the sniffer

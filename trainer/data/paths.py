@@ -12,7 +12,9 @@ import os
 import stat
 from pathlib import Path
 
-from ..atomic import atomic_write_bytes as atomic_write_bytes  # the data layer's writes (labels, plots, caches)
+from firmware_proto.atomic import (
+    atomic_write_bytes as atomic_write_bytes,  # the data layer's writes (labels, plots, caches)
+)
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DATASET_DIRS = ("mnist", "pendigits", "mnist-stroke-sequences")

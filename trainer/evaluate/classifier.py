@@ -7,14 +7,14 @@ No Inception or VGG weights exist offline, so the paper's FID (Inception pool fe
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
+
+from firmware_proto.atomic import atomic_path
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"
 MAIN_WEIGHTS = WEIGHTS_DIR / "mnist_classifier.pt"      # trained on t10k minus the evaluation set
@@ -104,11 +104,8 @@ def train_classifier(images: np.ndarray, labels: np.ndarray, epochs: int = 12, s
 
 
 def save_weights(net: LeNet, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(fd)
-    torch.save({k: v.detach().clone() for k, v in net.state_dict().items()}, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save({k: v.detach().clone() for k, v in net.state_dict().items()}, tmp)
 
 
 def load_classifier(path: Path = MAIN_WEIGHTS) -> LeNet:
@@ -144,13 +141,10 @@ def export_onnx(net: LeNet, path: Path) -> None:
     """Logits for a batch of [n,1,28,28] images (1 = ink), so the torch-free side can read digits."""
     import onnx
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".onnx.tmp")
-    os.close(fd)
-    torch.onnx.export(net, (torch.zeros(1, 1, 28, 28),), tmp, input_names=["image"], output_names=["logits"],
-                      dynamic_axes={"image": {0: "n"}, "logits": {0: "n"}}, opset_version=17, dynamo=False)
-    model = onnx.load(tmp)
-    meta = model.metadata_props.add()
-    meta.key, meta.value = "about", "LeNet MNIST classifier (cal-robot trainer/evaluate); input 1 = ink, 0..1"
-    onnx.save(model, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path, ".onnx") as tmp:
+        torch.onnx.export(net, (torch.zeros(1, 1, 28, 28),), tmp, input_names=["image"], output_names=["logits"],
+                          dynamic_axes={"image": {0: "n"}, "logits": {0: "n"}}, opset_version=17, dynamo=False)
+        model = onnx.load(tmp)
+        meta = model.metadata_props.add()
+        meta.key, meta.value = "about", "LeNet MNIST classifier (cal-robot trainer/evaluate); input 1 = ink, 0..1"
+        onnx.save(model, tmp)

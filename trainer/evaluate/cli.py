@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_proto.atomic import atomic_write_text
 from runtime.policy import ModelError, model_path
 
 
@@ -158,7 +159,7 @@ def write_readme(args: argparse.Namespace, res: dict) -> None:
     text = report.render_readme(res, extra)
     if args.title:
         text = text.replace("# Writing quality report", f"# Writing quality report: {args.title}", 1)
-    report.atomic_write_text(args.out / "README.md", text)
+    atomic_write_text(args.out / "README.md", text)
 
 
 def _maybe_json(s):

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
+
+from firmware_proto.atomic import atomic_write_text
 
 from . import metrics as M
 from . import paper, splits
@@ -14,14 +14,6 @@ from . import paper, splits
 METRIC_TITLES = {"fid": "FID (LeNet features; lower better)", "mae": "MAE (lower better)",
                  "psnr": "PSNR dB (higher better)", "ssim": "SSIM (higher better)",
                  "perloss": "PerLoss (LeNet conv-2 L1; lower better)"}
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def write_json(path: Path, obj: dict) -> None:

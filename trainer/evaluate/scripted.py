@@ -10,13 +10,12 @@ exactly ``points``; with noise it writes jittered versions. Exported to the mode
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from firmware_proto.atomic import atomic_path
 from runtime.digits import HIDDEN, K_PER_DIGIT, T_SCALE
 from trainer.gru import GRUGenerator
 from trainer.writer import default_pen
@@ -64,23 +63,20 @@ def export_scripted(points: np.ndarray, digit: int, path: Path, point_std: float
     h0 = -np.ones(HIDDEN)
     h0[0] = 1.0
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".onnx.tmp")
-    os.close(fd)
-    torch.onnx.export(net, (torch.zeros(1, 784), torch.zeros(1, HIDDEN)), tmp, input_names=["image", "h"],
-                      output_names=["mean", "h_out"], opset_version=17, dynamo=False)
-    model = onnx.load(tmp)
-    pen = default_pen()
-    meta = {"format_version": "1", "digit": str(digit), "k": str(len(pts)), "T": json.dumps(list(T_SCALE)),
-            "h0_mean": json.dumps(h0.tolist()), "h0_std": json.dumps([h0_std] * HIDDEN),
-            "point_std": json.dumps([point_std] * 3),
-            "pen": json.dumps({"contact_z": pen.contact_z, "width_at_contact_px": pen.width_at_contact_px,
-                               "width_at_zero_px": pen.width_at_zero_px}),
-            "writer": json.dumps({}), "fitness": "", "train_config": json.dumps({"scripted": True}),
-            "versions": json.dumps({})}
-    for key, v in meta.items():
-        e = model.metadata_props.add()
-        e.key, e.value = key, v
-    onnx.save(model, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path, ".onnx") as tmp:
+        torch.onnx.export(net, (torch.zeros(1, 784), torch.zeros(1, HIDDEN)), tmp, input_names=["image", "h"],
+                          output_names=["mean", "h_out"], opset_version=17, dynamo=False)
+        model = onnx.load(tmp)
+        pen = default_pen()
+        meta = {"format_version": "1", "digit": str(digit), "k": str(len(pts)), "T": json.dumps(list(T_SCALE)),
+                "h0_mean": json.dumps(h0.tolist()), "h0_std": json.dumps([h0_std] * HIDDEN),
+                "point_std": json.dumps([point_std] * 3),
+                "pen": json.dumps({"contact_z": pen.contact_z, "width_at_contact_px": pen.width_at_contact_px,
+                                   "width_at_zero_px": pen.width_at_zero_px}),
+                "writer": json.dumps({}), "fitness": "", "train_config": json.dumps({"scripted": True}),
+                "versions": json.dumps({})}
+        for key, v in meta.items():
+            e = model.metadata_props.add()
+            e.key, e.value = key, v
+        onnx.save(model, tmp)
     return path
