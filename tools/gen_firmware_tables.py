@@ -11,6 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from firmware_proto.atomic import atomic_write_text
 from firmware_proto.firmware.gen_tables import OUT_DIR, render
 from firmware_proto.profile import ProfileError, load_profile
 
@@ -33,9 +34,7 @@ def main(argv: list[str] | None = None) -> int:
             if not path.exists() or path.read_text() != text:
                 stale.append(str(path))
         else:
-            tmp = path.with_suffix(path.suffix + ".tmp")
-            tmp.write_text(text)
-            tmp.replace(path)
+            atomic_write_text(path, text)
     if stale:
         print(f"error: {', '.join(stale)} out of date; run python -m tools.gen_firmware_tables", file=sys.stderr)
         return 1

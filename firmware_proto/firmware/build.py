@@ -14,6 +14,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
+from firmware_proto.atomic import publish
 from firmware_proto.firmware.gen_tables import render
 from firmware_proto.profile import DeviceProfile, load_profile
 
@@ -69,7 +70,7 @@ def host_library(profile: DeviceProfile | None = None, sanitize: bool = False, c
         (gen / "fw_tables.c").write_text(c)
         lib = gen / out.name
         _run([gcc, *flags, "-o", str(lib), *(str(gen / s) for s in (*sources, "fw_tables.c"))])
-        os.replace(lib, out)
+        publish(lib, out)
     return out
 
 
