@@ -10,7 +10,12 @@ import pytest
 from trainer.data.manifest import known
 from trainer.data.paths import DataMissingError, resolve_data_dir
 
-pytest_plugins = ["hil_sim.testing"]  # HIL fixtures: hil, hil_factory, hil_module (docs/hil.md)
+
+def pytest_configure(config: pytest.Config) -> None:
+    # The HIL fixtures come from the installed package's pytest11 entry point (cal_hil); a venv installed
+    # before that entry point existed gets the same module here (`pip install -e .` registers it).
+    if config.pluginmanager.get_plugin("cal_hil") is None:
+        config.pluginmanager.import_plugin("hil_sim.pytest_plugin")
 
 
 @pytest.fixture

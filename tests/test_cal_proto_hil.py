@@ -16,7 +16,7 @@ import pytest
 
 from firmware_proto.can_codec import DBC_NAME
 from firmware_proto.link import open_link
-from hil_sim.testing import HilProcess
+from hil_sim.harness import HilProcess
 from tools.cal_proto.cli import main
 
 pytestmark = pytest.mark.hil

@@ -8,10 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scripted
 import torch
 
 from runtime.policy import load_policy
-from trainer.evaluate import cli, sampling, scripted
+from trainer.evaluate import cli, sampling
 
 torch.set_num_threads(1)
 SHIPPED = Path(__file__).resolve().parents[1] / "runtime" / "models"

@@ -19,7 +19,7 @@ from dynamixel_sdk import COMM_SUCCESS, PacketHandler, PortHandler
 
 from firmware_proto.link import open_link
 from firmware_proto.profile import load_profile
-from hil_sim.testing import HilProcess
+from hil_sim.harness import HilProcess
 from runtime import kinematics as K
 
 pytestmark = pytest.mark.hil

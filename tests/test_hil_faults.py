@@ -65,7 +65,7 @@ def test_spec_parsing_and_name_table() -> None:
 
 
 def test_cli_rejects_a_bad_spec_in_one_line(hil_factory) -> None:
-    from hil_sim.testing import HilStartError
+    from hil_sim.harness import HilStartError
 
     with pytest.raises(HilStartError, match=r"exited early \(2\): error: unknown fault 'bogus'"):
         hil_factory("--faults", "bogus=1")

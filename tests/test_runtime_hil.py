@@ -1,7 +1,7 @@
 """End to end: cal-runtime writes digits on `cal-hil` (a real subprocess on real ptys) over serial and CAN.
 
 Each test starts its own emulator (a fresh, empty whiteboard) through hil_sim's `hil_factory`
-fixture (hil_sim/testing.py, enabled in tests/conftest.py). Most runs call `runtime.cli.main` in this
+fixture (hil_sim/pytest_plugin.py, the package's pytest plugin). Most runs call `runtime.cli.main` in this
 process (the emulator is still a separate process behind a pty); the CAN runs and the Ctrl-C run
 start `cal-runtime` as a subprocess in which importing torch fails.
 """

@@ -20,11 +20,7 @@ Run: `python -m tools.bench_runtime [--models DIR] [--quick]`.
 from __future__ import annotations
 
 import argparse
-import queue
-import signal
-import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -32,6 +28,7 @@ import numpy as np
 
 from firmware_proto.link import open_link
 from firmware_proto.profile import load_profile
+from hil_sim.harness import HilProcess
 from runtime.arm import device_info_from_profile
 from runtime.digits import DIGITS
 from runtime.loop import SampleRecord, SimulatedExecutor, write_sample
@@ -109,34 +106,6 @@ def bench_generation(models: Path, reps: int) -> tuple[dict[int, float], dict[in
     return best, med
 
 
-class _Hil:
-    """A `cal-hil` subprocess; endpoint lines are read by a thread (readline and select do not mix)."""
-
-    def __init__(self, *args: str) -> None:
-        self.proc = subprocess.Popen([sys.executable, "-m", "hil_sim.cli", "--fast", *args], stdout=subprocess.PIPE,
-                                     stderr=subprocess.DEVNULL, text=True)
-        q: queue.Queue[str | None] = queue.Queue()
-        threading.Thread(target=lambda: ([q.put(ln.strip()) for ln in self.proc.stdout], q.put(None)),
-                         daemon=True).start()
-        self.endpoints: dict[str, str] = {}
-        while True:
-            line = q.get(timeout=60)
-            if line is None:
-                raise RuntimeError("cal-hil exited before 'ready'")
-            if line == "ready":
-                break
-            k, _, v = line.partition(": ")
-            self.endpoints[k] = v
-
-    def stop(self) -> None:
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-
-
 _DEVICE_ONLY = """
 import signal, sys, threading
 from firmware_proto.device import ControlTableDevice
@@ -152,21 +121,6 @@ srv.stop()
 """
 
 
-class _DeviceOnly(_Hil):
-    """The protocol state machine alone on a pty (no physics): what the link itself carries."""
-
-    def __init__(self) -> None:  # noqa: D107 - same line protocol as _Hil
-        self.proc = subprocess.Popen([sys.executable, "-c", _DEVICE_ONLY], stdout=subprocess.PIPE,
-                                     stderr=subprocess.DEVNULL, text=True)
-        self.endpoints = {}
-        for line in self.proc.stdout:
-            line = line.strip()
-            if line == "ready":
-                break
-            k, _, v = line.partition(": ")
-            self.endpoints[k] = v
-
-
 def _setpoints(n: int) -> list[tuple[int, int, int]]:
     """A small circle in the middle of the box, in ticks (every one inside the joint limits)."""
     info = device_info_from_profile(load_profile())
@@ -179,11 +133,11 @@ def _setpoints(n: int) -> list[tuple[int, int, int]]:
 
 def bench_stream(backend: str, n: int, device_only: bool = False) -> float:
     """Setpoints/s to cal-hil --fast (or the bare protocol device), confirmed by its accepted-setpoint counter."""
-    if device_only:
-        hil = _DeviceOnly()
+    if device_only:  # the protocol state machine alone on a pty (no physics): what the link itself carries
+        hil = HilProcess.start_command([sys.executable, "-c", _DEVICE_ONLY], timeout_s=60)
     else:
-        hil = _Hil("--serial", "pty" if backend == "serial" else "none", "--can",
-                   "slcan" if backend == "can" else "none", "--no-camera")
+        hil = HilProcess.start("--fast", "--serial", "pty" if backend == "serial" else "none", "--can",
+                               "slcan" if backend == "can" else "none", "--no-camera", timeout_s=60)
     try:
         if backend == "serial":
             link = open_link("serial", hil.endpoints["serial"], timeout_s=0.5)

@@ -1,6 +1,7 @@
 """The README's main command (`make demo`): the emulated arm writes a digit with the shipped model.
 
-1. start `cal-hil --fast --serial pty` (the emulator: pymunk arm, whiteboard, camera) as a subprocess;
+1. start `cal-hil --fast --serial pty` (the emulator: pymunk arm, whiteboard, camera) as a subprocess,
+   through hil_sim.harness.emulator (the same context manager users test their host code with);
 2. run `cal-runtime --port <its pty> --digit D --save DIR` (a subprocess too: the real command);
 3. print where the outputs are and what an MNIST classifier reads in the written digit
    (trainer/weights/mnist_classifier.onnx through onnxruntime, so no torch is needed);
@@ -19,31 +20,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from hil_sim.testing import HilProcess, HilStartError
+from hil_sim.harness import HilStartError, emulator
 
 ROOT = Path(__file__).resolve().parents[1]
 CLASSIFIER = ROOT / "trainer" / "weights" / "mnist_classifier.onnx"
 MODELS = ROOT / "runtime" / "models"
 START_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 15.0  # on SIGTERM the emulator writes its record (board.png, writing.gif) before exiting
-
-
-class DemoError(RuntimeError):
-    pass
-
-
-def start_emulator(record_dir: Path, seed: int) -> HilProcess:
-    """`cal-hil --fast --serial pty` as a subprocess (hil_sim.testing's launcher), its endpoints echoed."""
-    args = ("--fast", "--serial", "pty", "--seed", str(seed), "--record", str(record_dir))
-    print("$ cal-hil " + " ".join(shlex.quote(c) for c in args), flush=True)
-    try:
-        h = HilProcess.start(*args, timeout_s=START_TIMEOUT_S)
-    except HilStartError as e:
-        raise DemoError(str(e)) from None
-    for k, v in h.endpoints.items():
-        print(f"  {k}: {v}", flush=True)
-    print("  ready", flush=True)
-    return h
 
 
 def classify(png: Path) -> tuple[int, float, list[float]] | None:
@@ -71,18 +54,21 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     out = a.save.resolve()
     out.mkdir(parents=True, exist_ok=True)
+    args = ("--fast", "--serial", "pty", "--seed", str(a.seed), "--record", str(out / "hil"))
+    print("$ cal-hil " + " ".join(shlex.quote(c) for c in args), flush=True)
     try:
-        hil = start_emulator(out / "hil", a.seed)
-    except DemoError as e:
+        with emulator(*args, timeout_s=START_TIMEOUT_S, stop_timeout_s=STOP_TIMEOUT_S) as hil:
+            for k, v in hil.endpoints.items():
+                print(f"  {k}: {v}", flush=True)
+            print("  ready", flush=True)
+            cmd = [sys.executable, "-m", "runtime.cli", "--port", hil.serial, "--digit", str(a.digit),
+                   "--models", str(a.models), "--seed", str(a.seed), "--save", str(out)]
+            print("$ cal-runtime " + " ".join(shlex.quote(c) for c in cmd[3:]), flush=True)
+            rc = subprocess.run(cmd).returncode
+    except HilStartError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    try:
-        cmd = [sys.executable, "-m", "runtime.cli", "--port", hil.serial, "--digit", str(a.digit),
-               "--models", str(a.models), "--seed", str(a.seed), "--save", str(out)]
-        print("$ cal-runtime " + " ".join(shlex.quote(c) for c in cmd[3:]), flush=True)
-        rc = subprocess.run(cmd, cwd=ROOT).returncode
-    finally:
-        hil_rc = hil.stop(timeout_s=STOP_TIMEOUT_S)
+    hil_rc = hil.returncode
     if rc != 0:
         print(f"error: cal-runtime exited with status {rc} (its message is above)", file=sys.stderr)
         return rc

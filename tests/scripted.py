@@ -1,4 +1,5 @@
-"""A hand-built generator that writes a prescribed trajectory: known answers for the evaluation tests.
+"""Test helper (not shipped): a hand-built generator that writes a prescribed trajectory, giving known
+answers for the evaluation tests.
 
 The GRU is wired as a shift register: update gate shut (z = 0), reset gate open (r = 1), so
 h' = tanh(G (S h)) with S the cyclic shift; starting from h0 = (+1 at slot 0, -1 elsewhere) the
