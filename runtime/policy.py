@@ -3,9 +3,7 @@
 Artifact contract (docs/contracts.md, "Model artifact"): `digit_D.onnx` with inputs `image`
 [1,784] and `h` [1,28], outputs `mean` [1,3] and `h_out` [1,28], and metadata_props holding
 format_version, digit, k, T, h0_mean, h0_std, point_std, pen, ... The runtime samples
-h0 = h0_mean + h0_std * N(0, 1) and Q_i = T * clip(N(mean, point_std), 0, 1). A model trained with
-h0_source="sample" also carries `h0_bank` (each training image's VAE posterior); h0 is then drawn
-from the posterior of one of those images, picked at random.
+h0 = h0_mean + h0_std * N(0, 1) and Q_i = T * clip(N(mean, point_std), 0, 1).
 """
 
 from __future__ import annotations
@@ -40,7 +38,6 @@ class ModelInfo:
     fitness: float | None
     versions: dict
     raw: dict = field(repr=False, default_factory=dict)
-    h0_bank: tuple[np.ndarray, np.ndarray] | None = field(repr=False, default=None)  # optional, [n, 28] each
 
 
 def model_path(models_dir: str | Path, digit: int) -> Path:
@@ -87,28 +84,14 @@ def parse_metadata(meta: dict, path: Path, expect_digit: int | None = None) -> M
     h0s = _vector(meta, "h0_std", HIDDEN, path)
     if (ps < 0).any() or (h0s < 0).any():
         raise ModelError(f"{path}: point_std and h0_std must be >= 0")
-    bank = _h0_bank(meta, path) if "h0_bank" in meta else None
+    if "h0_bank" in meta:  # h0_source="sample": its h0 came from per-image posteriors this runtime does not draw
+        raise ModelError(f"{path}: the model carries an h0 bank (trained with h0_source=sample, an option removed "
+                         "after git tag ablations-2026-12); run it with that tag's cal-runtime or retrain it")
     fitness = meta.get("fitness")
     return ModelInfo(path=path, digit=digit, k=k, T=T, h0_mean=_vector(meta, "h0_mean", HIDDEN, path), h0_std=h0s,
-                     point_std=ps, h0_bank=bank, pen=_json(meta, "pen", path) if "pen" in meta else {},
+                     point_std=ps, pen=_json(meta, "pen", path) if "pen" in meta else {},
                      fitness=float(fitness) if fitness not in (None, "") else None,
                      versions=_json(meta, "versions", path) if "versions" in meta else {}, raw=dict(meta))
-
-
-def _h0_bank(meta: dict, path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Optional per-image h0 posteriors (trained with h0_source="sample"): (mean, std), each [n, 28]."""
-    b = _json(meta, "h0_bank", path)
-    try:
-        mean, std = (np.asarray(b[key], dtype=np.float32) for key in ("mean", "std"))
-    except (KeyError, TypeError, ValueError):
-        raise ModelError(f"{path}: metadata 'h0_bank' must be {{\"mean\": [[28 numbers], ...], \"std\": ...}}; "
-                         "re-export the model with cal-train export --onnx") from None
-    if mean.ndim != 2 or mean.shape[1] != HIDDEN or mean.shape[0] < 1 or std.shape != mean.shape:
-        raise ModelError(f"{path}: metadata 'h0_bank' mean and std must both be [n, {HIDDEN}], got "
-                         f"{list(mean.shape)} and {list(std.shape)}; re-export the model with cal-train export --onnx")
-    if not (np.isfinite(mean).all() and np.isfinite(std).all() and (std >= 0).all()):
-        raise ModelError(f"{path}: metadata 'h0_bank' must be finite with std >= 0; re-export the model")
-    return mean, std
 
 
 class Policy:
@@ -155,17 +138,9 @@ class Policy:
     def k(self) -> int:
         return self.info.k
 
-    def initial_hidden(self, rng: np.random.Generator, row: int | None = None) -> np.ndarray:
-        """h0 ~ N(h0_mean, h0_std^2), or, with an h0 bank, the posterior of one training image: ``row``,
-        or one drawn at random."""
-        mean, std = self._h0m, self._h0s
-        if self.info.h0_bank is not None:
-            bank_mean, bank_std = self.info.h0_bank
-            j = int(rng.integers(bank_mean.shape[0])) if row is None else row
-            mean, std = bank_mean[j], bank_std[j]
-        elif row is not None:
-            raise ModelError(f"{self.path}: this model has no h0 bank, so h0 cannot come from training image {row}")
-        h = mean + std * rng.standard_normal(HIDDEN).astype(np.float32)
+    def initial_hidden(self, rng: np.random.Generator) -> np.ndarray:
+        """h0 ~ N(h0_mean, h0_std^2)."""
+        h = self._h0m + self._h0s * rng.standard_normal(HIDDEN).astype(np.float32)
         return h.astype(np.float32).reshape(1, HIDDEN)
 
     def step(self, image: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 
 import numpy as np
@@ -110,17 +109,6 @@ def test_cal_eval_through_hil_writes_on_the_emulator(tmp_path):
     assert "HIL loop" in (out / "README.md").read_text()
 
 
-def test_write_sim_takes_the_initial_hidden_states_it_is_given(tmp_path):
-    scripted.export_scripted(SEVEN, 7, tmp_path / "digit_7.onnx")
-    pol = load_policy(tmp_path, 7)
-    own = sampling.write_sim(pol, 2, seed=0, hidden=[pol.initial_hidden(np.random.default_rng(1))] * 2)
-    assert own.traj[0] == pytest.approx(SEVEN, abs=1e-3)  # the scripted h0 (std 0) writes the script
-    other = sampling.write_sim(pol, 2, seed=0, hidden=[np.zeros((1, 28), np.float32)] * 2)
-    assert np.abs(other.traj[0] - SEVEN).max() > 1.0  # another h0 does not
-    with pytest.raises(ValueError, match="hidden must hold 2"):
-        sampling.write_sim(pol, 2, seed=0, hidden=[np.zeros((1, 28), np.float32)])
-
-
 def test_recognise_tool_reads_the_shipped_models_and_refuses_a_missing_dir(tmp_path, capsys):
     from tools.recognise import main as recognise
 
@@ -129,9 +117,5 @@ def test_recognise_tool_reads_the_shipped_models_and_refuses_a_missing_dir(tmp_p
     assert recognise([str(SHIPPED), "--digits", "1", "--samples", "6"]) == 0
     line = capsys.readouterr().out.strip()
     assert line.startswith(f"digit 1: k={load_policy(SHIPPED, 1).k} recognisability=") and "strokes={" in line
-    assert recognise([str(SHIPPED), "--digits", "1", "--samples", "20", "--h0"]) == 0
-    h0_line = capsys.readouterr().out.strip().splitlines()[-1]
-    assert re.fullmatch(r"digit 1: corr\(eps_0, slant\)=-?\d\.\d\d corr\(eps_1, log width\)=-?\d\.\d\d "
-                        r"slant std=\d\.\d{3} log width std=\d\.\d{3}", h0_line), h0_line
     assert recognise([str(tmp_path), "--digits", "1"]) == 2
     assert "no model for digit 1" in capsys.readouterr().err

@@ -95,38 +95,10 @@ def test_corrupt_file_is_a_model_error(tmp_path: Path) -> None:
         P.load_policy(tmp_path, 1)
 
 
-def test_h0_bank_draws_h0_from_one_images_posterior(tmp_path: Path) -> None:
-    """With an h0 bank (h0_source="sample"), each h0 is one row's mean when its std is 0, and every row is used."""
-    rows = np.stack([np.full(28, -1.0), np.full(28, 2.0), np.linspace(0, 1, 28)]).round(4)
-    bank = {"mean": rows.tolist(), "std": np.zeros_like(rows).tolist()}
+def test_a_model_with_an_h0_bank_is_refused_not_run_with_the_wrong_h0(tmp_path: Path) -> None:
+    """h0_source=sample (removed) exported per-image h0 posteriors; drawing h0 from h0_mean/h0_std instead
+    would write something the model was not trained for."""
+    bank = {"mean": [[0.0] * 28], "std": [[1.0] * 28]}
     write_step_model(tmp_path / "digit_3.onnx", 3, meta_over={"h0_bank": json.dumps(bank)})
-    pol = P.load_policy(tmp_path, 3)
-    rng = np.random.default_rng(0)
-    seen = set()
-    for _ in range(60):
-        h = pol.initial_hidden(rng)
-        assert h.shape == (1, 28) and h.dtype == np.float32
-        match = [i for i, r in enumerate(rows) if np.allclose(h[0], r)]
-        assert len(match) == 1
-        seen.add(match[0])
-    assert seen == {0, 1, 2}
-    for r in range(3):  # a chosen row, for diagnostics
-        assert np.allclose(pol.initial_hidden(rng, row=r)[0], rows[r])
-
-
-def test_choosing_an_h0_row_without_a_bank_is_refused(tmp_path: Path) -> None:
-    write_step_model(tmp_path / "digit_3.onnx", 3)
-    with pytest.raises(P.ModelError, match="no h0 bank"):
-        P.load_policy(tmp_path, 3).initial_hidden(np.random.default_rng(0), row=0)
-
-
-@pytest.mark.parametrize("bank, msg", [
-    ({"mean": [[0.0] * 27], "std": [[0.0] * 27]}, r"must both be \[n, 28\]"),
-    ({"mean": [[0.0] * 28], "std": [[0.0] * 28, [0.0] * 28]}, "must both be"),
-    ({"mean": [[0.0] * 28]}, "'h0_bank' must be"),
-    ({"mean": [[0.0] * 28], "std": [[-1.0] * 28]}, "std >= 0"),
-])
-def test_bad_h0_bank_is_refused(tmp_path: Path, bank, msg) -> None:
-    write_step_model(tmp_path / "digit_3.onnx", 3, meta_over={"h0_bank": json.dumps(bank)})
-    with pytest.raises(P.ModelError, match=msg):
+    with pytest.raises(P.ModelError, match="h0 bank .* ablations-2026-12"):
         P.load_policy(tmp_path, 3)

@@ -141,9 +141,8 @@ def test_export_parity_and_metadata(quick_run, tmp_path):
     (["fit", "--digit", "3", "--recipe", "nosuch"], "recipe 'nosuch' not found"),
     (["fit", "--digit", "3", "--quick", "--data-dir", "/nonexistent/data"], "does not exist"),
     (["fit", "--digit", "3", "--resume", "--out", "/nonexistent/runs"], "no checkpoint"),
-    (["fit", "--digit", "3", "--set", "fitness.diversity=-1"], "diversity must be >= 0"),
-    (["fit", "--digit", "3", "--set", "init_affine=1"], "needs init='labels'"),
-    (["fit", "--digit", "3", "--set", "init_closed_loop=5"], "needs init='labels'"),
+    (["fit", "--digit", "3", "--set", "h0_source=sample"], "unknown key 'h0_source'"),
+    (["fit", "--digit", "3", "--set", "init=styles"], "init must be one of uniform, labels"),
     (["export", "--digit", "3"], "--onnx"),
     (["export", "--onnx", "--digit", "3", "--runs", "/nonexistent/runs"], "no finished run for digit 3"),
 ])

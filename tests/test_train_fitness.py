@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.fitness import FitnessConfig, combine_draws, draw_spread, fitness, similarities
+from trainer.fitness import FitnessConfig, fitness, similarities
 from trainer.writer import render_trajectory
 
 LABEL = np.array([[8, 5, 4.5], [8, 12, 1.0], [14, 12, 1.0], [19, 16, 1.0], [14, 23, 1.0]], np.float32)
@@ -81,32 +81,7 @@ def test_nearest_shape_target_rewards_resembling_any_training_image():
     assert float(direct[0]) < 0.9  # the shifted copy really is a worse match
 
 
-def test_worst_half_draw_combination_scores_the_unlucky_draws():
-    f = torch.tensor([[1.0, 4.0, 2.0, 3.0], [2.5, 2.5, 2.5, 2.5]])
-    assert combine_draws(f, FitnessConfig()).tolist() == [2.5, 2.5]
-    assert combine_draws(f, FitnessConfig(draw_combine="worst_half")).tolist() == [3.5, 2.5]
-    assert combine_draws(f[:, :1], FitnessConfig(draw_combine="worst_half")).tolist() == [1.0, 2.5]
-
-
-@pytest.mark.parametrize("kw, msg", [({"shape_target": "nope"}, "shape_target"), ({"shape_topk": 0}, "shape_topk"),
-                                     ({"draw_combine": "median"}, "draw_combine"),
-                                     ({"diversity": -0.1}, "diversity"), ({"diversity": float("nan")}, "diversity")])
+@pytest.mark.parametrize("kw, msg", [({"shape_target": "nope"}, "shape_target"), ({"shape_topk": 0}, "shape_topk")])
 def test_new_options_are_validated(kw, msg):
     with pytest.raises(ValueError, match=msg):
         FitnessConfig(**kw)
-
-
-def test_draw_spread_is_zero_for_identical_draws_and_grows_with_their_differences():
-    def ink(pts):  # numpy image -> flat tensor
-        return torch.from_numpy(render_trajectory(np.array(pts))).reshape(-1)
-
-    a = ink([[6.0, 6.0, 4.5], [6.0, 6.0, 1.1], [22.0, 22.0, 1.1]])
-    b = ink([[22.0, 6.0, 4.5], [22.0, 6.0, 1.1], [6.0, 22.0, 1.1]])
-    near = ink([[7.0, 6.0, 4.5], [7.0, 6.0, 1.1], [23.0, 22.0, 1.1]])
-    same = torch.stack([a, a, a, a])[None]
-    assert float(draw_spread(same)[0]) == pytest.approx(0.0, abs=1e-6)
-    close = torch.stack([a, near, a, near])[None]
-    apart = torch.stack([a, b, a, b])[None]
-    s_close, s_apart = float(draw_spread(close)[0]), float(draw_spread(apart)[0])
-    assert 0 < s_close < s_apart < 1
-    assert draw_spread(torch.cat([same, apart])).shape == (2,)

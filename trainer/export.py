@@ -74,13 +74,7 @@ def metadata(res: dict) -> dict[str, str]:
         "versions": json.dumps({"cal-robot": _version("cal-robot"), "torch": torch.__version__,
                                 "onnx": _version("onnx"), "trainer": TRAINER_VERSION}),
     }
-    if cfg.get("h0_source", "digit") == "sample":  # the runtime draws h0 from one image's posterior
-        meta["h0_bank"] = json.dumps({"mean": _rounded(st["h0_bank_mean"]), "std": _rounded(st["h0_bank_std"])})
     return meta
-
-
-def _rounded(rows: list[list[float]]) -> list[list[float]]:
-    return [[float(f"{v:.5g}") for v in row] for row in rows]
 
 
 def to_onnx_bytes(particle: torch.Tensor, meta: dict[str, str]) -> bytes:

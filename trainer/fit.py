@@ -5,7 +5,7 @@ generations and at the end), ``result.pt`` (the chosen particle + everything exp
 ``history.json``, ``fitness_curve.png`` (Fig. 11), ``writing_process.png`` (Fig. 9/10).
 
 Fair comparison under the stochastic fitness: every evaluation in generation t uses the same noise
-round (h0 draws, point draws, shape-target images; ``draws`` of each), drawn from (seed, t), and a
+round (h0 draws, point draws, shape-target images, randomisation; ``draws`` of each), drawn from (seed, t), and a
 particle's fitness is its mean over the draws. Pairs are compared on the stored fitness of each
 particle (winners are not re-evaluated unless ``reevaluate="all"``). At the end the best-ever particle
 and the 8 best of the final swarm are scored on ``validation_draws`` fresh draws; the lowest wins.
@@ -29,7 +29,7 @@ from runtime.digits import K_PER_DIGIT, K_RANGE, T_SCALE
 from . import checkpoint as ckpt
 from . import native
 from .cso import CSO, SwarmState, stream_generator
-from .fitness import FitnessConfig, combine_draws, draw_spread, fitness
+from .fitness import FitnessConfig, fitness
 from .gru import LAYOUT, PARAM_COUNT
 from .rollout import Noise, make_noise, rollout
 from .vae import VAEConfig, train_vae
@@ -39,7 +39,7 @@ TRAINER_VERSION = "1"
 VALIDATION_STREAM = 1_000_003
 
 
-INITS = ("uniform", "labels", "styles")
+INITS = ("uniform", "labels")
 
 
 class FitError(Exception):
@@ -48,42 +48,37 @@ class FitError(Exception):
 
 @dataclass(frozen=True)
 class TrainConfig:
-    digit: int
-    particles: int = 300
-    generations: int = 2400
-    phi: float = 0.25
-    seed: int = 0
+    """One training run of one digit. A recipe (trainer/recipe.py, trainer/recipes/*.toml) sets these
+    by name; the defaults are the paper's setting. docs/training.md explains the choices."""
+
+    digit: int  # 0..9; chosen by the caller, never by a recipe
+    particles: int = 300  # CSO swarm size N (paper: 300)
+    generations: int = 2400  # CSO generations g (paper: 2400)
+    phi: float = 0.25  # CSO attraction to the swarm mean (paper: 0.25)
+    seed: int = 0  # seeds the VAE, the swarm and every noise round
     draws: int = 8  # noise draws per evaluation (common to all particles of a generation)
     bound: float = 0.5  # positions of the GRU weights in [-bound, bound]
     bound_fc: float = 0.5  # ... and of the output layer
-    reevaluate: str = "losers"
-    n_train: int = 200
-    data_seed: int = 0
-    label_seed: int = 0
-    validation_draws: int = 64
-    checkpoint_every: int = 200
-    threads: int = 1
-    progress: bool = True
-    preset: str = "paper"
-    fitness: FitnessConfig = field(default_factory=FitnessConfig)
-    vae: VAEConfig = field(default_factory=VAEConfig)
-    randomisation: Randomisation = field(default_factory=Randomisation)
-    supersample: int = 2
-    # Beyond the paper (issue 7): "uniform" = the paper's start; "labels" / "styles" = trainer/seed_labels.py
+    reevaluate: str = "losers"  # who is evaluated each generation: "losers" (the CSO's rule) or "all"
+    n_train: int = 200  # training images of the digit (shape targets and VAE data; paper: 200)
+    data_seed: int = 0  # which n_train images (trainer.data.mnist.training_split)
+    label_seed: int = 0  # seed of the five label sequences (trainer.data.labels.load_labels)
+    validation_draws: int = 64  # fresh noise draws that choose the final particle
+    checkpoint_every: int = 200  # generations between checkpoints; does not change the result
+    threads: int = 1  # CPU threads of the kernels and the update pipeline; does not change the result
+    progress: bool = True  # a progress bar; does not change the result
+    preset: str = "paper"  # the scale's name, recorded: "paper", or "quick" (quick() sets it)
+    fitness: FitnessConfig = field(default_factory=FitnessConfig)  # trainer/fitness.py
+    vae: VAEConfig = field(default_factory=VAEConfig)  # trainer/vae.py
+    randomisation: Randomisation = field(default_factory=Randomisation)  # trainer/writer.py
+    supersample: int = 2  # simulated-writer sub-pixels per pixel side
+    # Where the swarm starts: "uniform" in the bounds (the paper), or "labels": seed particle = the GRU
+    # behaviour-cloned to the five labels (trainer/seed_labels.py), init_fraction of the swarm within
+    # +-init_spread of it, the rest uniform
     init: str = "uniform"
     init_spread: float = 0.05
     init_fraction: float = 1.0
-    # init=labels: > 0 clones the seed to slant and widen the labels by h0, this times the spread the
-    # training images have beyond the labels' (trainer/seed_labels.affine_spread); 0 = off
-    init_affine: float = 0.0
-    init_closed_loop: int = 0  # init=labels: extra seed-fitting steps on the GRU's own canvases (0 = off)
-    # Trajectory points; 0 = the paper's k for the digit (runtime.digits.K_PER_DIGIT)
-    points: int = 0
-    # Where h0's statistics come from (PAPER-NOTES item 3): "digit" = one Gaussian per digit (the
-    # aggregate posterior); "sample" = the VAE posterior of one training image, the one that is the
-    # draw's shape target P, so a generator can learn to write the sample its h0 encodes (pair it with
-    # fitness.shape_target="sample"; "nearest" ignores which image the draw's target is).
-    h0_source: str = "digit"
+    points: int = 0  # trajectory points k; 0 = the paper's k for the digit (runtime.digits.K_PER_DIGIT)
 
     def __post_init__(self) -> None:
         if self.digit not in range(10):
@@ -108,14 +103,6 @@ class TrainConfig:
             raise FitError(f"n_train must be >= 2, got {self.n_train}")
         if self.init not in INITS or not 0 < self.init_fraction <= 1 or self.init_spread < 0:
             raise FitError(f"init must be one of {', '.join(INITS)}, init_fraction in (0, 1], init_spread >= 0")
-        if not self.init_affine >= 0 or (self.init_affine > 0 and self.init != "labels"):
-            raise FitError(f"init_affine must be >= 0 and needs init='labels' (--init labels), "
-                           f"got {self.init_affine} with init={self.init!r}")
-        if self.init_closed_loop < 0 or (self.init_closed_loop > 0 and self.init != "labels"):
-            raise FitError(f"init_closed_loop must be >= 0 and needs init='labels' (--init labels), "
-                           f"got {self.init_closed_loop} with init={self.init!r}")
-        if self.h0_source not in ("digit", "sample"):
-            raise FitError(f"h0_source must be 'digit' or 'sample', got {self.h0_source!r}")
         if self.points and self.points not in K_RANGE:
             raise FitError(f"points must be 0 (the paper's k) or {K_RANGE.start}..{K_RANGE.stop - 1}, "
                            f"got {self.points}")
@@ -155,19 +142,6 @@ class Problem:
     h0_std: torch.Tensor
     point_std: torch.Tensor
     T: torch.Tensor
-    h0_bank_mean: torch.Tensor | None = None  # [n_train, 28] per-image posteriors (h0_source="sample")
-    h0_bank_std: torch.Tensor | None = None
-
-    def h0_params(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(mean, std) h0 is drawn from: [28] per digit, or [n_train, 28] per training image (h0_source)."""
-        if self.cfg.h0_source == "sample":
-            return self.h0_bank_mean, self.h0_bank_std
-        return self.h0_mean, self.h0_std
-
-    def h0_stats(self, noise: Noise) -> tuple[torch.Tensor, torch.Tensor]:
-        """(mean, std) of h0 for one noise round: [28], or [R, 28] from each draw's shape-target image."""
-        mean, std = self.h0_params()
-        return (mean[noise.target_idx], std[noise.target_idx]) if mean.dim() == 2 else (mean, std)
 
     def noise(self, generation: int, stream: int = 2, draws: int | None = None) -> Noise:
         g = stream_generator(self.cfg.seed, generation, stream)
@@ -175,7 +149,7 @@ class Problem:
 
     def evaluate(self, X: torch.Tensor, idx: torch.Tensor, noise: Noise) -> torch.Tensor:
         """Mean fitness over the noise draws of particles X[idx]: [len(idx)]."""
-        ro = rollout(X, idx, noise, *self.h0_stats(noise), self.point_std, self.T, self.cfg.k, self.writer,
+        ro = rollout(X, idx, noise, self.h0_mean, self.h0_std, self.point_std, self.T, self.cfg.k, self.writer,
                      threads=self.cfg.threads)
         if self.cfg.fitness.shape_target == "sample":
             target = self.targets[noise.target_idx][None]  # [1, R, 784]: draw r's target, shared by all particles
@@ -183,9 +157,7 @@ class Problem:
             target = self.targets  # [T, 784]: the best matches among all training images
         else:
             target = self.mean_target[None, None]
-        fc = self.cfg.fitness
-        f = combine_draws(fitness(ro.image, target, ro.traj, self.labels, fc), fc)
-        return f - fc.diversity * draw_spread(ro.image, fc.eta) if fc.diversity > 0 else f
+        return fitness(ro.image, target, ro.traj, self.labels, self.cfg.fitness).mean(-1)
 
 
 def load_inputs(cfg: TrainConfig, data_dir: str | None) -> tuple[np.ndarray, np.ndarray]:
@@ -203,17 +175,10 @@ def make_problem(cfg: TrainConfig, train: np.ndarray, labels: np.ndarray, stats:
     if tuple(lab.shape[1:]) != (cfg.k, 3):
         raise FitError(f"labels of digit {cfg.digit} have shape {tuple(lab.shape)}, expected [5, {cfg.k}, 3]")
     tr = torch.as_tensor(np.asarray(train, np.float32)).reshape(len(train), -1)
-    bank = None, None
-    if cfg.h0_source == "sample":
-        if len(stats.get("h0_bank_mean", [])) != len(train):
-            raise FitError("h0_source='sample' needs the per-image VAE posteriors, which this run's statistics "
-                           "lack (a checkpoint from before the option): start a new run with another --out")
-        bank = torch.tensor(stats["h0_bank_mean"]), torch.tensor(stats["h0_bank_std"])
     return Problem(cfg=cfg, writer=WriterConfig(supersample=cfg.supersample, randomisation=cfg.randomisation),
                    targets=tr, mean_target=tr.mean(0), labels=lab,
                    h0_mean=torch.tensor(stats["h0_mean"]), h0_std=torch.tensor(stats["h0_std"]),
-                   point_std=torch.tensor(stats["point_std"]), T=torch.tensor(T_SCALE),
-                   h0_bank_mean=bank[0], h0_bank_std=bank[1])
+                   point_std=torch.tensor(stats["point_std"]), T=torch.tensor(T_SCALE))
 
 
 def run_dir(out: Path, digit: int) -> Path:
@@ -254,19 +219,10 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
     cso = CSO(*bounds(cfg), particles=cfg.particles, phi=cfg.phi, seed=cfg.seed,
               evaluate=lambda X, idx, t: prob.evaluate(X, idx, prob.noise(t)), reevaluate=cfg.reevaluate,
               threads=cfg.threads)
-    if swarm is None and cfg.init in ("labels", "styles"):
+    if swarm is None and cfg.init == "labels":
         from .seed_labels import fit_seed, seeded_init
 
-        h0m, h0s = prob.h0_params()
-        affine = None
-        if cfg.init_affine > 0:
-            from .seed_labels import affine_spread
-            from .writer import render_batch
-
-            affine = affine_spread(train, render_batch(prob.labels, prob.writer).numpy(), cfg.init_affine)
-            history["init_affine"] = {"shear_std": affine[0], "log_width_std": affine[1]}
-        seed_x = fit_seed(prob.labels, h0m, h0s, prob.T, prob.writer, cso.lo, cso.hi, cfg.seed,
-                          styles=cfg.init == "styles", affine=affine, closed_loop_steps=cfg.init_closed_loop)
+        seed_x = fit_seed(prob.labels, prob.h0_mean, prob.h0_std, prob.T, prob.writer, cso.lo, cso.hi, cfg.seed)
         swarm = seeded_init(cso, seed_x, cfg.init_spread, cfg.init_fraction)
         _record(history, swarm)
     if swarm is None:

@@ -43,7 +43,7 @@ def plot_writing_process(prob: Problem, particle: torch.Tensor, path: Path, rows
     """``rows`` writings of the particle (different noise draws), one column per GRU step."""
     k = prob.cfg.k
     noise = prob.noise(0, stream=7, draws=rows)
-    ro = rollout(particle[None].contiguous(), None, noise, *prob.h0_stats(noise), prob.point_std, prob.T, k,
+    ro = rollout(particle[None].contiguous(), None, noise, prob.h0_mean, prob.h0_std, prob.point_std, prob.T, k,
                  prob.writer, record=True)
     fig, axes = plt.subplots(rows, k, figsize=(1.3 * k, 1.4 * rows), squeeze=False)
     for r in range(rows):

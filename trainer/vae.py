@@ -10,8 +10,6 @@ What the generator takes from it (PAPER-NOTES items 3 and 5; docs/training.md):
 - h0 ~ N(h0_mean, h0_std^2): per digit. ``h0_mode="aggregate"`` (default) uses the moments of the
   aggregate posterior over the digit's training samples (mean of mu; std = sqrt(mean sigma^2 + var mu));
   ``"mean-posterior"`` uses mean of mu and mean of sigma. Scaled by ``h0_std_scale``.
-  Each training image's own posterior (mu_j, sigma_j) is kept too, for the per-sample reading
-  (``TrainConfig.h0_source="sample"``: h0 ~ N(mu_j, sigma_j^2) of the draw's shape target j).
 - point_std (3 numbers, 0..1 units before T): ``point_std_mode="vae-scaled"`` (default) is
   ``point_std_scale`` times the mean encoder sigma (over samples and the 28 dims), the same for x, y, z;
   ``"fixed"`` is ``point_std_scale`` itself.
@@ -19,7 +17,7 @@ What the generator takes from it (PAPER-NOTES items 3 and 5; docs/training.md):
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -98,9 +96,6 @@ class NoiseStats:
     point_std: list[float]
     mean_sigma: float
     loss_curve: list[float]
-    # Each training image's own posterior (for TrainConfig.h0_source="sample"): [n][28] each
-    h0_bank_mean: list[list[float]] = field(default_factory=list)
-    h0_bank_std: list[list[float]] = field(default_factory=list)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -173,5 +168,4 @@ def noise_stats(model: VAE, x: torch.Tensor, cfg: VAEConfig, curve: list[float])
     mean_sigma = float(sigma.mean())
     ps = cfg.point_std_scale * (mean_sigma if cfg.point_std_mode == "vae-scaled" else 1.0)
     return NoiseStats(h0_mean=[float(v) for v in h0_mean], h0_std=[float(v) for v in h0_std],
-                      point_std=[ps, ps, ps], mean_sigma=mean_sigma, loss_curve=curve,
-                      h0_bank_mean=mu.tolist(), h0_bank_std=(sigma * cfg.h0_std_scale).tolist())
+                      point_std=[ps, ps, ps], mean_sigma=mean_sigma, loss_curve=curve)

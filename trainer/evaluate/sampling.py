@@ -39,16 +39,13 @@ def pen_of(policy: Policy) -> Pen:
     return pen
 
 
-def write_sim(policy: Policy, n: int, seed: int, hidden: list[np.ndarray] | None = None) -> Written:
-    """``n`` samples of ``policy`` written by the simulated writer, seeded by (seed, digit).
-    ``hidden`` gives the n initial hidden states instead of drawing them (diagnostics of h0's effect)."""
+def write_sim(policy: Policy, n: int, seed: int) -> Written:
+    """``n`` samples of ``policy`` written by the simulated writer, seeded by (seed, digit)."""
     rng = np.random.default_rng([int(seed), policy.digit, 1])
     k = policy.k
     pen = pen_of(policy)
     canvas = BatchCanvas(n, WriterConfig(pen=pen))
-    if hidden is not None and len(hidden) != n:
-        raise ValueError(f"hidden must hold {n} initial states, got {len(hidden)}")
-    h = list(hidden) if hidden is not None else [policy.initial_hidden(rng) for _ in range(n)]
+    h = [policy.initial_hidden(rng) for _ in range(n)]
     traj = np.zeros((n, k, 3))
     frames = np.zeros((n, k, 28, 28), np.float32)
     img = np.zeros((n, 28, 28), np.float32)
