@@ -9,6 +9,7 @@ says what to do. SerialLink speaks DYNAMIXEL Protocol 2.0 over any pyserial URL
 from __future__ import annotations
 
 import importlib
+import termios
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Iterable
@@ -86,6 +87,15 @@ class Link(ABC):
         self.bridge_id = bridge_id
         self.servo_ids = tuple(servo_ids)
         self.alerts: dict[int, bool] = {}  # id -> hardware alert bit of its latest status
+
+    def attempt_timeout(self, attempt: int) -> float:
+        """How long attempt `attempt` (0 = the first send) waits: the timeout, doubling per retry up to 8x.
+        A device slower than the timeout is then answered by a retry instead of being sent ever more copies
+        it must answer in turn (each late answer is waited out before the next request of its shape)."""
+        return self.timeout_s * (1 << min(attempt, 3))
+
+    def timeout_text(self) -> str:
+        return f"{self.retries + 1} attempts (waiting {self.timeout_s:g} s, doubling per retry)"
 
     # transport ---------------------------------------------------------------------------
     @abstractmethod
@@ -185,7 +195,10 @@ class SerialLink(Link):
         self.baudrate = baudrate
         self._ser = None
         self._dec = StreamDecoder()
+        self._pending: set[tuple[int, int]] = set()  # (id, parameter count) of replies that may still arrive
         self.retries_used = 0  # total extra attempts over the link's life (diagnostics)
+        self.stale_replies = 0  # replies dropped because they answered no request being waited for
+        self.fences = 0
 
     @property
     def is_open(self) -> bool:
@@ -223,78 +236,111 @@ class SerialLink(Link):
 
         try:
             self._port().write(encode(pkt))
-        except (serial.SerialException, OSError) as e:
+        except (serial.SerialException, OSError, termios.error) as e:
             raise PortError(f"write to '{self.channel}' failed: {e}; is the device still connected?") from None
 
-    def _collect(self, want: list[int], deadline: float) -> dict[int, Status]:
-        """Read status packets until one from each id in `want` arrived or the deadline passed."""
+    def _collect(self, shapes: dict[int, frozenset[int]], deadline: float,
+                 fences: dict[int, int] | None = None) -> dict[int, Status]:
+        """Read status packets until one of the expected shape came from each id in `shapes` (id -> the
+        parameter counts its answer may have), or the deadline passed. A status of another shape is not
+        an answer to this request: it is dropped. With `fences` (parameter count -> attempt) the first
+        fence reply from the bridge ends the wait and is returned under key -1."""
         import serial
 
         ser = self._port()
         got: dict[int, Status] = {}
         # Every status is >= 11 bytes, so asking for 11 per id first never waits past a short (error)
         # reply; the port timeout is fixed at open (pyserial reconfigures the tty on every timeout change).
-        n = 11 * len(want)
-        while len(got) < len(want) and time.perf_counter() < deadline:
+        n = 11 * max(1, len(shapes))
+        while (fences or len(got) < len(shapes)) and time.perf_counter() < deadline:
             try:
                 chunk = ser.read(max(n, ser.in_waiting))
-            except (serial.SerialException, OSError) as e:
+            except (serial.SerialException, OSError, termios.error) as e:
                 raise PortError(f"read from '{self.channel}' failed: {e}; is the device still connected?") from None
             n = 1
             for p in self._dec.feed(chunk):
-                if isinstance(p, Status) and p.id in want and p.id not in got:
+                if not isinstance(p, Status):
+                    continue
+                if fences and p.id == self.bridge_id and len(p.data) in fences:
+                    return {-1: p}
+                if p.id in shapes and p.id not in got and len(p.data) in shapes[p.id]:
                     got[p.id] = p
+                else:
+                    self.stale_replies += 1
         return got
 
-    def _request(self, pkt: Packet, want: list[int], what: str) -> dict[int, Status]:
-        """Send and collect replies from `want`, retrying the missing ones with exponential backoff."""
+    def _fence(self, avoid: set[tuple[int, int]], what: str) -> None:
+        """Make sure no reply to an earlier request is still on its way.
+
+        Protocol 2.0 status packets carry no transaction id, so a late answer (the device is slower than
+        our timeout and answers every copy of a retried request) looks exactly like the answer to the
+        next request of the same shape. A device answers in order, so once the reply to a read of a
+        shape nobody is waiting for has arrived, everything sent before it has arrived or is lost."""
+        sizes: dict[int, int] = {}
+        corrupt_before = self._corrupt_count()
+        for attempt in range(self.retries + 1):
+            size = next(n for n in range(_FENCE_MIN, _FENCE_MAX)
+                        if n not in sizes and (self.bridge_id, n) not in self._pending | avoid)
+            sizes[size] = attempt
+            if attempt:
+                self.retries_used += 1
+                time.sleep(self.backoff_s * (2 ** (attempt - 1)))
+            self._port().reset_input_buffer()
+            self._dec.reset()
+            self._send(Read(self.bridge_id, 0, size))
+            got = self._collect({}, time.perf_counter() + self.attempt_timeout(attempt), sizes)
+            if got:
+                answered = sizes[len(got[-1].data)]
+                # what may still come: the fence copies sent after the one that answered
+                self._pending = {(self.bridge_id, n) for n, a in sizes.items() if a > answered}
+                self.fences += 1
+                return
+        self._pending |= {(self.bridge_id, n) for n in sizes}
+        raise self._silence(f"{what} (waiting out late replies first)", [self.bridge_id], corrupt_before)
+
+    def _silence(self, what: str, missing: list[int], corrupt_before: int) -> LinkError:
+        if self._corrupt_count() > corrupt_before:
+            return CorruptFrame(f"{what}: only corrupt replies from id(s) {missing} on '{self.channel}' after "
+                                f"{self.retries + 1} attempts; check wiring, baud rate and noise")
+        return LinkTimeout(f"{what}: no reply from id(s) {missing} on '{self.channel}' after {self.timeout_text()}; "
+                           "check power, ids and baud rate")
+
+    def _request(self, pkt: Packet, shapes: dict[int, frozenset[int]], what: str) -> dict[int, Status]:
+        """Send and collect one answer from each id in `shapes`, retrying the missing ones with
+        exponential backoff. A reply is taken only if it has the shape this request's answer has and no
+        earlier request's late reply of that shape can still arrive (else the line is fenced first)."""
+        want = list(shapes)
+        mine = {(i, n) for i, ns in shapes.items() for n in ns}
+        if mine & self._pending:
+            self._fence(mine, what)
         got: dict[int, Status] = {}
+        sent = dict.fromkeys(want, 0)
         corrupt_before = self._corrupt_count()
         for attempt in range(self.retries + 1):
             if attempt:
                 self.retries_used += 1
                 time.sleep(self.backoff_s * (2 ** (attempt - 1)))
-            # Drop anything unread before every send, not only on retries: a reply that arrived after its
-            # request timed out (a slow device answers a retried request twice) carries only an id and data,
-            # so left in the buffer it would be taken as the answer to the *next* request to that id.
+            # Unread bytes before a send are never its answer (a late reply to an earlier copy).
             self._port().reset_input_buffer()
             self._dec.reset()
-            self._send(pkt if not got else _narrow(pkt, [i for i in want if i not in got]))
-            got.update(self._collect([i for i in want if i not in got], time.perf_counter() + self.timeout_s))
+            missing = [i for i in want if i not in got]
+            self._send(pkt if not got else _narrow(pkt, missing))
+            for i in missing:
+                sent[i] += 1
+            deadline = time.perf_counter() + self.attempt_timeout(attempt)
+            got.update(self._collect({i: shapes[i] for i in missing}, deadline))
             if len(got) == len(want):
-                if attempt:
-                    self._drain_late_replies()
                 break
+        # every copy beyond the one answered may still be answered later
+        self._pending |= {(i, n) for i in want if sent[i] > (i in got) for n in shapes[i]}
         missing = [i for i in want if i not in got]
         if missing:
-            tries = self.retries + 1
-            if self._corrupt_count() > corrupt_before:
-                raise CorruptFrame(f"{what}: only corrupt replies from id(s) {missing} on '{self.channel}' after "
-                                   f"{tries} attempts; check wiring, baud rate and noise")
-            raise LinkTimeout(f"{what}: no reply from id(s) {missing} on '{self.channel}' after {tries} attempts "
-                              f"of {self.timeout_s:g} s; check power, ids and baud rate")
+            raise self._silence(what, missing, corrupt_before)
         for i, st in got.items():
             self.alerts[i] = st.alert
             if st.code:
                 raise DeviceStatusError(i, st.error, what)
         return got
-
-    def _drain_late_replies(self) -> None:
-        """After a retried exchange the device may still answer the earlier copy of the request. Swallow
-        what arrives until the line has been quiet for one reply timeout (at most three), so that late
-        duplicate cannot be taken as the answer to the next request."""
-        import serial
-
-        ser = self._port()
-        end = time.perf_counter() + 3 * self.timeout_s
-        quiet_until = time.perf_counter() + self.timeout_s
-        while (now := time.perf_counter()) < min(end, quiet_until):
-            try:
-                if ser.read(max(1, ser.in_waiting)):
-                    quiet_until = now + self.timeout_s
-            except (serial.SerialException, OSError) as e:
-                raise PortError(f"read from '{self.channel}' failed: {e}; is the device still connected?") from None
-        self._dec.reset()
 
     def _corrupt_count(self) -> int:
         e = self._dec.errors
@@ -302,7 +348,7 @@ class SerialLink(Link):
 
     # Link API --------------------------------------------------------------------------------
     def ping(self, dev_id: int) -> int:
-        st = self._request(Ping(dev_id), [dev_id], f"ping id {dev_id}")[dev_id]
+        st = self._request(Ping(dev_id), {dev_id: _PING}, f"ping id {dev_id}")[dev_id]
         if len(st.data) != 3:
             raise CorruptFrame(f"ping id {dev_id}: reply carries {len(st.data)} bytes, expected 3")
         return st.data[0] | (st.data[1] << 8)
@@ -310,11 +356,13 @@ class SerialLink(Link):
     def broadcast_ping(self, window_s: float | None = None) -> dict[int, tuple[int, int]]:
         """Every id that answers a broadcast ping within the window: {id: (model_number, firmware)}."""
         self._send(Ping(BROADCAST_ID))
-        got = self._collect(list(range(253)), time.perf_counter() + (window_s or self.timeout_s))
+        got = self._collect(dict.fromkeys(range(253), _PING), time.perf_counter() + (window_s or self.timeout_s))
+        self._pending |= {(i, 3) for i in range(253) if i not in got}
         return {i: (s.data[0] | s.data[1] << 8, s.data[2]) for i, s in sorted(got.items()) if len(s.data) == 3}
 
     def read(self, dev_id: int, addr: int, size: int) -> bytes:
-        st = self._request(Read(dev_id, addr, size), [dev_id], f"read {size} bytes at {addr} from id {dev_id}")
+        st = self._request(Read(dev_id, addr, size), {dev_id: _answer(size)},
+                           f"read {size} bytes at {addr} from id {dev_id}")
         if len(st[dev_id].data) != size:
             raise CorruptFrame(f"read id {dev_id}: got {len(st[dev_id].data)} bytes, asked for {size}")
         return st[dev_id].data
@@ -324,14 +372,15 @@ class SerialLink(Link):
         if dev_id == BROADCAST_ID:
             self._send(pkt)
             return
-        self._request(pkt, [dev_id], f"write {len(data)} bytes at {addr} to id {dev_id}")
+        self._request(pkt, {dev_id: _ACK}, f"write {len(data)} bytes at {addr} to id {dev_id}")
 
     def sync_write(self, addr: int, size: int, data: dict[int, bytes]) -> None:
         self._send(SyncWrite(addr, size, {i: bytes(d) for i, d in data.items()}))
 
     def sync_read(self, addr: int, size: int, ids: Iterable[int]) -> dict[int, bytes]:
         ids = list(ids)
-        got = self._request(SyncRead(addr, size, tuple(ids)), ids, f"sync read {size} bytes at {addr}")
+        got = self._request(SyncRead(addr, size, tuple(ids)), dict.fromkeys(ids, _answer(size)),
+                            f"sync read {size} bytes at {addr}")
         bad = [i for i, s in got.items() if len(s.data) != size]
         if bad:
             raise CorruptFrame(f"sync read: id(s) {bad} returned the wrong number of bytes")
@@ -339,7 +388,7 @@ class SerialLink(Link):
 
     def bulk_read(self, items: Iterable[tuple[int, int, int]]) -> dict[int, bytes]:
         items = list(items)
-        got = self._request(BulkRead(tuple(items)), [i for i, _, _ in items], "bulk read")
+        got = self._request(BulkRead(tuple(items)), {i: _answer(n) for i, _, n in items}, "bulk read")
         return {i: got[i].data for i, _, _ in items}
 
     def send_setpoint(self, shoulder_ticks: int, elbow_ticks: int, pen_ticks: int) -> None:
@@ -354,7 +403,7 @@ class SerialLink(Link):
         self._send(SyncWrite(GOAL_POSITION.address, 4, data))
 
     def reboot(self, dev_id: int) -> None:
-        self._request(Reboot(dev_id), [dev_id], f"reboot id {dev_id}")
+        self._request(Reboot(dev_id), {dev_id: _ACK}, f"reboot id {dev_id}")
 
     def estop(self) -> None:
         """Latch the bridge e-stop (it drops torque on every servo), then broadcast torque off as a backstop."""
@@ -363,6 +412,16 @@ class SerialLink(Link):
             self.write_field(self.bridge_id, "estop", 1)
         finally:
             self._send(SyncWrite(torque.address, 1, {i: b"\x00" for i in self.servo_ids}))
+
+
+# The parameter counts a status may carry: its data (an error reply may carry none), or nothing for a write.
+_ACK = frozenset({0})
+_PING = frozenset({0, 3})
+_FENCE_MIN, _FENCE_MAX = 5, 40  # fence reads of the bridge's first bytes: sizes no other request uses
+
+
+def _answer(size: int) -> frozenset[int]:
+    return frozenset({0, size})
 
 
 def _narrow(pkt: Packet, ids: list[int]) -> Packet:

@@ -42,7 +42,18 @@ from firmware_proto.packet import StatusError
 # At most this many streamed setpoints unanswered: half the 8-bit sequence space, so answers stay unambiguous.
 STREAM_WINDOW = 128
 INTERFACES = ("virtual", "slcan")
-_RESPONSES = frozenset({"REG_READ_RESP", "REG_WRITE_RESP", "REBOOT_RESP"})
+# What names the request a response answers (the rest of the frame is the answer).
+_RESPONSE_KEYS = {"REG_READ_RESP": ("ServoId", "Address", "Size"), "REG_WRITE_RESP": ("ServoId", "Address", "Size"),
+                  "REBOOT_RESP": ("ServoId",)}
+_RESPONSES = frozenset(_RESPONSE_KEYS)
+
+
+def _rkey(resp: str, key: dict[str, int]) -> tuple:
+    return resp, tuple(sorted(key.items()))
+
+
+def _frame_key(f: cc.CanFrame) -> tuple:
+    return _rkey(f.name, {k: f.signals[k] for k in _RESPONSE_KEYS[f.name]})
 
 
 @dataclass(frozen=True)
@@ -132,9 +143,12 @@ class CanLink(Link):
         self._bad_frames = 0
         self._seq = 0
         self._last_sent: tuple[int, float] | None = None  # (seq, monotonic send time) of the latest setpoint
+        self._last_goals: tuple[str, dict[str, int]] | None = None  # its frame name and goals
         self._hb_stop = threading.Event()
         self._hb_thread: threading.Thread | None = None
+        self._pending: set[tuple] = set()  # response keys that an earlier request may still be answered with
         self.retries_used = 0
+        self.fences = 0
         self.frames_sent = 0
         self.frames_received = 0
 
@@ -267,34 +281,40 @@ class CanLink(Link):
 
     # ---- request / response ----------------------------------------------------------------
     def _request(self, name: str, signals: dict[str, int], resp: str, key: dict[str, int], what: str) -> dict[str, int]:
-        """Send, wait for the matching response; retry with exponential backoff; raise typed errors."""
+        """Send, wait for the matching response; retry with exponential backoff; raise typed errors.
+
+        A response names its servo, address and size, so it is the answer to this request unless an
+        earlier request of the same key may still be answered late: then the line is fenced first."""
+        rkey = _rkey(resp, key)
+
         def match() -> cc.CanFrame | None:
             for f in self._responses:
-                if f.name == resp and all(f.signals[k] == v for k, v in key.items()):
+                if _frame_key(f) == rkey:
                     self._responses.remove(f)
                     return f
             return None
 
+        if rkey in self._pending:
+            self._fence(rkey, what)
         with self._cv:
             self._responses.clear()  # late answers to an earlier, timed-out request
             bad_before = self._bad_frames
         frame = None
+        sent = 0
         for attempt in range(self.retries + 1):
             if attempt:
                 self.retries_used += 1
                 time.sleep(self.backoff_s * (2 ** (attempt - 1)))
             self._send(name, signals)
-            got = self._wait_for(match, self.timeout_s)
+            sent += 1
+            got = self._wait_for(match, self.attempt_timeout(attempt))
             if got:
                 frame = got
                 break
+        if sent > (frame is not None):
+            self._pending.add(rkey)  # a copy not answered yet may be answered later
         if frame is None:
-            tries = self.retries + 1
-            if self._bad_frames > bad_before:
-                raise CorruptFrame(f"{what}: only malformed CAN frames from node {self.node} on '{self.channel}' "
-                                   f"after {tries} attempts; check the DBC version on both ends")
-            raise LinkTimeout(f"{what}: no {resp} from node {self.node} on '{self.channel}' after {tries} attempts "
-                              f"of {self.timeout_s:g} s; check power, node id, bitrate and the adapter")
+            raise self._silence(what, resp, bad_before)
         assert isinstance(frame, cc.CanFrame)
         err = frame.signals["Error"]
         dev_id = frame.signals["ServoId"]
@@ -302,6 +322,46 @@ class CanLink(Link):
         if err & 0x7F:
             raise DeviceStatusError(dev_id, err, what)
         return frame.signals
+
+    def _fence(self, avoid: tuple, what: str) -> None:
+        """Wait out late responses: the arm answers in order, so once the response to a read nobody else
+        is waiting for arrived, every response to an earlier request has arrived or is lost."""
+        keys: dict[tuple, int] = {}
+        with self._cv:
+            bad_before = self._bad_frames
+
+        def answered() -> tuple | None:
+            for idx, f in enumerate(self._responses):
+                k = _frame_key(f)
+                if k in keys:
+                    for _ in range(idx + 1):
+                        self._responses.popleft()
+                    return k
+            return None
+
+        for attempt in range(self.retries + 1):
+            key = next(k for a in range(8) for n in range(1, cc.REG_MAX_SIZE + 1)
+                       if (k := _rkey("REG_READ_RESP", {"ServoId": self.bridge_id, "Address": a, "Size": n}))
+                       not in self._pending and k not in keys and k != avoid)
+            keys[key] = attempt
+            if attempt:
+                self.retries_used += 1
+                time.sleep(self.backoff_s * (2 ** (attempt - 1)))
+            self._send("REG_READ_REQ", dict(key[1]))
+            got = self._wait_for(answered, self.attempt_timeout(attempt))
+            if got:
+                self._pending = {k for k, a in keys.items() if a > keys[got]}
+                self.fences += 1
+                return
+        self._pending |= set(keys)
+        raise self._silence(f"{what} (waiting out late responses first)", "REG_READ_RESP", bad_before)
+
+    def _silence(self, what: str, resp: str, bad_before: int) -> LinkError:
+        if self._bad_frames > bad_before:
+            return CorruptFrame(f"{what}: only malformed CAN frames from node {self.node} on '{self.channel}' "
+                                f"after {self.retries + 1} attempts; check the DBC version on both ends")
+        return LinkTimeout(f"{what}: no {resp} from node {self.node} on '{self.channel}' after {self.timeout_text()}; "
+                           "check power, node id, bitrate and the adapter")
 
     def _read_chunk(self, dev_id: int, addr: int, size: int) -> bytes:
         key = {"ServoId": dev_id, "Address": addr, "Size": size}
@@ -363,13 +423,33 @@ class CanLink(Link):
 
     def _setpoint_frame(self, name: str, goals: dict[str, int], confirm: bool) -> int:
         self.raise_refusals()
+        seq, sent = self._send_seq(name, goals)
+        if confirm:
+            seq = self._confirm(name, goals, seq, sent)
+        return seq
+
+    def _send_seq(self, name: str, goals: dict[str, int]) -> tuple[int, float]:
         seq = self._seq
         sent = time.monotonic()
         self._send(name, {**goals, "Seq": seq})
         self._seq = (seq + 1) % cc.SEQ_MODULO
         self._last_sent = (seq, sent)
-        if confirm:
-            self.await_setpoint(seq, since_s=sent)
+        self._last_goals = (name, goals)
+        return seq, sent
+
+    def _confirm(self, name: str, goals: dict[str, int], seq: int, sent: float) -> int:
+        """Wait for setpoint `seq`'s answer; when the frame or its STATUS was lost, send the same goals
+        again under a new sequence number (idempotent) up to `retries` times. Returns the answered seq."""
+        for attempt in range(self.retries + 1):
+            try:
+                self.await_setpoint(seq, since_s=sent, timeout_s=self.attempt_timeout(attempt))
+                return seq
+            except LinkTimeout:
+                if attempt == self.retries:
+                    raise
+            self.retries_used += 1
+            time.sleep(self.backoff_s * (2 ** attempt))
+            seq, sent = self._send_seq(name, goals)
         return seq
 
     def await_setpoint(self, seq: int, since_s: float | None = None, timeout_s: float | None = None) -> ArmStatus:
@@ -414,12 +494,16 @@ class CanLink(Link):
             batch.append(sp)
             if len(batch) == STREAM_WINDOW:
                 n += super().stream_setpoints(batch, period_s)
-                self.await_setpoint((self._seq - 1) % cc.SEQ_MODULO)
+                self._confirm_last()
                 batch = []
         if batch:
             n += super().stream_setpoints(batch, period_s)
-            self.await_setpoint((self._seq - 1) % cc.SEQ_MODULO)
+            self._confirm_last()
         return n
+
+    def _confirm_last(self) -> None:
+        assert self._last_sent is not None and self._last_goals is not None
+        self._confirm(*self._last_goals, *self._last_sent)
 
     def raise_refusals(self) -> None:
         """Raise DeviceStatusError for the oldest setpoint refusal not yet raised (and forget it)."""
@@ -451,7 +535,7 @@ class CanLink(Link):
                 self.retries_used += 1
                 time.sleep(self.backoff_s * (2 ** (attempt - 1)))
             self._send("ESTOP", {"Engage": int(engage)})
-            if self._wait_for(confirmed, self.timeout_s):
+            if self._wait_for(confirmed, self.attempt_timeout(attempt)):
                 return
         raise LinkTimeout(f"e-stop {'engage' if engage else 'release'}: node {self.node} on '{self.channel}' did "
                           f"not confirm after {self.retries + 1} attempts; cut the arm's power")

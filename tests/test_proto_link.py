@@ -148,7 +148,7 @@ def test_retries_then_corrupt_frame() -> None:
     with PtyServer(flaky) as srv, open_link("serial", srv.port, timeout_s=0.1, retries=2, backoff_s=0.001) as link:
         assert link.ping(1) == 1060 and link.retries_used == 1
         state["corrupt"] = True
-        with pytest.raises(CorruptFrame, match="corrupt replies from id.*1"):
+        with pytest.raises(CorruptFrame, match="ping id 1.*corrupt replies"):
             link.ping(1)
 
 
