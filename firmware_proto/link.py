@@ -16,6 +16,7 @@ from collections.abc import Iterable
 from types import TracebackType
 
 from firmware_proto.control_table import DEFAULT_BRIDGE_ID, SERVO_TABLE, Field, table_for
+from firmware_proto.matching import Ledger, padded_read
 from firmware_proto.packet import (
     BROADCAST_ID,
     BulkRead,
@@ -195,7 +196,7 @@ class SerialLink(Link):
         self.baudrate = baudrate
         self._ser = None
         self._dec = StreamDecoder()
-        self._pending: set[tuple[int, int]] = set()  # (id, parameter count) of replies that may still arrive
+        self._owed = Ledger()  # (id, parameter count) of replies that may still arrive
         self.retries_used = 0  # total extra attempts over the link's life (diagnostics)
         self.stale_replies = 0  # replies dropped because they answered no request being waited for
         self.fences = 0
@@ -239,11 +240,12 @@ class SerialLink(Link):
         except (serial.SerialException, OSError, termios.error) as e:
             raise PortError(f"write to '{self.channel}' failed: {e}; is the device still connected?") from None
 
-    def _collect(self, shapes: dict[int, frozenset[int]], deadline: float,
-                 fences: dict[int, int] | None = None) -> dict[int, Status]:
-        """Read status packets until one of the expected shape came from each id in `shapes` (id -> the
-        parameter counts its answer may have), or the deadline passed. A status of another shape is not
-        an answer to this request: it is dropped. With `fences` (parameter count -> attempt) the first
+    def _collect(self, sigs: dict[int, int], deadline: float, fences: dict[int, int] | None = None
+                 ) -> dict[int, Status]:
+        """Read status packets until each id in `sigs` (id -> parameter count of its answer, 0 = an
+        acknowledgement) has answered, or the deadline passed. Any other status answers no request being
+        waited for: it is counted off the ledger and dropped. An error status carries no data, so from an
+        id being waited for it is taken as the answer. With `fences` (parameter count -> attempt) the first
         fence reply from the bridge ends the wait and is returned under key -1."""
         import serial
 
@@ -251,8 +253,8 @@ class SerialLink(Link):
         got: dict[int, Status] = {}
         # Every status is >= 11 bytes, so asking for 11 per id first never waits past a short (error)
         # reply; the port timeout is fixed at open (pyserial reconfigures the tty on every timeout change).
-        n = 11 * max(1, len(shapes))
-        while (fences or len(got) < len(shapes)) and time.perf_counter() < deadline:
+        n = 11 * max(1, len(sigs))
+        while (fences or len(got) < len(sigs)) and time.perf_counter() < deadline:
             try:
                 chunk = ser.read(max(n, ser.in_waiting))
             except (serial.SerialException, OSError, termios.error) as e:
@@ -261,26 +263,23 @@ class SerialLink(Link):
             for p in self._dec.feed(chunk):
                 if not isinstance(p, Status):
                     continue
-                if fences and p.id == self.bridge_id and len(p.data) in fences:
+                size = len(p.data)
+                if fences and p.id == self.bridge_id and size in fences:
                     return {-1: p}
-                if p.id in shapes and p.id not in got and len(p.data) in shapes[p.id]:
+                if p.id in sigs and p.id not in got and (size == sigs[p.id] or (not size and p.code)):
                     got[p.id] = p
                 else:
                     self.stale_replies += 1
+                    self._owed.arrived((p.id, size))
         return got
 
-    def _fence(self, avoid: set[tuple[int, int]], what: str) -> None:
-        """Make sure no reply to an earlier request is still on its way.
-
-        Protocol 2.0 status packets carry no transaction id, so a late answer (the device is slower than
-        our timeout and answers every copy of a retried request) looks exactly like the answer to the
-        next request of the same shape. A device answers in order, so once the reply to a read of a
-        shape nobody is waiting for has arrived, everything sent before it has arrived or is lost."""
-        sizes: dict[int, int] = {}
+    def _fence(self, what: str) -> None:
+        """Wait until no reply to an earlier request can still arrive (see firmware_proto/matching.py)."""
+        sizes: dict[int, int] = {}  # fence read size -> attempt
         corrupt_before = self._corrupt_count()
         for attempt in range(self.retries + 1):
             size = next(n for n in range(_FENCE_MIN, _FENCE_MAX)
-                        if n not in sizes and (self.bridge_id, n) not in self._pending | avoid)
+                        if n not in sizes and not self._owed.owes((self.bridge_id, n)))
             sizes[size] = attempt
             if attempt:
                 self.retries_used += 1
@@ -291,11 +290,11 @@ class SerialLink(Link):
             got = self._collect({}, time.perf_counter() + self.attempt_timeout(attempt), sizes)
             if got:
                 answered = sizes[len(got[-1].data)]
-                # what may still come: the fence copies sent after the one that answered
-                self._pending = {(self.bridge_id, n) for n, a in sizes.items() if a > answered}
+                self._owed.fenced((self.bridge_id, n) for n, a in sizes.items() if a > answered)
                 self.fences += 1
                 return
-        self._pending |= {(self.bridge_id, n) for n in sizes}
+        for n in sizes:
+            self._owed.expect((self.bridge_id, n))
         raise self._silence(f"{what} (waiting out late replies first)", [self.bridge_id], corrupt_before)
 
     def _silence(self, what: str, missing: list[int], corrupt_before: int) -> LinkError:
@@ -305,14 +304,13 @@ class SerialLink(Link):
         return LinkTimeout(f"{what}: no reply from id(s) {missing} on '{self.channel}' after {self.timeout_text()}; "
                            "check power, ids and baud rate")
 
-    def _request(self, pkt: Packet, shapes: dict[int, frozenset[int]], what: str) -> dict[int, Status]:
-        """Send and collect one answer from each id in `shapes`, retrying the missing ones with
-        exponential backoff. A reply is taken only if it has the shape this request's answer has and no
-        earlier request's late reply of that shape can still arrive (else the line is fenced first)."""
-        want = list(shapes)
-        mine = {(i, n) for i, ns in shapes.items() for n in ns}
-        if mine & self._pending:
-            self._fence(mine, what)
+    def _request(self, make, sigs: dict[int, int], what: str) -> dict[int, Status]:
+        """Send `make(ids)` (the request, narrowed on retries to the ids still missing) and collect one
+        answer per id in `sigs`, retrying with exponential backoff. The caller chose signatures nobody
+        owes where it could; otherwise the line is fenced here first."""
+        want = list(sigs)
+        if any(self._owed.owes(s) for s in sigs.items()):
+            self._fence(what)
         got: dict[int, Status] = {}
         sent = dict.fromkeys(want, 0)
         corrupt_before = self._corrupt_count()
@@ -324,15 +322,15 @@ class SerialLink(Link):
             self._port().reset_input_buffer()
             self._dec.reset()
             missing = [i for i in want if i not in got]
-            self._send(pkt if not got else _narrow(pkt, missing))
+            self._send(make(missing))
             for i in missing:
                 sent[i] += 1
             deadline = time.perf_counter() + self.attempt_timeout(attempt)
-            got.update(self._collect({i: shapes[i] for i in missing}, deadline))
+            got.update(self._collect({i: sigs[i] for i in missing}, deadline))
             if len(got) == len(want):
                 break
-        # every copy beyond the one answered may still be answered later
-        self._pending |= {(i, n) for i in want if sent[i] > (i in got) for n in shapes[i]}
+        for i in want:  # every copy beyond the one answered may still be answered later
+            self._owed.expect((i, sigs[i]), sent[i] - (i in got))
         missing = [i for i in want if i not in got]
         if missing:
             raise self._silence(what, missing, corrupt_before)
@@ -342,54 +340,61 @@ class SerialLink(Link):
                 raise DeviceStatusError(i, st.error, what)
         return got
 
+    def _padded(self, ids: list[int], addr: int, size: int) -> tuple[int, int, int]:
+        """(address, size, skip) of a read of `size` bytes at `addr` from `ids` whose answers no earlier
+        request still owes; the unpadded read (fenced before it goes) when no pad is free."""
+        def free(n: int) -> bool:
+            return not any(self._owed.owes((i, n)) for i in ids)
+
+        table = min(table_for(i, self.bridge_id).size for i in ids)
+        return padded_read(free, addr, size, table) or (addr, size, 0)
+
     def _corrupt_count(self) -> int:
         e = self._dec.errors
         return e[DecodeError.CRC] + e[DecodeError.INTERRUPTED] + e[DecodeError.BAD_STUFFING] + e[DecodeError.MALFORMED]
 
     # Link API --------------------------------------------------------------------------------
     def ping(self, dev_id: int) -> int:
-        st = self._request(Ping(dev_id), {dev_id: _PING}, f"ping id {dev_id}")[dev_id]
+        st = self._request(lambda _: Ping(dev_id), {dev_id: 3}, f"ping id {dev_id}")[dev_id]
         if len(st.data) != 3:
             raise CorruptFrame(f"ping id {dev_id}: reply carries {len(st.data)} bytes, expected 3")
         return st.data[0] | (st.data[1] << 8)
 
     def broadcast_ping(self, window_s: float | None = None) -> dict[int, tuple[int, int]]:
         """Every id that answers a broadcast ping within the window: {id: (model_number, firmware)}."""
+        if len(self._owed):
+            self._fence("broadcast ping")
         self._send(Ping(BROADCAST_ID))
-        got = self._collect(dict.fromkeys(range(253), _PING), time.perf_counter() + (window_s or self.timeout_s))
-        self._pending |= {(i, 3) for i in range(253) if i not in got}
+        got = self._collect(dict.fromkeys(range(253), 3), time.perf_counter() + (window_s or self.timeout_s))
         return {i: (s.data[0] | s.data[1] << 8, s.data[2]) for i, s in sorted(got.items()) if len(s.data) == 3}
 
     def read(self, dev_id: int, addr: int, size: int) -> bytes:
-        st = self._request(Read(dev_id, addr, size), {dev_id: _answer(size)},
-                           f"read {size} bytes at {addr} from id {dev_id}")
-        if len(st[dev_id].data) != size:
-            raise CorruptFrame(f"read id {dev_id}: got {len(st[dev_id].data)} bytes, asked for {size}")
-        return st[dev_id].data
+        a, n, skip = self._padded([dev_id], addr, size)
+        st = self._request(lambda _: Read(dev_id, a, n), {dev_id: n}, f"read {size} bytes at {addr} from id {dev_id}")
+        return st[dev_id].data[skip:skip + size]
 
     def write(self, dev_id: int, addr: int, data: bytes) -> None:
         pkt = Write(dev_id, addr, bytes(data))
         if dev_id == BROADCAST_ID:
             self._send(pkt)
             return
-        self._request(pkt, {dev_id: _ACK}, f"write {len(data)} bytes at {addr} to id {dev_id}")
+        self._request(lambda _: pkt, {dev_id: 0}, f"write {len(data)} bytes at {addr} to id {dev_id}")
 
     def sync_write(self, addr: int, size: int, data: dict[int, bytes]) -> None:
         self._send(SyncWrite(addr, size, {i: bytes(d) for i, d in data.items()}))
 
     def sync_read(self, addr: int, size: int, ids: Iterable[int]) -> dict[int, bytes]:
         ids = list(ids)
-        got = self._request(SyncRead(addr, size, tuple(ids)), dict.fromkeys(ids, _answer(size)),
+        a, n, skip = self._padded(ids, addr, size)
+        got = self._request(lambda m: SyncRead(a, n, tuple(m)), dict.fromkeys(ids, n),
                             f"sync read {size} bytes at {addr}")
-        bad = [i for i, s in got.items() if len(s.data) != size]
-        if bad:
-            raise CorruptFrame(f"sync read: id(s) {bad} returned the wrong number of bytes")
-        return {i: got[i].data for i in ids}
+        return {i: got[i].data[skip:skip + size] for i in ids}
 
     def bulk_read(self, items: Iterable[tuple[int, int, int]]) -> dict[int, bytes]:
-        items = list(items)
-        got = self._request(BulkRead(tuple(items)), {i: _answer(n) for i, _, n in items}, "bulk read")
-        return {i: got[i].data for i, _, _ in items}
+        plan = {i: (n, *self._padded([i], a, n)) for i, a, n in items}  # id -> (size, addr', size', skip)
+        got = self._request(lambda m: BulkRead(tuple((i, plan[i][1], plan[i][2]) for i in m)),
+                            {i: p[2] for i, p in plan.items()}, "bulk read")
+        return {i: got[i].data[p[3]:p[3] + p[0]] for i, p in plan.items()}
 
     def send_setpoint(self, shoulder_ticks: int, elbow_ticks: int, pen_ticks: int) -> None:
         """One SYNC WRITE of goal_position (4 bytes) to the three servo ids; no reply on the bus."""
@@ -403,7 +408,7 @@ class SerialLink(Link):
         self._send(SyncWrite(GOAL_POSITION.address, 4, data))
 
     def reboot(self, dev_id: int) -> None:
-        self._request(Reboot(dev_id), {dev_id: _ACK}, f"reboot id {dev_id}")
+        self._request(lambda _: Reboot(dev_id), {dev_id: 0}, f"reboot id {dev_id}")
 
     def estop(self) -> None:
         """Latch the bridge e-stop (it drops torque on every servo), then broadcast torque off as a backstop."""
@@ -414,23 +419,7 @@ class SerialLink(Link):
             self._send(SyncWrite(torque.address, 1, {i: b"\x00" for i in self.servo_ids}))
 
 
-# The parameter counts a status may carry: its data (an error reply may carry none), or nothing for a write.
-_ACK = frozenset({0})
-_PING = frozenset({0, 3})
-_FENCE_MIN, _FENCE_MAX = 5, 40  # fence reads of the bridge's first bytes: sizes no other request uses
-
-
-def _answer(size: int) -> frozenset[int]:
-    return frozenset({0, size})
-
-
-def _narrow(pkt: Packet, ids: list[int]) -> Packet:
-    """The retry of a multi-reply request asks only the ids still missing."""
-    if isinstance(pkt, SyncRead):
-        return SyncRead(pkt.address, pkt.length, tuple(ids))
-    if isinstance(pkt, BulkRead):
-        return BulkRead(tuple(it for it in pkt.items if it[0] in ids))
-    return pkt
+_FENCE_MIN, _FENCE_MAX = 1, 64  # fence: a short read of the bridge's first bytes, of a size nobody owes
 
 
 # ------------------------------------------------------------------------------------------ backends

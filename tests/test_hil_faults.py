@@ -76,12 +76,15 @@ def test_corrupt_bytes_host_sees_corrupt_frames_and_timeouts_that_retries_absorb
     h = hil_factory("--faults", "corrupt=0.03", "--seed", "3")
     with open_link("serial", h.serial, timeout_s=0.02, retries=0) as bare:
         ok, errors = _ok_reads(bare, 80)
-    assert errors and ok > 25  # ~15-byte request + reply: about a third of the exchanges break
+    # ~15-byte request + reply: about a third of the exchanges break, and with no retries the read after a
+    # broken one must first wait out its possible late reply (a fence, which may break too)
+    assert errors and ok > 10
     assert CorruptFrame in errors or LinkTimeout in errors
     # a patient host also waits longer: on a loaded machine a 20 ms wait times out on a healthy exchange
     with open_link("serial", h.serial, timeout_s=0.1, retries=4) as patient:
         ok, errors = _ok_reads(patient, 40)
-    assert ok >= 37
+    # ~27 bytes an exchange at 3%: 56% of attempts break, 0.56^5 = 5.5% of reads fail all five (expect 37.8 +- 1.4)
+    assert ok >= 35
 
 
 def test_dropped_bytes_host_sees_timeouts(hil_factory) -> None:

@@ -66,7 +66,7 @@ def test_serial_late_copy_of_the_same_read_is_not_the_new_value() -> None:
         assert link.read_field(1, "present_position") == 3072  # answered late, and its retry later still
         dev.set_internal(1, "present_position", 1000)
         assert link.read_field(1, "present_position") == 1000
-        assert link.fences >= 1
+        assert link.stale_replies + link.fences >= 1  # the late copy came and was not taken
 
 
 # ---- CAN ---------------------------------------------------------------------------------------------------
