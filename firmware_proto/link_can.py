@@ -37,6 +37,7 @@ from firmware_proto.link import (
     LinkTimeout,
     PortError,
 )
+from firmware_proto.matching import Ledger, padded_read
 from firmware_proto.packet import StatusError
 
 # At most this many streamed setpoints unanswered: half the 8-bit sequence space, so answers stay unambiguous.
@@ -146,7 +147,7 @@ class CanLink(Link):
         self._last_goals: tuple[str, dict[str, int]] | None = None  # its frame name and goals
         self._hb_stop = threading.Event()
         self._hb_thread: threading.Thread | None = None
-        self._pending: set[tuple] = set()  # response keys that an earlier request may still be answered with
+        self._owed = Ledger()  # response keys that an earlier request may still be answered with
         self.retries_used = 0
         self.fences = 0
         self.frames_sent = 0
@@ -294,10 +295,10 @@ class CanLink(Link):
                     return f
             return None
 
-        if rkey in self._pending:
+        if self._owed.owes(rkey):
             self._fence(rkey, what)
         with self._cv:
-            self._responses.clear()  # late answers to an earlier, timed-out request
+            self._drop_stale()
             bad_before = self._bad_frames
         frame = None
         sent = 0
@@ -311,8 +312,7 @@ class CanLink(Link):
             if got:
                 frame = got
                 break
-        if sent > (frame is not None):
-            self._pending.add(rkey)  # a copy not answered yet may be answered later
+        self._owed.expect(rkey, sent - (frame is not None))  # a copy not answered yet may be answered later
         if frame is None:
             raise self._silence(what, resp, bad_before)
         assert isinstance(frame, cc.CanFrame)
@@ -322,6 +322,12 @@ class CanLink(Link):
         if err & 0x7F:
             raise DeviceStatusError(dev_id, err, what)
         return frame.signals
+
+    def _drop_stale(self) -> None:
+        """Forget responses nobody waits for (under the lock), counting them off the ledger."""
+        for f in self._responses:
+            self._owed.arrived(_frame_key(f))
+        self._responses.clear()
 
     def _fence(self, avoid: tuple, what: str) -> None:
         """Wait out late responses: the arm answers in order, so once the response to a read nobody else
@@ -341,8 +347,8 @@ class CanLink(Link):
 
         for attempt in range(self.retries + 1):
             key = next(k for a in range(8) for n in range(1, cc.REG_MAX_SIZE + 1)
-                       if (k := _rkey("REG_READ_RESP", {"ServoId": self.bridge_id, "Address": a, "Size": n}))
-                       not in self._pending and k not in keys and k != avoid)
+                       if (k := _rkey("REG_READ_RESP", {"ServoId": self.bridge_id, "Address": a, "Size": n})) != avoid
+                       and not self._owed.owes(k) and k not in keys)
             keys[key] = attempt
             if attempt:
                 self.retries_used += 1
@@ -350,10 +356,11 @@ class CanLink(Link):
             self._send("REG_READ_REQ", dict(key[1]))
             got = self._wait_for(answered, self.attempt_timeout(attempt))
             if got:
-                self._pending = {k for k, a in keys.items() if a > keys[got]}
+                self._owed.fenced(k for k, a in keys.items() if a > keys[got])
                 self.fences += 1
                 return
-        self._pending |= set(keys)
+        for k in keys:
+            self._owed.expect(k)
         raise self._silence(f"{what} (waiting out late responses first)", "REG_READ_RESP", bad_before)
 
     def _silence(self, what: str, resp: str, bad_before: int) -> LinkError:
@@ -364,9 +371,16 @@ class CanLink(Link):
                            "check power, node id, bitrate and the adapter")
 
     def _read_chunk(self, dev_id: int, addr: int, size: int) -> bytes:
-        key = {"ServoId": dev_id, "Address": addr, "Size": size}
+        # grown by a byte or shifted into a key nobody still owes, when it fits a frame (else fenced)
+        def free(n: int) -> bool:
+            return n <= cc.REG_MAX_SIZE and not any(
+                self._owed.owes(_rkey("REG_READ_RESP", {"ServoId": dev_id, "Address": a, "Size": n}))
+                for a in (addr, addr - (n - size)))
+
+        a, n, skip = padded_read(free, addr, size, table_for(dev_id, self.bridge_id).size) or (addr, size, 0)
+        key = {"ServoId": dev_id, "Address": a, "Size": n}
         s = self._request("REG_READ_REQ", key, "REG_READ_RESP", key, f"read {size} bytes at {addr} from id {dev_id}")
-        return cc.bytes_le(s["Value"], size)
+        return cc.bytes_le(s["Value"], n)[skip:skip + size]
 
     def _write_chunk(self, dev_id: int, addr: int, data: bytes) -> None:
         key = {"ServoId": dev_id, "Address": addr, "Size": len(data)}
