@@ -90,13 +90,13 @@ class Link(ABC):
         self.alerts: dict[int, bool] = {}  # id -> hardware alert bit of its latest status
 
     def attempt_timeout(self, attempt: int) -> float:
-        """How long attempt `attempt` (0 = the first send) waits: the timeout, doubling per retry up to 8x.
-        A device slower than the timeout is then answered by a retry instead of being sent ever more copies
-        it must answer in turn (each late answer is waited out before the next request of its shape)."""
-        return self.timeout_s * (1 << min(attempt, 3))
+        """How long attempt `attempt` (0 = the first send) waits: the timeout, then twice it for every retry.
+        A device slower than the timeout is then answered during a retry instead of being sent ever more
+        copies it must answer in turn (late answers never pass for another request's: matching.py)."""
+        return self.timeout_s * (2 if attempt else 1)
 
     def timeout_text(self) -> str:
-        return f"{self.retries + 1} attempts (waiting {self.timeout_s:g} s, doubling per retry)"
+        return f"{self.retries + 1} attempts (waiting {self.timeout_s:g} s, retries twice that)"
 
     # transport ---------------------------------------------------------------------------
     @abstractmethod
