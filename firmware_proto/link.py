@@ -16,6 +16,7 @@ from collections.abc import Iterable
 from types import TracebackType
 
 from firmware_proto.control_table import DEFAULT_BRIDGE_ID, SERVO_TABLE, Field, table_for
+from firmware_proto.link_backends import BACKENDS
 from firmware_proto.matching import Ledger, padded_read
 from firmware_proto.packet import (
     BROADCAST_ID,
@@ -424,15 +425,10 @@ _FENCE_MIN, _FENCE_MAX = 1, 64  # fence: a short read of the bridge's first byte
 
 # ------------------------------------------------------------------------------------------ backends
 
-BACKENDS: dict[str, str] = {
-    "serial": "firmware_proto.link:SerialLink",
-    "can": "firmware_proto.link_can:CanLink",
-}
-
-
 def link_class(backend: str) -> type[Link]:
+    """The Link class of a backend named in the table (firmware_proto/link_backends.py), imported on first use."""
     try:
-        target = BACKENDS[backend]
+        target = BACKENDS[backend].target
     except KeyError:
         raise LinkError(f"unknown link backend '{backend}'; choose one of {', '.join(BACKENDS)}") from None
     mod, _, name = target.partition(":")

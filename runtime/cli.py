@@ -1,7 +1,8 @@
 """cal-runtime: write a digit on an arm over serial or CAN, closed loop through the camera.
 
   cal-runtime --port /dev/ttyUSB0 --digit 3                       # any pyserial URL
-  cal-runtime --can-interface slcan --can-channel /dev/ttyACM0@1000000 --digit 3
+  cal-runtime --can-channel /dev/ttyACM0@1000000 --digit 3        # slcan adapter; or virtual:NAME
+  cal-runtime --link serial --channel /dev/ttyUSB0 --digit 3      # any backend by name (link_backends.py)
   cal-runtime --digit 3 --preview --save out/                     # no hardware: the coverage renderer
   cal-runtime --digit 3 --dry-run                                 # plan, IK, limits, time estimate
   cal-runtime --port PORT --status | --home | --pen up | --estop
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from firmware_proto.link import LinkError, open_link
+from firmware_proto.link_backends import BACKENDS, LinkArgsError, add_link_arguments, chosen_links, link_target
 from firmware_proto.profile import ProfileError, load_profile
 from runtime import kinematics as K
 from runtime.arm import Arm, ArmError, DeviceInfo, device_info_from_profile
@@ -106,13 +108,10 @@ class ArmExecutor:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="cal-runtime", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    link = ap.add_argument_group("link (one of)")
-    link.add_argument("--port", help="serial port or pyserial URL (/dev/ttyUSB0, /dev/pts/5, socket://host:port)")
-    link.add_argument("--baud", type=int, default=1_000_000, help="serial baud rate (default 1000000)")
-    link.add_argument("--can-interface", help="python-can interface (slcan, socketcan, virtual, ...)")
-    link.add_argument("--can-channel", help="python-can channel, e.g. /dev/ttyACM0@1000000 for slcan")
-    link.add_argument("--timeout", type=float, help="reply timeout per attempt, s (default 0.05 serial, 0.25 CAN: "
-                                                    "slcan adapters batch frames)")
+    link = ap.add_argument_group("link (one of --port, --can-channel or --link NAME --channel CH)")
+    add_link_arguments(link)
+    timeouts = ", ".join(f"{b.reply_timeout_s:g} {name}" for name, b in BACKENDS.items())
+    link.add_argument("--timeout", type=float, help=f"reply timeout per attempt, s (default {timeouts})")
     link.add_argument("--retries", type=int, default=3, help="retries before a device counts as silent (default 3)")
     w = ap.add_argument_group("writing")
     w.add_argument("--digit", type=int, choices=DIGITS, help="the digit to write (0-9)")
@@ -140,22 +139,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _has_link(a: argparse.Namespace) -> bool:
-    return bool(a.port or a.can_interface or a.can_channel)
+    try:
+        return bool(chosen_links(a))
+    except LinkArgsError as e:
+        raise UsageError(str(e)) from None
 
 
 def _open_link(a: argparse.Namespace):
     if a.timeout is not None and a.timeout <= 0:
         raise UsageError("--timeout must be > 0 s")
-    if a.port and (a.can_interface or a.can_channel):
-        raise UsageError("give either --port or --can-interface/--can-channel, not both")
-    if a.port:
-        # short: a lost reply must be retried well inside the device's 500 ms watchdog
-        opts = {"timeout_s": a.timeout or 0.05, "retries": a.retries}
-        return open_link("serial", a.port, baudrate=a.baud, **opts)
-    opts = {"timeout_s": a.timeout or 0.25, "retries": a.retries}
-    if not (a.can_interface and a.can_channel):
-        raise UsageError("CAN needs both --can-interface and --can-channel")
-    return open_link("can", a.can_channel, interface=a.can_interface, **opts)
+    try:
+        backend, channel, opts = link_target(a)
+    except LinkArgsError as e:
+        raise UsageError(str(e)) from None
+    timeout = a.timeout or BACKENDS[backend].reply_timeout_s
+    try:
+        return open_link(backend, channel, timeout_s=timeout, retries=a.retries, **opts)
+    except ValueError as e:  # an option the backend refuses (a CAN node out of range, a bad channel)
+        raise UsageError(f"{backend} link {channel}: {e}") from None
 
 
 def _detect_pace(arm: Arm) -> str:
@@ -343,14 +344,14 @@ def main(argv: list[str] | None = None) -> int:
             ap.print_usage(sys.stderr)
             raise UsageError("pass --digit D (0-9), or an arm command (--status, --home, --pen, --estop)")
         if commands and not _has_link(a):
-            raise UsageError("arm commands need a link: --port PORT or --can-interface IF --can-channel CH")
+            raise UsageError("arm commands need a link: --port PORT, --can-channel CH or --link NAME --channel CH")
         pol = None if commands else load_policy(a.models, a.digit)
         if a.dry_run or a.preview:
             if commands:
                 raise UsageError("--dry-run/--preview do not combine with arm commands")
             return run_simulated(a, pol)
         if not _has_link(a):
-            raise UsageError("no link: pass --port PORT or --can-interface IF --can-channel CH "
+            raise UsageError("no link: pass --port PORT, --can-channel CH or --link NAME --channel CH "
                              "(or --preview / --dry-run to run without hardware)")
         return run_arm(a, pol)
     except KeyboardInterrupt:

@@ -9,6 +9,8 @@ import sys
 import threading
 from collections.abc import Callable
 
+from firmware_proto.link_backends import add_link_arguments, int_auto
+
 from .errors import ToolError
 
 EXIT_OK = 0
@@ -26,14 +28,6 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(EXIT_USAGE)
 
 
-def _int_auto(text: str) -> int:
-    """An integer in decimal or 0x hex."""
-    try:
-        return int(text, 0)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-
-
 def _positive_float(text: str) -> float:
     try:
         v = float(text)
@@ -45,17 +39,12 @@ def _positive_float(text: str) -> float:
 
 
 def _link_options() -> argparse.ArgumentParser:
-    """Options every device-facing subcommand shares: a serial port URL or a CAN channel."""
+    """Options every device-facing subcommand shares: one link from the backend table, and its patience."""
     p = argparse.ArgumentParser(add_help=False)
-    g = p.add_argument_group("link (one of --port or --can-channel)")
-    g.add_argument("--port", help="serial port or any pyserial URL (/dev/ttyUSB0, /dev/pts/5, socket://host:port)")
-    g.add_argument("--baud", type=_int_auto, default=DEFAULT_BAUD, help=f"serial baud rate (default {DEFAULT_BAUD})")
-    g.add_argument("--can-interface", default="slcan", help="python-can interface for --can-channel (default slcan)")
-    g.add_argument("--can-channel", help="CAN channel, e.g. /dev/pts/6@1000000 for slcan")
-    g.add_argument("--can-bitrate", type=_int_auto, default=None, help="CAN bitrate (default: the adapter's)")
-    g.add_argument("--can-node", type=_int_auto, default=1, help="CAN node id of the arm, 1..15 (default 1)")
+    g = p.add_argument_group("link (one of --port, --can-channel or --link NAME --channel CH)")
+    add_link_arguments(g)
     g.add_argument("--timeout", type=_positive_float, default=0.1, help="reply timeout per try, s (default 0.1)")
-    g.add_argument("--retries", type=_int_auto, default=2, help="retries after a silent/corrupt reply (default 2)")
+    g.add_argument("--retries", type=int_auto, default=2, help="retries after a silent/corrupt reply (default 2)")
     return p
 
 
@@ -82,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
              with_link=False)
     sp.add_argument("--host-side", required=True, metavar="NEW", help="symlink to create for the host program's port")
     sp.add_argument("--device", required=True, metavar="PORT", help="the device's port (pty, tty or pyserial URL)")
-    sp.add_argument("--baud", type=_int_auto, default=DEFAULT_BAUD, help=f"device baud rate (default {DEFAULT_BAUD})")
+    sp.add_argument("--baud", type=int_auto, default=DEFAULT_BAUD, help=f"device baud rate (default {DEFAULT_BAUD})")
     sp.add_argument("--can", action="store_true", help="both sides speak slcan (a USB-CAN adapter); decode via the DBC")
     sp.add_argument("--log", help="write a log: .jsonl (replayable), or with --can also .log/.asc/.blf (python-can)")
     sp.add_argument("--duration", type=_positive_float, default=None, help="stop after this many seconds")
@@ -95,26 +84,26 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--ids", default="1,2,3", help="servo ids to show (default 1,2,3)")
 
     sp = add("ping", commands.cmd_ping, "ping one id (default: servos 1-3 and the bridge)")
-    sp.add_argument("--id", type=_int_auto, action="append", help="id to ping (repeat; default 1 2 3 200)")
+    sp.add_argument("--id", type=int_auto, action="append", help="id to ping (repeat; default 1 2 3 200)")
 
     sp = add("scan", commands.cmd_scan, "find ids (and, on serial, baud rates) that answer")
     sp.add_argument("--ids", default="0-252", help="id range/list to probe (default 0-252)")
     sp.add_argument("--bauds", default=None, help="comma list of baud rates to try (serial; default: just --baud)")
 
     sp = add("read", commands.cmd_read, "read a control-table field by name or address")
-    sp.add_argument("id", type=_int_auto, help="servo or bridge id")
+    sp.add_argument("id", type=int_auto, help="servo or bridge id")
     sp.add_argument("field", help="field name (e.g. present_position) or address (e.g. 132)")
-    sp.add_argument("--size", type=_int_auto, default=None, help="bytes to read when FIELD is an address")
+    sp.add_argument("--size", type=int_auto, default=None, help="bytes to read when FIELD is an address")
 
     sp = add("write", commands.cmd_write, "write a control-table field by name or address")
-    sp.add_argument("id", type=_int_auto, help="servo or bridge id")
+    sp.add_argument("id", type=int_auto, help="servo or bridge id")
     sp.add_argument("field", help="field name or address")
     sp.add_argument("value", help="value in the field's raw units (ticks, 0/1, ...)")
-    sp.add_argument("--size", type=_int_auto, default=None, help="bytes to write when FIELD is an address")
+    sp.add_argument("--size", type=int_auto, default=None, help="bytes to write when FIELD is an address")
 
     sp = add("torque", commands.cmd_torque, "torque on or off (default: servos 1-3)")
     sp.add_argument("state", choices=["on", "off"])
-    sp.add_argument("--id", type=_int_auto, action="append", help="servo id (repeat; default 1 2 3)")
+    sp.add_argument("--id", type=int_auto, action="append", help="servo id (repeat; default 1 2 3)")
 
     sp = add("move", commands.cmd_move, "move one joint to an angle, refusing targets outside the device's limits")
     sp.add_argument("--joint", required=True, help="shoulder, elbow, pen, or a servo id")
@@ -128,10 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
     add("estop", commands.cmd_estop, "engage the emergency stop (torque off everywhere)")
 
     sp = add("reboot", commands.cmd_reboot, "reboot one id (default: the bridge)")
-    sp.add_argument("--id", type=_int_auto, default=None, help="id to reboot (default: the bridge, 200)")
+    sp.add_argument("--id", type=int_auto, default=None, help="id to reboot (default: the bridge, 200)")
 
     sp = add("table", commands.cmd_table, "dump the control table of an id with names, units and values")
-    sp.add_argument("--id", type=_int_auto, action="append", help="id (repeat; default 1 2 3 200)")
+    sp.add_argument("--id", type=int_auto, action="append", help="id (repeat; default 1 2 3 200)")
 
     add("check", check.cmd_check, "look for misconfigurations that make commands fail silently (limits, faults)")
 

@@ -12,6 +12,7 @@ import contextlib
 import time
 from collections.abc import Iterable, Iterator
 
+from firmware_proto import link_backends
 from firmware_proto.control_table import (
     DEFAULT_BRIDGE_ID,
     SCALE_0_1,
@@ -42,24 +43,14 @@ PEN_DOWN_Z = 2.0  # brush height for `pen down` when --z is not given: halfway i
 
 
 def link_target(args: argparse.Namespace) -> tuple[str, str, dict]:
-    """(backend, channel, options) from --port / --can-*; a missing or doubled choice is a usage error."""
-    port, chan = getattr(args, "port", None), getattr(args, "can_channel", None)
-    if port and chan:
-        raise ToolError("give either --port (serial) or --can-channel (CAN), not both")
-    if not port and not chan:
-        raise ToolError("no link: pass --port PORT (serial, e.g. /dev/pts/5) or --can-channel CHANNEL (CAN)")
+    """(backend, channel, options) through the link backend table; a missing or doubled link is a usage error."""
+    try:
+        backend, channel, opts = link_backends.link_target(args)
+    except link_backends.LinkArgsError as e:
+        raise ToolError(str(e)) from None
     if args.retries < 0:
         raise ToolError(f"--retries must be >= 0, got {args.retries}")
-    opts: dict = {"timeout_s": args.timeout, "retries": args.retries}
-    if port:
-        return "serial", port, {**opts, "baudrate": args.baud}
-    opts["interface"] = args.can_interface
-    if not 1 <= args.can_node <= 15:
-        raise ToolError(f"--can-node {args.can_node}: CAN node ids are 1..15")
-    opts["node"] = args.can_node
-    if args.can_bitrate:
-        opts["bitrate"] = args.can_bitrate
-    return "can", chan, opts
+    return backend, channel, {"timeout_s": args.timeout, "retries": args.retries, **opts}
 
 
 @contextlib.contextmanager
@@ -70,6 +61,8 @@ def connect(args: argparse.Namespace, **overrides) -> Iterator[Link]:
         link = open_link(backend, channel, **opts)
     except TypeError as e:  # a backend that does not take one of our options
         raise ToolError(f"the {backend} link does not accept these options ({e})") from None
+    except ValueError as e:  # an option the backend refuses (a CAN node out of range, a bad channel)
+        raise ToolError(f"{backend} link {channel}: {e}") from None
     try:
         yield link
     finally:

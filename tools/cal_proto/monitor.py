@@ -15,7 +15,7 @@ from datetime import datetime
 from firmware_proto.control_table import BRIDGE_TABLE, ticks_to_deg
 from firmware_proto.link import Link, LinkError, PortError
 
-from .commands import connect, parse_ids, read_fields
+from .commands import connect, link_target, parse_ids, read_fields
 from .words import ID_NAMES, format_value, hw_error_names
 
 SERVO_FIELDS = ("torque_enable", "hardware_error_status", "goal_position", "moving", "present_load",
@@ -76,7 +76,7 @@ def snapshot(link: Link, ids: list[int], title: str) -> tuple[str, int]:
 
 def cmd_monitor(args: argparse.Namespace) -> int:
     ids = parse_ids(args.ids)
-    title = args.port or f"{args.can_interface}:{args.can_channel}"
+    title = link_target(args)[1]
     live = not args.once and sys.stdout.isatty()
     with connect(args) as link:
         if args.once:

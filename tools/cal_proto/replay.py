@@ -21,9 +21,11 @@ from pathlib import Path
 import can
 import serial
 
+from firmware_proto.link_can import split_channel
 from firmware_proto.packet import Status
 
 from .can_words import HeartbeatFilter, SlcanDecoder, describe_can
+from .commands import link_target
 from .decode import Decoder, print_events
 from .errors import ToolError
 from .ports import open_serial
@@ -205,20 +207,34 @@ def _recorded_device_events(rec: Recorded) -> list[Event]:
     return evs + dec.flush("device")
 
 
+def _link(args: argparse.Namespace, want: str, hint: str) -> tuple[str, dict]:
+    """The channel and options of the one link given, which must be of the `want` backend."""
+    try:
+        backend, channel, opts = link_target(args)
+    except ToolError:
+        raise ToolError(f"replay of this log needs {hint}") from None
+    if backend != want:
+        raise ToolError(f"replay of this log needs {hint}, not a {backend} link")
+    return channel, opts
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     rec = load_log(args.log)
     if rec.transport == "can":
-        if not args.can_channel:
-            raise ToolError("replay of a python-can log needs --can-channel (and --can-interface, default slcan)")
+        channel, opts = _link(args, "can", "--can-channel (a python-can log is replayed on CAN)")
         if not rec.can_host:
             raise ToolError(f"replay: {args.log} holds no host-transmitted CAN frames (all are is_rx)")
-        kwargs = {"bitrate": args.can_bitrate} if args.can_bitrate else {}
-        if args.can_interface == "slcan":
+        try:
+            interface, bus_channel = split_channel(channel, opts.get("interface"))
+        except ValueError as e:
+            raise ToolError(f"replay: {e}") from None
+        kwargs = {"bitrate": opts["bitrate"]} if "bitrate" in opts else {}
+        if interface == "slcan":
             kwargs["sleep_after_open"] = 0
         try:
-            bus = can.Bus(interface=args.can_interface, channel=args.can_channel, **kwargs)
+            bus = can.Bus(interface=interface, channel=bus_channel, **kwargs)
         except (can.CanError, OSError, ValueError, serial.SerialException) as e:
-            raise ToolError(f"replay: cannot open CAN {args.can_interface} channel {args.can_channel} ({e})") from None
+            raise ToolError(f"replay: cannot open CAN {interface} channel {bus_channel} ({e})") from None
         try:
             got, sent = replay_can(rec, bus, args.speed, args.quiet)
         finally:
@@ -226,9 +242,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
                 bus.shutdown()
         what = f"{sent} CAN frames"
     else:
-        if not args.port:
-            raise ToolError("replay of a .jsonl log needs --port (the device, or its slcan adapter's port)")
-        port = open_serial(args.port, args.baud)
+        channel, opts = _link(args, "serial", "--port (the device, or its slcan adapter's port)")
+        port = open_serial(channel, opts.get("baudrate", args.baud))
         try:
             got, sent = replay_bytes(rec, port, args.speed, args.quiet)
         finally:
