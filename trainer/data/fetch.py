@@ -8,7 +8,6 @@ directory never holds a file that was not verified. Standard library only (urlli
 from __future__ import annotations
 
 import http.client
-import os
 import sys
 import time
 import urllib.error
@@ -17,6 +16,8 @@ import urllib.request
 from collections.abc import Iterable
 from pathlib import Path
 from typing import TextIO
+
+from firmware_proto.atomic import publish
 
 from .manifest import FILES, DataFile
 from .mnist import sha256_of
@@ -119,7 +120,7 @@ def _download(entry: DataFile, url: str, dest: Path, out: TextIO, timeout_s: flo
         part.unlink()
         raise FetchError(f"{url} is not the expected file ({got} bytes, sha256 {sha[:12]}..., expected {entry.size} "
                          f"bytes, {entry.sha256[:12]}...); deleted it; try again later or pass another --mirror")
-    os.replace(part, dest)
+    publish(part, dest)
 
 
 def fetch(target: Path, files: Iterable[DataFile], mirror: str | None = None, out: TextIO = sys.stderr,
