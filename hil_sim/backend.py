@@ -14,14 +14,16 @@ servo side:
     commands -> [ServoCommand] x 3    what the bridge tells each servo (shoulder, elbow, pen): goal
                                       ticks, torque, the settings the servo acts on, a reboot count
     counters -> BridgeCounters        e-stop engagements and watchdog trips so far
+    changes -> int                    bumped whenever counters or a command other than its goal
+                                      change (goals, the setpoint stream, are compared every call)
     sense(feedback x 3, camera_ok)    the servos' measured state in XL430 units, given before the
                                       backend answers anything the host can read
     shutdown(joint, hw_error)         a servo latched a hardware error: its torque is off (and stays
                                       off until it is rebooted) and `hardware_error_status` reads it
     set_camera_url(url)               where the camera serves (the bridge's camera_url field)
 
-Rules: `now_ms` is whole milliseconds of simulated time and never goes back; the emulator reads
-`commands` and `counters` after every call that can change them (feed, can_handle, tick), so a
+Rules: `now_ms` is whole milliseconds of simulated time and never goes back; the emulator looks at
+`changes` after every call that can change the commands (feed, can_handle, tick, shutdown), so a
 backend may update them as it likes inside a call; counters only grow; a backend keeps no wall
 clock and does no I/O. A power cycle (the brownout fault) is a new instance from the table.
 
@@ -92,6 +94,7 @@ class DeviceBackend(ABC):
     def __init__(self, profile: DeviceProfile) -> None:
         self.profile = profile
         self.bridge_id = profile.bridge_id
+        self.changes = 0  # bump on every change of `counters` or of a command field but goal_ticks
 
     @property
     @abstractmethod

@@ -23,6 +23,9 @@ if TYPE_CHECKING:
     from firmware_proto.can_device import CanDeviceAdapter
 
 
+_INDEX = {role: i for i, role in enumerate(JOINTS)}  # bridge: absent
+
+
 class PythonBackend(DeviceBackend):
     name = "python"
 
@@ -45,25 +48,29 @@ class PythonBackend(DeviceBackend):
 
     def _joint(self, dev_id: int) -> int | None:
         u = self.device.units.get(dev_id)
-        return None if u is None or u.role == "bridge" else JOINTS.index(u.role)
+        return None if u is None else _INDEX.get(u.role)
 
     # ---- device hooks -> commands / counters
     def _on_goal(self, dev_id: int, ticks: int) -> None:  # every setpoint, three times
         u = self.device.units.get(dev_id)
-        if u is not None and u.role != "bridge":
-            self._commands[JOINTS.index(u.role)].goal_ticks = ticks
+        i = None if u is None else _INDEX.get(u.role)
+        if i is not None:
+            self._commands[i].goal_ticks = ticks
 
     def _on_torque(self, dev_id: int, enabled: bool) -> None:
         i = self._joint(dev_id)
         if i is not None:
             self._commands[i].torque = enabled
+            self.changes += 1
 
     def _on_estop(self, latched: bool) -> None:
         if latched:
             self._counters.estops += 1
+            self.changes += 1
 
     def _on_watchdog(self) -> None:
         self._counters.watchdog_trips += 1
+        self.changes += 1
 
     def _on_reboot(self, dev_id: int) -> None:
         i = self._joint(dev_id)
@@ -72,6 +79,7 @@ class PythonBackend(DeviceBackend):
             fresh = self._command_of(dev_id)
             fresh.reboots = c.reboots + 1
             self._commands[i] = fresh
+            self.changes += 1
 
     def _on_write(self, dev_id: int, name: str, value: int | str) -> None:
         if name != "moving_threshold" and name != "temperature_limit":  # called for every field: keep it cheap
@@ -83,6 +91,7 @@ class PythonBackend(DeviceBackend):
             self._commands[i].moving_threshold = int(value)
         else:
             self._commands[i].temperature_limit_c = int(value)
+        self.changes += 1
 
     # ---- the seam
     @property
@@ -139,6 +148,7 @@ class PythonBackend(DeviceBackend):
         dev = self.device
         sid = dev.id_of(JOINTS[joint])
         self._commands[joint].torque = False
+        self.changes += 1
         dev.set_internal(sid, "torque_enable", 0)
         dev.set_internal(sid, "hardware_error_status", hw_error)
 

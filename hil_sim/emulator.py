@@ -31,7 +31,7 @@ from firmware_proto.profile import DeviceProfile, load_profile
 from firmware_proto.stream import StreamDecoder
 
 from .arm import DT, ArmPhysics, MechParams
-from .backend import DeviceBackend, backend_class
+from .backend import DeviceBackend, ServoCommand, backend_class
 from .board import Whiteboard
 from .camera import CameraEffects, CameraFeed, CameraServer, VirtualCamera
 from .clock import MODES, Clock
@@ -105,8 +105,10 @@ class Emulator:
     def _power_on(self) -> None:
         """(Re)start the bridge firmware: a fresh backend instance; the servos reboot with it."""
         self.device: DeviceBackend = self._backend_class(self.profile)
-        self._seen = [None, None, None]  # the last commands obeyed, per servo
+        self._seen: list[tuple | None] = [None, None, None]  # torque, reboots, settings last obeyed, per servo
+        self._seen_goal: list[int | None] = [None, None, None]
         self._seen_counters = (0, 0)
+        self._seen_changes = -1
         for s in self.servos.state:
             s.rebooted()
         if self._camera_url:
@@ -116,34 +118,44 @@ class Emulator:
 
     def _obey(self) -> None:
         """Act on what the firmware now tells the servos (after every call that can change it)."""
-        dev, arm, seen = self.device, self.arm, self._seen
+        dev, goals, goal_deg = self.device, self._seen_goal, self.arm.goal_deg
+        for i, c in enumerate(dev.commands):  # goals (the setpoint stream): compared every time
+            g = c.goal_ticks
+            if g != goals[i]:
+                goals[i] = g
+                goal_deg[i] = ticks_to_deg(g)
+        if dev.changes == self._seen_changes:
+            return
+        self._seen_changes = dev.changes
+        seen, torque_on = self._seen, self.arm.torque_on
         for i, c in enumerate(dev.commands):
             last = seen[i]
-            now = (c.goal_ticks, c.torque, c.moving_threshold, c.temperature_limit_c, c.reboots)
-            if now == last:
-                continue
-            s = self.servos[i]
-            if last is None or c.reboots != last[4]:
-                s.rebooted()
-            if last is None or now[2:4] != last[2:4]:
-                s.configure(c)
-            if c.torque != arm.torque_on[i]:
-                if not c.torque:
-                    self.events.torque_off_at[i] = self.time_s
-                    arm.torque_on[i] = False
-                elif s.hw_error:  # an XL430 in shutdown keeps its torque off until rebooted
-                    dev.shutdown(i, s.hw_error)
-                else:
-                    arm.torque_on[i] = True
-            if last is None or c.goal_ticks != last[0]:
-                arm.goal_deg[i] = ticks_to_deg(c.goal_ticks)
-            seen[i] = (c.goal_ticks, c.torque, c.moving_threshold, c.temperature_limit_c, c.reboots)
+            if (last is None or c.torque != last[0] or c.reboots != last[1] or c.moving_threshold != last[2]
+                    or c.temperature_limit_c != last[3] or c.torque != torque_on[i]):
+                self._obey_servo(i, c, last)
         k = dev.counters
         if (k.estops, k.watchdog_trips) != self._seen_counters:
             e0, w0 = self._seen_counters
             self.events.estops += k.estops - e0
             self.events.watchdog_trips += k.watchdog_trips - w0
             self._seen_counters = (k.estops, k.watchdog_trips)
+
+    def _obey_servo(self, i: int, c: ServoCommand, last: tuple | None) -> None:
+        s, arm = self.servos[i], self.arm
+        if last is None or c.reboots != last[1]:
+            s.rebooted()
+        if last is None or (c.moving_threshold, c.temperature_limit_c) != last[2:4]:
+            s.configure(c)
+        if c.torque != arm.torque_on[i]:
+            if not c.torque:
+                self.events.torque_off_at[i] = self.time_s
+                arm.torque_on[i] = False
+            elif s.hw_error:  # an XL430 in shutdown keeps its torque off until rebooted
+                self.device.shutdown(i, s.hw_error)
+                self._seen_changes = self.device.changes
+            else:
+                arm.torque_on[i] = True
+        self._seen[i] = (c.torque, c.reboots, c.moving_threshold, c.temperature_limit_c)
 
     def _publish(self) -> None:
         self.device.sense(self.servos.feedback(self._brownout_at is not None), self.camera_server is not None)

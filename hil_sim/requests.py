@@ -39,6 +39,18 @@ class Request(NamedTuple):
 
 
 OTHER = Request(_NONE, False, False)
+READ = Request(_NONE, False, True)
+POLL = Request(_NONE, True, True)
+_GOALS: dict[bytes, Request] = {}  # the servo ids a goal write names -> its Request (the setpoint path, hot)
+
+
+def _goals(ids: bytes) -> Request:
+    r = _GOALS.get(ids)
+    if r is None:
+        if len(_GOALS) >= 256:  # a host may name any ids: stay bounded
+            _GOALS.clear()
+        r = _GOALS[ids] = Request(frozenset(ids), False, False)
+    return r
 
 
 def _covers(addr: int, size: int, target: int) -> bool:
@@ -82,19 +94,18 @@ def peek_frame(data: bytes, bridge_id: int) -> Request | None:
     ins = data[7]
     if ins == _I_WRITE:
         addr, size = data[8] | data[9] << 8, n - 12
-        return Request(frozenset((data[4],)) if size > 0 and addr <= GOAL_ADDRESS < addr + size else _NONE,
-                       False, False)
+        return _goals(data[4:5]) if size > 0 and addr <= GOAL_ADDRESS < addr + size else OTHER
     if n < 14:
         return None if ins in _DECODE_INSTRUCTIONS else OTHER
     addr, size = data[8] | data[9] << 8, data[10] | data[11] << 8
     if ins == _I_SYNC_WRITE:
         if not addr <= GOAL_ADDRESS < addr + size:
             return OTHER
-        return Request(frozenset(data[12:-2:size + 1]), False, False)
+        return _goals(data[12:-2:size + 1])
     if ins == _I_READ:
-        return Request(_NONE, addr <= _moving_addr(data[4], bridge_id) < addr + size, True)
+        return POLL if addr <= _moving_addr(data[4], bridge_id) < addr + size else READ
     if ins in (_I_SYNC_READ, _I_FAST_SYNC_READ):
-        return Request(_NONE, addr <= MOVING_ADDRESS < addr + size, True)
+        return POLL if addr <= MOVING_ADDRESS < addr + size else READ
     if ins in _DECODE_INSTRUCTIONS:
         return None  # rare: take the decoding path
     return OTHER

@@ -64,8 +64,10 @@ def test_serial_writes_move_the_commands_and_feedback_reads_back(backend: Device
     goal = deg_to_ticks(PROFILE.joints[1].home_deg) + 40
     assert _write(backend, 2, "goal_position", goal, 2) == 0
     assert backend.commands[1].torque and backend.commands[1].goal_ticks == goal
+    before = backend.changes
     assert _write(backend, 1, "moving_threshold", 20, 3) == 0  # EEPROM: servo 1's torque is off
     assert backend.commands[0].moving_threshold == 20
+    assert backend.changes != before  # the emulator re-reads all but the goals only when this moves
     backend.sense([_feedback(2000), _feedback(2100), _feedback(2200)], camera_ok=False)
     assert [_read(backend, i, "present_position", 4) for i in IDS] == [2000, 2100, 2200]
     assert _read(backend, 3, "present_temperature", 5) == 31
