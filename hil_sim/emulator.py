@@ -37,7 +37,7 @@ from .camera import CameraEffects, CameraFeed, CameraServer, VirtualCamera
 from .clock import MODES, Clock
 from .faults import Fault, FaultSet
 from .record import PathSample, Recorder
-from .requests import Request, classify, classify_can, peek_frame
+from .requests import Request, classify, classify_can, classify_frame
 from .serve import Services
 from .servos import Servos
 
@@ -269,6 +269,7 @@ class Emulator:
         byte corruption and drops both ways, lost replies, reply latency (a wall-clock sleep).
         A chunk that is exactly one frame (the usual request/response case) goes to the firmware
         as it is; anything else is split into packets first, so the clock can act between them.
+        Framing is firmware_proto's StreamDecoder either way: bytes it rejects are no request.
         """
         faults = self.faults
         if faults.mangles_bytes:
@@ -277,9 +278,11 @@ class Emulator:
         with self.lock:
             self.clock.host_arrives()
             bid = self.device.bridge_id
-            req = peek_frame(data, bid) if not self._decoder.buffered else None
-            if req is not None:
-                out += self._serial_request(req, data)
+            body = self._decoder.whole_frame(data)
+            if body is not None:
+                req = classify_frame(data[4], body, bid)
+                if req is not None:
+                    out += self._serial_request(req, data)
             else:
                 for p in self._decoder.feed(data):
                     if not isinstance(p, Status):

@@ -11,16 +11,18 @@ from typing import TYPE_CHECKING, NamedTuple
 
 from firmware_proto.control_table import BRIDGE_TABLE, SERVO_TABLE
 from firmware_proto.packet import (
-    HEADER,
     BulkRead,
     BulkWrite,
     Instruction,
     Packet,
+    PacketError,
     Read,
     RegWrite,
+    Status,
     SyncRead,
     SyncWrite,
     Write,
+    parse_body,
 )
 
 if TYPE_CHECKING:
@@ -78,37 +80,37 @@ def classify(p: Packet, bridge_id: int) -> Request:
     return OTHER
 
 
-_I_READ, _I_WRITE, _I_REG_WRITE = int(Instruction.READ), int(Instruction.WRITE), int(Instruction.REG_WRITE)
-_I_SYNC_READ, _I_SYNC_WRITE = int(Instruction.SYNC_READ), int(Instruction.SYNC_WRITE)
-_I_FAST_SYNC_READ, _I_BULK_READ, _I_BULK_WRITE = (int(Instruction.FAST_SYNC_READ), int(Instruction.BULK_READ),
-                                                  int(Instruction.BULK_WRITE))
-_DECODE_INSTRUCTIONS = frozenset((_I_BULK_READ, _I_BULK_WRITE, _I_REG_WRITE, _I_READ, _I_SYNC_READ, _I_FAST_SYNC_READ,
-                                  _I_SYNC_WRITE))
+_I_READ, _I_WRITE = int(Instruction.READ), int(Instruction.WRITE)
+_I_SYNC_READ, _I_SYNC_WRITE, _I_FAST_SYNC_READ = (int(Instruction.SYNC_READ), int(Instruction.SYNC_WRITE),
+                                                  int(Instruction.FAST_SYNC_READ))
 
 
-def peek_frame(data: bytes, bridge_id: int) -> Request | None:
-    """Classify a chunk that is exactly one unstuffed instruction frame from its bytes; else None."""
-    n = len(data)
-    if n < 10 or data[:4] != HEADER or 7 + (data[5] | data[6] << 8) != n or b"\xff\xff\xfd" in data[7:-2]:
+def classify_frame(dev_id: int, body: bytes, bridge_id: int) -> Request | None:
+    """A frame's meaning from its body (instruction + params, as StreamDecoder.whole_frame returns it);
+    None when it is no request (another device's status, or not a packet). The setpoint and poll
+    instructions are read from their bytes; the rest are parsed."""
+    ins, n = body[0], len(body)
+    if ins == _I_WRITE and n >= 3:
+        addr, size = body[1] | body[2] << 8, n - 3
+        return _goals(bytes((dev_id,))) if size > 0 and addr <= GOAL_ADDRESS < addr + size else OTHER
+    if n >= 5 and ins in _BY_BYTES:
+        addr, size = body[1] | body[2] << 8, body[3] | body[4] << 8
+        if ins == _I_SYNC_WRITE:
+            if size and (n - 5) % (size + 1) == 0:
+                return _goals(body[5::size + 1]) if addr <= GOAL_ADDRESS < addr + size else OTHER
+        elif ins == _I_READ:
+            if n == 5:
+                return POLL if addr <= _moving_addr(dev_id, bridge_id) < addr + size else READ
+        elif n > 5:  # SYNC READ / FAST SYNC READ of at least one id
+            return POLL if addr <= MOVING_ADDRESS < addr + size else READ
+    try:
+        p = parse_body(dev_id, body)
+    except PacketError:
         return None
-    ins = data[7]
-    if ins == _I_WRITE:
-        addr, size = data[8] | data[9] << 8, n - 12
-        return _goals(data[4:5]) if size > 0 and addr <= GOAL_ADDRESS < addr + size else OTHER
-    if n < 14:
-        return None if ins in _DECODE_INSTRUCTIONS else OTHER
-    addr, size = data[8] | data[9] << 8, data[10] | data[11] << 8
-    if ins == _I_SYNC_WRITE:
-        if not addr <= GOAL_ADDRESS < addr + size:
-            return OTHER
-        return _goals(data[12:-2:size + 1])
-    if ins == _I_READ:
-        return POLL if addr <= _moving_addr(data[4], bridge_id) < addr + size else READ
-    if ins in (_I_SYNC_READ, _I_FAST_SYNC_READ):
-        return POLL if addr <= MOVING_ADDRESS < addr + size else READ
-    if ins in _DECODE_INSTRUCTIONS:
-        return None  # rare: take the decoding path
-    return OTHER
+    return None if isinstance(p, Status) else classify(p, bridge_id)
+
+
+_BY_BYTES = frozenset((_I_SYNC_WRITE, _I_READ, _I_SYNC_READ, _I_FAST_SYNC_READ))
 
 
 # ---- CAN: every frame's answer carries the tables' state; SETPOINT and PEN are one whole setpoint each
