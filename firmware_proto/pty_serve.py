@@ -1,71 +1,189 @@
-"""Serve a byte handler (e.g. ControlTableDevice.feed) on a pseudo-terminal: the device-side transport.
+"""Pseudo-terminals: the one place the project opens a pty, and the one loop that serves bytes on a descriptor.
 
-`with PtyServer(device.feed) as srv: open_link("serial", srv.port)` gives a real serial port
-(/dev/pts/N) that any pyserial/dynamixel-sdk client can open. The server keeps its own slave fd
-open so the master never sees EIO when a client closes and reopens the port.
+- `Pty`: a raw pty pair whose slave end we keep open too, so the master never reads EIO when a
+  client closes and reopens `path` (a pty's master reads EIO once every slave fd is closed).
+  cal-proto's sniffer offers one to the host program (tools/cal_proto/ports.HostPty).
+- `pump(fd, handler, out, ...)`: one select round on a descriptor: read what came, hand it to
+  `handler(bytes) -> bytes`, call `tick() -> bytes` when it is due, write what is queued without
+  blocking. The serial PtyServer, hil_sim's slcan adapter on a pty and on TCP all run on it.
+- `PtyServer(handler)`: serve a byte handler (e.g. ControlTableDevice.feed) on a pty in a thread:
+  `with PtyServer(device.feed) as srv: open_link("serial", srv.port)` gives a real serial port
+  (/dev/pts/N) that any pyserial / dynamixel-sdk client can open.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import os
 import select
 import threading
+import time
 import tty
 from collections.abc import Callable
 
+Handler = Callable[[bytes], bytes]
+OUT_CAP = 1 << 16  # bytes queued for a peer that is not reading; beyond this a tick's output is dropped
+
+
+class Pty:
+    """A raw pseudo-terminal; a client opens `path` (the slave) as if it were a serial port."""
+
+    def __init__(self) -> None:
+        self.master, self._slave = os.openpty()
+        tty.setraw(self._slave)  # no echo / line discipline before a client configures the port
+        os.set_blocking(self.master, False)
+        self.path = os.ttyname(self._slave)
+
+    def read(self, timeout: float) -> bytes:
+        """What the client wrote, waiting at most `timeout` s; b"" if nothing came."""
+        r, _, _ = select.select([self.master], [], [], timeout)
+        if not r:
+            return b""
+        try:
+            return os.read(self.master, 65536)
+        except BlockingIOError:
+            return b""
+        except OSError as e:
+            if e.errno == errno.EIO:
+                return b""
+            raise
+
+    def write(self, data: bytes) -> None:
+        """Everything to the client (waits while the pty buffer is full)."""
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(self.master, view)
+            except BlockingIOError:
+                select.select([], [self.master], [], 0.05)
+                continue
+            view = view[n:]
+
+    def close(self) -> None:
+        for fd in (self.master, self._slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+        self.master = self._slave = -1
+
+
+class Pump:
+    """The serving loop's state on one descriptor: reply bytes queued, when the next tick is due."""
+
+    def __init__(self, handler: Handler, tick: Callable[[], bytes] | None = None, tick_period_s: float = 0.01,
+                 on_overflow: Callable[[], None] | None = None) -> None:
+        self.handler, self.tick, self.period, self.on_overflow = handler, tick, tick_period_s, on_overflow
+        self.out = bytearray()
+        self.next_tick = time.monotonic()
+        self.bytes_in = self.bytes_out = 0
+
+    def round(self, fd: int, wake: int = -1, wait: float | None = None) -> bool:
+        """One select round on `fd` (and `wake`, a pipe that ends the wait). False when the peer is gone
+        (EOF / EIO): a pty master reads that only while nobody holds the slave, so callers retry."""
+        if wait is None:
+            wait = max(0.0, self.next_tick - time.monotonic()) if self.tick else self.period
+        fds = [fd] if wake < 0 else [fd, wake]
+        r, _, _ = select.select(fds, [fd] if self.out else [], [], wait)
+        if fd in r:
+            try:
+                data = os.read(fd, 65536)
+            except BlockingIOError:
+                data = None
+            except OSError:  # EIO: every slave fd of the pty closed
+                data = b""
+            if data == b"":
+                return False
+            if data:
+                self.bytes_in += len(data)
+                self.out += self.handler(data)
+        if self.tick and time.monotonic() >= self.next_tick:
+            extra = self.tick()
+            if len(self.out) + len(extra) > OUT_CAP:
+                if self.on_overflow:
+                    self.on_overflow()
+            else:
+                self.out += extra
+            self.next_tick = time.monotonic() + self.period
+        if self.out:
+            try:
+                n = os.write(fd, self.out)
+                self.bytes_out += n
+                del self.out[:n]
+            except BlockingIOError:
+                pass
+            except OSError:
+                return False
+        return True
+
 
 class PtyServer:
-    def __init__(self, handler: Callable[[bytes], bytes], name: str = "pty-device") -> None:
-        self._handler = handler
+    """Serve `handler(bytes) -> bytes` on a pty in a daemon thread; `tick() -> bytes` every tick_period_s.
+
+    An exception from the handler is kept in `.error` (the server keeps serving) for the owner to report.
+    """
+
+    def __init__(self, handler: Handler, name: str = "pty-device", tick: Callable[[], bytes] | None = None,
+                 tick_period_s: float = 0.01, on_overflow: Callable[[], None] | None = None) -> None:
         self._name = name
-        self._master = -1
-        self._slave = -1
+        self._pump = Pump(self._guarded(handler), tick and self._guarded(tick), tick_period_s, on_overflow)
+        self._pty: Pty | None = None
         self._stop_r = self._stop_w = -1
         self._thread: threading.Thread | None = None
         self.port = ""
-        self.error: BaseException | None = None  # an exception raised by the handler, kept for the test
-        self.bytes_in = 0
-        self.bytes_out = 0
+        self.error: BaseException | None = None
+
+    def _guarded(self, fn: Callable[..., bytes]) -> Callable[..., bytes]:
+        def call(*args: bytes) -> bytes:
+            try:
+                return fn(*args)
+            except Exception as e:  # keep serving; the owner inspects .error
+                self.error = e
+                return b""
+        return call
+
+    @property
+    def path(self) -> str:
+        return self.port
+
+    @property
+    def bytes_in(self) -> int:
+        return self._pump.bytes_in
+
+    @property
+    def bytes_out(self) -> int:
+        return self._pump.bytes_out
 
     def start(self) -> PtyServer:
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)  # no echo / line discipline before a client configures the port
-        self.port = os.ttyname(self._slave)
+        self._pty = Pty()
+        self.port = self._pty.path
         self._stop_r, self._stop_w = os.pipe()
         self._thread = threading.Thread(target=self._run, name=self._name, daemon=True)
         self._thread.start()
         return self
 
     def _run(self) -> None:
-        m = self._master
+        assert self._pty is not None
+        fd, pump = self._pty.master, self._pump
+        wait = None if pump.tick else 1.0  # without ticks, sleep in select until bytes or stop come
         while True:
-            r, _, _ = select.select([m, self._stop_r], [], [])
-            if self._stop_r in r:
+            r, _, _ = select.select([self._stop_r], [], [], 0)
+            if r:
                 return
-            try:
-                data = os.read(m, 65536)
-            except OSError:
-                return
-            self.bytes_in += len(data)
-            try:
-                out = self._handler(data)
-            except BaseException as e:  # keep serving; the test inspects .error
-                self.error = e
-                continue
-            while out:
-                n = os.write(m, out)
-                self.bytes_out += n
-                out = out[n:]
+            if not pump.round(fd, self._stop_r, wait):
+                time.sleep(pump.period)  # nobody holds the port: wait for the next client
 
     def stop(self) -> None:
         if self._thread is not None:
             os.write(self._stop_w, b"x")
             self._thread.join(timeout=2.0)
             self._thread = None
-        for fd in (self._master, self._slave, self._stop_r, self._stop_w):
+        if self._pty is not None:
+            self._pty.close()
+            self._pty = None
+        for fd in (self._stop_r, self._stop_w):
             if fd >= 0:
                 os.close(fd)
-        self._master = self._slave = self._stop_r = self._stop_w = -1
+        self._stop_r = self._stop_w = -1
 
     def __enter__(self) -> PtyServer:
         return self.start()

@@ -16,18 +16,16 @@ channel `/dev/pts/N@1000000`) or on a TCP port (channel `socket://127.0.0.1:PORT
 from __future__ import annotations
 
 import argparse
-import contextlib
-import os
-import select
 import signal
 import socket
 import sys
 import threading
 import time
-import tty
 from collections.abc import Callable, Iterable
 
 import can
+
+from firmware_proto.pty_serve import Pty, Pump
 
 OK = b"\r"
 ERR = b"\a"
@@ -188,9 +186,10 @@ Tick = Callable[[float], Iterable[can.Message]]
 
 
 class _Server:
-    """Shared loop: read host bytes, feed the adapter, write replies; call `tick` periodically."""
+    """The adapter behind a transport: host bytes in, reply bytes out, `tick` frames every period.
 
-    OUT_CAP = 1 << 16  # bytes queued for a host that is not reading; beyond this frames are dropped
+    The serving loop is firmware_proto.pty_serve's, on a pty or on each TCP connection in turn.
+    """
 
     def __init__(self, on_frame: OnFrame, tick: Tick | None = None, tick_period_s: float = 0.01,
                  lock: threading.Lock | None = None) -> None:
@@ -208,40 +207,13 @@ class _Server:
             return list(self._on_frame(msg))
 
     def _ticked(self) -> bytes:
-        if self._tick is None:
-            return b""
         with self._lock:
-            msgs = list(self._tick(time.monotonic()))
+            msgs = list(self._tick(time.monotonic()))  # type: ignore[misc]
         return self.adapter.to_host(msgs)
 
-    def _pump(self, fd: int, out: bytearray, next_tick: float) -> tuple[bool, float]:
-        """One select round on `fd`. Returns (peer still there, next tick time)."""
-        wait = max(0.0, next_tick - time.monotonic()) if self._tick else self._period
-        r, _w, _ = select.select([fd], [fd] if out else [], [], wait)
-        if r:
-            try:
-                data = os.read(fd, 4096)
-            except OSError:  # EIO: every slave fd of the pty closed
-                data = b""
-            if not data:
-                return False, next_tick
-            out += self.adapter.feed(data)
-        if self._tick and time.monotonic() >= next_tick:
-            extra = self._ticked()
-            if len(out) + len(extra) > self.OUT_CAP:
-                self.adapter.note_overrun()
-            else:
-                out += extra
-            next_tick = time.monotonic() + self._period
-        if out:
-            try:
-                n = os.write(fd, out)
-                del out[:n]
-            except BlockingIOError:
-                pass
-            except OSError:
-                return False, next_tick
-        return True, next_tick
+    def _new_pump(self) -> Pump:
+        return Pump(lambda data: self.adapter.feed(data), self._ticked if self._tick else None, self._period,
+                    lambda: self.adapter.note_overrun())
 
     def start(self) -> _Server:
         self._thread = threading.Thread(target=self._run_guarded, name=type(self).__name__, daemon=True)
@@ -281,12 +253,8 @@ class SlcanPtyServer(_Server):
     def __init__(self, on_frame: OnFrame, tick: Tick | None = None, tick_period_s: float = 0.01,
                  lock: threading.Lock | None = None) -> None:
         super().__init__(on_frame, tick, tick_period_s, lock)
-        self._master, self._slave = os.openpty()
-        # Raw from the start (no echo, no CR translation) and keep our slave fd open, so the
-        # master never sees EIO between host sessions and the host can reconnect.
-        tty.setraw(self._slave)
-        os.set_blocking(self._master, False)
-        self.path = os.ttyname(self._slave)
+        self._pty = Pty()  # opened now, so the path is known before start(); hosts can reconnect
+        self.path = self._pty.path
 
     @property
     def channel(self) -> str:
@@ -294,17 +262,13 @@ class SlcanPtyServer(_Server):
         return f"{self.path}@1000000"
 
     def _run(self) -> None:
-        out = bytearray()
-        next_tick = time.monotonic()
+        pump = self._new_pump()
         while not self._stop.is_set():
-            alive, next_tick = self._pump(self._master, out, next_tick)
-            if not alive:
+            if not pump.round(self._pty.master):
                 time.sleep(self._period)
 
     def _close(self) -> None:
-        for fd in (self._master, self._slave):
-            with contextlib.suppress(OSError):
-                os.close(fd)
+        self._pty.close()
 
 
 class SlcanTcpServer(_Server):
@@ -331,12 +295,9 @@ class SlcanTcpServer(_Server):
                 conn.setblocking(False)
                 conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                 self.adapter = SlcanAdapter(self._locked_frame)  # a new USB plug-in: fresh adapter state
-                out = bytearray()
-                next_tick = time.monotonic()
-                while not self._stop.is_set():
-                    alive, next_tick = self._pump(conn.fileno(), out, next_tick)
-                    if not alive:
-                        break
+                pump = self._new_pump()
+                while not self._stop.is_set() and pump.round(conn.fileno()):
+                    pass
 
     def _close(self) -> None:
         self._sock.close()
