@@ -250,86 +250,97 @@ class ControlTableDevice:
 
     def _dispatch(self, p: Packet) -> bytes:
         if type(p) is SyncWrite:  # the setpoint stream's packet: checked first
-            units = self.units
-            for i, d in p.data.items():
-                if i in units:
-                    self._try_write(i, p.address, d)
-            return b""
-        if isinstance(p, Ping):
-            if p.id == BROADCAST_ID:
-                return b"".join(self._ping_reply(i) for i in self.ids)
-            return self._ping_reply(p.id) if p.id in self.units else b""
-        if isinstance(p, UnknownInstruction):
-            return self._reply(p.id, StatusError.INSTRUCTION, level=0) if p.id in self.units else b""
-        if isinstance(p, FastSyncRead):
-            return self._fast_sync_read(p)
-        if isinstance(p, SyncRead):
-            return b"".join(self._read_reply(i, p.address, p.length) for i in p.ids if i in self.units)
-        if isinstance(p, BulkRead):
-            return b"".join(self._read_reply(i, a, n) for i, a, n in p.items if i in self.units)
-        if isinstance(p, SyncWrite):
-            for i, d in p.data.items():
-                if i in self.units:
-                    self._try_write(i, p.address, d)
-            return b""
-        if isinstance(p, BulkWrite):
-            for i, a, d in p.items:
-                if i in self.units:
-                    self._try_write(i, a, d)
-            return b""
-        if isinstance(p, FactoryReset) and p.id == BROADCAST_ID and p.option == 0xFF:
+            return self._on_sync_write(p)
+        many = _MANY_IDS.get(type(p))
+        if many is not None:
+            return many(self, p)
+        if type(p) is FactoryReset and p.id == BROADCAST_ID and p.option == 0xFF:
             return b""  # as on X-series firmware: a broadcast "reset all" is ignored
         targets = self.ids if p.id == BROADCAST_ID else ((p.id,) if p.id in self.units else ())
+        one = _ONE_ID.get(type(p), ControlTableDevice._on_other)
         out = bytearray()
         for i in targets:
-            r = self._handle_one(i, p)
-            if p.id != BROADCAST_ID:
+            r = one(self, i, self.units[i], p)
+            if p.id != BROADCAST_ID:  # a broadcast write/reboot is applied everywhere and answered by none
                 out += r
         return bytes(out)
 
     # ------------------------------------------------------------------ instruction handlers
+    # One small method per instruction (tables at the end of the module): those that name several ids
+    # in one packet answer for all of them; the others run once per addressed id.
 
-    def _handle_one(self, i: int, p: Packet) -> bytes:
-        u = self.units[i]
-        if isinstance(p, Read):
-            return self._read_reply(i, p.address, p.length)
-        if isinstance(p, RegWrite):
-            try:
-                self._check_write(u, p.address, p.data)
-            except WriteRejected as e:
-                return self._reply(i, e.code)
-            u.pending = [(p.address, p.data)]
-            if "registered_instruction" in u.table:
-                u.put(u.table["registered_instruction"], 1)
-            return self._reply(i, StatusError.NONE)
-        if isinstance(p, Write):
-            return self._reply(i, self._try_write(i, p.address, p.data))
-        if isinstance(p, Action):
-            if not u.pending:
-                return self._reply(i, StatusError.INSTRUCTION)
-            pending, u.pending = u.pending, None
-            if "registered_instruction" in u.table:
-                u.put(u.table["registered_instruction"], 0)
-            code = StatusError.NONE
-            for a, d in pending:
-                code = self._try_write(i, a, d) or code
-            return self._reply(i, code)
-        if isinstance(p, Reboot):
-            reply = self._reply(i, StatusError.NONE)
-            self._reboot(i, keep_eeprom=True)
-            return reply
-        if isinstance(p, FactoryReset):
-            if p.option not in (0x01, 0x02, 0xFF):
-                return self._reply(i, StatusError.DATA_RANGE)
-            if u.role != "bridge" and u.get("torque_enable"):
-                return self._reply(i, StatusError.ACCESS)
-            reply = self._reply(i, StatusError.NONE)
-            keep = {0x01: ("id",), 0x02: ("id", "baud_rate"), 0xFF: ()}[p.option]
-            saved = {k: u.get(k) for k in keep if k in u.table}
-            self._reboot(i, keep_eeprom=False)
-            for k, v in saved.items():
-                u.put(u.table[k], v)
-            return reply
+    def _on_ping(self, p: Ping) -> bytes:
+        if p.id == BROADCAST_ID:
+            return b"".join(self._ping_reply(i) for i in self.ids)
+        return self._ping_reply(p.id) if p.id in self.units else b""
+
+    def _on_unknown(self, p: UnknownInstruction) -> bytes:
+        return self._reply(p.id, StatusError.INSTRUCTION, level=0) if p.id in self.units else b""
+
+    def _on_sync_read(self, p: SyncRead) -> bytes:
+        return b"".join(self._read_reply(i, p.address, p.length) for i in p.ids if i in self.units)
+
+    def _on_bulk_read(self, p: BulkRead) -> bytes:
+        return b"".join(self._read_reply(i, a, n) for i, a, n in p.items if i in self.units)
+
+    def _on_sync_write(self, p: SyncWrite) -> bytes:
+        units = self.units
+        for i, d in p.data.items():
+            if i in units:
+                self._try_write(i, p.address, d)
+        return b""
+
+    def _on_bulk_write(self, p: BulkWrite) -> bytes:
+        for i, a, d in p.items:
+            if i in self.units:
+                self._try_write(i, a, d)
+        return b""
+
+    def _on_read(self, i: int, u: Unit, p: Read) -> bytes:
+        return self._read_reply(i, p.address, p.length)
+
+    def _on_write(self, i: int, u: Unit, p: Write) -> bytes:
+        return self._reply(i, self._try_write(i, p.address, p.data))
+
+    def _on_reg_write(self, i: int, u: Unit, p: RegWrite) -> bytes:
+        try:
+            self._check_write(u, p.address, p.data)
+        except WriteRejected as e:
+            return self._reply(i, e.code)
+        u.pending = [(p.address, p.data)]
+        if "registered_instruction" in u.table:
+            u.put(u.table["registered_instruction"], 1)
+        return self._reply(i, StatusError.NONE)
+
+    def _on_action(self, i: int, u: Unit, p: Action) -> bytes:
+        if not u.pending:
+            return self._reply(i, StatusError.INSTRUCTION)
+        pending, u.pending = u.pending, None
+        if "registered_instruction" in u.table:
+            u.put(u.table["registered_instruction"], 0)
+        code = StatusError.NONE
+        for a, d in pending:
+            code = self._try_write(i, a, d) or code
+        return self._reply(i, code)
+
+    def _on_reboot(self, i: int, u: Unit, p: Reboot) -> bytes:
+        reply = self._reply(i, StatusError.NONE)
+        self._reboot(i, keep_eeprom=True)
+        return reply
+
+    def _on_factory_reset(self, i: int, u: Unit, p: FactoryReset) -> bytes:
+        if p.option not in _RESET_KEEPS:
+            return self._reply(i, StatusError.DATA_RANGE)
+        if u.role != "bridge" and u.get("torque_enable"):
+            return self._reply(i, StatusError.ACCESS)
+        reply = self._reply(i, StatusError.NONE)
+        saved = {k: u.get(k) for k in _RESET_KEEPS[p.option] if k in u.table}
+        self._reboot(i, keep_eeprom=False)
+        for k, v in saved.items():
+            u.put(u.table[k], v)
+        return reply
+
+    def _on_other(self, i: int, u: Unit, p: Packet) -> bytes:
         return self._reply(i, StatusError.INSTRUCTION)
 
     def _ping_reply(self, i: int) -> bytes:
@@ -416,8 +427,8 @@ class ControlTableDevice:
         return tuple(out)
 
     def _check_write(self, u: Unit, addr: int, data: bytes) -> list[tuple[Field, int | str]]:
+        """The (field, value) pairs a write would apply, or raise WriteRejected with the status the servo gives."""
         spans = self._spans(u, addr, data)
-        new = {f.name: v for f, v in spans}
         torque_on = u.role != "bridge" and bool(u.get("torque_enable"))
         for f, v in spans:
             if f.access is Access.R:
@@ -426,8 +437,12 @@ class ControlTableDevice:
                 raise WriteRejected(StatusError.ACCESS, f"{f.name} is EEPROM; turn torque off first")
             if not f.in_range(v):
                 raise WriteRejected(StatusError.DATA_RANGE, f"{f.name}={v} outside {f.range_text()}")
-        if u.role == "bridge":
-            return spans
+        if u.role != "bridge":
+            self._check_servo_limits(u, {f.name: v for f, v in spans})
+        return spans
+
+    def _check_servo_limits(self, u: Unit, new: dict[str, int | str]) -> None:
+        """Rules between fields (a goal inside the limits the same write may move, ...), in the XL430's order."""
 
         def cur(name: str) -> int:
             return int(new[name]) if name in new else int(u.get(name))
@@ -446,7 +461,6 @@ class ControlTableDevice:
             raise WriteRejected(StatusError.DATA_RANGE, f"id {new['id']} is already taken")
         if new.get("torque_enable") == 1 and self.estop_latched:
             raise WriteRejected(StatusError.RESULT_FAIL, "e-stop latched; write bridge estop=0 first")
-        return spans
 
     def _try_write(self, i: int, addr: int, data: bytes) -> StatusError:
         u = self.units[i]
@@ -505,23 +519,29 @@ class ControlTableDevice:
         if f.name == "id" and v != i:
             self._rekey.append((i, int(v)))  # after the reply, which still comes from the old id
         if u.role == "bridge":
-            if f.name == "estop" and v == 1:
-                self._all_torque_off()
-            if f.name == "estop" and v != old and self.on_estop:
-                self.on_estop(bool(v))
+            self._bridge_effects(f.name, v, old)
         else:
-            if f.name == "goal_position":
-                self._count("setpoints_accepted")
-                self.units[self.bridge_id].internal["limit_reject"] = 0
-                if self.on_goal:
-                    self.on_goal(i, int(v))
-            if f.name == "torque_enable":
-                if v:
-                    self.units[self.bridge_id].internal["watchdog"] = 0
-                if v != old and self.on_torque:
-                    self.on_torque(i, bool(v))
+            self._servo_effects(i, f.name, v, old)
         if self.on_write:
             self.on_write(i, f.name, v)
+
+    def _bridge_effects(self, name: str, v: int | str, old: int | str) -> None:
+        if name == "estop" and v == 1:
+            self._all_torque_off()
+        if name == "estop" and v != old and self.on_estop:
+            self.on_estop(bool(v))
+
+    def _servo_effects(self, i: int, name: str, v: int | str, old: int | str) -> None:
+        if name == "goal_position":
+            self._count("setpoints_accepted")
+            self.units[self.bridge_id].internal["limit_reject"] = 0
+            if self.on_goal:
+                self.on_goal(i, int(v))
+        if name == "torque_enable":
+            if v:
+                self.units[self.bridge_id].internal["watchdog"] = 0
+            if v != old and self.on_torque:
+                self.on_torque(i, bool(v))
 
     def _all_torque_off(self) -> None:
         for i in self.servo_ids():
@@ -578,3 +598,14 @@ class ControlTableDevice:
             bits |= StatusWord.LIMIT_REJECT
         stored = int(b.get("status_word"))
         return (stored & ~int(DEVICE_MANAGED_BITS) & 0xFFFF) | int(bits)
+
+
+# Instruction handlers by exact packet type (RegWrite is a Write and FastSyncRead a SyncRead: each has its own row).
+_MANY_IDS = {Ping: ControlTableDevice._on_ping, UnknownInstruction: ControlTableDevice._on_unknown,
+             FastSyncRead: ControlTableDevice._fast_sync_read, SyncRead: ControlTableDevice._on_sync_read,
+             BulkRead: ControlTableDevice._on_bulk_read, SyncWrite: ControlTableDevice._on_sync_write,
+             BulkWrite: ControlTableDevice._on_bulk_write}
+_ONE_ID = {Read: ControlTableDevice._on_read, Write: ControlTableDevice._on_write,
+           RegWrite: ControlTableDevice._on_reg_write, Action: ControlTableDevice._on_action,
+           Reboot: ControlTableDevice._on_reboot, FactoryReset: ControlTableDevice._on_factory_reset}
+_RESET_KEEPS = {0x01: ("id",), 0x02: ("id", "baud_rate"), 0xFF: ()}  # FACTORY_RESET option -> fields it keeps

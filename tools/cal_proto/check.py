@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 
 from firmware_proto.control_table import SCALE_0_1, StatusWord, deg_to_ticks, ticks_to_deg
-from firmware_proto.link import DeviceStatusError, LinkError, PortError, VersionMismatch
+from firmware_proto.link import DeviceStatusError, Link, LinkError, PortError, VersionMismatch
 
 from .commands import ALL_IDS, JOINTS, connect, read_fields
 from .words import hw_error_names, id_label, status_error_text
@@ -28,13 +28,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     problems: list[str] = []
     oks: list[str] = []
     with connect(args) as link:
-        for i in ALL_IDS:
-            try:
-                link.ping(i)
-            except PortError:
-                raise
-            except LinkError as e:
-                problems.append(f"{id_label(i)} does not answer ({e})")
+        _check_answers(link, problems)
         if problems:
             return _report(oks, problems)
         try:
@@ -45,45 +39,64 @@ def cmd_check(args: argparse.Namespace) -> int:
         b = read_fields(link, link.bridge_id, ["status_word", "setpoints_accepted", "setpoints_rejected",
                                                *[f"{j}_{k}" for j in JOINTS for k in ("id", "min", "max")]])
         for j in JOINTS:
-            sid = int(b[f"{j}_id"])
-            lo, hi = int(b[f"{j}_min"]) / SCALE_0_1, int(b[f"{j}_max"]) / SCALE_0_1
-            try:
-                s = read_fields(link, sid, ["id", "min_position_limit", "max_position_limit", "torque_enable",
-                                            "hardware_error_status"])
-            except DeviceStatusError as e:
-                problems.append(f"{j}: reading {id_label(sid)} failed: {status_error_text(e.error)}")
-                continue
-            smin, smax = int(s["min_position_limit"]), int(s["max_position_limit"])
-            want_min, want_max = deg_to_ticks(lo), deg_to_ticks(hi)
-            if smin > want_min or smax < want_max:
-                fix = []
-                if smin > want_min:
-                    fix.append(f"cal-proto write {sid} min_position_limit {want_min}")
-                if smax < want_max:
-                    fix.append(f"cal-proto write {sid} max_position_limit {want_max}")
-                servo_deg = f"{ticks_to_deg(smin):+.1f}..{ticks_to_deg(smax):+.1f} deg"
-                problems.append(
-                    f"{j} (id {sid}): the servo accepts {servo_deg} "
-                    f"({smin}..{smax} ticks) but the bridge tells the host {lo:+.1f}..{hi:+.1f} deg; goals outside "
-                    "the servo's range are refused with DATA_LIMIT, silently for SYNC WRITE setpoints. Fix: "
-                    f"cal-proto torque off --id {sid}; " + "; ".join(fix))
-            else:
-                oks.append(f"{j} (id {sid}): servo limits cover the bridge's {lo:+.1f}..{hi:+.1f} deg")
-            hw = int(s["hardware_error_status"])
-            if hw:
-                problems.append(f"{j} (id {sid}): hardware error {hw_error_names(hw)}; "
-                                f"`cal-proto reboot --id {sid}` clears it once the cause is gone")
-        sw = int(b["status_word"])
-        for bit, advice in STATUS_ADVICE.items():
-            if sw & bit:
-                problems.append(f"bridge status_word has {bit.name}: {advice}")
-        if int(b["setpoints_rejected"]):
-            problems.append(f"the bridge refused {b['setpoints_rejected']} of "
-                            f"{int(b['setpoints_rejected']) + int(b['setpoints_accepted'])} goal positions since boot; "
-                            "`cal-proto sniff` the host to see which; a limit PROBLEM above says why")
-        else:
-            oks.append(f"no goal positions refused since boot ({b['setpoints_accepted']} accepted)")
+            _check_joint(link, j, b, oks, problems)
+        _check_bridge(b, oks, problems)
     return _report(oks, problems)
+
+
+def _check_answers(link: Link, problems: list[str]) -> None:
+    for i in ALL_IDS:
+        try:
+            link.ping(i)
+        except PortError:
+            raise
+        except LinkError as e:
+            problems.append(f"{id_label(i)} does not answer ({e})")
+
+
+def _check_joint(link: Link, j: str, b: dict, oks: list[str], problems: list[str]) -> None:
+    """A servo's own position limits must cover the joint range the bridge advertises; no hardware error."""
+    sid = int(b[f"{j}_id"])
+    lo, hi = int(b[f"{j}_min"]) / SCALE_0_1, int(b[f"{j}_max"]) / SCALE_0_1
+    try:
+        s = read_fields(link, sid, ["id", "min_position_limit", "max_position_limit", "torque_enable",
+                                    "hardware_error_status"])
+    except DeviceStatusError as e:
+        problems.append(f"{j}: reading {id_label(sid)} failed: {status_error_text(e.error)}")
+        return
+    smin, smax = int(s["min_position_limit"]), int(s["max_position_limit"])
+    want_min, want_max = deg_to_ticks(lo), deg_to_ticks(hi)
+    if smin > want_min or smax < want_max:
+        fix = []
+        if smin > want_min:
+            fix.append(f"cal-proto write {sid} min_position_limit {want_min}")
+        if smax < want_max:
+            fix.append(f"cal-proto write {sid} max_position_limit {want_max}")
+        servo_deg = f"{ticks_to_deg(smin):+.1f}..{ticks_to_deg(smax):+.1f} deg"
+        problems.append(
+            f"{j} (id {sid}): the servo accepts {servo_deg} "
+            f"({smin}..{smax} ticks) but the bridge tells the host {lo:+.1f}..{hi:+.1f} deg; goals outside "
+            "the servo's range are refused with DATA_LIMIT, silently for SYNC WRITE setpoints. Fix: "
+            f"cal-proto torque off --id {sid}; " + "; ".join(fix))
+    else:
+        oks.append(f"{j} (id {sid}): servo limits cover the bridge's {lo:+.1f}..{hi:+.1f} deg")
+    hw = int(s["hardware_error_status"])
+    if hw:
+        problems.append(f"{j} (id {sid}): hardware error {hw_error_names(hw)}; "
+                        f"`cal-proto reboot --id {sid}` clears it once the cause is gone")
+
+
+def _check_bridge(b: dict, oks: list[str], problems: list[str]) -> None:
+    sw = int(b["status_word"])
+    for bit, advice in STATUS_ADVICE.items():
+        if sw & bit:
+            problems.append(f"bridge status_word has {bit.name}: {advice}")
+    if int(b["setpoints_rejected"]):
+        problems.append(f"the bridge refused {b['setpoints_rejected']} of "
+                        f"{int(b['setpoints_rejected']) + int(b['setpoints_accepted'])} goal positions since boot; "
+                        "`cal-proto sniff` the host to see which; a limit PROBLEM above says why")
+    else:
+        oks.append(f"no goal positions refused since boot ({b['setpoints_accepted']} accepted)")
 
 
 def _report(oks: list[str], problems: list[str]) -> int:

@@ -30,6 +30,7 @@ from firmware_proto.packet import (
     Packet,
     Ping,
     Read,
+    RegWrite,
     Status,
     StatusError,
     SyncRead,
@@ -198,52 +199,64 @@ class PacketDescriber:
         verdict = f"CRC ok (0x{crc:04X})"
         if isinstance(pkt, Status):
             return self._status(pkt, verdict)
-        unknown = isinstance(pkt, UnknownInstruction)
-        name = f"instruction 0x{pkt.instruction:02X}" if unknown else pkt.INSTRUCTION.name
-        who = id_label(pkt.id)
-        details: list[str] = []
-        if isinstance(pkt, Ping):
-            head = f"PING {who}"
-            self._ask(pkt.id, ("ping", 0, 0))
-        elif isinstance(pkt, Read):
-            names = fields_named(pkt.id, pkt.address, pkt.length, self.bridge_id)
-            head = f"READ {who}: {pkt.length} B at {pkt.address} ({names})"
-            self._ask(pkt.id, ("read", pkt.address, pkt.length))
-        elif isinstance(pkt, Write):  # includes REG_WRITE
-            head = f"{name} {who}: {len(pkt.data)} B at {pkt.address}"
-            details = describe_bytes(pkt.id, pkt.address, pkt.data, self.bridge_id)
-        elif isinstance(pkt, SyncRead):  # includes FAST_SYNC_READ
-            ids = ", ".join(str(i) for i in pkt.ids)
-            head = f"{name} ids [{ids}]: {pkt.length} B at {pkt.address} " \
-                   f"({fields_named(pkt.ids[0] if pkt.ids else 1, pkt.address, pkt.length, self.bridge_id)})"
-            if isinstance(pkt, FastSyncRead):
-                self._fast = (pkt.address, pkt.length, tuple(pkt.ids))
-                details.append("  (fast sync read: one combined status reply from the broadcast id)")
-            else:
-                for i in pkt.ids:
-                    self._asked[i] = ("read", pkt.address, pkt.length)
-        elif isinstance(pkt, SyncWrite):
-            head = f"SYNC_WRITE ids [{', '.join(str(i) for i in pkt.data)}]: {pkt.length} B at {pkt.address}"
-            for i, d in pkt.data.items():
-                details.append(f" {id_label(i)}:")
-                details += ["  " + s for s in describe_bytes(i, pkt.address, d, self.bridge_id)]
-        elif isinstance(pkt, BulkRead):
-            head = f"BULK_READ {len(pkt.items)} items"
-            for i, a, n in pkt.items:
-                details.append(f"  {id_label(i)}: {n} B at {a} ({fields_named(i, a, n, self.bridge_id)})")
-                self._asked[i] = ("read", a, n)
-        elif isinstance(pkt, BulkWrite):
-            head = f"BULK_WRITE {len(pkt.items)} items"
-            for i, a, d in pkt.items:
-                details.append(f" {id_label(i)}: {len(d)} B at {a}")
-                details += ["  " + s for s in describe_bytes(i, a, d, self.bridge_id)]
-        elif isinstance(pkt, UnknownInstruction):
-            head = f"{name} {who}: not understood ({pkt.reason}); params {pkt.raw_params.hex(' ') or 'none'}"
-        else:
-            head = f"{name} {who}"
-            if hasattr(pkt, "option"):
-                details.append(f"  option 0x{pkt.option:02X}")
+        words = _WORDS.get(type(pkt), PacketDescriber._other)
+        head, details = words(self, pkt)
         return f"{head}  [{verdict}]", details
+
+    # One small method per instruction: the headline and detail lines (tables after the class).
+
+    def _ping(self, pkt: Ping) -> tuple[str, list[str]]:
+        self._ask(pkt.id, ("ping", 0, 0))
+        return f"PING {id_label(pkt.id)}", []
+
+    def _read(self, pkt: Read) -> tuple[str, list[str]]:
+        names = fields_named(pkt.id, pkt.address, pkt.length, self.bridge_id)
+        self._ask(pkt.id, ("read", pkt.address, pkt.length))
+        return f"READ {id_label(pkt.id)}: {pkt.length} B at {pkt.address} ({names})", []
+
+    def _write(self, pkt: Write) -> tuple[str, list[str]]:  # also REG_WRITE
+        return (f"{pkt.INSTRUCTION.name} {id_label(pkt.id)}: {len(pkt.data)} B at {pkt.address}",
+                describe_bytes(pkt.id, pkt.address, pkt.data, self.bridge_id))
+
+    def _sync_read(self, pkt: SyncRead) -> tuple[str, list[str]]:  # also FAST_SYNC_READ
+        ids = ", ".join(str(i) for i in pkt.ids)
+        names = fields_named(pkt.ids[0] if pkt.ids else 1, pkt.address, pkt.length, self.bridge_id)
+        head = f"{pkt.INSTRUCTION.name} ids [{ids}]: {pkt.length} B at {pkt.address} ({names})"
+        if isinstance(pkt, FastSyncRead):
+            self._fast = (pkt.address, pkt.length, tuple(pkt.ids))
+            return head, ["  (fast sync read: one combined status reply from the broadcast id)"]
+        for i in pkt.ids:
+            self._asked[i] = ("read", pkt.address, pkt.length)
+        return head, []
+
+    def _sync_write(self, pkt: SyncWrite) -> tuple[str, list[str]]:
+        details: list[str] = []
+        for i, d in pkt.data.items():
+            details.append(f" {id_label(i)}:")
+            details += ["  " + s for s in describe_bytes(i, pkt.address, d, self.bridge_id)]
+        return f"SYNC_WRITE ids [{', '.join(str(i) for i in pkt.data)}]: {pkt.length} B at {pkt.address}", details
+
+    def _bulk_read(self, pkt: BulkRead) -> tuple[str, list[str]]:
+        details = []
+        for i, a, n in pkt.items:
+            details.append(f"  {id_label(i)}: {n} B at {a} ({fields_named(i, a, n, self.bridge_id)})")
+            self._asked[i] = ("read", a, n)
+        return f"BULK_READ {len(pkt.items)} items", details
+
+    def _bulk_write(self, pkt: BulkWrite) -> tuple[str, list[str]]:
+        details: list[str] = []
+        for i, a, d in pkt.items:
+            details.append(f" {id_label(i)}: {len(d)} B at {a}")
+            details += ["  " + s for s in describe_bytes(i, a, d, self.bridge_id)]
+        return f"BULK_WRITE {len(pkt.items)} items", details
+
+    def _unknown(self, pkt: UnknownInstruction) -> tuple[str, list[str]]:
+        return (f"instruction 0x{pkt.instruction:02X} {id_label(pkt.id)}: not understood ({pkt.reason}); "
+                f"params {pkt.raw_params.hex(' ') or 'none'}", [])
+
+    def _other(self, pkt: Packet) -> tuple[str, list[str]]:  # ACTION, REBOOT, FACTORY_RESET: id (+ option)
+        details = [f"  option 0x{pkt.option:02X}"] if hasattr(pkt, "option") else []
+        return f"{pkt.INSTRUCTION.name} {id_label(pkt.id)}", details
 
     def _ask(self, dev_id: int, what: tuple[str, int, int]) -> None:
         self._asked[dev_id] = what
@@ -284,3 +297,10 @@ class PacketDescriber:
                     details.append(f"  if this answers a PING: model_number {pkt.data[0] | pkt.data[1] << 8}, "
                                    f"firmware {pkt.data[2]}")
         return f"{head}  [{verdict}]", details
+
+
+_WORDS = {Ping: PacketDescriber._ping, Read: PacketDescriber._read, Write: PacketDescriber._write,
+          RegWrite: PacketDescriber._write, SyncRead: PacketDescriber._sync_read,
+          FastSyncRead: PacketDescriber._sync_read, SyncWrite: PacketDescriber._sync_write,
+          BulkRead: PacketDescriber._bulk_read, BulkWrite: PacketDescriber._bulk_write,
+          UnknownInstruction: PacketDescriber._unknown}
