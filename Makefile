@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: venv demo test lint models report clean
+.PHONY: venv demo test lint models report clean firmware-tools
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -23,7 +23,11 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-test: $(STAMP)
+# gcc-arm-none-eabi + qemu-system-arm for the firmware tests (apt, when missing and permitted)
+firmware-tools:
+	.ci/firmware-tools
+
+test: $(STAMP) firmware-tools
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 

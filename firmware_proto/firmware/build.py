@@ -84,3 +84,60 @@ def sanitizer_runtime(cc: str = "gcc") -> list[str]:
             raise FirmwareBuildError(f"{name} not found next to {gcc}; install libasan/libubsan (gcc's)")
         libs.append(os.path.realpath(p))
     return libs
+
+
+MCU_SOURCES = (*CORE_SOURCES, "fw_tables.c", "mcu/main.c", "mcu/board_mps2.c", "mcu/startup.c")
+MCU_TARGETS = {"cortex-m0plus": ("-mcpu=cortex-m0plus", "-mthumb"), "cortex-m3": ("-mcpu=cortex-m3", "-mthumb")}
+FLASH_BUDGET, RAM_BUDGET = 32 * 1024, 8 * 1024  # issue #17; mcu/image.ld links into exactly these
+HEAP_SYMBOLS = ("malloc", "free", "calloc", "realloc", "_sbrk", "sbrk", "_malloc_r")
+ARM_GCC = "arm-none-eabi-gcc"
+
+
+def mcu_image(target: str = "cortex-m0plus", out: Path | None = None, cc: str = ARM_GCC) -> Path:
+    """Cross-build the board image (MPS2 board, the one QEMU runs) for `target`; returns the ELF path.
+
+    Freestanding, -nostdlib (nothing from a libc: a malloc would not even link), warnings are errors, and
+    the linker script holds it to 32 KB flash / 8 KB RAM with a 1.5 KB stack."""
+    if target not in MCU_TARGETS:
+        raise FirmwareBuildError(f"unknown MCU target {target!r}; known: {', '.join(MCU_TARGETS)}")
+    gcc = _compiler(cc)
+    out = out or cache_dir() / f"fw_{target}.elf"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(f".{os.getpid()}.tmp.elf")
+    _run([gcc, *WARNINGS, *MCU_TARGETS[target], "-Os", "-g", "-ffreestanding", "-ffunction-sections",
+          "-fdata-sections", "-nostdlib", f"-I{SRC_DIR}", f"-I{SRC_DIR / 'mcu'}", "-Wl,--gc-sections",
+          "-Wl,--fatal-warnings", f"-L{SRC_DIR / 'mcu'}", f"-T{SRC_DIR / 'mcu' / 'image.ld'}", "-o", str(tmp),
+          *(str(SRC_DIR / s) for s in MCU_SOURCES), "-lgcc"])
+    nm = subprocess.run([gcc.replace("gcc", "nm"), str(tmp)], capture_output=True, text=True, check=True).stdout
+    heap = sorted({line.split()[-1] for line in nm.splitlines() if line.split()[-1] in HEAP_SYMBOLS})
+    if heap:
+        tmp.unlink()
+        raise FirmwareBuildError(f"the {target} image uses the heap ({', '.join(heap)}); the firmware must not")
+    os.replace(tmp, out)
+    return out
+
+
+def section_sizes(elf: Path, cc: str = ARM_GCC) -> dict[str, int]:
+    """.text, .data and .bss of an ELF (bytes), read with the toolchain's size -A."""
+    size = shutil.which(cc.replace("gcc", "size")) or "size"
+    text = subprocess.run([size, "-A", str(elf)], capture_output=True, text=True, check=True).stdout
+    sizes = {}
+    for line in text.splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[0] in (".text", ".data", ".bss"):
+            sizes[parts[0]] = int(parts[1])
+    return sizes
+
+
+def host_program(name: str, cc: str = "gcc") -> Path:
+    """Build a host program (`name`.c beside the sources, e.g. bench) with the core, -O2; returns its path."""
+    gcc = _compiler(cc)
+    src = [f"{name}.c", *CORE_SOURCES, "fw_tables.c"]
+    key = hashlib.sha256(b"".join((SRC_DIR / s).read_bytes() for s in (*src, "fw.h", "fw_tables.h")))
+    out = cache_dir() / f"fw_{name}_{key.hexdigest()[:16]}"
+    if not out.exists():
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_suffix(f".{os.getpid()}.tmp")
+        _run([gcc, *WARNINGS, "-O2", "-o", str(tmp), *(str(SRC_DIR / s) for s in src)])
+        os.replace(tmp, out)
+    return out

@@ -1,0 +1,72 @@
+/* Board: Arm MPS2 AN385 as QEMU models it (qemu-system-arm -M mps2-an385). UART0 = the host port,
+ * UART1 = the sensor link to hil_sim, SysTick = the millisecond clock. No CAN, no e-stop pin, no
+ * storage: a QEMU run boots fresh like the Python device. */
+#include "board.h"
+
+#define UART0 0x40004000u
+#define UART1 0x40005000u
+#define REG(a) (*(volatile uint32_t *)(a))
+#define DATA(u) REG((u) + 0x0u)
+#define STATE(u) REG((u) + 0x4u) /* bit 0: TX full, bit 1: RX full */
+#define CTRL(u) REG((u) + 0x8u)  /* bit 0: TX enable, bit 1: RX enable */
+#define BAUDDIV(u) REG((u) + 0x10u)
+#define SYST_CSR REG(0xE000E010u)
+#define SYST_RVR REG(0xE000E014u)
+#define SYST_CVR REG(0xE000E018u)
+#define CORE_HZ 25000000u
+
+static volatile uint32_t ms;
+
+void SysTick_Handler(void) { ms++; }
+
+static void uart_init(uint32_t u)
+{
+    BAUDDIV(u) = CORE_HZ / 1000000u; /* 1 Mbaud (QEMU passes bytes at the pty's pace anyway) */
+    CTRL(u) = 3u;
+}
+
+void board_init(void)
+{
+    uart_init(UART0);
+    uart_init(UART1);
+    SYST_RVR = CORE_HZ / 1000u - 1u;
+    SYST_CVR = 0;
+    SYST_CSR = 7u; /* core clock, interrupt, enable */
+}
+
+uint32_t board_millis(void) { return ms; }
+
+static int getc_(uint32_t u) { return (STATE(u) & 2u) ? (int)(DATA(u) & 0xFFu) : -1; }
+
+static void write_(uint32_t u, const uint8_t *b, size_t n)
+{
+    for (size_t k = 0; k < n; k++) {
+        while (STATE(u) & 1u)
+            ;
+        DATA(u) = b[k];
+    }
+}
+
+int board_host_getc(void) { return getc_(UART0); }
+void board_host_write(const uint8_t *b, size_t n) { write_(UART0, b, n); }
+int board_io_getc(void) { return getc_(UART1); }
+void board_io_write(const uint8_t *b, size_t n) { write_(UART1, b, n); }
+int board_has_feedback(void) { return 1; }
+
+int board_can_recv(uint16_t *id, uint8_t *data, uint8_t *dlc)
+{
+    (void)id, (void)data, (void)dlc;
+    return 0;
+}
+
+void board_can_send(uint16_t id, const uint8_t *data, uint8_t dlc) { (void)id, (void)data, (void)dlc; }
+void board_servo_pulse(uint8_t channel, uint16_t us) { (void)channel, (void)us; } /* reported on UART1 */
+int board_estop_pressed(void) { return 0; }
+
+int board_storage_load(uint8_t unit, uint8_t *mem, uint8_t n)
+{
+    (void)unit, (void)mem, (void)n;
+    return 0;
+}
+
+void board_storage_save(uint8_t unit, const uint8_t *mem, uint8_t n) { (void)unit, (void)mem, (void)n; }
