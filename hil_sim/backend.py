@@ -48,6 +48,7 @@ JOINTS = ("shoulder", "elbow", "pen")  # the order of commands / feedback, and o
 
 BACKENDS: dict[str, str | type[DeviceBackend]] = {
     "python": "hil_sim.backend_python:PythonBackend",
+    "c": "hil_sim.backend_c:CBackend",
 }
 
 

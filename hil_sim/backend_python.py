@@ -32,14 +32,23 @@ class PythonBackend(DeviceBackend):
     def __init__(self, profile: DeviceProfile) -> None:
         super().__init__(profile)
         self._now_s = 0.0
-        dev = ControlTableDevice(profile, on_goal=self._on_goal, on_torque=self._on_torque,
-                                 on_estop=self._on_estop, on_reboot=self._on_reboot, on_write=self._on_write,
-                                 clock=lambda: self._now_s)
+        dev = self._new_device(profile, on_goal=self._on_goal, on_torque=self._on_torque,
+                               on_estop=self._on_estop, on_reboot=self._on_reboot, on_write=self._on_write,
+                               clock=lambda: self._now_s)
         dev.on_watchdog = self._on_watchdog
         self.device = dev
         self._can: CanDeviceAdapter | None = None
         self._commands = [self._command_of(dev.id_of(role)) for role in JOINTS]
         self._counters = BridgeCounters()
+
+    def _new_device(self, profile: DeviceProfile, **hooks) -> ControlTableDevice:
+        """The device model (a subclass may run other firmware behind the same interface: backend_c)."""
+        return ControlTableDevice(profile, **hooks)
+
+    def _new_can(self, device) -> CanDeviceAdapter:
+        from firmware_proto.can_device import CanDeviceAdapter
+
+        return CanDeviceAdapter(device)
 
     def _command_of(self, sid: int) -> ServoCommand:
         dev = self.device
@@ -109,9 +118,7 @@ class PythonBackend(DeviceBackend):
     @property
     def can(self) -> CanDeviceAdapter:
         if self._can is None:
-            from firmware_proto.can_device import CanDeviceAdapter
-
-            self._can = CanDeviceAdapter(self.device)
+            self._can = self._new_can(self.device)
         return self._can
 
     def can_handle(self, msg: can.Message, now_ms: int) -> list[can.Message]:

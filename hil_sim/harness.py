@@ -64,7 +64,12 @@ class HilProcess:
 
     @classmethod
     def start(cls, *args: str, timeout_s: float = STARTUP_TIMEOUT_S) -> HilProcess:
-        """`cal-hil ARGS` (this interpreter's hil_sim), returned once it printed `ready`."""
+        """`cal-hil ARGS` (this interpreter's hil_sim), returned once it printed `ready`. With
+        $CAL_HIL_FIRMWARE set (and no --firmware in ARGS) on that firmware backend, so every HIL test can
+        run against another firmware: CAL_HIL_FIRMWARE=c pytest -m hil."""
+        fw = os.environ.get("CAL_HIL_FIRMWARE")
+        if fw and "--firmware" not in args:
+            args = (*args, "--firmware", fw)
         return cls.start_command([sys.executable, "-m", "hil_sim.cli", *args], timeout_s, tuple(args))
 
     @classmethod

@@ -73,7 +73,7 @@ def test_any_byte_stream_in_any_chunking(pieces, cuts):
         k += n
         if not chunk:
             break
-        assert py.feed(chunk, now_s=(i + 0.25) / 1000) == c.feed(chunk, now_s=i / 1000)
+        assert py.feed(chunk, now_s=(i + 0.25) / 1000) == c.feed(chunk, now_s=(i + 0.25) / 1000)
         assert fz.py_state(py) == fz.c_state(c)
 
 

@@ -3,7 +3,8 @@
     python -m tools.fuzz_firmware --frames 1000000 [--seed 1] [--sanitize] [--can]
 
 Both devices get the same byte stream in the same random chunks, the same ticks and the same
-measured values (set_internal). The stream mixes the project's protocol fuzzer corpus
+measured values (set_internal). Times are whole milliseconds plus 0.25 ms, so the Python model's
+`int(now_s * 1000)` and the firmware's millisecond tick agree. The stream mixes the project's protocol fuzzer corpus
 (tools/fuzz_proto.py: random packets of every instruction, garbage, fake headers, truncated frames,
 bit flips) with requests aimed at the real tables (field writes at and beyond their ranges, torque,
 e-stop, renumbering, REG_WRITE/ACTION, reboots, factory resets, status_return_level, the watchdog).
@@ -157,7 +158,7 @@ def run(seed: int, frames: int, sanitize: bool = False, profile=None) -> int:
                     m = r.choice((1, 2, 7, 64, 1 << 12, r.randrange(1, 40)))
                     chunk = data[pos:pos + m]
                     pos += m
-                    a, b = py.feed(chunk, now_s=(t + 0.25) / 1000), c.feed(chunk, now_s=t / 1000)
+                    a, b = py.feed(chunk, now_s=(t + 0.25) / 1000), c.feed(chunk, now_s=(t + 0.25) / 1000)
                     if a != b:
                         raise Divergence(f"{where}: reply to {chunk.hex(' ')}\n python {a.hex(' ')}\n"
                                          f" c      {b.hex(' ')}")
@@ -166,7 +167,7 @@ def run(seed: int, frames: int, sanitize: bool = False, profile=None) -> int:
                 if t - c.state()["last_rx_ms"] == timeout:
                     t += 1  # the float boundary (see the module docstring)
                 py.tick((t + 0.25) / 1000)
-                c.tick(t / 1000)
+                c.tick((t + 0.25) / 1000)
             else:
                 i = r.choice(py.servo_ids())
                 name = r.choice(_MEASURED)
@@ -243,7 +244,7 @@ def run_can(seed: int, frames: int, sanitize: bool = False, profile=None) -> int
             return (now[0] + 0.25) / 1000
 
         py = ControlTableDevice(profile, clock=py_clock)
-        c = CFirmwareDevice(profile, clock=lambda now=now: now[0] / 1000, sanitize=sanitize)
+        c = CFirmwareDevice(profile, clock=py_clock, sanitize=sanitize)
         pa, ca = CanDeviceAdapter(py, clock=py_clock), CCanAdapter(c)
         for step in range(r.randrange(20, 200)):
             now[0] += r.choice((0, 1, 7, 30, 99, 100, 101, 250, 700))
@@ -258,7 +259,7 @@ def run_can(seed: int, frames: int, sanitize: bool = False, profile=None) -> int
                 nxt = ca.next_heartbeat_ms()
                 if nxt is not None and now[0] - nxt in (0, 100):
                     now[0] += 1  # float boundaries of the Python adapter's heartbeat clock
-                a, b = _frames(pa.poll((now[0] + 0.25) / 1000)), _frames(ca.poll(now[0] / 1000))
+                a, b = _frames(pa.poll(py_clock())), _frames(ca.poll(py_clock()))
                 what = "poll"
             elif k < 0.92:
                 if now[0] - c.state()["last_rx_ms"] == int(py.get(py.bridge_id, "watchdog_timeout")):

@@ -42,6 +42,7 @@ def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
         "fw_host_last_rx": (U32, (P,)),
         "fw_host_packets": (U32, (P,)),
         "fw_host_order": (I, (P, I)),
+        "fw_host_layout": (ctypes.c_uint64, (P,)),
         "fw_host_status_word": (U16, (P,)),
         "fw_host_estop_input": (None, (P,)),
         "fw_host_next_hb": (ctypes.c_int64, (P,)),
@@ -106,6 +107,8 @@ class CFirmwareDevice:
                      for u, t in enumerate(self.tables)]
         self._out = ctypes.create_string_buffer(1 << 20)
         self.bridge_id = profile.bridge_id
+        self._layout = -1
+        self._units: dict[int, UnitView] = {}
 
     # ---- hooks from the firmware -----------------------------------------------------------
     def _event(self, kind: int, dev_id: int, a: int, b: int) -> None:
@@ -124,20 +127,23 @@ class CFirmwareDevice:
             self.on_watchdog()
 
     # ---- host side ---------------------------------------------------------------------------
-    def feed(self, data: bytes, now_s: float | None = None) -> bytes:
-        """Host bytes in (any chunking), reply bytes out."""
+    def _t(self, now_s: float | None, now_ms: int | None) -> int:
+        return now_ms & 0xFFFFFFFF if now_ms is not None else ms(self._clock() if now_s is None else now_s)
+
+    def feed(self, data: bytes, now_s: float | None = None, now_ms: int | None = None) -> bytes:
+        """Host bytes in (any chunking), reply bytes out; time in seconds or exact milliseconds."""
         data = bytes(data)
-        t = ms(self._clock() if now_s is None else now_s)
+        t = self._t(now_s, now_ms)
         need = 300 * (len(data) + 1100) + 70000  # a reply never exceeds this (status packets per id byte)
         if len(self._out) < need:
             self._out = ctypes.create_string_buffer(need)
         n = self._lib.fw_host_feed(self._h, data, len(data), t, self._out, len(self._out))
         if n > len(self._out):
             raise RuntimeError(f"firmware reply of {n} bytes overran the {len(self._out)}-byte buffer")
-        return self._out.raw[:n]
+        return ctypes.string_at(self._out, n)
 
-    def tick(self, now_s: float | None = None) -> None:
-        self._lib.fw_host_tick(self._h, ms(self._clock() if now_s is None else now_s))
+    def tick(self, now_s: float | None = None, now_ms: int | None = None) -> None:
+        self._lib.fw_host_tick(self._h, self._t(now_s, now_ms))
 
     def estop_input(self) -> None:
         """The board's e-stop pin: latch as a host write of estop = 1 would."""
@@ -156,8 +162,14 @@ class CFirmwareDevice:
 
     @property
     def units(self) -> dict[int, UnitView]:
-        order = [self._lib.fw_host_order(self._h, k) for k in range(len(ROLES))]
-        return {self._lib.fw_host_key(self._h, u): UnitView(ROLES[u], self.tables[u], self._mem[u]) for u in order}
+        """id -> unit, in the order device.py's dict would hold them (rebuilt only when ids change)."""
+        lay = self._lib.fw_host_layout(self._h)
+        if lay != self._layout:
+            keys = [(lay >> (8 * u)) & 0xFF for u in range(4)]
+            order = [(lay >> (8 * (k + 4))) & 0xFF for k in range(4)]
+            self._units = {keys[u]: UnitView(ROLES[u], self.tables[u], self._mem[u]) for u in order}
+            self._layout = lay
+        return self._units
 
     def unit(self, dev_id: int) -> UnitView:
         u = self._unit(dev_id)
@@ -233,14 +245,15 @@ class CCanAdapter:
                                    dlc=dlc))
         return out
 
-    def handle(self, msg) -> list:
+    def handle(self, msg, now_ms: int | None = None) -> list:
         if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
             return []
         data = bytes(msg.data)
         if len(data) > 8:
             return []
         d = self.device
-        n = d._lib.fw_host_can(d._h, 0, msg.arbitration_id & 0x7FF, data, len(data), self._now(), self._buf, 16)
+        t = self._now() if now_ms is None else now_ms & 0xFFFFFFFF
+        n = d._lib.fw_host_can(d._h, 0, msg.arbitration_id & 0x7FF, data, len(data), t, self._buf, 16)
         return self._frames(n)
 
     def serve(self, msgs) -> list:
@@ -249,9 +262,10 @@ class CCanAdapter:
             out += self.handle(m)
         return out
 
-    def poll(self, now_s: float) -> list:
+    def poll(self, now_s: float | None = None, now_ms: int | None = None) -> list:
         d = self.device
-        return self._frames(d._lib.fw_host_can(d._h, 1, 0, b"", 0, ms(now_s), self._buf, 16))
+        t = ms(now_s if now_s is not None else d._clock()) if now_ms is None else now_ms & 0xFFFFFFFF
+        return self._frames(d._lib.fw_host_can(d._h, 1, 0, b"", 0, t, self._buf, 16))
 
     def next_heartbeat_ms(self) -> int | None:
         v = self.device._lib.fw_host_next_hb(self.device._h)

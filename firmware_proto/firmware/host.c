@@ -92,6 +92,14 @@ int fw_host_flags(const fw_host *h) { return h->dev.watchdog_flag | (h->dev.limi
 uint32_t fw_host_last_rx(const fw_host *h) { return h->dev.last_rx_ms; }
 uint32_t fw_host_packets(const fw_host *h) { return h->dev.packets_handled; }
 int fw_host_order(const fw_host *h, int k) { return h->dev.order[k]; }
+/* keys of units 0..3 in bytes 0..3, the dict order (unit indices) in bytes 4..7: one call per lookup */
+uint64_t fw_host_layout(const fw_host *h)
+{
+    uint64_t v = 0;
+    for (int u = 0; u < FW_NUM_UNITS; u++)
+        v |= (uint64_t)h->dev.units[u].key << (8 * u) | (uint64_t)h->dev.order[u] << (8 * (u + 4));
+    return v;
+}
 uint16_t fw_host_status_word(const fw_host *h) { return fw_status_word(&h->dev); }
 void fw_host_estop_input(fw_host *h) { fw_estop_input(&h->dev); }
 int64_t fw_host_next_hb(const fw_host *h) { return h->dev.can.hb_armed ? (int64_t)h->dev.can.next_hb : -1; }
