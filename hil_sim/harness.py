@@ -74,11 +74,12 @@ class HilProcess:
 
     @classmethod
     def start_command(cls, cmd: Sequence[str], timeout_s: float = STARTUP_TIMEOUT_S,
-                      args: tuple[str, ...] | None = None) -> HilProcess:
-        """Any command that prints `key: value` endpoint lines and then `ready` (e.g. a bare protocol device)."""
+                      args: tuple[str, ...] | None = None, env: dict[str, str] | None = None) -> HilProcess:
+        """Any command that prints `key: value` endpoint lines and then `ready` (e.g. an installed `cal-hil`
+        or a bare protocol device); ``env`` replaces the environment when given."""
         label = " ".join(args) if args is not None else " ".join(cmd)
         # unbuffered bytes + os.read: a buffered reader could swallow lines that select() then never reports
-        proc = subprocess.Popen(list(cmd), stdout=subprocess.PIPE, stderr=subprocess.PIPE, bufsize=0)
+        proc = subprocess.Popen(list(cmd), stdout=subprocess.PIPE, stderr=subprocess.PIPE, bufsize=0, env=env)
         buf = b""
         deadline = time.monotonic() + timeout_s
         try:
