@@ -31,15 +31,15 @@ def tree_bytes(path: Path) -> int:
 
 
 def repo_sizes(root: Path = ROOT) -> dict[str, int]:
-    """Bytes of the tracked files (working tree), of data/, and of the git object store."""
+    """Bytes of the tracked files (working tree), of data/, and of the .git of a fresh clone (all history)."""
     files = subprocess.run(["git", "ls-files", "-z"], cwd=root, capture_output=True, check=True).stdout
     tracked = [root / f for f in files.decode().split("\0") if f]
-    git_dir = Path(subprocess.run(["git", "rev-parse", "--git-common-dir"], cwd=root, capture_output=True,
-                                  text=True, check=True).stdout.strip())
-    objects = (git_dir if git_dir.is_absolute() else root / git_dir) / "objects"
+    with tempfile.TemporaryDirectory() as tmp:
+        subprocess.run(["git", "clone", "--quiet", "--no-local", "--no-checkout", str(root), f"{tmp}/c"], check=True)
+        git_bytes = tree_bytes(Path(tmp) / "c" / ".git")
     return {"tracked_files": sum(p.stat().st_size for p in tracked if p.is_file()),
             "data": sum(p.stat().st_size for p in tracked if p.is_file() and p.relative_to(root).parts[0] == "data"),
-            "git_objects": tree_bytes(objects)}
+            "clone_git": git_bytes}
 
 
 def build_wheel(src: Path, out: Path) -> tuple[Path, Path]:
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     mb = 1e6
     s = repo_sizes()
     print(f"repository: tracked files {s['tracked_files'] / mb:.1f} MB (data/ {s['data'] / mb:.1f} MB), "
-          f"git objects {s['git_objects'] / mb:.1f} MB")
+          f".git of a fresh clone {s['clone_git'] / mb:.1f} MB")
     if a.fresh_venv:
         with tempfile.TemporaryDirectory() as tmp:
             sdist, wheel = build_wheel(ROOT, Path(tmp) / "dist")
