@@ -134,3 +134,10 @@ def test_the_graph_sees_relative_lazy_and_package_imports() -> None:
     assert "firmware_proto.control_table" in GRAPH["firmware_proto.device"]
     assert any(_top(d) == "firmware_proto" for d in GRAPH["tools.cal_proto.decode"])
     assert len(MODULES) > 60
+
+
+def test_every_import_of_our_packages_names_a_module_that_exists() -> None:
+    # a lazy import of a deleted module only fails when its function runs; catch it here
+    missing = sorted(f"{m} imports {d}" for m, deps in GRAPH.items() for d in deps
+                     if _top(d) in PACKAGES and d not in MODULES)
+    assert not missing, "; ".join(missing)

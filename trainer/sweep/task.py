@@ -23,7 +23,7 @@ PROGRESS_EVERY_S = 0.5
 
 
 def write_json(path: Path, obj: dict) -> None:
-    from trainer.atomic import atomic_write_text
+    from firmware_proto.atomic import atomic_write_text
 
     atomic_write_text(path, json.dumps(obj, indent=1) + "\n")
 
