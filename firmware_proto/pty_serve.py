@@ -82,37 +82,44 @@ class Pump:
         (EOF / EIO): a pty master reads that only while nobody holds the slave, so callers retry."""
         if wait is None:
             wait = max(0.0, self.next_tick - time.monotonic()) if self.tick else self.period
-        fds = [fd] if wake < 0 else [fd, wake]
-        r, _, _ = select.select(fds, [fd] if self.out else [], [], wait)
-        if fd in r:
-            try:
-                data = os.read(fd, 65536)
-            except BlockingIOError:
-                data = None
-            except OSError:  # EIO: every slave fd of the pty closed
-                data = b""
-            if data == b"":
-                return False
-            if data:
-                self.bytes_in += len(data)
-                self.out += self.handler(data)
+        r, _, _ = select.select([fd] if wake < 0 else [fd, wake], [fd] if self.out else [], [], wait)
+        if fd in r and not self._read(fd):
+            return False
         if self.tick and time.monotonic() >= self.next_tick:
-            extra = self.tick()
-            if len(self.out) + len(extra) > OUT_CAP:
-                if self.on_overflow:
-                    self.on_overflow()
-            else:
-                self.out += extra
-            self.next_tick = time.monotonic() + self.period
+            self._tick()
+        return self._write(fd)
+
+    def _read(self, fd: int) -> bool:
+        try:
+            data = os.read(fd, 65536)
+        except BlockingIOError:
+            return True
+        except OSError:  # EIO: every slave fd of the pty closed
+            return False
+        if data:
+            self.bytes_in += len(data)
+            self.out += self.handler(data)
+        return bool(data)
+
+    def _tick(self) -> None:
+        extra = self.tick() if self.tick else b""
+        if len(self.out) + len(extra) > OUT_CAP:
+            if self.on_overflow:
+                self.on_overflow()
+        else:
+            self.out += extra
+        self.next_tick = time.monotonic() + self.period
+
+    def _write(self, fd: int) -> bool:
         if self.out:
             try:
                 n = os.write(fd, self.out)
-                self.bytes_out += n
-                del self.out[:n]
             except BlockingIOError:
-                pass
+                return True
             except OSError:
                 return False
+            self.bytes_out += n
+            del self.out[:n]
         return True
 
 

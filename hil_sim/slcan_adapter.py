@@ -92,40 +92,49 @@ class SlcanAdapter:
         cmd, arg = text[0], text[1:]
         if cmd in "tTrR":
             return self._transmit(cmd, arg)
-        if cmd == "S":
-            if self.is_open or len(arg) != 1 or not arg.isdigit() or int(arg) not in BITRATES:
-                return self._bel()
-            self.bitrate = BITRATES[int(arg)]
-            return OK
-        if cmd == "s":  # BTR0/BTR1 registers: accepted, rate unknown to us
-            if self.is_open or len(arg) != 4 or not _is_hex(arg):
-                return self._bel()
-            return OK
-        if cmd in "OL":
-            if self.is_open or arg:
-                return self._bel()
-            self.is_open, self.listen_only = True, cmd == "L"
-            return OK
-        if cmd == "C":
-            if not self.is_open or arg:
-                return self._bel()
-            self.is_open = False
-            return OK
-        if cmd == "V" and not arg:
-            return f"V{HW_VERSION}{SW_VERSION}\r".encode()
-        if cmd == "N" and not arg:
-            return f"N{SERIAL_NUMBER}\r".encode()
-        if cmd == "F" and not arg:
-            if not self.is_open:
-                return self._bel()
-            flags, self.flags = self.flags, 0  # reading the flags clears them, as on a CANUSB
-            return f"F{flags:02X}\r".encode()
-        if cmd == "Z" and arg in ("0", "1"):
-            if self.is_open:
-                return self._bel()
-            self.timestamps = arg == "1"
-            return OK
-        return self._bel()
+        handler = _COMMANDS.get(cmd)
+        reply = handler(self, arg) if handler else None
+        return self._bel() if reply is None else reply
+
+    # one small method per adapter command: the reply, or None for BEL
+    def _set_bitrate(self, arg: str) -> bytes | None:  # S<n>
+        if self.is_open or len(arg) != 1 or not arg.isdigit() or int(arg) not in BITRATES:
+            return None
+        self.bitrate = BITRATES[int(arg)]
+        return OK
+
+    def _set_btr(self, arg: str) -> bytes | None:  # s<BTR0><BTR1>: accepted, rate unknown to us
+        return None if self.is_open or len(arg) != 4 or not _is_hex(arg) else OK
+
+    def _open(self, arg: str, listen_only: bool = False) -> bytes | None:  # O / L
+        if self.is_open or arg:
+            return None
+        self.is_open, self.listen_only = True, listen_only
+        return OK
+
+    def _close_channel(self, arg: str) -> bytes | None:  # C
+        if not self.is_open or arg:
+            return None
+        self.is_open = False
+        return OK
+
+    def _version(self, arg: str) -> bytes | None:  # V
+        return None if arg else f"V{HW_VERSION}{SW_VERSION}\r".encode()
+
+    def _serial(self, arg: str) -> bytes | None:  # N
+        return None if arg else f"N{SERIAL_NUMBER}\r".encode()
+
+    def _status_flags(self, arg: str) -> bytes | None:  # F: reading the flags clears them, as on a CANUSB
+        if arg or not self.is_open:
+            return None
+        flags, self.flags = self.flags, 0
+        return f"F{flags:02X}\r".encode()
+
+    def _set_timestamps(self, arg: str) -> bytes | None:  # Z0 / Z1
+        if arg not in ("0", "1") or self.is_open:
+            return None
+        self.timestamps = arg == "1"
+        return OK
 
     def _transmit(self, cmd: str, arg: str) -> bytes:
         if not self.is_open or self.listen_only:
@@ -176,6 +185,14 @@ class SlcanAdapter:
 
     def note_overrun(self) -> None:
         self.flags |= STATUS_OVERRUN
+
+
+_COMMANDS: dict[str, Callable[[SlcanAdapter, str], bytes | None]] = {
+    "S": SlcanAdapter._set_bitrate, "s": SlcanAdapter._set_btr, "O": SlcanAdapter._open,
+    "L": lambda a, arg: a._open(arg, listen_only=True), "C": SlcanAdapter._close_channel,
+    "V": SlcanAdapter._version, "N": SlcanAdapter._serial, "F": SlcanAdapter._status_flags,
+    "Z": SlcanAdapter._set_timestamps,
+}
 
 
 def _is_hex(s: str) -> bool:
