@@ -28,8 +28,9 @@ def temp_beside(path: str | os.PathLike, suffix: str = "") -> Path:
     return Path(tmp)
 
 
-def publish(tmp: str | os.PathLike, path: str | os.PathLike) -> None:
-    """Make the finished ``tmp`` the file ``path``: fsync it, give it normal permissions, rename, fsync the dir."""
+def publish(tmp: str | os.PathLike, path: str | os.PathLike, executable: bool = False) -> None:
+    """Make the finished ``tmp`` the file ``path``: fsync it, give it normal permissions (0644, or 0755 for
+    a program), rename, fsync the dir."""
     fd = os.open(tmp, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -37,7 +38,7 @@ def publish(tmp: str | os.PathLike, path: str | os.PathLike) -> None:
         os.close(fd)
     umask = os.umask(0)
     os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; with the usual umask 022 this is 0644
+    os.chmod(tmp, (0o777 if executable else 0o666) & ~umask)  # mkstemp makes 0600; umask 022: 0644 / 0755
     os.replace(tmp, path)
     try:
         dfd = os.open(Path(path).parent, os.O_RDONLY)
@@ -50,12 +51,12 @@ def publish(tmp: str | os.PathLike, path: str | os.PathLike) -> None:
 
 
 @contextmanager
-def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike, suffix: str = "", executable: bool = False) -> Iterator[Path]:
     """A temp path to write by name; on a clean exit it replaces ``path``, on error it is removed."""
     tmp = temp_beside(path, suffix)
     try:
         yield tmp
-        publish(tmp, path)
+        publish(tmp, path, executable)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

@@ -39,6 +39,13 @@ def test_a_writer_by_name_keeps_its_suffix_and_the_result_is_0644(tmp_path: Path
     assert [x.name for x in tmp_path.iterdir()] == ["plot.png"]
 
 
+def test_a_program_stays_executable(tmp_path: Path, umask_022) -> None:
+    p = tmp_path / "prog"
+    with atomic_path(p, executable=True) as tmp:
+        tmp.write_text("#!/bin/sh\necho hi\n")
+    assert p.stat().st_mode & 0o777 == 0o755
+
+
 def test_failed_write_keeps_the_old_file_and_leaves_no_temp(tmp_path: Path) -> None:
     p = tmp_path / "f.txt"
     p.write_text("old")

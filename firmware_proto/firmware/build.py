@@ -14,7 +14,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-from firmware_proto.atomic import publish
+from firmware_proto.atomic import atomic_path, publish
 from firmware_proto.firmware.gen_tables import render
 from firmware_proto.profile import DeviceProfile, load_profile
 
@@ -103,17 +103,15 @@ def mcu_image(target: str = "cortex-m0plus", out: Path | None = None, cc: str = 
     gcc = _compiler(cc)
     out = out or cache_dir() / f"fw_{target}.elf"
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(f".{os.getpid()}.tmp.elf")
-    _run([gcc, *WARNINGS, *MCU_TARGETS[target], "-Os", "-g", "-ffreestanding", "-ffunction-sections",
-          "-fdata-sections", "-nostdlib", f"-I{SRC_DIR}", f"-I{SRC_DIR / 'mcu'}", "-Wl,--gc-sections",
-          "-Wl,--fatal-warnings", f"-L{SRC_DIR / 'mcu'}", f"-T{SRC_DIR / 'mcu' / 'image.ld'}", "-o", str(tmp),
-          *(str(SRC_DIR / s) for s in MCU_SOURCES), "-lgcc"])
-    nm = subprocess.run([gcc.replace("gcc", "nm"), str(tmp)], capture_output=True, text=True, check=True).stdout
-    heap = sorted({line.split()[-1] for line in nm.splitlines() if line.split()[-1] in HEAP_SYMBOLS})
-    if heap:
-        tmp.unlink()
-        raise FirmwareBuildError(f"the {target} image uses the heap ({', '.join(heap)}); the firmware must not")
-    os.replace(tmp, out)
+    with atomic_path(out, ".elf") as tmp:
+        _run([gcc, *WARNINGS, *MCU_TARGETS[target], "-Os", "-g", "-ffreestanding", "-ffunction-sections",
+              "-fdata-sections", "-nostdlib", f"-I{SRC_DIR}", f"-I{SRC_DIR / 'mcu'}", "-Wl,--gc-sections",
+              "-Wl,--fatal-warnings", f"-L{SRC_DIR / 'mcu'}", f"-T{SRC_DIR / 'mcu' / 'image.ld'}", "-o", str(tmp),
+              *(str(SRC_DIR / s) for s in MCU_SOURCES), "-lgcc"])
+        nm = subprocess.run([gcc.replace("gcc", "nm"), str(tmp)], capture_output=True, text=True, check=True).stdout
+        heap = sorted({line.split()[-1] for line in nm.splitlines() if line.split()[-1] in HEAP_SYMBOLS})
+        if heap:
+            raise FirmwareBuildError(f"the {target} image uses the heap ({', '.join(heap)}); the firmware must not")
     return out
 
 
@@ -137,7 +135,6 @@ def host_program(name: str, cc: str = "gcc") -> Path:
     out = cache_dir() / f"fw_{name}_{key.hexdigest()[:16]}"
     if not out.exists():
         out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_suffix(f".{os.getpid()}.tmp")
-        _run([gcc, *WARNINGS, "-O2", "-o", str(tmp), *(str(SRC_DIR / s) for s in src)])
-        os.replace(tmp, out)
+        with atomic_path(out, executable=True) as tmp:
+            _run([gcc, *WARNINGS, "-O2", "-o", str(tmp), *(str(SRC_DIR / s) for s in src)])
     return out
