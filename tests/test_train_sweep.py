@@ -18,6 +18,7 @@ from trainer.sweep.backends import LocalBackend
 from trainer.sweep.run import run_sweep, table
 
 # a quick-scale fit (seconds): the recipe's settings with a tiny swarm, few generations, a short VAE
+SWEEPS = Path(__file__).resolve().parents[1] / "trainer" / "sweeps"
 TINY = {"particles": 16, "generations": 12, "draws": 2, "validation_draws": 8, "checkpoint_every": 5, "n_train": 30,
         "vae.epochs": 3}
 
@@ -124,3 +125,15 @@ def test_eval_adds_the_headline_numbers(tmp_path, capsys):
     ev = rec["eval"]
     assert ev["samples"] == 8 and 0 <= ev["recognisability"] <= 1 and 0 <= ev["human_direction"] <= 1
     assert (tmp_path / "store" / "paper" / "seed_0" / "digit_1" / "model" / "digit_1.onnx").stat().st_size > 0
+
+
+def test_committed_specs_load_and_shipped_is_the_shipped_recipe(tmp_path):
+    specs = {p.stem: load_spec(p, storage=str(tmp_path / p.stem)) for p in SWEEPS.glob("*.toml")}
+    assert {"shipped", "seeds"} <= set(specs)
+    assert len(specs["seeds"].tasks) == 50 and {t.seed for t in specs["seeds"].tasks} == set(range(5))
+    shipped = specs["shipped"].tasks
+    assert [t.digit for t in shipped] == list(range(10))
+    for t in shipped:  # the spec trains exactly what `make models` trains: the shipped recipe, seed 0
+        assert t.cfg == replace(load_recipe("shipped", t.digit), progress=False)
+        assert t.out == tmp_path / "shipped" / "shipped" / "seed_0"
+    assert not any((tmp_path / name).exists() for name in specs)  # loading a spec writes nothing

@@ -61,7 +61,8 @@ class RayBackend(Backend):
                              "or run the sweep with --local") from None
         self.ray, self.retries, self.started = ray, retries, False
         if not ray.is_initialized():
-            kw: dict = {"address": address} if address else {"num_cpus": num_cpus}
+            # no address: a new local cluster, unless RAY_ADDRESS names one (as inside `ray job submit`)
+            kw: dict = {"address": address} if address else ({"num_cpus": num_cpus} if num_cpus else {})
             try:
                 ray.init(**kw, include_dashboard=False, logging_level=logging.WARNING, configure_logging=True)
             except (ConnectionError, RuntimeError, ValueError) as e:
@@ -95,18 +96,28 @@ class RayBackend(Backend):
 
 
 class LocalBackend(Backend):
-    """A process pool of ``workers`` on this machine (spawned: no torch state is forked)."""
+    """A process pool on this machine (spawned: no torch state is forked) of ``workers`` processes,
+    by default as many as the CPUs hold tasks of the sweep's largest ``threads``."""
 
     name = "local"
 
     def __init__(self, workers: int | None = None) -> None:
+        if workers is not None and workers < 1:
+            raise SweepError(f"--workers must be >= 1, got {workers}")
         self.cpus = os.cpu_count() or 1
         self.workers = workers or self.cpus
-        if self.workers < 1:
-            raise SweepError(f"--workers must be >= 1, got {self.workers}")
-        self.pool = cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"))
+        self._asked = workers
+        self.pool: cf.ProcessPoolExecutor | None = None
+
+    def check(self, tasks: tuple[Task, ...]) -> None:
+        super().check(tasks)
+        if self._asked is None and tasks:
+            self.workers = max(1, self.cpus // max(t.threads for t in tasks))
 
     def submit(self, task: Task, eval_samples: int, data_dir: str | None) -> Any:
+        if self.pool is None:
+            self.pool = cf.ProcessPoolExecutor(max_workers=self.workers,
+                                               mp_context=multiprocessing.get_context("spawn"))
         return self.pool.submit(run_task, task, eval_samples, data_dir)
 
     def wait(self, handles: list, timeout: float) -> list[Finished]:
@@ -118,7 +129,9 @@ class LocalBackend(Backend):
         return out
 
     def close(self) -> None:
-        self.pool.shutdown(wait=True, cancel_futures=True)
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool = None
 
 
 BACKENDS: dict[str, type[Backend]] = {"ray": RayBackend, "local": LocalBackend}

@@ -36,7 +36,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     where.add_argument("--address", help="join this Ray cluster (e.g. HEAD:6379 or 'auto') instead of starting one")
     where.add_argument("--local", action="store_true", help="no Ray: a process pool on this machine")
     p.add_argument("--num-cpus", type=_positive, help="CPUs of the local Ray cluster (default: all)")
-    p.add_argument("--workers", type=_positive, help="with --local: processes (default: all CPUs)")
+    p.add_argument("--workers", type=_positive, help="with --local: processes (default: CPUs / the largest threads)")
     p.add_argument("--storage", help="override the spec's storage (a path or file:// URI every worker reaches)")
     p.add_argument("--retries", type=int, default=3, help="Ray retries of a task whose worker died (default 3)")
     p.add_argument("--eval", action="store_true", help="also export each model and measure cal-eval's headline "

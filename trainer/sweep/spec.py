@@ -1,6 +1,7 @@
 """A sweep spec (TOML): recipes x digits x seeds x an optional grid of overrides -> a list of tasks.
 
-    storage = "runs/sweeps/seeds"     # every task's run directory lives here (shared storage on a cluster)
+    storage = "runs/sweeps/seeds"     # every task's run directory lives here (relative: to the current
+                                      # directory; shared storage on a cluster)
     recipes = ["shipped"]             # names in trainer/recipes/ or .toml paths (relative to the spec)
     digits = [0, 1, 2]
     seeds = [0, 1, 2, 3, 4]
