@@ -137,3 +137,22 @@ def test_committed_specs_load_and_shipped_is_the_shipped_recipe(tmp_path):
         assert t.cfg == replace(load_recipe("shipped", t.digit), progress=False)
         assert t.out == tmp_path / "shipped" / "shipped" / "seed_0"
     assert not any((tmp_path / name).exists() for name in specs)  # loading a spec writes nothing
+
+
+def test_progress_view_shows_a_line_per_running_task(tmp_path, capsys):
+    from trainer.sweep.run import ProgressView
+    from trainer.sweep.task import write_json
+
+    spec = load_spec(write_spec(tmp_path / "s.toml", tmp_path / "store", digits=(1, 2)))
+    a, b = spec.tasks
+    view = ProgressView(2, "bars")
+    write_json(a.run_dir / "progress.json", {"pid": 1, "host": "h", "generations": 12, "generation": 7, "best": -0.5})
+    view.poll([a, b])  # b has not started: no line for it
+    assert set(view.bars) == {a.name} and view.bars[a.name].n == 7 and view.bars[a.name].total == 12
+    view.finished(a, "done a")
+    assert not view.bars and view.overall.n == 1
+    view.close()
+    err = capsys.readouterr().err
+    assert a.name in err and "best -0.5000" in err and "done a" in err
+    with pytest.raises(ValueError, match="progress"):
+        ProgressView(1, "loud")

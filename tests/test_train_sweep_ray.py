@@ -23,7 +23,8 @@ from trainer.sweep.task import read_progress
 
 @pytest.fixture(scope="module")
 def cluster():
-    ray.init(num_cpus=2, include_dashboard=False, object_store_memory=100 * 2**20, logging_level=logging.WARNING)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, object_store_memory=100 * 2**20,
+             logging_level=logging.WARNING)
     try:
         yield ray
     finally:
@@ -44,23 +45,24 @@ def test_four_task_sweep_matches_the_fits_run_alone(cluster, tmp_path):
     assert len({r["fitness"] for r in res["tasks"]}) == 4  # four different fits, not one result four times
 
 
-def _kill_mid_run(run_dir, generations: int, killed: list, deadline: float) -> None:
-    """SIGKILL the worker process running the task once it has a checkpoint and is not done."""
+def _kill_mid_run(run_dir, killed: list, deadline: float) -> None:
+    """SIGKILL the worker process running the task (its pid is in progress.json from the start) as soon
+    as the task has written a checkpoint and no result."""
     while time.monotonic() < deadline and not killed:
         p = read_progress(run_dir)
-        if p and p["generation"] and (run_dir / "checkpoint.pt").exists() and p["generation"] < generations - 20:
+        if p and (run_dir / "checkpoint.pt").exists() and not (run_dir / "result.pt").exists():
             os.kill(p["pid"], signal.SIGKILL)
-            killed.append((p["pid"], p["generation"]))
+            killed.append(p["pid"])
             return
-        time.sleep(0.01)
+        time.sleep(0.005)
 
 
 def test_killed_worker_is_retried_and_resumes_from_its_checkpoint(cluster, tmp_path):
-    sets = {**TINY, "generations": 200, "checkpoint_every": 3}
+    sets = {**TINY, "generations": 300, "checkpoint_every": 3}
     spec = load_spec(write_spec(tmp_path / "s.toml", tmp_path / "store", digits=(1,), sets=sets))
     (task,) = spec.tasks
     killed: list = []
-    killer = threading.Thread(target=_kill_mid_run, args=(task.run_dir, 200, killed, time.monotonic() + 240))
+    killer = threading.Thread(target=_kill_mid_run, args=(task.run_dir, killed, time.monotonic() + 240))
     killer.start()
     try:
         res = run_sweep(spec, lambda: RayBackend(retries=2))
@@ -68,16 +70,16 @@ def test_killed_worker_is_retried_and_resumes_from_its_checkpoint(cluster, tmp_p
         killed.append(None)  # stops the killer if the sweep ended first
         killer.join()
     assert killed[0] is not None, "the task finished before it could be killed"
-    pid, _ = killed[0]
+    pid = killed[0]
     (r,) = res["tasks"]
     assert r["attempts"] == 2 and r["status"].startswith("resumed@"), r
-    assert 0 < r["resumed_from"] < 200 and r["resumed_from"] % 3 == 0  # a checkpoint of the killed attempt
+    assert 0 < r["resumed_from"] < 300 and r["resumed_from"] % 3 == 0  # a checkpoint of the killed attempt
     log = (task.run_dir / "attempts.log").read_text().split()
     assert int(log[0]) == pid and int(log[3]) != pid  # a second worker process did the retry
     ref = tmp_path / "alone"
     assert_same_run(task.run_dir, alone(task, ref, sets), ref / "digit_1")
     rec = json.loads((task.run_dir / "sweep_task.json").read_text())
-    assert rec["generations_done"] == 200
+    assert rec["generations_done"] == 300
 
 
 def test_a_task_asking_for_more_cpus_than_the_cluster_is_refused(cluster, tmp_path):

@@ -112,9 +112,13 @@ def main() -> int:
             t_ray, r_ray = timed_sweep(spec_file(work, work / "ray", digits, seeds, small), Open(ray_b))
             same = [a["fitness"] for a in r_local["tasks"]] == [b["fitness"] for b in r_ray["tasks"]]
             per_fit = sum(r["task_s"] for r in r_local["tasks"]) / args.fits
+            per_ray = sum(r["task_s"] for r in r_ray["tasks"]) / args.fits
             print(f"(a) {args.fits} fits N={args.particles} g={args.generations}: --local 1 worker {t_local:.1f} s "
                   f"(pool start {up_l:.1f} s), Ray {ray_b.workers} workers {t_ray:.1f} s (cluster start {up_r:.1f} s); "
-                  f"{per_fit:.1f} s per fit alone; results identical: {same}", flush=True)
+                  f"results identical: {same}", flush=True)
+            # if the ratio falls short: slower fits (the CPUs are shared) or idle workers (overhead)?
+            print(f"    mean fit {per_fit:.1f} s alone, {per_ray:.1f} s two at a time; Ray's time not in a fit: "
+                  f"{t_ray - args.fits * per_ray / ray_b.workers:.1f} s", flush=True)
             scaling = t_local / t_ray
             print(f"    ratio {scaling:.2f}x (with start-up: {(t_local + up_l) / (t_ray + up_r):.2f}x)", flush=True)
             # (b) overhead

@@ -61,8 +61,12 @@ class RayBackend(Backend):
                              "or run the sweep with --local") from None
         self.ray, self.retries, self.started = ray, retries, False
         if not ray.is_initialized():
-            # no address: a new local cluster, unless RAY_ADDRESS names one (as inside `ray job submit`)
-            kw: dict = {"address": address} if address else ({"num_cpus": num_cpus} if num_cpus else {})
+            # no address: a new local cluster ("local": never a stale one ray.init would find in /tmp/ray),
+            # unless RAY_ADDRESS names one (as inside `ray job submit`)
+            if address or os.environ.get("RAY_ADDRESS"):
+                kw: dict = {"address": address} if address else {}
+            else:
+                kw = {"address": "local", **({"num_cpus": num_cpus} if num_cpus else {})}
             try:
                 ray.init(**kw, include_dashboard=False, logging_level=logging.WARNING, configure_logging=True)
             except (ConnectionError, RuntimeError, ValueError) as e:

@@ -61,7 +61,7 @@ class ProgressView:
         if bar is not None:
             bar.close()
         self.overall.update(1)
-        self.overall.write(line)
+        self.overall.write(line, file=sys.stderr)
 
     def close(self) -> None:
         if self.enabled:
