@@ -88,23 +88,9 @@ class CanDeviceAdapter:
     # ---- frames in ------------------------------------------------------------------------
     def handle(self, msg: can.Message) -> list[can.Message]:
         """Replies to one frame from the bus (empty for frames not addressed to this node)."""
-        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
-            self.frames_ignored += 1
-            return []
-        node = cc.node_of(msg.arbitration_id)
-        try:
-            frame = cc.decode(msg)
-        except cc.CanCodecError:
-            if node == self.node and cc.function_code(msg.arbitration_id) in _HOST_CODES:
-                # One of our request ids with the wrong length: say so rather than stay silent.
-                self.frames_handled += 1
-                return [self._error(cc.ErrorKind.BAD_FRAME, 0, StatusError.DATA_LENGTH, 0)]
-            self.frames_ignored += 1
-            return []
-        for_us = node == self.node or (node == cc.BROADCAST_NODE and frame.name == "ESTOP")
-        if frame.name not in cc.HOST_MESSAGES or not for_us:
-            self.frames_ignored += 1
-            return []
+        frame = self._addressed(msg)
+        if not isinstance(frame, cc.CanFrame):
+            return frame  # not for us ([]), or the error frame a malformed request of ours earns
         self.frames_handled += 1
         s = frame.signals
         if frame.name == "SETPOINT":
@@ -124,6 +110,27 @@ class CanDeviceAdapter:
         # HOST_HEARTBEAT: host activity for the device's watchdog; a ping to the bridge changes no state.
         self._transact(Ping(self.bridge_id))
         return []
+
+    def _addressed(self, msg: can.Message) -> cc.CanFrame | list[can.Message]:
+        """The decoded host request for this node, else the replies a frame that is not one earns."""
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame or msg.is_fd:
+            self.frames_ignored += 1
+            return []
+        node = cc.node_of(msg.arbitration_id)
+        try:
+            frame = cc.decode(msg)
+        except cc.CanCodecError:
+            if node == self.node and cc.function_code(msg.arbitration_id) in _HOST_CODES:
+                # One of our request ids with the wrong length: say so rather than stay silent.
+                self.frames_handled += 1
+                return [self._error(cc.ErrorKind.BAD_FRAME, 0, StatusError.DATA_LENGTH, 0)]
+            self.frames_ignored += 1
+            return []
+        for_us = node == self.node or (node == cc.BROADCAST_NODE and frame.name == "ESTOP")
+        if frame.name not in cc.HOST_MESSAGES or not for_us:
+            self.frames_ignored += 1
+            return []
+        return frame
 
     def serve(self, msgs: Iterable[can.Message]) -> list[can.Message]:
         """Replies to several frames, in order."""

@@ -55,6 +55,10 @@ def load_log(path_text: str) -> Recorded:
         except Exception as e:  # python-can readers raise assorted types on bad files
             raise ToolError(f"replay: cannot read {path_text} as a CAN {suffix} log ({e})") from None
         return Recorded("can", [], [], [m for m in msgs if not m.is_rx], [m for m in msgs if m.is_rx])
+    return _load_jsonl(path, path_text)
+
+
+def _load_jsonl(path: Path, path_text: str) -> Recorded:
     rec = Recorded("serial", [], [], [], [])
     seen_header = False
     for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):

@@ -249,25 +249,24 @@ class Sniffer:
                             self._emit(self.decoder.flush(dd, now))
                     continue
                 last[d] = t
-                self.bytes[d] += len(data)
-                if self.jsonl:
-                    self.jsonl.write({"type": "bytes", "t": round(t, 6), "dir": d,
-                                      "transport": "slcan" if self.can_mode else "serial", "hex": data.hex()})
-                self._emit(self.decoder.feed(data, d, t))
+                self._take(d, t, data)
         finally:
             self._stop.set()
             for th in threads:
                 th.join(timeout=1.0)
             while not self._q.empty():  # bytes read before the stop still count
-                d, t, data = self._q.get_nowait()
-                self.bytes[d] += len(data)
-                if self.jsonl:
-                    self.jsonl.write({"type": "bytes", "t": round(t, 6), "dir": d,
-                                      "transport": "slcan" if self.can_mode else "serial", "hex": data.hex()})
-                self._emit(self.decoder.feed(data, d, t))
+                self._take(*self._q.get_nowait())
             for dd in ("host", "device"):
                 self._emit(self.decoder.flush(dd, time.monotonic() - self.t0))
             self.tracker.finish()
+
+    def _take(self, d: str, t: float, data: bytes) -> None:
+        """Bytes that passed in direction d at time t: count, log, decode, print."""
+        self.bytes[d] += len(data)
+        if self.jsonl:
+            self.jsonl.write({"type": "bytes", "t": round(t, 6), "dir": d,
+                              "transport": "slcan" if self.can_mode else "serial", "hex": data.hex()})
+        self._emit(self.decoder.feed(data, d, t))
 
     def _emit(self, events: list[Event]) -> None:
         for ev in events:
@@ -320,17 +319,24 @@ def summary_text(s: dict) -> str:
             f"{s['crc_errors']} CRC errors, {s['corrupt_frames']} other corrupt, {s['garbage_bytes']} garbage bytes")
 
 
+def _log_path(args: argparse.Namespace) -> Path | None:
+    """--log checked before any port is touched: a known type for this transport, in a directory that exists."""
+    if not args.log:
+        return None
+    log_path = Path(args.log)
+    suffix = log_path.suffix.lower()
+    if suffix in CAN_LOG_SUFFIXES and not args.can:
+        raise ToolError(f"--log {args.log}: {suffix} is a python-can CAN log; use .jsonl, or sniff with --can")
+    if suffix not in (".jsonl", *CAN_LOG_SUFFIXES):
+        raise ToolError(f"--log {args.log}: unknown log type; use .jsonl" + (" / .log / .asc / .blf" if args.can
+                                                                             else ""))
+    if not log_path.parent.is_dir():
+        raise ToolError(f"--log {args.log}: directory {log_path.parent} does not exist")
+    return log_path
+
+
 def cmd_sniff(args: argparse.Namespace) -> int:
-    log_path = Path(args.log) if args.log else None
-    if log_path is not None:
-        suffix = log_path.suffix.lower()
-        if suffix in CAN_LOG_SUFFIXES and not args.can:
-            raise ToolError(f"--log {args.log}: {suffix} is a python-can CAN log; use .jsonl, or sniff with --can")
-        if suffix not in (".jsonl", *CAN_LOG_SUFFIXES):
-            raise ToolError(f"--log {args.log}: unknown log type; use .jsonl" + (" / .log / .asc / .blf" if args.can
-                                                                                 else ""))
-        if not log_path.parent.is_dir():
-            raise ToolError(f"--log {args.log}: directory {log_path.parent} does not exist")
+    log_path = _log_path(args)
     device = open_serial(args.device, args.baud)
     host = None
     jsonl = can_log = None
