@@ -170,6 +170,9 @@ def load_profile(path: str | Path | None = None) -> DeviceProfile:
         raw = tomllib.loads(p.read_text())
     except FileNotFoundError:
         raise ProfileError(f"device profile not found: {p}; pass --profile with an existing TOML") from None
+    except (OSError, UnicodeDecodeError) as e:  # a directory, no permission, not text
+        why = "is a directory" if p.is_dir() else (getattr(e, "strerror", None) or str(e))
+        raise ProfileError(f"device profile {p} cannot be read ({why}); pass --profile with a TOML file") from None
     except tomllib.TOMLDecodeError as e:
         raise ProfileError(f"device profile {p} is not valid TOML: {e}") from None
 

@@ -400,7 +400,7 @@ class Arm:
                     break
                 if self.pace == "realtime":
                     time.sleep(0.005)
-        except (LinkError, ArmError, K.KinematicsError, OSError, KeyError):
+        except Exception:  # noqa: BLE001 - the caller is already handling the error that brought us here
             pass
 
     def estop(self) -> None:

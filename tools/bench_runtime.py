@@ -31,9 +31,10 @@ from firmware_proto.profile import load_profile
 from hil_sim.harness import HilProcess
 from runtime.arm import device_info_from_profile
 from runtime.digits import DIGITS
-from runtime.loop import SampleRecord, SimulatedExecutor, write_sample
+from runtime.loop import SimulatedExecutor
 from runtime.planner import Planner, clip_to_box
 from runtime.policy import DEFAULT_MODELS_DIR, load_policy
+from runtime.session import simulate
 
 PAPER_GENERATION_S = 0.57
 SYNC_WRITE_FRAME_BYTES = 29  # SYNC WRITE of 4-byte goal positions to 3 ids, Protocol 2.0 (no stuffing)
@@ -98,9 +99,8 @@ def bench_generation(models: Path, reps: int) -> tuple[dict[int, float], dict[in
         ex = SimulatedExecutor(info.geom, info.pen, home)
         ts = []
         for r in range(reps + 1):
-            ex.reset(home)
             t0 = time.perf_counter()
-            write_sample(pol, planner, ex, info.pen, np.random.default_rng(r), SampleRecord(d, 0, r, pol.k))
+            simulate(pol, info, r, executor=ex, planner=planner)  # the runtime's library call for a sample
             ts.append(time.perf_counter() - t0)
         best[d], med[d] = float(np.min(ts[1:])), float(np.median(ts[1:]))  # the first run warms caches
     return best, med
