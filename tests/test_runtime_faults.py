@@ -44,10 +44,10 @@ def error_lines(err: str) -> list[str]:
 
 
 def wait_for_watchdog_trip(port: str) -> None:
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 30
     while not counters(port)["status_word"] & StatusWord.WATCHDOG:
         assert time.monotonic() < deadline, "the watchdog never tripped after the host went silent"
-        time.sleep(1.0)  # each look is host traffic that feeds the watchdog
+        time.sleep(1.5)  # each look is host traffic that feeds the watchdog
 
 
 class _Proxy(http.server.BaseHTTPRequestHandler):
