@@ -49,6 +49,7 @@ JOINTS = ("shoulder", "elbow", "pen")  # the order of commands / feedback, and o
 BACKENDS: dict[str, str | type[DeviceBackend]] = {
     "python": "hil_sim.backend_python:PythonBackend",
     "c": "hil_sim.backend_c:CBackend",
+    "qemu": "hil_sim.backend_qemu:QemuBackend",
 }
 
 
@@ -91,6 +92,10 @@ class DeviceBackend(ABC):
     """The bridge firmware behind the emulator (see the module doc for the contract)."""
 
     name: ClassVar[str] = ""
+    # True: the firmware serves the host itself on `host_port` (a pty: qemu); the emulator then hands it the
+    # servos' state before every tick instead of on host reads, and closes it with the emulator
+    external_host: ClassVar[bool] = False
+    host_port: str = ""
 
     def __init__(self, profile: DeviceProfile) -> None:
         self.profile = profile

@@ -50,14 +50,19 @@ def main(argv: list[str] | None = None) -> int:
     try:  # check the inputs before the heavy imports, so a typo fails fast
         profile = load_profile(args.profile)
         faults = FaultSet.from_spec(args.faults, args.seed)
-        backend_class(args.firmware)
+        if backend_class(args.firmware).external_host and args.mode != "realtime":
+            raise BackendError(f"--firmware {args.firmware} runs on the wall clock (QEMU's SysTick): add --realtime")
     except (ProfileError, FaultError, BackendError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     from .emulator import Emulator
 
-    emu = Emulator(profile, mode=args.mode, seed=args.seed, faults=faults, record_frames=bool(args.record),
-                   firmware=args.firmware)
+    try:
+        emu = Emulator(profile, mode=args.mode, seed=args.seed, faults=faults, record_frames=bool(args.record),
+                       firmware=args.firmware)
+    except BackendError as e:  # e.g. qemu-system-arm missing
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())

@@ -240,6 +240,8 @@ class Emulator:
             self._power_on()
         if t >= self._next_tick:
             self._next_tick = t + WATCHDOG_CHECK_S
+            if self.device.external_host:  # no host reads pass through here: hand it the world each tick
+                self._publish()
             self.device.tick(self.arm.steps)
             self._obey()
         self.recorder.due(t)
@@ -381,6 +383,9 @@ class Emulator:
 
     def start_serial(self) -> str:
         """Serve the serial protocol on a pty; returns its path (/dev/pts/N)."""
+        if self.device.external_host:  # the firmware's own UART pty (qemu)
+            self.serial_port = self.device.host_port
+            return self.serial_port
         self.serial_port = self._services.serial()
         return self.serial_port
 
@@ -400,6 +405,9 @@ class Emulator:
     def close(self) -> None:
         """Stop every thread and transport this emulator started."""
         self._services.close()
+        close = getattr(self.device, "close", None)
+        if close is not None:
+            close()
 
     def __enter__(self) -> Emulator:
         return self

@@ -23,7 +23,11 @@ PROFILE = load_profile()
 IDS = tuple(j.id for j in PROFILE.joints)
 
 
-@pytest.fixture(params=sorted(BACKENDS))
+# in-process backends; one that serves the host itself (qemu: its own UART pty) has tests of its own
+IN_PROCESS = sorted(n for n in BACKENDS if not backend_class(n).external_host)
+
+
+@pytest.fixture(params=IN_PROCESS)
 def backend(request) -> DeviceBackend:
     return backend_class(request.param)(PROFILE)
 
@@ -115,7 +119,7 @@ def test_unknown_backend_is_a_clear_error() -> None:
         backend_class("nosuch")
 
 
-@pytest.mark.parametrize("name", sorted(BACKENDS))
+@pytest.mark.parametrize("name", IN_PROCESS)
 def test_emulator_writes_on_every_backend(name: str) -> None:
     emu = Emulator(PROFILE, firmware=name)
     host = PacketHost(emu)

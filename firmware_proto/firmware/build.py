@@ -101,7 +101,14 @@ def mcu_image(target: str = "cortex-m0plus", out: Path | None = None, cc: str = 
     if target not in MCU_TARGETS:
         raise FirmwareBuildError(f"unknown MCU target {target!r}; known: {', '.join(MCU_TARGETS)}")
     gcc = _compiler(cc)
-    out = out or cache_dir() / f"fw_{target}.elf"
+    if out is None:  # cached by content, like the host library
+        key = hashlib.sha256(b"".join((SRC_DIR / s).read_bytes() for s in (*MCU_SOURCES, "fw.h", "fw_tables.h",
+                                                                             "cal_robot.h", "mcu/board.h",
+                                                                             "mcu/image.ld", "mcu/sections.ld")))
+        key.update(f"{target} {gcc}".encode())
+        out = cache_dir() / f"fw_{target}_{key.hexdigest()[:16]}.elf"
+        if out.exists():
+            return out
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(out, ".elf") as tmp:
         _run([gcc, *WARNINGS, *MCU_TARGETS[target], "-Os", "-g", "-ffreestanding", "-ffunction-sections",

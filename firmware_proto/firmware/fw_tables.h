@@ -33,8 +33,9 @@ enum { FW_R = 0, FW_RW = 1, FW_EEPROM = 2, FW_ACCESS_MASK = 3, FW_SIGNED = 4, FW
 #define FW_ROLE_PEN 2
 #define FW_ROLE_BRIDGE 3
 #define FW_DEFAULT_KEYS {1, 2, 3, 200}
-/* servo tick at the middle of each joint's range: a hobby servo's 1500 us (mcu/main.c) */
-#define FW_JOINT_MID_TICKS {3009, 2048, 2560}
+/* each joint's tick limits: its servo's 500 and 2500 us pulse (mcu/main.c) */
+#define FW_JOINT_LO_TICKS {1934, 341, 2048}
+#define FW_JOINT_HI_TICKS {4085, 3755, 3072}
 
 /* servo (XL430-W250 layout) field addresses */
 #define FW_S_MODEL_NUMBER 0

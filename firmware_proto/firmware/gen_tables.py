@@ -23,7 +23,7 @@ from firmware_proto.control_table import (
     Field,
     StatusWord,
     bridge_table,
-    deg_to_ticks,
+    joint_tick_limits,
     servo_table,
 )
 from firmware_proto.profile import DeviceProfile
@@ -111,9 +111,10 @@ def render(profile: DeviceProfile) -> tuple[str, str]:
         h.append(f"#define FW_ROLE_{r.upper()} {k}")
     ids = [profile.shoulder.id, profile.elbow.id, profile.pen_joint.id, profile.bridge_id]
     h.append("#define FW_DEFAULT_KEYS {" + ", ".join(map(str, ids)) + "}")
-    mids = [deg_to_ticks((j.min_deg + j.max_deg) / 2) for j in profile.joints]
-    h.append("/* servo tick at the middle of each joint's range: a hobby servo's 1500 us (mcu/main.c) */")
-    h.append("#define FW_JOINT_MID_TICKS {" + ", ".join(map(str, mids)) + "}")
+    lims = [joint_tick_limits(j) for j in profile.joints]
+    h.append("/* each joint's tick limits: its servo's 500 and 2500 us pulse (mcu/main.c) */")
+    h.append("#define FW_JOINT_LO_TICKS {" + ", ".join(str(lo) for lo, _ in lims) + "}")
+    h.append("#define FW_JOINT_HI_TICKS {" + ", ".join(str(hi) for _, hi in lims) + "}")
     h.append("")
     h.append("/* servo (XL430-W250 layout) field addresses */")
     h += [f"#define FW_S_{f.name.upper()} {f.address}" for f in servo.fields]

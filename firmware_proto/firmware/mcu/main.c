@@ -9,6 +9,7 @@
  * Sensor link frames (docs/firmware.md), both directions A5 <kind> <payload> <sum of payload & 0xFF>:
  *   firmware -> sim  'S' pulse_us[3] (u16 LE each, 0 = no pulses)             every change or 20 ms
  *   sim -> firmware  'M' role u8, present_position i32 LE, moving u8, hardware_error u8
+ *   sim -> firmware  'U' camera_url, 64 bytes NUL padded (the bridge's camera_url field)
  */
 #include "board.h"
 #include "fw.h"
@@ -18,13 +19,15 @@
 static fw_device dev;
 static int32_t goal[3];
 static uint8_t torque[3], out_dirty = 1;
-static const int32_t mid_tick[3] = FW_JOINT_MID_TICKS;
+static const int32_t lo_tick[3] = FW_JOINT_LO_TICKS, hi_tick[3] = FW_JOINT_HI_TICKS;
 
+/* The joint's range over the servo's 500..2500 us (a servo whose travel is the joint's range). Goals
+ * reach here only once accepted, so within the limits; the clamp is for a misbehaving table. */
 static uint16_t pulse_us(int role)
 {
     if (!torque[role])
         return 0;
-    int32_t us = 1500 + ((goal[role] - mid_tick[role]) * 125) / 128; /* 180 deg of travel over 500..2500 us */
+    int32_t us = 500 + ((goal[role] - lo_tick[role]) * 2000) / (hi_tick[role] - lo_tick[role]);
     return (uint16_t)(us < 500 ? 500 : us > 2500 ? 2500 : us);
 }
 
@@ -65,23 +68,31 @@ static void can_send(void *ctx, uint16_t id, const uint8_t *d, uint8_t n) { (voi
 static int load(void *ctx, uint8_t u, uint8_t *m, uint8_t n) { return (void)ctx, board_storage_load(u, m, n); }
 static void save(void *ctx, uint8_t u, const uint8_t *m, uint8_t n) { (void)ctx, board_storage_save(u, m, n); }
 
-/* the sensor link's receiver: a fixed 10-byte frame, resynchronised on A5 */
-static uint8_t io[10], io_n;
+/* the sensor link's receiver: fixed-size frames by kind, resynchronised on A5 */
+#define URL_SIZE 64
+static uint8_t io[3 + URL_SIZE], io_n;
 
 static void io_byte(uint8_t b)
 {
     if (io_n == 0 && b != 0xA5)
         return;
     io[io_n++] = b;
-    if (io_n < 2 || io_n < (io[1] == 'M' ? 10 : 2))
+    uint8_t size = io_n < 2 ? 2 : io[1] == 'M' ? 10 : io[1] == 'U' ? 3 + URL_SIZE : 2;
+    if (io_n < size)
         return;
     io_n = 0;
-    if (io[1] != 'M')
-        return;
+    if (size == 2)
+        return; /* an unknown kind */
     uint8_t sum = 0;
-    for (int k = 2; k < 9; k++)
+    for (int k = 2; k < size - 1; k++)
         sum = (uint8_t)(sum + io[k]);
-    if (sum != io[9] || io[2] >= FW_BRIDGE_UNIT)
+    if (sum != io[size - 1])
+        return;
+    if (io[1] == 'U') {
+        fw_set_internal(&dev, FW_BRIDGE_UNIT, FW_B_CAMERA_URL, io + 2, URL_SIZE);
+        return;
+    }
+    if (io[2] >= FW_BRIDGE_UNIT)
         return;
     int r = io[2];
     put_present(r, (int32_t)((uint32_t)io[3] | (uint32_t)io[4] << 8 | (uint32_t)io[5] << 16 | (uint32_t)io[6] << 24));
