@@ -8,7 +8,6 @@ tool shows exactly what the device made of the same bytes.
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import sys
 from collections.abc import Iterable, Iterator
@@ -22,6 +21,7 @@ from firmware_proto.stream import DecodeError, StreamDecoder
 
 from .can_words import SlcanDecoder, describe_can, parse_can_text
 from .errors import ToolError
+from .sniff_log import jsonl_records
 from .words import Event, PacketDescriber, id_label
 
 Item = tuple[str, bytes, bytes, "Packet | None"]  # (kind, bytes shown, candidate bytes, packet)
@@ -165,16 +165,13 @@ def decode_bytes(data: bytes) -> list[Event]:
 def _log_events(path: Path) -> Iterator[Event]:
     """Replay a cal-proto sniff .jsonl log through fresh decoders (serial bytes or slcan lines)."""
     dec, sl = Decoder(), SlcanDecoder()
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
-            raise ToolError(f"{path}:{n}: not a JSON line; is this a cal-proto sniff log?") from None
+    for n, rec in jsonl_records(path, ""):
         if rec.get("type") != "bytes":
             continue
-        raw = bytes.fromhex(rec["hex"])
+        try:
+            raw = bytes.fromhex(rec["hex"])
+        except (KeyError, TypeError, ValueError):
+            raise ToolError(f"{path}:{n} is not a cal-proto sniff record (a bytes record needs hex)") from None
         d = rec.get("dir")
         if rec.get("transport") == "slcan":
             yield from sl.feed(raw, d, rec.get("t"))

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import sys
 import threading
 import time
@@ -30,6 +29,7 @@ from .decode import Decoder, print_events
 from .errors import ToolError
 from .ports import open_serial
 from .sniff import CAN_LOG_SUFFIXES, can_reply_key, serial_reply_key
+from .sniff_log import jsonl_records
 from .words import Event
 
 DRAIN_S = 0.3  # how long to keep listening for replies after the last resent byte
@@ -61,18 +61,15 @@ def load_log(path_text: str) -> Recorded:
 def _load_jsonl(path: Path, path_text: str) -> Recorded:
     rec = Recorded("serial", [], [], [], [])
     seen_header = False
-    for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
-        if not line.strip():
-            continue
+    for n, r in jsonl_records(path, "replay: "):
         try:
-            r = json.loads(line)
             if r.get("type") == "header":
                 seen_header = True
                 rec.transport = r.get("transport", "serial")
             elif r.get("type") == "bytes":
                 item = (float(r["t"]), bytes.fromhex(r["hex"]))
                 (rec.host if r["dir"] == "host" else rec.device).append(item)
-        except (json.JSONDecodeError, KeyError, ValueError, TypeError, AttributeError):
+        except (KeyError, ValueError, TypeError, AttributeError):
             raise ToolError(f"replay: {path_text}:{n} is not a cal-proto sniff record") from None
     if not seen_header:
         raise ToolError(f"replay: {path_text} has no cal-proto sniff header; record it with `cal-proto sniff --log`")

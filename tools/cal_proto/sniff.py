@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import queue
 import signal
 import statistics
@@ -25,19 +24,17 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import TextIO
 
-import can
 import serial
 
-from firmware_proto.atomic import publish
 from firmware_proto.packet import BROADCAST_ID, BulkRead, BulkWrite, FastSyncRead, Status, SyncRead, SyncWrite
 
 from .can_words import HeartbeatFilter, SlcanDecoder
 from .decode import Decoder
 from .errors import ToolError
 from .ports import HostPty, open_serial
+from .sniff_log import CanLog, JsonlLog
 from .words import Event
 
-LOG_VERSION = 1
 IDLE_FLUSH_S = 0.1  # a partial frame that sees no new byte for this long is reported as truncated
 RETRY_WINDOW_S = 0.5  # the same request resent unanswered within this is a retry; later, a new request
 CAN_LOG_SUFFIXES = (".log", ".asc", ".blf")
@@ -129,49 +126,6 @@ class Tracker:
     def finish(self) -> None:
         self.unanswered += len(self.pending)
         self.pending.clear()
-
-
-# ------------------------------------------------------------------ logs
-
-
-class JsonlLog:
-    """Replayable JSON-lines log, written to FILE.part and renamed into place when the sniff ends."""
-
-    def __init__(self, path: Path, header: dict) -> None:
-        self.path = path
-        self._tmp = path.with_name(path.name + ".part")  # a fixed name: one can follow it while sniffing
-        try:
-            self._f = self._tmp.open("w")
-        except OSError as e:
-            raise ToolError(f"cannot write --log {path}: {e.strerror}") from None
-        self.write({"type": "header", "version": LOG_VERSION, **header})
-
-    def write(self, rec: dict) -> None:
-        self._f.write(json.dumps(rec, separators=(",", ":")) + "\n")
-        self._f.flush()
-
-    def close(self) -> None:
-        self._f.close()
-        publish(self._tmp, self.path)
-
-
-class CanLog:
-    """python-can writer chosen by extension (.log candump, .asc, .blf), renamed into place at the end."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self._tmp = path.with_name(f".{path.stem}.part{path.suffix}")  # the suffix picks the python-can writer
-        try:
-            self._w = can.Logger(str(self._tmp))
-        except (OSError, ValueError) as e:
-            raise ToolError(f"cannot write --log {path}: {e}") from None
-
-    def write(self, msg: can.Message) -> None:
-        self._w.on_message_received(msg)
-
-    def close(self) -> None:
-        self._w.stop()
-        publish(self._tmp, self.path)
 
 
 # ------------------------------------------------------------------ the sniffer
