@@ -52,3 +52,14 @@ def test_benchmark_reports_each_worst_case_against_the_byte_time(capsys):
     assert out.startswith("machine: ")
     for kind in ("ping_baseline", "sync_write_203", "bulk_write_170", "sync_read_1017", "stuffed_1019", "bad_crc_1031"):
         assert kind in out
+
+
+@needs_arm
+def test_the_size_table_in_the_docs_is_what_the_report_prints(capsys):
+    assert firmware_size.main([]) == 0
+    doc = (build.SRC_DIR.parents[1] / "docs" / "firmware.md").read_text()
+    for line in capsys.readouterr().out.splitlines():
+        target, rest = line.split(": ", 1)
+        f = dict(kv.split("=") for kv in rest.split() if kv.count("=") == 1)
+        row = f"| {target} | {f['.text']} | {f['.data']} | {f['.bss']} |"
+        assert row in doc, f"docs/firmware.md size table is stale: want a row starting {row!r}"
