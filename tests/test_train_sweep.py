@@ -156,3 +156,14 @@ def test_progress_view_shows_a_line_per_running_task(tmp_path, capsys):
     assert a.name in err and "best -0.5000" in err and "done a" in err
     with pytest.raises(ValueError, match="progress"):
         ProgressView(1, "loud")
+
+
+def test_without_ray_the_default_backend_says_what_to_install(tmp_path, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now raises ImportError, as without the extra
+    spec = write_spec(tmp_path / "s.toml", tmp_path / "store", digits=(1,))
+    assert main(["sweep", str(spec)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: Ray is not installed") and "[cluster]" in err and "--local" in err and "\n" not in err
+    assert not (tmp_path / "store" / "paper" / "seed_0" / "digit_1" / "attempts.log").exists()

@@ -87,3 +87,19 @@ def test_a_task_asking_for_more_cpus_than_the_cluster_is_refused(cluster, tmp_pa
     with pytest.raises(SweepError, match="asks for 3 CPUs.*has 2"):
         run_sweep(spec, RayBackend)
     assert not (spec.tasks[0].run_dir / "attempts.log").exists()
+
+
+def test_cal_train_sweep_joins_a_running_cluster_by_address(cluster, tmp_path):
+    """Another process joins this cluster with --address (as on a cluster's head node) and leaves it running."""
+    import subprocess
+    import sys
+
+    spec = write_spec(tmp_path / "s.toml", tmp_path / "store", digits=(1,))
+    address = ray.get_runtime_context().gcs_address
+    p = subprocess.run([sys.executable, "-m", "trainer.cli", "sweep", str(spec), "--address", address],
+                       capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "| paper/seed_0/digit_1 |" in p.stdout and "on ray (2 workers)" in p.stderr
+    res = json.loads((tmp_path / "store" / "results.json").read_text())
+    assert res["backend"] == "ray" and res["tasks"][0]["status"] == "done"
+    assert ray.is_initialized() and ray.cluster_resources().get("CPU") == 2  # still up for the other tests
