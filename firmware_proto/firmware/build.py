@@ -20,6 +20,7 @@ from firmware_proto.profile import DeviceProfile, load_profile
 
 SRC_DIR = Path(__file__).resolve().parent
 CORE_SOURCES = ("dxl.c", "device.c", "writes.c", "can.c", "cal_robot.c")  # + the generated fw_tables.c
+HEADERS = ("fw.h", "fw_internal.h", "cal_robot.h")
 WARNINGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-Wshadow", "-Wconversion")
 SANITIZE = ("-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer")
 
@@ -56,15 +57,17 @@ def host_library(profile: DeviceProfile | None = None, sanitize: bool = False, c
     for part in (h, c, " ".join(flags), gcc, subprocess.run([gcc, "--version"], capture_output=True,
                                                            text=True).stdout):
         key.update(part.encode())
-    for name in (*sources, "fw.h", "fw_internal.h", "cal_robot.h"):
+    for name in (*sources, *HEADERS):
         key.update((SRC_DIR / name).read_bytes())
     out = cache_dir() / f"fw_host_{'asan_' if sanitize else ''}{key.hexdigest()[:16]}.so"
     if out.exists():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
-        gen = Path(tmp)  # a copy of the sources with this profile's tables (a quoted #include looks beside
-        for name in (*sources, "fw.h", "fw_internal.h", "cal_robot.h"):  # the includer first, so they cannot just be shadowed)
+        # a copy of the sources with this profile's tables (a quoted #include looks beside the includer
+        # first, so the committed tables could not just be shadowed)
+        gen = Path(tmp)
+        for name in (*sources, *HEADERS):
             shutil.copy(SRC_DIR / name, gen / name)
         (gen / "fw_tables.h").write_text(h)
         (gen / "fw_tables.c").write_text(c)
@@ -102,9 +105,8 @@ def mcu_image(target: str = "cortex-m0plus", out: Path | None = None, cc: str = 
         raise FirmwareBuildError(f"unknown MCU target {target!r}; known: {', '.join(MCU_TARGETS)}")
     gcc = _compiler(cc)
     if out is None:  # cached by content, like the host library
-        key = hashlib.sha256(b"".join((SRC_DIR / s).read_bytes() for s in (*MCU_SOURCES, "fw.h", "fw_internal.h", "fw_tables.h",
-                                                                             "cal_robot.h", "mcu/board.h",
-                                                                             "mcu/image.ld", "mcu/sections.ld")))
+        inputs = (*MCU_SOURCES, *HEADERS, "fw_tables.h", "mcu/board.h", "mcu/image.ld", "mcu/sections.ld")
+        key = hashlib.sha256(b"".join((SRC_DIR / s).read_bytes() for s in inputs))
         key.update(f"{target} {gcc}".encode())
         out = cache_dir() / f"fw_{target}_{key.hexdigest()[:16]}.elf"
         if out.exists():
@@ -138,7 +140,7 @@ def host_program(name: str, cc: str = "gcc") -> Path:
     """Build a host program (`name`.c beside the sources, e.g. bench) with the core, -O2; returns its path."""
     gcc = _compiler(cc)
     src = [f"{name}.c", *CORE_SOURCES, "fw_tables.c"]
-    key = hashlib.sha256(b"".join((SRC_DIR / s).read_bytes() for s in (*src, "fw.h", "fw_internal.h", "fw_tables.h")))
+    key = hashlib.sha256(b"".join((SRC_DIR / s).read_bytes() for s in (*src, *HEADERS, "fw_tables.h")))
     out = cache_dir() / f"fw_{name}_{key.hexdigest()[:16]}"
     if not out.exists():
         out.parent.mkdir(parents=True, exist_ok=True)
