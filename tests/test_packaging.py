@@ -153,3 +153,13 @@ def test_the_wheel_without_extras_writes_a_digit(clone: Path, tmp_path: Path) ->
                           cwd=run_dir, env=env, capture_output=True, text=True, timeout=300)
     assert demo.returncode == 0 and "classifier" in demo.stdout, demo.stdout[-1500:] + demo.stderr[-1500:]
     print(f"site-packages of the no-extras install: {tree_bytes(site_packages(py)) / 1e6:.0f} MB")
+
+
+@pytest.mark.slow
+def test_collection_never_needs_data(tmp_path: Path) -> None:
+    empty = tmp_path / "no-data"
+    empty.mkdir()
+    env = {**_bare_env(tmp_path), "CAL_DATA_DIR": str(empty)}
+    out = subprocess.run([sys.executable, "-m", "pytest", "--collect-only", "-q", "-p", "no:cacheprovider", "tests"],
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0 and re.search(r"\d+ tests collected", out.stdout), out.stdout[-2000:]
