@@ -156,6 +156,16 @@ def test_files_without_a_canonical_mirror_are_named(tmp_path: Path, capsys: pyte
     assert written == [] and unavailable == [f.path for f in no_url]
 
 
+def test_a_plain_decompressed_copy_counts_as_present(tmp_path: Path) -> None:
+    import lzma
+
+    entry = next(f for f in SHIPPED if f.path == "pendigits/pendigits-orig.tra.xz")
+    (tmp_path / "pendigits").mkdir()
+    (tmp_path / "pendigits" / "pendigits-orig.tra").write_bytes(lzma.decompress((REPO_ROOT / "data" / entry.path)
+                                                                                .read_bytes()))
+    assert F.fetch(tmp_path, [entry]) == ([], [])  # nothing to fetch, nothing reported missing
+
+
 def test_full_adds_the_training_splits_only() -> None:
     assert F.wanted(False) == SHIPPED
     extra = {f.path for f in F.wanted(True)} - {f.path for f in SHIPPED}

@@ -19,7 +19,7 @@ from typing import TextIO
 
 from firmware_proto.atomic import publish
 
-from .manifest import FILES, DataFile
+from .manifest import FILES, DataFile, known
 from .mnist import sha256_of
 from .paths import DataError
 
@@ -133,7 +133,9 @@ def fetch(target: Path, files: Iterable[DataFile], mirror: str | None = None, ou
     unavailable: list[str] = []
     for entry in files:
         dest = target / entry.path
-        if _is_valid(dest, entry):
+        plain = known(entry.path.removesuffix(".gz").removesuffix(".xz"))  # the readers take this form too
+        if _is_valid(dest, entry) or (plain is not entry and plain is not None
+                                      and _is_valid(target / plain.path, plain)):
             continue
         url = _url(entry, mirror)
         if url is None:
