@@ -91,20 +91,50 @@ def tradeoff_figure(variants: list[tuple[str, dict]], path: Path, title: str) ->
     return f"Diversity against recognisability (one dot per variant): ![tradeoff]({path.name})\n"
 
 
-def from_index(ablations_dir: Path) -> str:
-    """Sections for ``<dir>/index.json``: [{"title": ..., "note": ..., "variants": [[name, subdir], ...]}, ...].
+INDEX = "ablations.json"
 
-    Optional per section: ``"hil": true`` adds the HIL rows; ``"tradeoff": "NAME.png"`` draws the
-    variance-against-recognisability figure into the report directory (the parent of ``<dir>``)."""
-    idx = json.loads((ablations_dir / "index.json").read_text())
+
+def load_index(path: Path) -> dict:
+    """``report/ablations.json``: {"sections": [...], "variants": {key: {...}}} (see from_index)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} missing; it lists the option/ablation runs the report renders")
+    doc = json.loads(path.read_text())
+    for sec in doc["sections"]:
+        for _, key in sec["variants"]:
+            if key not in doc["variants"]:
+                raise ValueError(f"{path}: section {sec['title']!r} names variant {key!r}, which it does not list")
+    return doc
+
+
+def rerun_rows(doc: dict, keys: list[tuple[str, str]]) -> str:
+    """How to reproduce each row: the commit its numbers were committed in and the commands at the tag."""
+    lines = ["How to rerun a row (check out the tag, run the training, then the evaluation):", "",
+             "| variant | numbers from | training at the tag | evaluation |", "|---|---|---|---|"]
+    for name, key in keys:
+        v = doc["variants"][key]
+        train = f"`{v['train']}`" if v.get("train") else v.get("prepare", "n/a")
+        lines.append(f"| {name} | {v['committed_in']} (tag {v['reproduce_at']}) | {train} | `{v['evaluate']}` |")
+    return "\n".join(lines) + "\n"
+
+
+def from_index(index: Path) -> str:
+    """Sections for the index file (``report/ablations.json``), rendered beside it.
+
+    ``sections``: [{"title", "note", "variants": [[row name, variant key], ...]}, ...], optional
+    ``"hil": true`` (the HIL rows) and ``"tradeoff": "NAME.png"`` (variance against recognisability,
+    drawn into the index's directory). ``variants``: {key: {"committed_in", "reproduce_at", "digits",
+    "sets", "train", "evaluate", "results"}}, where ``results`` holds the part of cal-eval's results.json
+    the tables read."""
+    doc = load_index(index)
     parts = []
-    for sec in idx:
-        variants = [(name, load(ablations_dir / sub)) for name, sub in sec["variants"]]
+    for sec in doc["sections"]:
+        variants = [(name, doc["variants"][key]["results"]) for name, key in sec["variants"]]
         text = render(variants, sec["title"])
         if sec.get("hil"):
             text += "\n" + hil_rows(variants)
         if sec.get("tradeoff"):  # a figure of diversity against recognisability, written beside the report
-            text += "\n" + tradeoff_figure(variants, ablations_dir.parent / sec["tradeoff"], sec["title"])
+            text += "\n" + tradeoff_figure(variants, index.parent / sec["tradeoff"], sec["title"])
+        text += "\n" + rerun_rows(doc, sec["variants"])
         if sec.get("note"):
             text = text.replace("\n\n", f"\n\n{sec['note']}\n\n", 1)
         parts.append(text)

@@ -39,7 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-figures", action="store_true")
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
     ap.add_argument("--ablations", type=Path, default=None,
-                    help="directory with index.json + results of option/ablation runs (default OUT/ablations)")
+                    help="index of option/ablation runs to render (default OUT/ablations.json)")
     ap.add_argument("--render-only", action="store_true",
                     help="rewrite OUT/README.md from OUT/results.json (e.g. after adding ablations); no sampling")
     ap.add_argument("--title", default="", help="title line for README.md (e.g. an ablation name)")
@@ -151,10 +151,10 @@ def write_readme(args: argparse.Namespace, res: dict) -> None:
     from . import report
 
     extra = []
-    abl = args.ablations if args.ablations is not None else args.out / "ablations"
-    if (abl / "index.json").is_file():
-        from .ablations import from_index
+    from .ablations import INDEX, from_index
 
+    abl = args.ablations if args.ablations is not None else args.out / INDEX
+    if abl.is_file():
         extra.append(from_index(abl))
     text = report.render_readme(res, extra)
     if args.title:
