@@ -11,7 +11,7 @@ End stops at the joint limits are RotaryLimitJoints, so a present position never
 Units inside the space are SI (m, kg, s, N.m); the public API speaks degrees and board mm.
 The step is fixed at 1 kHz; nothing here is random, so a run is a pure function of its inputs.
 Per-step Python work is kept to a few reads and writes of the bodies' memory (see `_Fast`) because
-the controller, not the solver, dominates the cost (SPIKE-NOTES).
+the Python controller, not pymunk's solver, dominates the cost (measured while the emulator was prototyped).
 """
 
 from __future__ import annotations

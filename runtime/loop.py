@@ -1,4 +1,4 @@
-"""The closed loop of DESIGN.md, "Data flow of one written digit", independent of what executes it.
+"""The closed loop that writes one digit (docs/runtime.md, "The loop"), independent of what executes it.
 
 ONNX step -> sample -> clip to the box -> plan (IK + limits for every waypoint) -> execute (stream,
 wait until done) -> observe (fresh frame -> vision) -> next input. The executor is the arm over a

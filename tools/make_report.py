@@ -4,8 +4,8 @@
 
 Each EVAL_DIR holds a results.json written by cal-eval. One table row per variant (means over its
 digits), then per-digit recognisability and human direction, so every choice is judged by numbers.
-For the committed report, the variants are listed in report/ablations/index.json and cal-eval
-appends their tables to report/README.md itself (trainer/evaluate/ablations.py).
+For the committed report, the variants and their numbers are listed in report/ablations.json and
+cal-eval appends their tables to report/README.md itself (trainer/evaluate/ablations.py).
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ the diagonal, parameterised as a log-variance for a stable gradient). Decoder: F
 FC 100->784 + sigmoid. Loss (Eq. 8): sum of squared errors over the 784 pixels / (2m) + KL to N(0, I),
 both averaged over the m samples of a batch. Trained by Adam (backprop), seeded.
 
-What the generator takes from it (PAPER-NOTES items 3 and 5; docs/training.md):
+What the generator takes from it (where the paper is ambiguous; docs/training.md):
 - h0 ~ N(h0_mean, h0_std^2): per digit. ``h0_mode="aggregate"`` (default) uses the moments of the
   aggregate posterior over the digit's training samples (mean of mu; std = sqrt(mean sigma^2 + var mu));
   ``"mean-posterior"`` uses mean of mu and mean of sigma. Scaled by ``h0_std_scale``.

@@ -8,8 +8,8 @@ when z >= contact_z). Segment semantics follow the contract: Q_1 only places the
 Fast path (batched, torch): each paper pixel is split into ``s x s`` sub-pixels; a sub-pixel's
 coverage by one capsule is the box-filtered signed distance ``clamp((r - d) * s + 1/2, 0, 1)`` (exact
 for a straight edge crossing the sub-pixel), the union of capsules is the max, and the paper pixel is
-the mean of its sub-pixels. x and y of the grid are separate 1-D arrays that broadcast (the spike found
-this 4-8x faster than (x, y) pairs on a last axis).
+the mean of its sub-pixels. x and y of the grid are separate 1-D arrays that broadcast (measured
+4-8x faster than (x, y) pairs on a last axis).
 
 Slow path (`reference_render`): per pixel, point-sample the exact union on a fine grid (default
 32 x 32 per pixel) with runtime/render.py. Used by the tests to bound the error of the fast path.

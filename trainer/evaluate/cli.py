@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -103,8 +104,8 @@ def run(args: argparse.Namespace) -> dict:
         models[str(d)] = {"fitness": info.fitness, "train_config": _maybe_json(raw.get("train_config")),
                           "writer": _maybe_json(raw.get("writer"))}
     res: dict = {"config": {
-        "command": "cal-eval " + " ".join(sys.argv[1:]) if args.command is None else args.command,
-        "models": str(args.models), "through": args.through, "samples": args.samples, "seed": args.seed,
+        "command": _portable("cal-eval " + " ".join(sys.argv[1:]) if args.command is None else args.command),
+        "models": _portable(str(args.models)), "through": args.through, "samples": args.samples, "seed": args.seed,
         "digits": digits, "eval_per_digit": E.splits.EVAL_PER_DIGIT, "eval_seed": E.splits.EVAL_SEED,
         "classifier": {**clf_info.get("main", {}),
                        "paper200_eval_accuracy": clf_info.get("paper200", {}).get("eval_accuracy")},
@@ -160,6 +161,12 @@ def write_readme(args: argparse.Namespace, res: dict) -> None:
     if args.title:
         text = text.replace("# Writing quality report", f"# Writing quality report: {args.title}", 1)
     atomic_write_text(args.out / "README.md", text)
+
+
+def _portable(text: str) -> str:
+    """``text`` with the working directory's absolute prefix dropped: results.json is committed, and a
+    machine's paths mean nothing in a clone."""
+    return text.replace(f"{Path.cwd()}{os.sep}", "")
 
 
 def _maybe_json(s):
