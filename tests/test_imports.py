@@ -101,7 +101,7 @@ def test_the_cycle_finder_finds_a_cycle() -> None:
 
 
 # Cycles being broken elsewhere right now; delete the entry with the cycle (never add one to pass a test).
-BEING_BROKEN = {("trainer.fit", "trainer.plots")}  # issue 13 section 3, with the trainer recipe work
+BEING_BROKEN: set[tuple[str, ...]] = set()
 
 
 def test_no_import_cycles_among_our_modules() -> None:

@@ -31,7 +31,7 @@ from . import native
 from .cso import CSO, SwarmState, stream_generator
 from .fitness import FitnessConfig, fitness
 from .gru import LAYOUT, PARAM_COUNT
-from .rollout import Noise, make_noise, rollout
+from .rollout import Noise, Rollout, make_noise, rollout
 from .vae import VAEConfig, train_vae
 from .writer import Randomisation, WriterConfig
 
@@ -146,6 +146,11 @@ class Problem:
     def noise(self, generation: int, stream: int = 2, draws: int | None = None) -> Noise:
         g = stream_generator(self.cfg.seed, generation, stream)
         return make_noise(g, draws or self.cfg.draws, self.cfg.k, self.targets.shape[0], self.writer)
+
+    def record(self, particle: torch.Tensor, rows: int = 3) -> Rollout:
+        """``rows`` writings of one particle with every step's canvas (noise stream 7, for the figures)."""
+        return rollout(particle[None].contiguous(), None, self.noise(0, stream=7, draws=rows), self.h0_mean,
+                       self.h0_std, self.point_std, self.T, self.cfg.k, self.writer, record=True)
 
     def evaluate(self, X: torch.Tensor, idx: torch.Tensor, noise: Noise) -> torch.Tensor:
         """Mean fitness over the noise draws of particles X[idx]: [len(idx)]."""
@@ -329,7 +334,7 @@ def finish(cfg: TrainConfig, prob: Problem, swarm: SwarmState, stats: dict, hist
         from .plots import plot_fitness_curve, plot_writing_process
 
         plot_fitness_curve(history, rd / "fitness_curve.png", title=f"digit {cfg.digit}")
-        plot_writing_process(prob, chosen, rd / "writing_process.png")
+        plot_writing_process(prob.record(chosen), rd / "writing_process.png")
     except ImportError:  # matplotlib is optional for training itself
         pass
     return summary

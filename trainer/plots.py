@@ -10,14 +10,12 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
 
 from firmware_proto.atomic import atomic_write_bytes
 
-from .rollout import rollout  # noqa: E402
-
 if TYPE_CHECKING:
-    from .fit import Problem
+    from .rollout import Rollout
+
 
 
 def _save(fig, path: Path) -> None:
@@ -39,12 +37,9 @@ def plot_fitness_curve(history: dict, path: Path, title: str = "") -> None:
     _save(fig, path)
 
 
-def plot_writing_process(prob: Problem, particle: torch.Tensor, path: Path, rows: int = 3) -> None:
-    """``rows`` writings of the particle (different noise draws), one column per GRU step."""
-    k = prob.cfg.k
-    noise = prob.noise(0, stream=7, draws=rows)
-    ro = rollout(particle[None].contiguous(), None, noise, prob.h0_mean, prob.h0_std, prob.point_std, prob.T, k,
-                 prob.writer, record=True)
+def plot_writing_process(ro: Rollout, path: Path) -> None:
+    """The recorded writings of one particle (``Problem.record``: one row per noise draw), one column per GRU step."""
+    rows, k = ro.traj.shape[1], ro.traj.shape[2]
     fig, axes = plt.subplots(rows, k, figsize=(1.3 * k, 1.4 * rows), squeeze=False)
     for r in range(rows):
         for i in range(k):

@@ -65,13 +65,16 @@ def vae_loss(x: torch.Tensor, y: torch.Tensor, mu: torch.Tensor, logvar: torch.T
 
 @dataclass(frozen=True)
 class VAEConfig:
-    epochs: int = 100
+    """VAE pretraining and the noise statistics taken from it (recipe table ``[vae]``; the module docstring
+    says what each mode computes)."""
+
+    epochs: int = 100  # Adam epochs over the digit's training images
     batch: int = 50
     lr: float = 2e-3
-    h0_mode: str = "aggregate"  # "aggregate" | "mean-posterior"
-    h0_std_scale: float = 1.0
-    point_std_mode: str = "vae-scaled"  # "vae-scaled" | "fixed"
-    point_std_scale: float = 0.02
+    h0_mode: str = "aggregate"  # h0's Gaussian: "aggregate" posterior of the digit, or "mean-posterior"
+    h0_std_scale: float = 1.0  # multiplies h0's std (1 = the paper's reading)
+    point_std_mode: str = "vae-scaled"  # point noise std: "vae-scaled" (x mean encoder sigma) or "fixed"
+    point_std_scale: float = 0.02  # the scale of either mode
 
     def __post_init__(self) -> None:
         if self.h0_mode not in ("aggregate", "mean-posterior"):
