@@ -77,8 +77,11 @@ def parse_metadata(meta: dict, path: Path, expect_digit: int | None = None) -> M
     if k not in K_RANGE:
         raise ModelError(f"{path}: metadata k must be {K_RANGE.start}..{K_RANGE.stop - 1} trajectory points, got {k}; "
                          "re-export the model with cal-train export --onnx")
-    T = tuple(float(t) for t in _json(meta, "T", path))
-    if len(T) != 3 or T != T_SCALE:
+    raw_T = _json(meta, "T", path)
+    if not isinstance(raw_T, list) or len(raw_T) != 3 or not all(_is_number(t) for t in raw_T):
+        raise ModelError(f"{path}: metadata 'T' must be a list of 3 numbers, got {meta['T']!r}; re-export the model")
+    T = tuple(float(t) for t in raw_T)
+    if T != T_SCALE:
         raise ModelError(f"{path}: metadata T={T} differs from the digit spec {T_SCALE}")
     ps = _vector(meta, "point_std", 3, path)
     h0s = _vector(meta, "h0_std", HIDDEN, path)
@@ -88,10 +91,29 @@ def parse_metadata(meta: dict, path: Path, expect_digit: int | None = None) -> M
         raise ModelError(f"{path}: the model carries an h0 bank (trained with h0_source=sample, an option removed "
                          "after git tag ablations-2026-12); run it with that tag's cal-runtime or retrain it")
     fitness = meta.get("fitness")
+    if fitness not in (None, ""):
+        try:
+            fitness = float(fitness)
+        except ValueError:
+            fitness = None
+        if fitness is None or not np.isfinite(fitness):
+            raise ModelError(f"{path}: metadata 'fitness' must be a number, got {meta['fitness']!r}; re-export it")
     return ModelInfo(path=path, digit=digit, k=k, T=T, h0_mean=_vector(meta, "h0_mean", HIDDEN, path), h0_std=h0s,
-                     point_std=ps, pen=_json(meta, "pen", path) if "pen" in meta else {},
-                     fitness=float(fitness) if fitness not in (None, "") else None,
-                     versions=_json(meta, "versions", path) if "versions" in meta else {}, raw=dict(meta))
+                     point_std=ps, pen=_object(meta, "pen", path), fitness=fitness if fitness != "" else None,
+                     versions=_object(meta, "versions", path), raw=dict(meta))
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and bool(np.isfinite(v))
+
+
+def _object(meta: dict, key: str, path: Path) -> dict:
+    if key not in meta:
+        return {}
+    v = _json(meta, key, path)
+    if not isinstance(v, dict):
+        raise ModelError(f"{path}: metadata '{key}' must be a JSON object, got {meta[key]!r}; re-export the model")
+    return v
 
 
 class Policy:
@@ -124,11 +146,24 @@ class Policy:
         self._outputs = ["mean", "h_out"]
 
     def _check_io(self) -> None:
-        ins = {i.name: i.shape for i in self.session.get_inputs()}
-        outs = {o.name for o in self.session.get_outputs()}
-        if set(ins) != {"image", "h"} or not {"mean", "h_out"} <= outs:
+        """Names, shapes and types of the graph's inputs and outputs against the contract, at load: a wrong
+        export must fail here, not at the first step with the pen on the board."""
+        ins = {i.name: i for i in self.session.get_inputs()}
+        outs = {o.name: o for o in self.session.get_outputs()}
+        if set(ins) != {"image", "h"} or not {"mean", "h_out"} <= set(outs):
             raise ModelError(f"{self.path}: expected inputs image,h and outputs mean,h_out; got "
                              f"inputs {sorted(ins)} outputs {sorted(outs)}")
+        want = {"image": CANVAS * CANVAS, "h": HIDDEN, "mean": 3, "h_out": HIDDEN}
+        for kind, group in (("input", ins), ("output", outs)):
+            for name, arg in group.items():
+                if name not in want:
+                    continue
+                shape = list(arg.shape)
+                # the batch axis may be symbolic; the width must be the contract's
+                batch_ok = len(shape) == 2 and (shape[0] in (1, None) or isinstance(shape[0], str))
+                if not batch_ok or shape[1] != want[name] or arg.type != "tensor(float)":
+                    raise ModelError(f"{self.path}: {kind} '{name}' has shape {shape}, expected [1, {want[name]}] of "
+                                     f"float (it is {arg.type}); re-export the model with cal-train export --onnx")
 
     @property
     def digit(self) -> int:

@@ -102,3 +102,40 @@ def test_a_model_with_an_h0_bank_is_refused_not_run_with_the_wrong_h0(tmp_path: 
     write_step_model(tmp_path / "digit_3.onnx", 3, meta_over={"h0_bank": json.dumps(bank)})
     with pytest.raises(P.ModelError, match="h0 bank .* ablations-2026-12"):
         P.load_policy(tmp_path, 3)
+
+
+def write_shaped_model(path: Path, image: int, hidden: int, out: int) -> Path:
+    """A valid ONNX graph with the artifact's names but other widths (issue: a wrong-shape export)."""
+    inits = [numpy_helper.from_array(np.zeros((image, out), np.float32), "W"),
+             numpy_helper.from_array(np.zeros((hidden, hidden), np.float32), "B")]
+    nodes = [helper.make_node("MatMul", ["image", "W"], ["mean"]), helper.make_node("MatMul", ["h", "B"], ["h_out"])]
+    g = helper.make_graph(nodes, "wrong",
+                          [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, image]),
+                           helper.make_tensor_value_info("h", TensorProto.FLOAT, [1, hidden])],
+                          [helper.make_tensor_value_info("mean", TensorProto.FLOAT, [1, out]),
+                           helper.make_tensor_value_info("h_out", TensorProto.FLOAT, [1, hidden])], inits)
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    m.ir_version = 8
+    good = onnx.load(str(write_step_model(path, 3)))
+    helper.set_model_props(m, {p.key: p.value for p in good.metadata_props})
+    onnx.save(m, str(path))
+    return path
+
+
+def test_wrong_shape_model_is_refused_at_load(tmp_path: Path) -> None:
+    """Reliability item 8: image[1,100], h[1,10], mean[1,2] is caught when loading, not mid-digit."""
+    write_shaped_model(tmp_path / "digit_3.onnx", 100, 10, 2)
+    with pytest.raises(P.ModelError, match=r"digit_3.onnx: input 'image' has shape \[1, 100\], expected \[1, 784\]"):
+        P.load_policy(tmp_path, 3)
+
+
+@pytest.mark.parametrize("over, msg", [
+    ({"T": "null"}, "'T' must be a list of 3 numbers"), ({"T": '"28"'}, "'T' must be a list of 3 numbers"),
+    ({"T": '{"x": 28}'}, "'T' must be a list of 3 numbers"), ({"fitness": "good"}, "'fitness' must be a number"),
+    ({"fitness": "nan"}, "'fitness' must be a number"), ({"pen": "[1, 2]"}, "'pen' must be a JSON object"),
+    ({"versions": "3"}, "'versions' must be a JSON object"),
+])
+def test_malformed_metadata_values_are_model_errors(tmp_path: Path, over, msg) -> None:
+    write_step_model(tmp_path / "digit_3.onnx", 3, meta_over=over)
+    with pytest.raises(P.ModelError, match=msg):
+        P.load_policy(tmp_path, 3)
