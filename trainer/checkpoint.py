@@ -9,6 +9,7 @@ bit-for-bit where the uninterrupted run ends.
 from __future__ import annotations
 
 import json
+import pickle
 from pathlib import Path
 from typing import Any
 
@@ -27,8 +28,34 @@ class CheckpointError(Exception):
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:
+    """Save tensors and plain data (dict, list, tuple, str, int, float, bool, None) only: what
+    `safe_torch_load` reads back. Anything else is refused here, before a file is written."""
+    _check_plain(obj, "result")
     with atomic_open(path, "wb") as f:  # fsynced: a checkpoint must survive a crash right after
         torch.save(obj, f)
+
+
+def _check_plain(obj: Any, where: str) -> None:
+    if isinstance(obj, torch.Tensor | str | int | float | bool) or obj is None:
+        return
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            if not isinstance(k, str | int):
+                raise TypeError(f"{where}: key {k!r} is not a str or int")
+            _check_plain(v, f"{where}.{k}")
+        return
+    if isinstance(obj, list | tuple):
+        for i, v in enumerate(obj):
+            _check_plain(v, f"{where}[{i}]")
+        return
+    raise TypeError(f"{where} is a {type(obj).__name__}; checkpoints hold only tensors and plain data")
+
+
+def safe_torch_load(path: Path) -> Any:
+    """torch.load with weights_only=True: tensors and plain containers, never code. A file holding any
+    other object (a crafted one whose unpickling would run a command) raises pickle.UnpicklingError
+    before anything in it runs."""
+    return torch.load(path, map_location="cpu", weights_only=True)
 
 
 def comparable(config: dict) -> dict:
@@ -42,9 +69,12 @@ def save(path: Path, state: dict, config: dict, version: str) -> None:
 def load(path: Path, config: dict, version: str) -> dict:
     """The state of the checkpoint at ``path``; CheckpointError if it belongs to another config/version."""
     try:
-        blob = torch.load(path, map_location="cpu", weights_only=False)
+        blob = safe_torch_load(path)
     except FileNotFoundError:
         raise CheckpointError(f"no checkpoint at {path}; run without --resume to start a new run") from None
+    except pickle.UnpicklingError as e:
+        raise CheckpointError(f"checkpoint {path} holds objects other than tensors and plain data, refused unread "
+                              f"({str(e).splitlines()[0][:120]}); delete it and start again") from None
     except Exception as e:  # a damaged file: torch raises various types
         raise CheckpointError(f"checkpoint {path} is damaged ({type(e).__name__}); delete it and start again") from e
     if not isinstance(blob, dict) or blob.get("format") != CHECKPOINT_FORMAT:

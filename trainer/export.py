@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import json
+import pickle
 import warnings
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -19,6 +20,7 @@ import torch
 from firmware_proto.atomic import atomic_write_bytes
 from runtime.digits import T_SCALE
 
+from .checkpoint import safe_torch_load
 from .fit import TRAINER_VERSION, run_dir
 from .gru import to_module
 
@@ -44,7 +46,10 @@ def load_result(runs: Path, digit: int) -> dict:
         raise ExportError(f"no finished run for digit {digit}: {path} is missing; run `cal-train fit --digit {digit} "
                           f"--out {runs}` first")
     try:
-        res = torch.load(path, map_location="cpu", weights_only=False)
+        res = safe_torch_load(path)
+    except pickle.UnpicklingError as e:
+        raise ExportError(f"{path} holds objects other than tensors and plain data, refused unread "
+                          f"({str(e).splitlines()[0][:120]}); re-run the training") from None
     except Exception as e:
         raise ExportError(f"{path} is damaged ({type(e).__name__}); re-run the training") from e
     if res.get("trainer_version") != TRAINER_VERSION:
