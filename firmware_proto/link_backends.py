@@ -57,7 +57,7 @@ BACKENDS: dict[str, Backend] = {
                 "python-can interface, slcan or virtual (default: from the channel; a path is slcan)"),
          Option("--can-bitrate", "bitrate", int_auto, None, "CAN bitrate (default 1000000)"),
          Option("--can-node", "node", int_auto, None, "CAN node id of the arm, 1..15 (default 1)")),
-        reply_timeout_s=0.25),  # slcan adapters batch frames
+        reply_timeout_s=0.05),  # late responses never pass for another request (matching.py), so short is safe
 }
 
 

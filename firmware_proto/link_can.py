@@ -40,8 +40,9 @@ from firmware_proto.link import (
 from firmware_proto.matching import Ledger, padded_read
 from firmware_proto.packet import StatusError
 
-# At most this many streamed setpoints unanswered: half the 8-bit sequence space, so answers stay unambiguous.
-STREAM_WINDOW = 128
+# At most this many streamed setpoints unanswered (well inside half the 8-bit sequence space, so answers stay
+# unambiguous); small, so that a slow arm's backlog, which the host must wait out, stays short.
+STREAM_WINDOW = 32
 INTERFACES = ("virtual", "slcan")
 # What names the request a response answers (the rest of the frame is the answer).
 _RESPONSE_KEYS = {"REG_READ_RESP": ("ServoId", "Address", "Size"), "REG_WRITE_RESP": ("ServoId", "Address", "Size"),
@@ -455,8 +456,13 @@ class CanLink(Link):
         """Wait for setpoint `seq`'s answer; when the frame or its STATUS was lost, send the same goals
         again under a new sequence number (idempotent) up to `retries` times. Returns the answered seq."""
         for attempt in range(self.retries + 1):
+            # Every setpoint is answered, each answer may take a reply latency, and an adapter may hand a
+            # backlog over in one batch: allow one timeout per setpoint still unanswered, plus two.
+            with self._cv:
+                echoed = self._status.seq if self._status is not None else seq
+            backlog = min((seq - echoed) % cc.SEQ_MODULO, STREAM_WINDOW)
             try:
-                self.await_setpoint(seq, since_s=sent, timeout_s=self.attempt_timeout(attempt))
+                self.await_setpoint(seq, since_s=sent, timeout_s=(2 + backlog) * self.attempt_timeout(attempt))
                 return seq
             except LinkTimeout:
                 if attempt == self.retries:

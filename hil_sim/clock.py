@@ -59,6 +59,12 @@ class Clock:
         self._last_host_wall = now
         self._host_seen = True
 
+    def reply_delayed(self, seconds: float) -> None:
+        """The latency fault holds a reply back for `seconds` of wall time. Frames the host sends meanwhile
+        wait on the wire, so that wait is no host silence to fast mode's idle clock (else the watchdog would
+        trip on the emulator's own delay). Realtime mode keeps wall time and has no such exemption."""
+        self._last_host_wall = max(self._last_host_wall, time.monotonic() + seconds)
+
     def before(self, req: Request) -> None:
         """Move time to the instant the firmware answers `req`."""
         if self.mode == "realtime":

@@ -292,8 +292,13 @@ class Emulator:
         if not out:
             return b""
         if faults.latency is not None:
-            time.sleep(faults.delay_s())
+            self._delay_reply(faults.delay_s())
         return faults.mangle(bytes(out)) if faults.mangles_bytes else bytes(out)
+
+    def _delay_reply(self, seconds: float) -> None:
+        with self.lock:
+            self.clock.reply_delayed(seconds)
+        time.sleep(seconds)
 
     def _serial_request(self, req: Request, frame: bytes) -> bytes:
         if not self._begin(req):
@@ -321,7 +326,7 @@ class Emulator:
         if out:
             delay = self.faults.delay_s()
             if delay > 0:
-                time.sleep(delay)
+                self._delay_reply(delay)
         return out
 
     def can_poll(self, _wall_now: float | None = None) -> list[can.Message]:
