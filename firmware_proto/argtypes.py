@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
+import os
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import NoReturn
@@ -73,5 +74,48 @@ def existing_file(text: str) -> Path:
 existing_file = _typed(existing_file, "file", ("/etc", "/nonexistent/x.toml", ""))
 
 
-def stderr_line(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
+def device_id(*, broadcast: bool = False) -> Callable[[str], int]:
+    """A Protocol 2.0 device id: 0..252, or also 254 (broadcast) where a command may address every device.
+    253 is reserved by the protocol."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text, 0)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an id") from None
+        if not (0 <= v <= 252 or (broadcast and v == 254)):
+            raise argparse.ArgumentTypeError(f"id {v} is not a device id: use 0..252"
+                                             + (" or 254 (broadcast)" if broadcast else ""))
+        return v
+
+    return _typed(parse, "id", ("253", "300", "-3", "x", *(() if broadcast else ("254",))))
+
+
+class OutputDirError(OSError):
+    """A directory the command must write into is not writable (checked before any work)."""
+
+
+def check_writable_dir(path: str | Path, option: str = "--save") -> Path:
+    """Create `path` if needed and prove a file can be written there; OutputDirError (one line) if not."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise OutputDirError(f"{option} {p}: exists and is not a directory; pass a directory")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".cal-write-check-", dir=p)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise OutputDirError(f"{option} {p}: cannot write there ({e.strerror or e}); pass a writable "
+                             "directory") from None
+    return p
+
+
+def writable_dir(option: str) -> Callable[[str], Path]:
+    """An argparse type: a directory that exists or can be made, and can be written."""
+    def parse(text: str) -> Path:
+        try:
+            return check_writable_dir(text, option)
+        except OutputDirError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+
+    return _typed(parse, "directory", ("/proc/cal-robot-out", "/etc/hostname"))

@@ -15,6 +15,7 @@ import signal
 import sys
 import threading
 
+from firmware_proto.argtypes import Parser, integer, writable_dir
 from firmware_proto.profile import ProfileError, load_profile
 
 from .backend import BACKENDS, BackendError, backend_class
@@ -22,7 +23,7 @@ from .faults import FAULTS, FaultError, FaultSet
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="cal-hil", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap = Parser(prog="cal-hil", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--profile", metavar="FILE", help="device profile TOML (default: the shipped hobby SCARA)")
     mode = ap.add_mutually_exclusive_group()
     mode.add_argument("--realtime", dest="mode", action="store_const", const="realtime",
@@ -32,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.set_defaults(mode="fast")
     ap.add_argument("--serial", choices=["pty", "none"], default="pty", help="serial transport (default: pty)")
     ap.add_argument("--can", choices=["slcan", "none"], default="none", help="CAN transport (slcan on a pty)")
-    ap.add_argument("--camera-port", type=int, default=0, metavar="PORT",
+    ap.add_argument("--camera-port", type=integer(0, 65535), default=0, metavar="PORT",
                     help="camera HTTP port on 127.0.0.1 (default: any free port)")
     ap.add_argument("--no-camera", action="store_true", help="do not serve the camera")
     ap.add_argument("--faults", metavar="SPEC", default="",
@@ -40,8 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
                          + ", ".join(FAULTS))
     ap.add_argument("--firmware", metavar="NAME", default="python",
                     help="firmware backend behind the wire (default: python); known: " + ", ".join(BACKENDS))
-    ap.add_argument("--seed", type=int, default=0, help="seed of every random stream (default 0)")
-    ap.add_argument("--record", metavar="DIR", help="at exit write board.png, tip_path.csv and writing.gif here")
+    ap.add_argument("--seed", type=integer(0, 2**32 - 1), default=0, help="seed of every random stream (default 0)")
+    ap.add_argument("--record", metavar="DIR", type=writable_dir("--record"),
+                    help="at exit write board.png, tip_path.csv and writing.gif here (checked at start)")
     return ap
 
 

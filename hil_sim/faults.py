@@ -192,6 +192,8 @@ def parse_faults(spec: str | None) -> list[Fault]:
             raise FaultError(f"unknown fault '{name}'; known: {', '.join(FAULTS)}")
         if not sep:
             raise FaultError(f"fault '{name}' needs a value, e.g. {name}=...; see docs/hil.md")
+        if any(f.name == name for f in out):
+            raise FaultError(f"fault '{name}' is given twice; give each fault once (e.g. {name}=...)")
         out.append(FAULTS[name](value.strip()))
     return out
 

@@ -17,10 +17,8 @@ rules live here once:
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -29,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_proto.argtypes import OutputDirError, check_writable_dir
 from firmware_proto.link import Link, open_link
 from firmware_proto.link_backends import BACKENDS
 from runtime.arm import Arm, ArmError, DeviceInfo
@@ -42,8 +41,7 @@ from runtime.vision import BoardVision, to_canvas
 DEFAULT_RETRIES = 8  # chosen by the fault campaign (docs/reliability.md); the timeouts are in link_backends.py
 
 
-class OutputError(OSError):
-    """--save names a place the record cannot be written (checked before any motion)."""
+OutputError = OutputDirError  # --save names a place the record cannot be written (checked before any motion)
 
 
 class Terminated(KeyboardInterrupt):
@@ -74,17 +72,7 @@ def stop_signals() -> Iterator[None]:
 
 def check_output_dir(path: str | Path) -> Path:
     """Create `path` if needed and prove a file can be written there; OutputError (one line) if not."""
-    p = Path(path)
-    if p.exists() and not p.is_dir():
-        raise OutputError(f"--save {p}: exists and is not a directory; pass a directory for the sample files")
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(prefix=".cal-write-check-", dir=p)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as e:
-        raise OutputError(f"--save {p}: cannot write there ({e.strerror or e}); pass a writable directory") from None
-    return p
+    return check_writable_dir(path, "--save")
 
 
 def describe(err: BaseException) -> str:

@@ -37,6 +37,7 @@ def cmd_check(args: argparse.Namespace) -> int:
         except VersionMismatch as e:
             problems.append(str(e))
         b = read_fields(link, link.bridge_id, ["status_word", "setpoints_accepted", "setpoints_rejected",
+                                               "watchdog_timeout",
                                                *[f"{j}_{k}" for j in JOINTS for k in ("id", "min", "max")]])
         for j in JOINTS:
             _check_joint(link, j, b, oks, problems)
@@ -97,6 +98,11 @@ def _check_bridge(b: dict, oks: list[str], problems: list[str]) -> None:
                         "`cal-proto sniff` the host to see which; a limit PROBLEM above says why")
     else:
         oks.append(f"no goal positions refused since boot ({b['setpoints_accepted']} accepted)")
+    if int(b["watchdog_timeout"]) == 0:
+        problems.append("the bridge's watchdog_timeout is 0 (disabled): if the host dies mid-digit the pen stays down "
+                        "with torque on; `cal-proto write 200 watchdog_timeout 500`")
+    else:
+        oks.append(f"watchdog on ({b['watchdog_timeout']} ms)")
 
 
 def _report(oks: list[str], problems: list[str]) -> int:

@@ -9,6 +9,7 @@ import sys
 import threading
 from collections.abc import Callable
 
+from firmware_proto.argtypes import device_id, integer, number
 from firmware_proto.link_backends import add_link_arguments, int_auto
 
 from .errors import ToolError
@@ -43,8 +44,10 @@ def _link_options() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(add_help=False)
     g = p.add_argument_group("link (one of --port, --can-channel or --link NAME --channel CH)")
     add_link_arguments(g)
-    g.add_argument("--timeout", type=_positive_float, default=0.1, help="reply timeout per try, s (default 0.1)")
-    g.add_argument("--retries", type=int_auto, default=2, help="retries after a silent/corrupt reply (default 2)")
+    g.add_argument("--timeout", type=number(0, 10, lo_open=True), default=0.1,
+                   help="reply timeout per try, s (default 0.1)")
+    g.add_argument("--retries", type=integer(0, 100), default=2,
+                   help="retries after a silent or corrupt reply (default 2)")
     return p
 
 
@@ -91,12 +94,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--bauds", default=None, help="comma list of baud rates to try (serial; default: just --baud)")
 
     sp = add("read", commands.cmd_read, "read a control-table field by name or address")
-    sp.add_argument("id", type=int_auto, help="servo or bridge id")
+    sp.add_argument("id", type=device_id(), help="servo or bridge id")
     sp.add_argument("field", help="field name (e.g. present_position) or address (e.g. 132)")
     sp.add_argument("--size", type=int_auto, default=None, help="bytes to read when FIELD is an address")
 
     sp = add("write", commands.cmd_write, "write a control-table field by name or address")
-    sp.add_argument("id", type=int_auto, help="servo or bridge id")
+    sp.add_argument("id", type=device_id(broadcast=True), help="servo or bridge id (254: every servo, read back)")
     sp.add_argument("field", help="field name or address")
     sp.add_argument("value", help="value in the field's raw units (ticks, 0/1, ...)")
     sp.add_argument("--size", type=int_auto, default=None, help="bytes to write when FIELD is an address")
@@ -117,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     add("estop", commands.cmd_estop, "engage the emergency stop (torque off everywhere)")
 
     sp = add("reboot", commands.cmd_reboot, "reboot one id (default: the bridge)")
-    sp.add_argument("--id", type=int_auto, default=None, help="id to reboot (default: the bridge, 200)")
+    sp.add_argument("--id", type=device_id(), default=None, help="id to reboot (default: the bridge, 200)")
 
     sp = add("table", commands.cmd_table, "dump the control table of an id with names, units and values")
     sp.add_argument("--id", type=int_auto, action="append", help="id (repeat; default 1 2 3 200)")

@@ -25,7 +25,7 @@ from firmware_proto.control_table import (
     ticks_to_deg,
 )
 from firmware_proto.link import DeviceStatusError, Link, LinkError, PortError, SerialLink, open_link
-from firmware_proto.packet import MAX_ID
+from firmware_proto.packet import BROADCAST_ID, MAX_ID
 from firmware_proto.profile import Z_MAX
 
 from .errors import ToolError
@@ -300,6 +300,12 @@ def cmd_write(args: argparse.Namespace) -> int:
             link.write(args.id, addr, data)
         except DeviceStatusError as e:
             raise refusal(e, f"the write {what}", _write_hint(link, args.id, f, e)) from None
+        if args.id == BROADCAST_ID:  # nobody answers a broadcast: read it back from every servo
+            refused = [i for i in SERVO_IDS if link.read(i, addr, len(data)) != data]
+            if refused:
+                raise ToolError(f"broadcast write {what}: servo(s) {', '.join(map(str, refused))} did not take it "
+                                "(it reads back differently: out of range, EEPROM with torque on, or read-only?); "
+                                "write to one servo id to see its error")
     print(f"{id_label(args.id)}: wrote")
     for line in describe_bytes(args.id, addr, data, link.bridge_id):
         print(line)
