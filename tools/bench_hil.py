@@ -9,6 +9,10 @@ decoder, checks and hooks, the fast-mode clock, physics, ink), and after each mo
 the servos' `moving` flags until they clear, as `runtime.arm.Arm.wait_done` does. Setpoint packets
 are encoded before the clock starts, so the number is the emulator's cost, not the host's.
 
+`protocol path only` is the emulator's own cost per setpoint with the physics stubbed out, for whole
+frames and after the host once delivered a frame in two chunks (the ratio shows that the one-frame fast
+path survives a split).
+
 Prints a few lines of detail and, last, `realtime_factor=X` (wall clock, the best of --repeat runs: the
 least disturbed by other work on the machine; the median is printed too). The same runs are also timed in
 CPU time of the emulator's thread (`time.thread_time`), which other processes on a busy machine do not
@@ -102,6 +106,32 @@ def physics_only(seconds: float = 3.0) -> float:
         arm.goal_deg[1] = 80.0 + 15.0 * np.cos(k * 0.03)
         emu.advance(0.01)
     return seconds / (time.perf_counter() - t0)
+
+
+def protocol_path(split_first: bool, n: int = 1000, repeat: int = 5) -> float:
+    """CPU us per setpoint of the emulator's own path (framing, clock rule, firmware, bookkeeping) with the
+    physics step stubbed out; `split_first` feeds one frame in two chunks first, as a pty may deliver it."""
+    emu = Emulator(load_profile(), mode="fast")
+    PacketHost(emu).torque(True)
+    arm = emu.arm
+
+    def no_physics(k: int, on_tip=None, on_lift=None) -> None:
+        arm.steps += k
+
+    arm.step = no_physics
+    goal = SERVO_TABLE["goal_position"]
+    frames = [encode(SyncWrite(goal.address, goal.size, {s: goal.encode(2048 + k % 50) for s in (1, 2, 3)}))
+              for k in range(n)]
+    if split_first:
+        emu.feed(frames[0][:5])
+        emu.feed(frames[0][5:])
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.thread_time()
+        for f in frames:
+            emu.feed(f)
+        best = min(best, time.thread_time() - t0)
+    return best / n * 1e6
 
 
 # ---- measurements shared with tests/test_hil_physics.py (and printed by --report) ----------------
@@ -227,6 +257,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"per setpoint: {1e6 * statistics.median(x['wall_s'] for x in runs) / r['setpoints']:.0f} us wall, "
           f"{1e6 * r['sim_s'] / statistics.median(cpu) / r['setpoints']:.0f} us CPU (median runs)")
     print(f"physics+ink only (no protocol): {physics_only():.1f}x")
+    whole, split = protocol_path(False), protocol_path(True)
+    print(f"protocol path only (no physics): {whole:.0f} us CPU per setpoint; after one split chunk {split:.0f} us "
+          f"(ratio {split / whole:.2f})")
     if args.report:
         report()
     print(f"cpu_factor={max(cpu):.1f}")
