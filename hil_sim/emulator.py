@@ -194,9 +194,6 @@ class Emulator:
     def time_s(self) -> float:
         return self.arm.steps * DT
 
-    def moving(self, i: int, state: tuple | None = None) -> bool:
-        return self.servos.moving(i, state)
-
     def any_moving(self) -> bool:
         return self.servos.any_moving()
 
