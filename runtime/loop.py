@@ -3,6 +3,8 @@
 ONNX step -> sample -> clip to the box -> plan (IK + limits for every waypoint) -> execute (stream,
 wait until done) -> observe (fresh frame -> vision) -> next input. The executor is the arm over a
 link (runtime/arm.py) or the coverage renderer (SimulatedExecutor: --preview / --dry-run).
+A format-2 model may add a curve (runtime/curve.py: a segment moves one step late, along the curve)
+and a per-sample style (runtime/style.py: the points are styled, the GRU sees the canonical view).
 """
 
 from __future__ import annotations
@@ -16,10 +18,12 @@ import numpy as np
 
 from firmware_proto.profile import Pen
 from runtime import kinematics as K
+from runtime.curve import inked_mask, segment_path
 from runtime.digits import CANVAS
 from runtime.planner import PEN_UP_Z, Motion, Planner, clip_to_box
 from runtime.policy import Policy
 from runtime.render import CoverageCanvas
+from runtime.vision import canonical_image
 
 
 @dataclass
@@ -27,6 +31,7 @@ class Observation:
     image: np.ndarray  # 28x28 float32, 1 = ink
     _board: np.ndarray | Callable[[], np.ndarray]  # 280x280 uint8 rectified view (camera) or rendered board
     info: dict = field(default_factory=dict)
+    ink: np.ndarray | None = None  # 280x280 bool ink the image was pooled from (a styled model maps it back)
 
     @property
     def board(self) -> np.ndarray:
@@ -88,8 +93,10 @@ def write_sample(policy: Policy, planner: Planner, executor: Executor, pen: Pen,
     done (and the error text), and the error propagates."""
     t_start = time.perf_counter()
     h = policy.initial_hidden(rng)
+    curve, dist = policy.info.curve, policy.info.style
+    style = dist.sample(rng) if dist is not None else None
     image = np.zeros((CANVAS, CANVAS), np.float32)
-    prev: np.ndarray | None = None
+    pts: list[tuple[float, float, float]] = []  # what the arm writes (styled)
     current_paper: np.ndarray | None = None
     try:
         for i in range(policy.k):
@@ -97,22 +104,31 @@ def write_sample(policy: Policy, planner: Planner, executor: Executor, pen: Pen,
             record.last_input = image
             mean, h = policy.step(image, h)
             q = clip_to_box(policy.sample_point(mean, rng))
+            if style is not None:
+                q = clip_to_box(style.apply(np.asarray(q)))
+            pts.append(q)
             t1 = time.perf_counter()
-            motions = planner.step(prev, q, i, executor.joints(), current_paper)
-            t2 = time.perf_counter()
-            for m in motions:
-                executor.execute(m)
+            motions: list[Motion] = []
+            ik_s = 0.0
+            for j in curve.due(i, policy.k):  # the moves this point completes (one step late with a curve)
+                ta = time.perf_counter()
+                moves = planner.step(pts[j - 1] if j else None, pts[j], j, executor.joints(), current_paper,
+                                     _path(pts, j, pen.contact_z, curve))
+                ik_s += time.perf_counter() - ta
+                for m in moves:
+                    executor.execute(m)
+                motions += moves
+                current_paper = pts[j]
             status = executor.status()
             t3 = time.perf_counter()
             obs = executor.observe()
             t4 = time.perf_counter()
-            image = obs.image
+            image = obs.image if style is None else canonical_image(obs.ink, style)
             record.steps.append(StepRecord(
                 index=i, mean=[float(v) for v in mean], point=[float(v) for v in q],
                 pen_down=bool(i > 0 and q[2] < pen.contact_z), motions=[motion_summary(m) for m in motions],
-                status=status, timings={"inference_s": t1 - t0, "ik_s": t2 - t1, "motion_s": t3 - t2,
+                status=status, timings={"inference_s": t1 - t0, "ik_s": ik_s, "motion_s": t3 - t1 - ik_s,
                                         "capture_s": t4 - t3, **obs.info.get("timings", {})}))
-            prev, current_paper = q, q
             record.final = obs
     except BaseException as e:
         executor.make_safe()
@@ -121,6 +137,14 @@ def write_sample(policy: Policy, planner: Planner, executor: Executor, pen: Pen,
     finally:
         record.wall_s = time.perf_counter() - t_start
     return record
+
+
+def _path(pts: list, j: int, contact_z: float, curve) -> np.ndarray | None:
+    """The curve of inked segment j (None: straight, the placing move or a pen-up move)."""
+    if curve.kind == "polyline" or j == 0 or not pts[j][2] < contact_z:
+        return None
+    q = np.asarray(pts, dtype=np.float64)
+    return segment_path(q, inked_mask(q, contact_z), j, curve)
 
 
 class SimulatedExecutor:
@@ -143,7 +167,10 @@ class SimulatedExecutor:
     def execute(self, motion: Motion) -> dict:
         end = motion.end
         if motion.kind == "segment" and self._paper is not None:
-            self.canvas.add_segment(self._paper[:2], end[:2], float(end[2]))
+            if motion.path is not None:  # a curved segment inks exactly its curve (runtime/curve.py)
+                self.canvas.add_path(motion.path, float(end[2]))
+            else:
+                self.canvas.add_segment(self._paper[:2], end[:2], float(end[2]))
         self._paper = end.copy()
         self._joints = motion.joints_deg[-1].copy()
         self.setpoints += motion.setpoints
@@ -155,7 +182,7 @@ class SimulatedExecutor:
 
     def observe(self) -> Observation:
         mask = self.canvas.mask.copy()  # the board as it is now, rendered only if someone asks
-        return Observation(self.canvas.image(), lambda: np.where(mask, 0, 255).astype(np.uint8))
+        return Observation(self.canvas.image(), lambda: np.where(mask, 0, 255).astype(np.uint8), ink=mask)
 
     def make_safe(self) -> None:
         self._joints[2] = float(K.pen_deg(self.geom, PEN_UP_Z))

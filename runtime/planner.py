@@ -1,8 +1,9 @@
-"""Motion planning of one trajectory step: Cartesian-straight waypoints under a trapezoid speed profile.
+"""Motion planning of one trajectory step: Cartesian waypoints under a trapezoid speed profile.
 
 Segment semantics (docs/contracts.md): Q_1 is reached with the pen up; for i >= 2 the pen is first
-set to z_i at Q_{i-1}, then the tip moves in a straight line to Q_i. Every waypoint is IK'd and
-limit-checked here, before the executor sends anything, so an unreachable point aborts the step
+set to z_i at Q_{i-1}, then the tip moves to Q_i: in a straight line, or, for a model with a curve,
+along the segment's path of runtime/curve.py (every waypoint on that path). Every waypoint is IK'd
+and limit-checked here, before the executor sends anything, so an unreachable point aborts the step
 with the arm still at a safe pose.
 """
 
@@ -38,6 +39,7 @@ class Motion:
     duration_s: float
     end: np.ndarray  # [3] paper point (x, y, z) the move ends at
     _paper: np.ndarray | Callable[[], np.ndarray] = field(repr=False, default=None)
+    path: np.ndarray | None = field(repr=False, default=None)  # a curved segment's path (runtime/curve.py)
 
     @property
     def paper(self) -> np.ndarray:
@@ -216,9 +218,26 @@ class Planner:
 
         return self._motion("segment", idx, paper, joints, np.array((x1, y1, z)))
 
+    def path_segment(self, path: np.ndarray, z: float, idx: int) -> Motion:
+        """Move along ``path`` ([m + 1, 2] paper units, runtime/curve.py) at height z under one trapezoid
+        over its arc length; every waypoint lies on the path and is IK'd and limit-checked."""
+        path = np.asarray(path, dtype=np.float64)
+        s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+        f = trapezoid(float(s[-1]) * self.box.mm_per_unit, self.speed, self.accel, self.period)
+        x, y = np.interp(f * s[-1], s, path[:, 0]), np.interp(f * s[-1], s, path[:, 1])
+        joints = K.paper_to_joints(self.geom, self.box, x, y, z)
+        m = self._motion("segment", idx, np.column_stack([x, y, np.full(len(f), z)]), joints,
+                         np.array((path[-1, 0], path[-1, 1], z)))
+        m.path = path
+        return m
+
     def step(self, prev_point: np.ndarray | None, point: np.ndarray, idx: int, current_joints: np.ndarray,
-             current_paper: np.ndarray | None) -> list[Motion]:
-        """The motions for trajectory point `idx`: placement for the first, pen + line for the rest."""
+             current_paper: np.ndarray | None, path: np.ndarray | None = None) -> list[Motion]:
+        """The motions for trajectory point `idx`: placement for the first, pen + line for the rest; with
+        ``path`` (an inked segment's curve, runtime/curve.py) pen + a move along it."""
+        if path is not None and prev_point is not None and len(path) > 2:
+            pen = self.pen_move(current_joints, prev_point, float(point[2]), idx)
+            return [pen, self.path_segment(path, float(point[2]), idx)]
         if prev_point is None:
             moves = []
             if current_joints[2] < float(K.pen_deg(self.geom, PEN_UP_Z)) - 1e-9:

@@ -15,9 +15,14 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from runtime.curve import POLYLINE, Curve, CurveError
 from runtime.digits import CANVAS, HIDDEN, K_RANGE, T_SCALE
+from runtime.style import StyleDistribution, StyleError
 
-FORMAT_VERSION = "1"
+# "1": straight segments, no style. "2" adds `curve` (required) and `style` (optional): runtime/curve.py,
+# runtime/style.py. A runtime refuses versions it does not list.
+FORMAT_VERSIONS = ("1", "2")
+FORMAT_VERSION = FORMAT_VERSIONS[-1]
 DEFAULT_MODELS_DIR = Path(__file__).resolve().parent / "models"
 
 
@@ -38,6 +43,8 @@ class ModelInfo:
     fitness: float | None
     versions: dict
     raw: dict = field(repr=False, default_factory=dict)
+    curve: Curve = POLYLINE
+    style: StyleDistribution | None = None
 
 
 def model_path(models_dir: str | Path, digit: int) -> Path:
@@ -63,9 +70,17 @@ def _vector(meta: dict, key: str, n: int, path: Path) -> np.ndarray:
 def parse_metadata(meta: dict, path: Path, expect_digit: int | None = None) -> ModelInfo:
     """Validate metadata_props against the contract; raise ModelError naming the file and the field."""
     fv = meta.get("format_version")
-    if fv != FORMAT_VERSION:
-        raise ModelError(f"{path}: model format_version {fv!r}, this runtime reads {FORMAT_VERSION!r}; "
+    if fv not in FORMAT_VERSIONS:
+        known = " and ".join(map(repr, FORMAT_VERSIONS))
+        raise ModelError(f"{path}: model format_version {fv!r}, this runtime reads {known}; "
                          "re-export the model or update cal-runtime")
+    curve, style = POLYLINE, None
+    if fv != "1":
+        try:
+            curve = Curve.from_metadata(_json(meta, "curve", path))
+            style = StyleDistribution.from_metadata(_json(meta, "style", path)) if "style" in meta else None
+        except (CurveError, StyleError) as e:
+            raise ModelError(f"{path}: {e}; re-export the model with cal-train export --onnx") from None
     try:
         digit, k = int(meta["digit"]), int(meta["k"])
     except (KeyError, ValueError):
@@ -99,7 +114,7 @@ def parse_metadata(meta: dict, path: Path, expect_digit: int | None = None) -> M
         if fitness is None or not np.isfinite(fitness):
             raise ModelError(f"{path}: metadata 'fitness' must be a number, got {meta['fitness']!r}; re-export it")
     return ModelInfo(path=path, digit=digit, k=k, T=T, h0_mean=_vector(meta, "h0_mean", HIDDEN, path), h0_std=h0s,
-                     point_std=ps, pen=_object(meta, "pen", path), fitness=fitness if fitness != "" else None,
+                     point_std=ps, curve=curve, style=style, pen=_object(meta, "pen", path), fitness=fitness if fitness != "" else None,
                      versions=_object(meta, "versions", path), raw=dict(meta))
 
 

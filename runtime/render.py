@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from firmware_proto.profile import Pen
+from runtime.curve import POLYLINE, Curve, trajectory_paths
 from runtime.digits import CANVAS
 
 SUPERSAMPLE = 10  # samples per paper unit per axis: the vision pipeline's 280 / 28
@@ -53,6 +54,14 @@ class CoverageCanvas:
         if w <= 0.0:
             return
         self.add_capsule(p0, p1, w / 2.0)
+
+    def add_path(self, path: np.ndarray, z: float) -> None:
+        """Ink a segment's path ([m + 1, 2] paper units, runtime/curve.py) at brush height z."""
+        if self.pen is None:
+            raise ValueError("CoverageCanvas.add_path needs a pen (construct the canvas with one)")
+        w = self.pen.width_px(float(z))
+        for j in range(len(path) - 1):
+            self.add_capsule(path[j], path[j + 1], w / 2.0)
 
     def add_capsule(self, p0: tuple[float, float], p1: tuple[float, float], radius: float) -> None:
         """Ink every sample within ``radius`` (paper units) of the segment p0 -> p1 (round caps)."""
@@ -105,11 +114,12 @@ def pool_coverage(mask: np.ndarray, ss: int) -> np.ndarray:
     return cv2.resize(mask.view(np.uint8).astype(np.float32), (cols, rows), interpolation=cv2.INTER_AREA)
 
 
-def render_trajectory(points: np.ndarray, pen: Pen, supersample: int = SUPERSAMPLE) -> np.ndarray:
+def render_trajectory(points: np.ndarray, pen: Pen, supersample: int = SUPERSAMPLE,
+                      curve: Curve = POLYLINE) -> np.ndarray:
     """28x28 coverage of a whole trajectory Q_1..Q_k ([k, 3] paper units), segment semantics of the contract:
-    Q_1 only places the brush; segment i (i >= 2) goes Q_{i-1} -> Q_i at height z_i."""
+    Q_1 only places the brush; segment i (i >= 2) goes Q_{i-1} -> Q_i at height z_i along ``curve``."""
     canvas = CoverageCanvas(pen, supersample)
     q = np.asarray(points, dtype=np.float64)
-    for i in range(1, len(q)):
-        canvas.add_segment(q[i - 1, :2], q[i, :2], q[i, 2])
+    for i, path in trajectory_paths(q, pen.contact_z, curve):
+        canvas.add_path(path, q[i, 2])
     return canvas.image()

@@ -163,10 +163,11 @@ class ArmExecutor:
         frame = self._grab_keeping_link_alive()
         t1 = time.perf_counter()
         res = self.vision.process(frame)
-        image = res.image if self.baseline is None else to_canvas(res.ink & ~self.baseline)
+        ink = res.ink if self.baseline is None else res.ink & ~self.baseline
+        image = res.image if self.baseline is None else to_canvas(ink)
         t2 = time.perf_counter()
         return Observation(image, res.board, {"timings": {"grab_s": t1 - t0, "vision_s": t2 - t1},
-                                                  "markers": list(res.markers_seen)})
+                                                  "markers": list(res.markers_seen)}, ink=ink)
 
     def make_safe(self) -> None:
         self.arm.make_safe()

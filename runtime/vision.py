@@ -135,6 +135,17 @@ def white_level(board: np.ndarray, q: float = 0.95) -> float:
     return float(np.searchsorted(np.cumsum(hist), q * board.size))
 
 
+def canonical_image(ink: np.ndarray, style) -> np.ndarray:
+    """The 28x28 the GRU sees when its points were written with ``style`` (runtime/style.py): the 280x280
+    ink mapped back into the canonical frame (inverse of the style's affine), then `to_canvas`."""
+    if style.identity:
+        return to_canvas(ink)
+    m = style.canonical_from_paper(PX_PER_UNIT)
+    back = cv2.warpAffine(ink.astype(np.float32), m, (RECT_PX, RECT_PX),
+                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=0.0)
+    return to_canvas(back >= 0.5)
+
+
 def to_canvas(ink: np.ndarray) -> np.ndarray:
     """280x280 binary ink -> 28x28 float32 coverage in [0, 1] (INTER_AREA, the contract's resample)."""
     img = cv2.resize(ink.astype(np.float32), (CANVAS, CANVAS), interpolation=cv2.INTER_AREA)

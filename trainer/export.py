@@ -19,13 +19,13 @@ import torch
 
 from firmware_proto.atomic import atomic_write_bytes
 from runtime.digits import T_SCALE
+from runtime.policy import FORMAT_VERSION
 
 from .checkpoint import safe_torch_load
 from .fit import TRAINER_VERSION, run_dir
 from .gru import to_module
 
 OPSET = 17
-FORMAT_VERSION = "1"
 PARITY_ATOL = 1e-5
 
 
@@ -79,6 +79,9 @@ def metadata(res: dict) -> dict[str, str]:
         "versions": json.dumps({"cal-robot": _version("cal-robot"), "torch": torch.__version__,
                                 "onnx": _version("onnx"), "trainer": TRAINER_VERSION}),
     }
+    meta["curve"] = json.dumps(res["writer"].get("curve", {"kind": "polyline", "samples": 1, "alpha": 0.5}))
+    if res.get("style") is not None:  # the runtime draws a per-sample style (runtime/style.py)
+        meta["style"] = json.dumps(res["style"])
     return meta
 
 

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from runtime.curve import Curve, CurveError
 from runtime.digits import K_PER_DIGIT, K_RANGE, T_SCALE
 
 from . import checkpoint as ckpt
@@ -72,6 +73,10 @@ class TrainConfig:
     vae: VAEConfig = field(default_factory=VAEConfig)  # trainer/vae.py
     randomisation: Randomisation = field(default_factory=Randomisation)  # trainer/writer.py
     supersample: int = 2  # simulated-writer sub-pixels per pixel side
+    # The pen's path through the points (runtime/curve.py): "polyline" (the paper) or "catmull-rom"
+    curve: str = "polyline"
+    curve_samples: int = 4  # straight sub-chords per curved segment
+    style: bool = False  # the runtime applies a per-sample style measured on the training images (runtime/style.py)
     # Where the swarm starts: "uniform" in the bounds (the paper), or "labels": seed particle = the GRU
     # behaviour-cloned to the five labels (trainer/seed_labels.py), init_fraction of the swarm within
     # +-init_spread of it, the rest uniform
@@ -103,6 +108,10 @@ class TrainConfig:
             raise FitError(f"n_train must be >= 2, got {self.n_train}")
         if self.init not in INITS or not 0 < self.init_fraction <= 1 or self.init_spread < 0:
             raise FitError(f"init must be one of {', '.join(INITS)}, init_fraction in (0, 1], init_spread >= 0")
+        try:
+            Curve(self.curve, self.curve_samples)
+        except CurveError as e:
+            raise FitError(str(e)) from None
         if self.points and self.points not in K_RANGE:
             raise FitError(f"points must be 0 (the paper's k) or {K_RANGE.start}..{K_RANGE.stop - 1}, "
                            f"got {self.points}")
@@ -180,10 +189,19 @@ def make_problem(cfg: TrainConfig, train: np.ndarray, labels: np.ndarray, stats:
     if tuple(lab.shape[1:]) != (cfg.k, 3):
         raise FitError(f"labels of digit {cfg.digit} have shape {tuple(lab.shape)}, expected [5, {cfg.k}, 3]")
     tr = torch.as_tensor(np.asarray(train, np.float32)).reshape(len(train), -1)
-    return Problem(cfg=cfg, writer=WriterConfig(supersample=cfg.supersample, randomisation=cfg.randomisation),
+    writer = WriterConfig(supersample=cfg.supersample, randomisation=cfg.randomisation,
+                          curve=Curve(cfg.curve, cfg.curve_samples))
+    return Problem(cfg=cfg, writer=writer,
                    targets=tr, mean_target=tr.mean(0), labels=lab,
                    h0_mean=torch.tensor(stats["h0_mean"]), h0_std=torch.tensor(stats["h0_std"]),
                    point_std=torch.tensor(stats["point_std"]), T=torch.tensor(T_SCALE))
+
+
+def style_of(prob: Problem) -> dict:
+    """The per-sample style distribution the runtime draws from: measured on the training images."""
+    from runtime.style import measure
+
+    return measure(prob.targets.reshape(-1, 28, 28).numpy()).as_metadata()
 
 
 def run_dir(out: Path, digit: int) -> Path:
@@ -324,6 +342,7 @@ def finish(cfg: TrainConfig, prob: Problem, swarm: SwarmState, stats: dict, hist
         "generations_done": swarm.generation,
         "elapsed_s": elapsed_s,
         "kernels": "native" if native.available() else "torch",
+        "style": style_of(prob) if cfg.style else None,
     }
     ckpt.atomic_torch_save(result, rd / "result.pt")
     summary = {k: v for k, v in result.items() if k not in ("particle", "stats")}

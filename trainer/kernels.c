@@ -77,14 +77,28 @@ void cso_apply_mean(float *mean, const float *moved, int64_t D, int64_t n_total)
     for (int64_t d = 0; d < D; d++) mean[d] += moved[d] * inv_n;
 }
 
+/* Per-row sub-pixel column bands [lo, hi) touched since the last commit, and the paper-row range. */
+typedef struct {
+    int lo[28], hi[28];
+    int r0, r1;
+} Band;
+
+static inline void band_reset(Band *bd, int s) {
+    for (int row = 0; row < 28; row++) {
+        bd->lo[row] = 28 * s;
+        bd->hi[row] = 0;
+    }
+    bd->r0 = 28;
+    bd->r1 = -1;
+}
+
 /* Ink one capsule (x0, y0) -> (x1, y1), radius rad, into one trajectory's sub-pixel canvas sb [28s x 28s]
- * (bounding box and per-row line band only), refresh its 28x28 image ib there, and when gi is not NULL add
- * W_ih @ (image change) to gi (wih: pixel-major [784, 84]). */
-static void draw_capsule(float *sb, float *ib, int s, float x0, float y0, float x1, float y1, float rad, float *gi,
-                         const float *wih, int *touched) {
+ * (bounding box and per-row line band only), widening bd by what it touched. */
+static void ink_capsule(float *sb, int s, float x0, float y0, float x1, float y1, float rad, Band *bd,
+                        int *touched) {
     if (!(rad > 0.0f)) return;
     const int W = 28 * s;
-    const float inv_s = 1.0f / (float)s, inv_ss = 1.0f / (float)(s * s);
+    const float inv_s = 1.0f / (float)s;
     float dx = x1 - x0, dy = y1 - y0;
     float l2 = dx * dx + dy * dy;
     float inv_l2 = 1.0f / (l2 > 1e-12f ? l2 : 1e-12f);
@@ -99,11 +113,8 @@ static void draw_capsule(float *sb, float *ib, int s, float x0, float y0, float 
     if (r0 < touched[0]) touched[0] = r0; /* paper rows of sb that hold ink (the caller clears only those) */
     if (r1 > touched[1]) touched[1] = r1;
     float len = sqrtf(l2);
-    int band_lo[28], band_hi[28]; /* per paper row: the sub-pixel column range that was touched */
-    for (int row = r0; row <= r1; row++) {
-        band_lo[row] = (c1 + 1) * s;
-        band_hi[row] = c0 * s;
-    }
+    if (r0 < bd->r0) bd->r0 = r0;
+    if (r1 > bd->r1) bd->r1 = r1;
     for (int sy = r0 * s; sy < (r1 + 1) * s; sy++) {
         float py = ((float)sy + 0.5f) * inv_s - y0;
         /* only sub-pixels within `reach` of the segment's line can be inked: |px*dy - py*dx| <= reach*len */
@@ -116,8 +127,8 @@ static void draw_capsule(float *sb, float *ib, int s, float x0, float y0, float 
             if (a1 < sx1) sx1 = a1;
         }
         if (sx0 >= sx1) continue;
-        if (sx0 < band_lo[sy / s]) band_lo[sy / s] = sx0;
-        if (sx1 > band_hi[sy / s]) band_hi[sy / s] = sx1;
+        if (sx0 < bd->lo[sy / s]) bd->lo[sy / s] = sx0;
+        if (sx1 > bd->hi[sy / s]) bd->hi[sy / s] = sx1;
         float *line = sb + (int64_t)sy * W;
         const float fs = (float)s, pyd = py * dy;
         for (int sx = sx0; sx < sx1; sx++) { /* branch-free so that the compiler vectorises it */
@@ -134,8 +145,16 @@ static void draw_capsule(float *sb, float *ib, int s, float x0, float y0, float 
             line[sx] = cov > old ? cov : old;
         }
     }
-    for (int row = r0; row <= r1; row++) {
-        int cc0 = band_lo[row] / s, cc1 = (band_hi[row] - 1) / s;
+}
+
+/* Refresh the 28x28 image ib inside the band bd (sub-pixel means), and when gi is not NULL add
+ * W_ih @ (image change) to gi (wih: pixel-major [784, 84]). */
+static void commit_band(const float *sb, float *ib, int s, const Band *bd, float *gi, const float *wih) {
+    const int W = 28 * s;
+    const float inv_ss = 1.0f / (float)(s * s);
+    for (int row = bd->r0; row <= bd->r1; row++) {
+        if (bd->hi[row] <= bd->lo[row]) continue;
+        int cc0 = bd->lo[row] / s, cc1 = (bd->hi[row] - 1) / s;
         for (int col = cc0; col <= cc1; col++) {
             float acc = 0.0f;
             if (s == 2) {
@@ -156,6 +175,59 @@ static void draw_capsule(float *sb, float *ib, int s, float x0, float y0, float 
             }
         }
     }
+}
+
+/* |b - a| ** 0.5 with runtime/curve.py's EPS2 (centripetal knot interval). */
+static inline float knot(float ax, float ay, float bx, float by) {
+    float dx = bx - ax, dy = by - ay;
+    return sqrtf(sqrtf(dx * dx + dy * dy + 1e-12f));
+}
+
+/* runtime/curve.py `spline` (Barry-Goldman pyramid) at u = j / m, j = 0..m: the same operations in float. */
+static void spline_points(const float *p, int m, float *out) {
+    float t1 = knot(p[0], p[1], p[2], p[3]);
+    float t2 = t1 + knot(p[2], p[3], p[4], p[5]);
+    float t3 = t2 + knot(p[4], p[5], p[6], p[7]);
+    for (int j = 0; j <= m; j++) {
+        float u = (float)j / (float)m;
+        float t = t1 + (t2 - t1) * u;
+        for (int c = 0; c < 2; c++) {
+            float P0 = p[c], P1 = p[2 + c], P2 = p[4 + c], P3 = p[6 + c];
+            float a1 = ((t1 - t) * P0 + t * P1) / t1;
+            float a2 = ((t2 - t) * P1 + (t - t1) * P2) / (t2 - t1);
+            float a3 = ((t3 - t) * P2 + (t - t2) * P3) / (t3 - t2);
+            float b1 = ((t2 - t) * a1 + t * a2) / t2;
+            float b2 = ((t3 - t) * a2 + (t - t1) * a3) / (t3 - t1);
+            out[j * 2 + c] = ((t2 - t) * b1 + (t - t1) * b2) / (t2 - t1);
+        }
+    }
+    out[0] = p[2]; out[1] = p[3]; /* the ends exactly */
+    out[m * 2] = p[4]; out[m * 2 + 1] = p[5];
+}
+
+/* For the tests: the spline points of p (p0..p3 as x, y pairs) at m sub-chords, into out [(m + 1) * 2]. */
+void curve_path(const float *p, int m, float *out) { spline_points(p, m, out); }
+
+/* Ink segment i (point i-1 -> i) of one trajectory (xs, ys drawn positions, ink[j]: segment j inks):
+ * straight (m == 0) or the Catmull-Rom path of runtime/curve.py with m sub-chords; then commit. */
+static void draw_segment(float *sb, float *ib, int s, const float *xs, const float *ys, const int *ink, int k,
+                         int i, int m, float rad, float *gi, const float *wih, int *touched) {
+    Band bd;
+    band_reset(&bd, s);
+    if (m == 0) {
+        ink_capsule(sb, s, xs[i - 1], ys[i - 1], xs[i], ys[i], rad, &bd, touched);
+    } else {
+        float p[8], pts[2 * 65];
+        p[2] = xs[i - 1]; p[3] = ys[i - 1]; p[4] = xs[i]; p[5] = ys[i];
+        if (i >= 2 && ink[i - 1]) { p[0] = xs[i - 2]; p[1] = ys[i - 2]; }
+        else { p[0] = 2.0f * p[2] - p[4]; p[1] = 2.0f * p[3] - p[5]; }
+        if (i + 1 < k && ink[i + 1]) { p[6] = xs[i + 1]; p[7] = ys[i + 1]; }
+        else { p[6] = 2.0f * p[4] - p[2]; p[7] = 2.0f * p[5] - p[3]; }
+        spline_points(p, m, pts);
+        for (int j = 0; j < m; j++)
+            ink_capsule(sb, s, pts[2 * j], pts[2 * j + 1], pts[2 * j + 2], pts[2 * j + 3], rad, &bd, touched);
+    }
+    commit_band(sb, ib, s, &bd, gi, wih);
 }
 
 /* Offsets inside a particle (trainer/gru.py, Layout). */
@@ -185,11 +257,12 @@ static inline float tanh_fast(float x) { return 2.0f / (1.0f + exp_fast(-2.0f * 
 /* The whole rollout of n particles x R noise draws (b = p * R + r) in one call: GRU step, point
  * sampling, capsule ink and the incremental input projection, per trajectory in thread-local memory.
  * h0 [R, 28] (already h0_mean + h0_std * eps), point_eps [R, k, 3], width_scale [R] or NULL,
- * jitter [R, k, 2] or NULL. Outputs traj [B, k, 3], img [B, 784], frames [B, k, 784] or NULL. */
+ * jitter [R, k, 2] or NULL; curve_m 0 = straight segments, else Catmull-Rom sub-chords per segment (k <= 32).
+ * Outputs traj [B, k, 3], img [B, 784], frames [B, k, 784] or NULL. */
 void rollout_fused(const float *swarm, int64_t D, const int64_t *idx, int64_t n, int R, int k, const float *h0,
                    const float *point_eps, const float *point_std, const float *T, const float *width_scale,
                    const float *jitter, float contact_z, float w_contact, float w_zero, int s, float *traj,
-                   float *img, float *frames, int threads) {
+                   float *img, float *frames, int curve_m, int threads) {
     const int64_t B = n * (int64_t)R;
     const int W = 28 * s;
 #pragma omp parallel num_threads(threads)
@@ -207,7 +280,8 @@ void rollout_fused(const float *swarm, int64_t D, const int64_t *idx, int64_t n,
             for (int j = 0; j < 28; j++) h[j] = h0[r * 28 + j];
             for (int q = 0; q < 784; q++) ib[q] = 0.0f;
             int touched[2] = {28, -1};
-            float prev_x = 0.0f, prev_y = 0.0f;
+            float xs[32], ys[32], rads[32];
+            int ink[32];
             for (int i = 0; i < k; i++) {
                 for (int q = 0; q < 84; q++) gh[q] = bhh[q];
                 for (int j = 0; j < 28; j++) {
@@ -232,15 +306,25 @@ void rollout_fused(const float *swarm, int64_t D, const int64_t *idx, int64_t n,
                     x += jitter[((int64_t)r * k + i) * 2];
                     y += jitter[((int64_t)r * k + i) * 2 + 1];
                 }
-                if (i > 0 && q3[2] < contact_z) {
+                xs[i] = x;
+                ys[i] = y;
+                ink[i] = i > 0 && q3[2] < contact_z;
+                rads[i] = 0.0f;
+                if (ink[i]) {
                     float z = q3[2] < 0.0f ? 0.0f : q3[2];
                     float wid = w_contact + (contact_z - z) / contact_z * (w_zero - w_contact);
                     if (width_scale) wid *= width_scale[r];
-                    draw_capsule(sub, ib, s, prev_x, prev_y, x, y, 0.5f * wid, i < k - 1 ? gi : (float *)0, w,
-                                 touched);
+                    rads[i] = 0.5f * wid;
                 }
-                prev_x = x;
-                prev_y = y;
+                float *gnext = i < k - 1 ? gi : (float *)0; /* the last image feeds no further step */
+                if (curve_m == 0) {
+                    if (ink[i]) draw_segment(sub, ib, s, xs, ys, ink, k, i, 0, rads[i], gnext, w, touched);
+                } else { /* lag 1 (runtime/curve.py): segment i-1 is inked once point i, its successor, is known */
+                    if (i >= 2 && ink[i - 1])
+                        draw_segment(sub, ib, s, xs, ys, ink, k, i - 1, curve_m, rads[i - 1], gnext, w, touched);
+                    if (i == k - 1 && ink[i])
+                        draw_segment(sub, ib, s, xs, ys, ink, k, i, curve_m, rads[i], (float *)0, w, touched);
+                }
                 if (frames)
                     for (int q = 0; q < 784; q++) frames[(b * k + i) * 784 + q] = ib[q];
             }

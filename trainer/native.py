@@ -62,8 +62,10 @@ def load() -> ctypes.CDLL | None:
     dll.cso_update.restype = None
     dll.cso_apply_mean.argtypes = [p, p, i64, i64]
     dll.cso_apply_mean.restype = None
-    dll.rollout_fused.argtypes = [p, i64, p, i64, i32, i32, p, p, p, p, p, p, f32, f32, f32, i32, p, p, p, i32]
+    dll.rollout_fused.argtypes = [p, i64, p, i64, i32, i32, p, p, p, p, p, p, f32, f32, f32, i32, p, p, p, i32, i32]
     dll.rollout_fused.restype = None
+    dll.curve_path.argtypes = [p, i32, p]
+    dll.curve_path.restype = None
     return dll
 
 
@@ -192,8 +194,9 @@ def _cso_update_torch(X, V, mean, losers, winners, phi, lo, hi, keys, slot0, acc
 def rollout_fused(swarm: torch.Tensor, idx: torch.Tensor, h0: torch.Tensor, point_eps: torch.Tensor,
                   point_std: torch.Tensor, T: torch.Tensor, width_scale: torch.Tensor | None,
                   jitter: torch.Tensor | None, pen, supersample: int, record: bool,
-                  threads: int = 1) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """Native rollout of swarm[idx] x R draws: (traj [B, k, 3], image [B, 784], frames [B, k, 784] or None)."""
+                  threads: int = 1, curve_samples: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Native rollout of swarm[idx] x R draws: (traj [B, k, 3], image [B, 784], frames [B, k, 784] or None).
+    ``curve_samples`` 0 = straight segments, else the Catmull-Rom path (runtime/curve.py) in that many sub-chords."""
     from .gru import LAYOUT, PARAM_COUNT
 
     lib = load()
@@ -201,6 +204,8 @@ def rollout_fused(swarm: torch.Tensor, idx: torch.Tensor, h0: torch.Tensor, poin
     assert swarm.dtype == torch.float32 and swarm.is_contiguous() and swarm.shape[1] == PARAM_COUNT
     idx = idx.to(torch.int64).contiguous()
     R, k = point_eps.shape[0], point_eps.shape[1]
+    if k > 32 or not 0 <= curve_samples <= 64:
+        raise ValueError(f"the native rollout takes k <= 32 and 0..64 curve samples, got k={k}, {curve_samples}")
     B = idx.numel() * R
     h0 = h0.float().contiguous()
     point_eps = point_eps.float().contiguous()
@@ -215,5 +220,5 @@ def rollout_fused(swarm: torch.Tensor, idx: torch.Tensor, h0: torch.Tensor, poin
                       _ptr(point_std), _ptr(T), None if ws is None else _ptr(ws), None if jt is None else _ptr(jt),
                       float(pen.contact_z), float(pen.width_at_contact_px), float(pen.width_at_zero_px),
                       int(supersample), _ptr(traj), _ptr(img), None if frames is None else _ptr(frames),
-                      int(threads))
+                      int(curve_samples), int(threads))
     return traj, img, frames

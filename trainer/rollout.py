@@ -23,7 +23,7 @@ from runtime.digits import HIDDEN
 
 from . import native
 from .gru import GATES, INPUT, LAYOUT, PARAM_COUNT
-from .writer import BatchCanvas, WriterConfig, blur
+from .writer import BatchCanvas, WriterConfig, blur, segments_due
 
 
 @dataclass
@@ -101,7 +101,8 @@ def _rollout_native(swarm, idx, noise, h0_mean, h0_std, point_std, T, k, writer,
         raise ValueError(f"noise has {noise.point_eps.shape[1]} steps, the digit has k={k}")
     traj, img, frames = native.rollout_fused(
         swarm.float().contiguous(), idx, h0_mean + h0_std * noise.h0_eps, noise.point_eps, point_std, T,
-        noise.width_scale, noise.point_jitter, writer.pen, writer.supersample, record, threads)
+        noise.width_scale, noise.point_jitter, writer.pen, writer.supersample, record, threads,
+        curve_samples=0 if writer.curve.kind == "polyline" else writer.curve.samples)
     return Rollout(traj=traj.view(n, R, k, 3), image=img.view(n, R, INPUT),
                    frames=None if frames is None else frames.view(n, R, k, INPUT))
 
@@ -135,7 +136,8 @@ def _rollout(swarm, idx, noise, h0_mean, h0_std, point_std, T, k, writer, record
         _add_projection(gi, obs, w_ih, owner)
     traj = torch.empty(n, R, k, 3)
     frames = torch.empty(n, R, k, INPUT) if record else None
-    prev_drawn = None
+    drawn = torch.empty(B, k, 3)  # where the pen actually goes (commanded + jitter)
+    inked = torch.zeros(B, k, dtype=torch.bool)
     for i in range(k):
         gh = torch.baddbmm(b_hh[:, None, :], h, w_hh)  # [n, R, 84]
         gi3 = gi.view(n, R, GATES)
@@ -146,16 +148,19 @@ def _rollout(swarm, idx, noise, h0_mean, h0_std, point_std, T, k, writer, record
         mean = torch.sigmoid(torch.baddbmm(b_fc[:, None, :], h, w_fc))  # [n, R, 3]
         q = T * (mean + point_std * noise.point_eps[:, i]).clamp(0.0, 1.0)
         traj[:, :, i] = q
-        drawn = q.reshape(B, 3)
+        drawn[:, i] = q.reshape(B, 3)
         if noise.point_jitter is not None:
-            drawn = drawn.clone()
-            drawn[:, :2] += noise.point_jitter[:, i].repeat(n, 1)
-        if prev_drawn is not None:  # step 1 only places the brush
-            new_obs = _observe(canvas.draw(prev_drawn, drawn), writer, noise, n)
+            drawn[:, i, :2] += noise.point_jitter[:, i].repeat(n, 1)
+        if i > 0:  # step 1 only places the brush
+            inked[:, i] = drawn[:, i, 2] < writer.pen.contact_z
+        due = segments_due(i, k, writer.curve)
+        if due:
+            for j in due:
+                img = canvas.draw_segment(drawn, inked, j)
+            new_obs = _observe(img, writer, noise, n)
             if i < k - 1:  # the last image feeds no further step
                 _add_projection(gi, new_obs - obs, w_ih, owner)
             obs = new_obs
-        prev_drawn = drawn
         if frames is not None:
             frames[:, :, i] = obs.view(n, R, INPUT)
     return Rollout(traj=traj, image=obs.view(n, R, INPUT), frames=frames)
@@ -182,17 +187,19 @@ def dense_rollout_reference(flat: torch.Tensor, noise: Noise, h0_mean: torch.Ten
         canvas = BatchCanvas(R, writer, noise.width_scale)
         obs = _observe(canvas.image(), writer, noise, 1) if noise.pixel_noise is not None else torch.zeros(R, INPUT)
         traj = torch.empty(1, R, k, 3)
-        prev = None
+        drawn = torch.empty(R, k, 3)
+        inked = torch.zeros(R, k, dtype=torch.bool)
         for i in range(k):
             mean, h = m(obs, h)
             q = T * (mean + point_std * noise.point_eps[:, i]).clamp(0.0, 1.0)
             traj[0, :, i] = q
-            drawn = q.clone()
+            drawn[:, i] = q
             if noise.point_jitter is not None:
-                drawn[:, :2] += noise.point_jitter[:, i]
-            if prev is not None:
-                obs = _observe(canvas.draw(prev, drawn), writer, noise, 1)
-            prev = drawn
+                drawn[:, i, :2] += noise.point_jitter[:, i]
+            if i > 0:
+                inked[:, i] = drawn[:, i, 2] < writer.pen.contact_z
+            for j in segments_due(i, k, writer.curve):
+                obs = _observe(canvas.draw_segment(drawn, inked, j), writer, noise, 1)
     return Rollout(traj=traj, image=obs.view(1, R, INPUT))
 
 

@@ -13,24 +13,27 @@ from __future__ import annotations
 
 import torch
 
+from runtime.curve import inked_mask
+
 from .cso import CSO, SwarmState, stream_generator
 from .gru import GRUGenerator, from_module, load_flat
-from .writer import BatchCanvas, WriterConfig
+from .writer import BatchCanvas, WriterConfig, segments_due
 
 
 def teacher_canvases(labels: torch.Tensor, writer: WriterConfig) -> torch.Tensor:
     """[L, k, 784]: the canvas the GRU sees at step j (0-based) when it writes label l exactly.
 
     As in the rollout and the runtime: steps 0 and 1 see a blank canvas (Q_1 only places the brush);
-    step j >= 2 sees the segments Q_0 -> Q_1, ..., Q_{j-2} -> Q_{j-1}.
+    step j >= 2 sees the segments Q_0 -> Q_1, ..., Q_{j-2} -> Q_{j-1} (one fewer with a curve of lag 1).
     """
     L, k, _ = labels.shape
     canvas = BatchCanvas(L, writer)
     out = torch.zeros(L, k, 784)
     img = canvas.image()
+    ink = inked_mask(labels, writer.pen.contact_z)
     for j in range(1, k):
-        if j >= 2:
-            img = canvas.draw(labels[:, j - 2], labels[:, j - 1])
+        for s in segments_due(j - 1, k, writer.curve):
+            img = canvas.draw_segment(labels, ink, s)
         out[:, j] = img.reshape(L, -1)
     return out
 

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from firmware_proto.profile import Pen, load_profile
+from runtime.curve import POLYLINE, Curve, inked_mask, segment_path
 from runtime.digits import CANVAS
 from runtime.render import render_trajectory as runtime_render_trajectory
 
@@ -72,9 +73,11 @@ class WriterConfig:
     pen: Pen = field(default_factory=default_pen)
     supersample: int = 2
     randomisation: Randomisation = field(default_factory=Randomisation)
+    curve: Curve = POLYLINE  # the pen's path through the points (runtime/curve.py)
 
     def as_metadata(self) -> dict:
-        return {"model": "capsule-coverage", "supersample": self.supersample, **asdict(self.randomisation)}
+        return {"model": "capsule-coverage", "supersample": self.supersample, **asdict(self.randomisation),
+                "curve": self.curve.as_metadata()}
 
 
 def _grid(s: int, device: torch.device | None = None) -> torch.Tensor:
@@ -145,8 +148,26 @@ class BatchCanvas:
         torch.maximum(self.sub, cov, out=self.sub)
         return self.image()
 
+    def draw_segment(self, points: torch.Tensor, inked: torch.Tensor, i: int) -> torch.Tensor:
+        """Ink segment i of ``points`` [B, k, 3] (drawn positions; ``inked`` [B, k]) along the writer's curve
+        (runtime/curve.py), width from point i's z. Returns the new [B, 28, 28] image."""
+        path = segment_path(points, inked, i, self.cfg.curve)
+        w = width_px(points[:, i, 2], self.cfg.pen)
+        if self.width_scale is not None:
+            w = w * self.width_scale
+        for j in range(path.shape[1] - 1):
+            cov = capsule_coverage(path[:, j, 0], path[:, j, 1], path[:, j + 1, 0], path[:, j + 1, 1], 0.5 * w,
+                                   self.cfg.supersample)
+            torch.maximum(self.sub, cov, out=self.sub)
+        return self.image()
+
     def image(self) -> torch.Tensor:
         return downsample(self.sub, self.cfg.supersample)
+
+
+def segments_due(i: int, k: int, curve: Curve) -> list[int]:
+    """The segments (j >= 1) inked right after point i (0-based) of k is emitted (`Curve.due`)."""
+    return [j for j in curve.due(i, k) if j >= 1]
 
 
 def render_batch(points: torch.Tensor, cfg: WriterConfig | None = None) -> torch.Tensor:
@@ -157,24 +178,28 @@ def render_batch(points: torch.Tensor, cfg: WriterConfig | None = None) -> torch
     pts = points.float()
     canvas = BatchCanvas(pts.shape[0], cfg)
     img = canvas.image()
+    ink = inked_mask(pts, cfg.pen.contact_z)
     for i in range(1, pts.shape[1]):
-        img = canvas.draw(pts[:, i - 1], pts[:, i])
+        img = canvas.draw_segment(pts, ink, i)
     return img
 
 
-def render_trajectory(points: np.ndarray, pen: Pen | None = None, supersample: int = 2) -> np.ndarray:
+def render_trajectory(points: np.ndarray, pen: Pen | None = None, supersample: int = 2,
+                      curve: Curve = POLYLINE) -> np.ndarray:
     """The 28x28 float32 image (1 = ink) the writer produces for one trajectory ``points`` [k, 3] (paper units)."""
     p = np.asarray(points, dtype=np.float32)
     if p.ndim != 2 or p.shape[1] != 3:
         raise ValueError(f"points must be [k, 3], got shape {p.shape}")
-    cfg = WriterConfig(pen=pen or default_pen(), supersample=supersample)
+    cfg = WriterConfig(pen=pen or default_pen(), supersample=supersample, curve=curve)
     with torch.no_grad():
         return render_batch(torch.from_numpy(p)[None], cfg)[0].numpy()
 
 
-def reference_render(points: np.ndarray, pen: Pen | None = None, samples: int = 32) -> np.ndarray:
+def reference_render(points: np.ndarray, pen: Pen | None = None, samples: int = 32,
+                     curve: Curve = POLYLINE) -> np.ndarray:
     """Slow exact-ish reference: per pixel, the fraction of ``samples x samples`` points inside any capsule.
 
     This is runtime/render.py's numpy point-sampling renderer (the one the camera pipeline is matched to),
     independent of the fast path's torch box-filtered distance."""
-    return runtime_render_trajectory(np.asarray(points, dtype=np.float64), pen or default_pen(), supersample=samples)
+    return runtime_render_trajectory(np.asarray(points, dtype=np.float64), pen or default_pen(), supersample=samples,
+                                     curve=curve)

@@ -94,6 +94,9 @@ def run(args: argparse.Namespace) -> dict:
     digits = _digits(args)
     t0 = time.time()
     net, net200 = C.load_classifier(C.MAIN_WEIGHTS), C.load_classifier(C.PAPER200_WEIGHTS)
+    from .pen_classifier import PEN_WEIGHTS
+
+    net_pen = C.load_classifier(PEN_WEIGHTS) if PEN_WEIGHTS.is_file() else None
     clf_info_path = C.WEIGHTS_DIR / "classifier_training.json"
     clf_info = json.loads(clf_info_path.read_text()) if clf_info_path.is_file() else {}
     written = {d: sampling.write_digit(args.models, d, args.samples, args.seed) for d in digits}
@@ -115,20 +118,24 @@ def run(args: argparse.Namespace) -> dict:
         tj = json.loads(training.read_text())
         res["training"] = tj
         res["config"]["training_note"] = tj.get("note", "")
-    res["digits"] = {str(d): E.digit_metrics(written[d], net, net200, with_order=not args.no_order)
+    res["digits"] = {str(d): E.digit_metrics(written[d], net, net200, with_order=not args.no_order, net_pen=net_pen)
                      for d in digits}
     res["baseline"] = {str(d): E.real_baseline(d, net) for d in digits}
     if args.through == "hil":
         from .hil import write_hil
 
         hil_w = {d: write_hil(args.models, d, args.hil_samples, args.seed) for d in digits}
-        res["hil"] = {str(d): E.digit_metrics(hil_w[d], net, net200, with_order=not args.no_order) for d in digits}
+        res["hil"] = {str(d): E.digit_metrics(hil_w[d], net, net200, with_order=not args.no_order, net_pen=net_pen)
+                      for d in digits}
         if not args.no_figures:
             figures.grid(hil_w, args.out / "hil_grid.png", title="written through the HIL loop (cal-hil + cal-runtime)")
             res["config"]["hil_grid"] = "hil_grid.png"
         res["config"]["hil_samples"] = args.hil_samples
     res["gan_train"] = E.gan_train({d: written[d].images for d in digits}, epochs=args.gan_train_epochs,
                                    seed=args.seed)
+    # the same training on as many real images (the writers' own training images): what "covers real variety" scores
+    res["gan_train_real"] = E.gan_train({d: E.splits.writer_train_images(d)[:args.samples] for d in digits},
+                                        epochs=args.gan_train_epochs, seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.no_figures:
         figures.grid(written, args.out / "fig8_grid.png", title=args.title)

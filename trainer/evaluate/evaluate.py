@@ -8,8 +8,8 @@ import numpy as np
 import torch
 
 from . import classifier as C
+from . import human, splits
 from . import metrics as M
-from . import splits
 from .order import writing_order
 from .sampling import Written
 
@@ -31,7 +31,8 @@ def image_quality(written: np.ndarray, ref: np.ndarray, net: C.LeNet) -> dict:
     return out
 
 
-def digit_metrics(w: Written, net: C.LeNet, net200: C.LeNet, with_order: bool = True) -> dict:
+def digit_metrics(w: Written, net: C.LeNet, net200: C.LeNet, with_order: bool = True,
+                  net_pen: C.LeNet | None = None) -> dict:
     ref = splits.eval_images(w.digit)
     pred = C.predict(net, w.images)
     pred200 = C.predict(net200, w.images)
@@ -44,8 +45,13 @@ def digit_metrics(w: Written, net: C.LeNet, net200: C.LeNet, with_order: bool = 
         "diversity": M.diversity(w.images),
         "ink_mean": float(w.images.mean()),
     }
+    if net_pen is not None:  # the second judge (trainer/evaluate/pen_classifier.py)
+        out["recognisability_pen"] = float((C.predict(net_pen, w.images) == w.digit).mean())
     if with_order:
-        out["order"] = writing_order(w.traj, w.digit, w.contact_z)
+        out["order"] = writing_order(w.traj, w.digit, w.contact_z, curve=w.curve)
+        out["order"]["writers"] = human.writer_figures(w.digit)
+        out["curvature"] = {**human.written_turning(w.traj, w.contact_z, w.curve),
+                            "humans": human.human_turning(w.digit)}
     return out
 
 

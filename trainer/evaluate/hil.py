@@ -51,4 +51,4 @@ def write_hil(models_dir: Path, digit: int, n: int, seed: int) -> Written:
         images[i] = canvas_to_png(res.image).astype(np.float32) / 255.0
     frames = np.zeros((n, k, 28, 28), np.float32)
     frames[:, -1] = images
-    return Written(digit, traj, images, frames, pen_of(pol).contact_z, through="hil")
+    return Written(digit, traj, images, frames, pen_of(pol).contact_z, through="hil", curve=pol.info.curve)

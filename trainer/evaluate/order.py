@@ -13,6 +13,9 @@ points evenly along its arc length.
   its ``NEAREST`` nearest human paths (forward DTW), in units of the digit's size (longer side = 1).
 - stroke count: number of pen-down runs; agreement = share of samples whose count equals the most
   common count among the humans for that digit.
+- dtw: the forward F itself (how far the sample's path is from its nearest people's).
+A written sample's strokes follow its model's curve (runtime/curve.py), as the arm draws them.
+trainer/evaluate/human.py scores the people the same way (leave one writer out) for comparison.
 """
 
 from __future__ import annotations
@@ -22,14 +25,19 @@ from functools import lru_cache
 
 import numpy as np
 
+from runtime.curve import POLYLINE, Curve, trajectory_paths
+
 RESAMPLE = 32
 NEAREST = 5
 PRESELECT = 40  # humans per sample and direction that get a full DTW
 
 
-def strokes_from_trajectory(traj: np.ndarray, contact_z: float) -> list[np.ndarray]:
-    """Pen-down polylines of one trajectory [k,3] (contract: segment i inks iff z_i < contact_z)."""
+def strokes_from_trajectory(traj: np.ndarray, contact_z: float, curve: Curve = POLYLINE) -> list[np.ndarray]:
+    """Pen-down polylines of one trajectory [k,3] (contract: segment i inks iff z_i < contact_z), along
+    ``curve``."""
     traj = np.asarray(traj, np.float64)
+    if curve.kind != "polyline":
+        return _curved_strokes(traj, contact_z, curve)
     strokes: list[np.ndarray] = []
     cur: list[np.ndarray] = []
     for i in range(1, len(traj)):
@@ -42,6 +50,18 @@ def strokes_from_trajectory(traj: np.ndarray, contact_z: float) -> list[np.ndarr
             cur = []
     if cur:
         strokes.append(np.asarray(cur))
+    return strokes
+
+
+def _curved_strokes(traj: np.ndarray, contact_z: float, curve: Curve) -> list[np.ndarray]:
+    strokes: list[np.ndarray] = []
+    last = -2
+    for i, path in trajectory_paths(traj, contact_z, curve):
+        if i == last + 1:
+            strokes[-1] = np.vstack([strokes[-1], path[1:]])
+        else:
+            strokes.append(np.asarray(path))
+        last = i
     return strokes
 
 
@@ -94,43 +114,58 @@ def human_paths(digit: int, data_dir: str | None = None) -> tuple[np.ndarray, np
     return np.asarray(paths), np.asarray(counts)
 
 
+def nearest(paths: np.ndarray, hp: np.ndarray, exclude: np.ndarray | None = None,
+            chunk: int = 32) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per path [n, L, 2] against the humans hp [m, L, 2]: (forward F, reversed R, start error), each [n].
+    ``exclude`` [n, m] bool removes humans from a path's candidates (leave one writer out)."""
+    n = len(paths)
+    fwd, rev, start = np.zeros(n), np.zeros(n), np.zeros(n)
+    for c in range(0, n, chunk):
+        s = paths[c:c + chunk]
+        both = np.concatenate([s, s[:, ::-1]])  # forward then reversed, [2c, L, 2]
+        # Pre-select by the (unwarped) mean point distance, then DTW only the PRESELECT closest humans.
+        lock = np.linalg.norm(both[:, None] - hp[None], axis=-1).mean(-1)  # [2c, m]
+        if exclude is not None:
+            lock[np.concatenate([exclude[c:c + chunk]] * 2)] = np.inf
+        cand = np.argsort(lock, axis=1)[:, :PRESELECT]  # [2c, P]
+        d = dtw_many(np.repeat(both, cand.shape[1], axis=0), hp[cand.ravel()]).reshape(cand.shape)
+        order_ = np.argsort(d, axis=1)
+        near = np.take_along_axis(d, order_[:, :NEAREST], 1).mean(1).reshape(2, len(s))
+        fwd[c:c + chunk], rev[c:c + chunk] = near
+        for j in range(len(s)):
+            nn = cand[j, order_[j, :NEAREST]]
+            start[c + j] = float(np.linalg.norm(s[j, 0] - hp[nn, 0].mean(0)))
+    return fwd, rev, start
+
+
 def writing_order(trajs: np.ndarray, digit: int, contact_z: float,
-                  data_dir: str | os.PathLike[str] | None = None, chunk: int = 32) -> dict:
+                  data_dir: str | os.PathLike[str] | None = None, chunk: int = 32, curve: Curve = POLYLINE) -> dict:
     """Order metrics of written trajectories [n,k,3] (paper units) of ``digit`` against the humans."""
     hp, hc = human_paths(int(digit), None if data_dir is None else str(data_dir))
     m = len(hp)
     values, counts = np.unique(hc, return_counts=True)
     mode = int(values[counts.argmax()])
     n = len(trajs)
-    fwd_ok = np.zeros(n, bool)
-    start_err = np.full(n, np.nan)
     n_strokes = np.zeros(n, int)
     paths: list[np.ndarray | None] = []
     for i, t in enumerate(trajs):
-        st = strokes_from_trajectory(t, contact_z)
+        st = strokes_from_trajectory(t, contact_z, curve)
         n_strokes[i] = len(st)
         paths.append(pen_path(st))
     valid = [i for i, p in enumerate(paths) if p is not None]
-    for c in range(0, len(valid), chunk):
-        ids = valid[c:c + chunk]
-        s = np.stack([paths[i] for i in ids])  # [c, L, 2]
-        both = np.concatenate([s, s[:, ::-1]])  # forward then reversed, [2c, L, 2]
-        # Pre-select by the (unwarped) mean point distance, then DTW only the PRESELECT closest humans.
-        lock = np.linalg.norm(both[:, None] - hp[None], axis=-1).mean(-1)  # [2c, m]
-        cand = np.argsort(lock, axis=1)[:, :PRESELECT]  # [2c, P]
-        d = dtw_many(np.repeat(both, cand.shape[1], axis=0), hp[cand.ravel()]).reshape(cand.shape)
-        order_ = np.argsort(d, axis=1)
-        near = np.take_along_axis(d, order_[:, :NEAREST], 1).mean(1).reshape(2, len(ids))
-        for j, i in enumerate(ids):
-            fwd_ok[i] = near[0, j] < near[1, j]
-            nn = cand[j, order_[j, :NEAREST]]
-            start_err[i] = float(np.linalg.norm(paths[i][0] - hp[nn, 0].mean(0)))
+    fwd_ok = np.zeros(n, bool)
+    start_err = np.full(n, np.nan)
+    dtw = np.full(n, np.nan)
+    if valid:
+        f, r, st_err = nearest(np.stack([paths[i] for i in valid]), hp, chunk=chunk)
+        fwd_ok[valid], start_err[valid], dtw[valid] = f < r, st_err, f
     ok_err = start_err[np.isfinite(start_err)]
     return {
         "samples": n, "humans": int(m), "human_writers": 30,
         "human_direction": float(fwd_ok.mean()) if n else float("nan"),
         "start_error": float(ok_err.mean()) if ok_err.size else float("nan"),
         "start_error_median": float(np.median(ok_err)) if ok_err.size else float("nan"),
+        "dtw": float(np.nanmean(dtw)) if ok_err.size else float("nan"),
         "strokes_mean": float(n_strokes.mean()) if n else float("nan"),
         "strokes_hist": {int(v): int(c) for v, c in zip(*np.unique(n_strokes, return_counts=True), strict=True)},
         "human_strokes_mode": mode, "human_strokes_mode_share": float(counts.max() / counts.sum()),

@@ -2,7 +2,9 @@
 
 Exactly what the runtime does (h0 = h0_mean + h0_std N(0,1); Q_i = T clip(N(mean, point_std), 0, 1)),
 with the trainer's simulated writer (nominal, no domain randomisation) standing in for arm + camera:
-the image the GRU sees at step i is the writer's rendering of the segments so far.
+the image the GRU sees at step i is the writer's rendering of the segments so far along the model's
+curve. With a style (runtime/style.py) the GRU works in its canonical frame (what the runtime's
+camera mapping gives it) and the result is the styled trajectory, drawn along the same curve.
 """
 
 from __future__ import annotations
@@ -14,8 +16,11 @@ import numpy as np
 import torch
 
 from firmware_proto.profile import Pen
+from runtime.curve import POLYLINE, Curve, inked_mask
+from runtime.planner import clip_to_box
 from runtime.policy import Policy, load_policy
-from trainer.writer import BatchCanvas, WriterConfig, default_pen
+from runtime.style import StyleDistribution
+from trainer.writer import BatchCanvas, WriterConfig, default_pen, render_batch, segments_due
 
 
 @dataclass
@@ -26,6 +31,8 @@ class Written:
     frames: np.ndarray  # [n, k, 28, 28] image after each step
     contact_z: float
     through: str = "sim"
+    canonical: np.ndarray | None = None  # [n, k, 3] the GRU's own points when a style moved them
+    curve: Curve = POLYLINE  # the pen's path through traj (runtime/curve.py)
 
 
 def pen_of(policy: Policy) -> Pen:
@@ -39,13 +46,17 @@ def pen_of(policy: Policy) -> Pen:
     return pen
 
 
-def write_sim(policy: Policy, n: int, seed: int) -> Written:
-    """``n`` samples of ``policy`` written by the simulated writer, seeded by (seed, digit)."""
+def write_sim(policy: Policy, n: int, seed: int, style: StyleDistribution | None | str = "model") -> Written:
+    """``n`` samples of ``policy`` written by the simulated writer, seeded by (seed, digit).
+    ``style``: "model" (the model's own, if any), None (none), or a distribution to draw from."""
     rng = np.random.default_rng([int(seed), policy.digit, 1])
     k = policy.k
     pen = pen_of(policy)
-    canvas = BatchCanvas(n, WriterConfig(pen=pen))
+    wcfg = WriterConfig(pen=pen, curve=policy.info.curve)
+    canvas = BatchCanvas(n, wcfg)
     h = [policy.initial_hidden(rng) for _ in range(n)]
+    dist = policy.info.style if style == "model" else style
+    styles = [dist.sample(rng) for _ in range(n)] if dist is not None else None
     traj = np.zeros((n, k, 3))
     frames = np.zeros((n, k, 28, 28), np.float32)
     img = np.zeros((n, 28, 28), np.float32)
@@ -53,12 +64,20 @@ def write_sim(policy: Policy, n: int, seed: int) -> Written:
         for i in range(k):
             for b in range(n):
                 mean, h[b] = policy.step(img[b], h[b])
-                traj[b, i] = policy.sample_point(mean, rng)
-            if i > 0:
-                t = torch.from_numpy(traj[:, i - 1:i + 1].astype(np.float32))
-                img = canvas.draw(t[:, 0], t[:, 1]).numpy().copy()
+                traj[b, i] = clip_to_box(policy.sample_point(mean, rng))
+            due = segments_due(i, k, wcfg.curve)
+            if due:
+                t = torch.from_numpy(traj.astype(np.float32))
+                ink = inked_mask(t, pen.contact_z)
+                for j in due:
+                    img = canvas.draw_segment(t, ink, j).numpy().copy()
             frames[:, i] = img
-    return Written(policy.digit, traj, img.copy(), frames, pen.contact_z)
+    if styles is None:
+        return Written(policy.digit, traj, img.copy(), frames, pen.contact_z, curve=wcfg.curve)
+    styled = np.array([[clip_to_box(q) for q in st.apply(t)] for st, t in zip(styles, traj, strict=True)])
+    with torch.no_grad():
+        final = render_batch(torch.from_numpy(styled.astype(np.float32)), wcfg).numpy()
+    return Written(policy.digit, styled, final, frames, pen.contact_z, canonical=traj, curve=wcfg.curve)
 
 
 def write_digit(models_dir: Path, digit: int, n: int, seed: int) -> Written:
