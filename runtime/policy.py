@@ -114,7 +114,8 @@ def parse_metadata(meta: dict, path: Path, expect_digit: int | None = None) -> M
         if fitness is None or not np.isfinite(fitness):
             raise ModelError(f"{path}: metadata 'fitness' must be a number, got {meta['fitness']!r}; re-export it")
     return ModelInfo(path=path, digit=digit, k=k, T=T, h0_mean=_vector(meta, "h0_mean", HIDDEN, path), h0_std=h0s,
-                     point_std=ps, curve=curve, style=style, pen=_object(meta, "pen", path), fitness=fitness if fitness != "" else None,
+                     point_std=ps, curve=curve, style=style, pen=_object(meta, "pen", path),
+                     fitness=fitness if fitness != "" else None,
                      versions=_object(meta, "versions", path), raw=dict(meta))
 
 

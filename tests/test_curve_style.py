@@ -162,7 +162,8 @@ def test_style_distribution_measure_sample_and_metadata() -> None:
     again = StyleDistribution.from_metadata(json.loads(json.dumps(dist.as_metadata())))
     np.testing.assert_allclose(again.cov, dist.cov, rtol=1e-5)
     draws = np.array([dataclasses.astuple(again.sample(rng)) for _ in range(400)])
-    assert np.linalg.norm(draws / np.maximum(sd, 1e-9), axis=1).max() < 2.6  # clipped at 2.5 sigma
+    maha = np.sqrt(np.einsum("ni,ij,nj->n", draws, np.linalg.pinv(np.asarray(dist.cov)), draws))
+    assert maha.max() < 2.5 + 1e-3 and maha.mean() > 1.0  # clipped at 2.5 sigma, not collapsed
     with pytest.raises(StyleError, match="3x3"):
         StyleDistribution(cov=((1.0, 0.0), (0.0, 1.0)))
     with pytest.raises(StyleError, match="needs"):
@@ -186,3 +187,43 @@ def test_spline_of_coincident_points_is_finite() -> None:
     p = np.array([3.0, 4.0])
     out = spline(p, p, p, p + 1, np.linspace(0, 1, 5))
     assert np.isfinite(out).all()
+
+
+def test_runtime_loop_writes_the_styled_curve_and_feeds_the_gru_the_canonical_view(tmp_path) -> None:
+    """A format-2 model (curve + style) through the runtime loop on the renderer: what is inked is exactly the
+    styled points' curve, each segment one step late, and the GRU's inputs are the canonical view."""
+    from test_runtime_policy import CURVE_META, STYLE_META, write_step_model
+
+    from runtime.loop import SampleRecord, SimulatedExecutor, write_sample
+    from runtime.policy import load_policy
+
+    write_step_model(tmp_path / "digit_3.onnx", 3, meta_over={"format_version": "2", "curve": CURVE_META,
+                                                              "style": STYLE_META})
+    pol = load_policy(tmp_path, 3)
+    home = np.array([PROFILE.shoulder.home_deg, PROFILE.elbow.home_deg, PROFILE.pen_joint.home_deg])
+    inputs = []
+    step = pol.step
+
+    def spy(image, h):
+        inputs.append(np.array(image))
+        return step(image, h)
+
+    pol.step = spy
+    ex = SimulatedExecutor(GEOM, PROFILE.pen, home)
+    rec = write_sample(pol, Planner(GEOM, BOX), ex, PROFILE.pen, np.random.default_rng(5), SampleRecord(3, 0, 5, pol.k))
+    pts = rec.points
+    np.testing.assert_array_equal(rec.final.image, render_trajectory(pts, PROFILE.pen, curve=pol.info.curve))
+    # the styled sample differs from its canonical view; the last input is the canonical view of all but the
+    # last two segments (lag 1: segment k-2 waits for point k-1)
+    st = _style_of(pol, 5)
+    canon = st.invert(pts)
+    upto = canon[:-1].copy()
+    expect = render_trajectory(upto, PROFILE.pen, curve=pol.info.curve) if len(upto) > 1 else np.zeros((28, 28))
+    assert np.abs(inputs[-1] - expect).mean() < 0.03
+    assert [len(s.motions) > 0 for s in rec.steps][0] is False  # step 0 moves nothing: its placing waits a step
+
+
+def _style_of(pol, seed):
+    rng = np.random.default_rng(seed)
+    pol.initial_hidden(rng)
+    return pol.info.style.sample(rng)

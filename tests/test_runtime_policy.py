@@ -105,6 +105,33 @@ def test_a_model_with_an_h0_bank_is_refused_not_run_with_the_wrong_h0(tmp_path: 
         P.load_policy(tmp_path, 3)
 
 
+CURVE_META = json.dumps({"kind": "catmull-rom", "samples": 4, "alpha": 0.5})
+STYLE_META = json.dumps({"params": ["log_height", "slant", "log_width"], "images": 200, "scale": 1.0,
+                         "cov": [[0.01, 0.0, 0.0], [0.0, 0.04, 0.0], [0.0, 0.0, 0.02]], "clip_sigma": 2.5,
+                         "pivot": [14.0, 14.0]})
+
+
+def test_format_2_carries_curve_and_style_and_format_1_still_loads(tmp_path: Path) -> None:
+    write_step_model(tmp_path / "digit_3.onnx", 3, meta_over={"format_version": "2", "curve": CURVE_META,
+                                                              "style": STYLE_META})
+    info = P.load_policy(tmp_path, 3).info
+    assert info.curve.kind == "catmull-rom" and info.curve.samples == 4 and info.curve.lag == 1
+    assert info.style is not None and info.style.cov[1][1] == pytest.approx(0.04)
+    old = tmp_path / "old"
+    old.mkdir()
+    write_step_model(old / "digit_3.onnx", 3)  # format 1: no curve, no style
+    info1 = P.load_policy(old, 3).info
+    assert info1.curve.kind == "polyline" and info1.curve.lag == 0 and info1.style is None
+
+
+def test_an_old_runtime_refuses_the_new_contract_clearly(tmp_path: Path, monkeypatch) -> None:
+    write_step_model(tmp_path / "digit_3.onnx", 3, meta_over={"format_version": "2", "curve": CURVE_META})
+    monkeypatch.setattr(P, "FORMAT_VERSIONS", ("1",))  # what a format-1 runtime lists
+    with pytest.raises(P.ModelError, match=r"format_version '2', this runtime reads '1'; re-export the model or "
+                                           r"update cal-runtime"):
+        P.load_policy(tmp_path, 3)
+
+
 def write_shaped_model(path: Path, image: int, hidden: int, out: int) -> Path:
     """A valid ONNX graph with the artifact's names but other widths (issue: a wrong-shape export)."""
     inits = [numpy_helper.from_array(np.zeros((image, out), np.float32), "W"),
@@ -127,6 +154,17 @@ def test_wrong_shape_model_is_refused_at_load(tmp_path: Path) -> None:
     """Reliability item 8: image[1,100], h[1,10], mean[1,2] is caught when loading, not mid-digit."""
     write_shaped_model(tmp_path / "digit_3.onnx", 100, 10, 2)
     with pytest.raises(P.ModelError, match=r"digit_3.onnx: input 'image' has shape \[1, 100\], expected \[1, 784\]"):
+        P.load_policy(tmp_path, 3)
+
+
+@pytest.mark.parametrize("over, msg", [
+    ({"curve": json.dumps({"kind": "bezier", "samples": 4, "alpha": 0.5})}, "curve must be one of"),
+    ({"curve": json.dumps({"kind": "catmull-rom", "samples": 4, "alpha": 1.0})}, "alpha"),
+    ({"style": json.dumps({"params": ["slant"], "cov": [[1.0]]})}, "style metadata must name params"),
+])
+def test_bad_format_2_metadata_names_the_field(tmp_path: Path, over, msg) -> None:
+    write_step_model(tmp_path / "digit_3.onnx", 3, meta_over={"format_version": "2", "curve": CURVE_META, **over})
+    with pytest.raises(P.ModelError, match=msg):
         P.load_policy(tmp_path, 3)
 
 

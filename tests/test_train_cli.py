@@ -108,7 +108,8 @@ def test_export_parity_and_metadata(quick_run, tmp_path):
     for key in ("format_version", "digit", "k", "T", "h0_mean", "h0_std", "point_std", "pen", "writer", "fitness",
                 "train_config", "versions"):
         assert key in meta, key
-    assert meta["format_version"] == "1" and meta["digit"] == str(DIGIT) and meta["k"] == "3"
+    assert meta["format_version"] == "2" and meta["digit"] == str(DIGIT) and meta["k"] == "3"
+    assert json.loads(meta["curve"])["kind"] == "polyline" and "style" not in meta
     assert len(json.loads(meta["h0_mean"])) == 28 and len(json.loads(meta["point_std"])) == 3
     assert json.loads(meta["train_config"])["preset"] == "quick"
     assert set(json.loads(meta["pen"])) == {"contact_z", "width_at_contact_px", "width_at_zero_px"}

@@ -1,6 +1,6 @@
 """Benchmark one CSO generation at the paper's scale (N=300, digit 5, k=8): our trainer vs a naive baseline.
 
-    .venv/bin/python tools/bench_train.py [--threads 1] [--draws 8] [--repeats 7]
+    .venv/bin/python tools/bench_train.py [--threads 1] [--draws 8] [--repeats 7] [--curve catmull-rom]
 
 (a) ours: `trainer.cso.CSO.step` = random pairing, fused native loser update, batched rollout of the 150
     losers x `draws` noise draws (fused native kernel), Eq. 14 fitness.
@@ -14,7 +14,8 @@ Bytes assumed: the loser update streams x_l, v_l, x_w in and x_l, v_l out = 5 * 
 W_ih rows that the incremental projection gathers, the images and the random numbers (generated in
 registers) are not counted, so the efficiency is if anything an overestimate of the true bound's distance.
 Wall-clock best-of-`repeats` (the machine is shared; the minimum is the least disturbed run).
-Last line: ``speedup_vs_naive=X roofline_efficiency=Y``.
+Last line: ``speedup_vs_naive=X roofline_efficiency=Y``. With ``--curve`` the same generation is also timed
+with the writer on that curve (runtime/curve.py), printed as ``curve_vs_polyline=R`` (same run, same swarm).
 """
 
 from __future__ import annotations
@@ -106,6 +107,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1, help="2 = overlap the loser update with the rollout")
     ap.add_argument("--draws", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=7)
+    ap.add_argument("--curve", default=None, help="also time the writer on this curve (catmull-rom)")
+    ap.add_argument("--curve-samples", type=int, default=4)
     args = ap.parse_args()
     # torch's own ops stay on one thread as in `cal-train fit`; --threads drives our kernels / update pipeline
     torch.set_num_threads(1)
@@ -137,6 +140,16 @@ def main() -> int:
           f"-> roofline {roofline_s * 1e3:.1f} ms / generation")
     print(f"2400 generations at this rate: {ours * 2400 / 60:.1f} min (paper: 4.1 h on a GTX 1080 Ti)")
     print(f"speedup_vs_naive={naive / ours:.1f} roofline_efficiency={roofline_s / ours:.2f}")
+    if args.curve:
+        from dataclasses import replace
+
+        cprob = make_problem(replace(cfg, curve=args.curve, curve_samples=args.curve_samples), train, labels, stats)
+        ccso = CSO(lo, hi, particles=cfg.particles, phi=cfg.phi, seed=0,
+                   evaluate=lambda X, idx, t: cprob.evaluate(X, idx, cprob.noise(t)), threads=args.threads)
+        ccso.step(state)
+        curved = min(_timed(lambda: ccso.step(state)) for _ in range(args.repeats))
+        print(f"curve_vs_polyline={curved / ours:.2f} ({args.curve}, {args.curve_samples} sub-chords: "
+              f"{curved * 1e3:.1f} ms / generation)")
     return 0
 
 

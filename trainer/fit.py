@@ -76,7 +76,8 @@ class TrainConfig:
     # The pen's path through the points (runtime/curve.py): "polyline" (the paper) or "catmull-rom"
     curve: str = "polyline"
     curve_samples: int = 4  # straight sub-chords per curved segment
-    style: bool = False  # the runtime applies a per-sample style measured on the training images (runtime/style.py)
+    # > 0: the runtime draws a per-sample style from the training images' (runtime/style.py), spread times this
+    style_scale: float = 0.0
     # Where the swarm starts: "uniform" in the bounds (the paper), or "labels": seed particle = the GRU
     # behaviour-cloned to the five labels (trainer/seed_labels.py), init_fraction of the swarm within
     # +-init_spread of it, the rest uniform
@@ -112,6 +113,8 @@ class TrainConfig:
             Curve(self.curve, self.curve_samples)
         except CurveError as e:
             raise FitError(str(e)) from None
+        if not (math.isfinite(self.style_scale) and self.style_scale >= 0):
+            raise FitError(f"style_scale must be a finite number >= 0 (0 = no style), got {self.style_scale}")
         if self.points and self.points not in K_RANGE:
             raise FitError(f"points must be 0 (the paper's k) or {K_RANGE.start}..{K_RANGE.stop - 1}, "
                            f"got {self.points}")
@@ -197,11 +200,11 @@ def make_problem(cfg: TrainConfig, train: np.ndarray, labels: np.ndarray, stats:
                    point_std=torch.tensor(stats["point_std"]), T=torch.tensor(T_SCALE))
 
 
-def style_of(prob: Problem) -> dict:
+def style_of(prob: Problem, scale: float) -> dict:
     """The per-sample style distribution the runtime draws from: measured on the training images."""
     from runtime.style import measure
 
-    return measure(prob.targets.reshape(-1, 28, 28).numpy()).as_metadata()
+    return measure(prob.targets.reshape(-1, 28, 28).numpy(), scale).as_metadata()
 
 
 def run_dir(out: Path, digit: int) -> Path:
@@ -342,7 +345,7 @@ def finish(cfg: TrainConfig, prob: Problem, swarm: SwarmState, stats: dict, hist
         "generations_done": swarm.generation,
         "elapsed_s": elapsed_s,
         "kernels": "native" if native.available() else "torch",
-        "style": style_of(prob) if cfg.style else None,
+        "style": style_of(prob, cfg.style_scale) if cfg.style_scale > 0 else None,
     }
     ckpt.atomic_torch_save(result, rd / "result.pt")
     summary = {k: v for k, v in result.items() if k not in ("particle", "stats")}

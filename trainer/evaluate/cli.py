@@ -44,6 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--render-only", action="store_true",
                     help="rewrite OUT/README.md from OUT/results.json (e.g. after adding ablations); no sampling")
     ap.add_argument("--title", default="", help="title line for README.md (e.g. an ablation name)")
+    ap.add_argument("--old-models", type=Path, default=None,
+                    help="also draw fig8_compare.png: these models' samples beside the new ones and real MNIST")
     return ap
 
 
@@ -138,7 +140,17 @@ def run(args: argparse.Namespace) -> dict:
                                         epochs=args.gan_train_epochs, seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.no_figures:
+        from .report_people import curvature_figure
+
         figures.grid(written, args.out / "fig8_grid.png", title=args.title)
+        if args.old_models is not None:
+            old = {d: sampling.write_digit(args.old_models, d, 9, args.seed).images for d in digits}
+            new = {d: written[d].images for d in digits}
+            real = {d: E.splits.eval_images(d)[:9] for d in digits}
+            figures.grid_compare([("before", old), ("now", new), ("real MNIST", real)], args.out / "fig8_compare.png")
+            res["config"]["fig8_compare"] = {"old_models": str(args.old_models)}
+        if not args.no_order:
+            curvature_figure(res, args.out / "fig_curvature.png")
         figures.process(written, args.out / "fig9_process.png")
         fd = args.fig10_digit if args.fig10_digit in written else digits[0]
         figures.steps_of_one_digit(written[fd], args.out / f"fig10_steps_{fd}.png")

@@ -37,6 +37,26 @@ def grid(written: dict[int, Written], path: Path, per_digit: int = 9, title: str
     _save(fig, path)
 
 
+def grid_compare(panels: list[tuple[str, dict[int, np.ndarray]]], path: Path, per_digit: int = 9) -> None:
+    """Fig. 8 side by side: one column block per panel (e.g. old models, new models, real MNIST), one row per digit."""
+    digits = sorted(set.intersection(*(set(p) for _, p in panels)))
+    cols = len(panels) * (per_digit + 1) - 1
+    fig, axes = plt.subplots(len(digits), cols, figsize=(cols * 0.55, len(digits) * 0.6), squeeze=False)
+    for r, d in enumerate(digits):
+        for b, (name, imgs) in enumerate(panels):
+            for c in range(per_digit + 1):
+                j = b * (per_digit + 1) + c
+                if j >= cols:
+                    continue
+                ax = axes[r][j]
+                ax.axis("off")
+                if c < per_digit and c < len(imgs[d]):
+                    ax.imshow(imgs[d][c], cmap="gray_r", vmin=0, vmax=1)
+                if r == 0 and c == per_digit // 2:
+                    ax.set_title(name, fontsize=9)
+    _save(fig, path)
+
+
 def _draw_path(ax, traj: np.ndarray, contact_z: float, upto: int) -> None:
     for i in range(1, upto + 1):
         a, b = traj[i - 1], traj[i]

@@ -187,6 +187,12 @@ def render_readme(res: dict, extra_sections: list[str] | None = None) -> str:
     if cfg.get("training_note"):
         out += [f"**How the models were trained:** {cfg['training_note']}", ""]
     out += goals(res)
+    from .report_people import section
+
+    out += section(res)
+    if cfg.get("fig8_compare"):
+        out += [f"Fig. 8 before (`{cfg['fig8_compare']['old_models']}`), now, and real MNIST evaluation images: "
+                "![compare](fig8_compare.png)", ""]
     out += ["## Summary: recognisability and writing order against real people", "",
             f"Classifier: LeNet trained here on {clf.get('train_images', '?')} t10k images (the evaluation "
             f"images excluded), accuracy on the {clf.get('eval_images', '?')} evaluation images "
