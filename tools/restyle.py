@@ -16,10 +16,11 @@ import json
 import sys
 from pathlib import Path
 
+from firmware_proto.atomic import atomic_write_bytes
+
 from runtime.curve import POLYLINE, Curve
 from runtime.policy import FORMAT_VERSION, ModelError, Policy, model_path
 from runtime.style import measure
-from trainer.atomic import atomic_write_bytes
 
 
 def restyle(src: Path, dst: Path, digit: int, with_style: bool = True, data_dir: str | None = None,

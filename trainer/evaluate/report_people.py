@@ -114,7 +114,6 @@ def curvature_figure(res: dict, path: Path) -> None:
         ax.set_xlabel("turning angle (deg per 1/32 size)")
     fig.suptitle("share of resampled path points by turning angle (log scale)")
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    tmp.replace(path)
+    from .figures import _save
+
+    _save(fig, path)
