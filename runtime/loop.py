@@ -113,7 +113,7 @@ def write_sample(policy: Policy, planner: Planner, executor: Executor, pen: Pen,
             for j in curve.due(i, policy.k):  # the moves this point completes (one step late with a curve)
                 ta = time.perf_counter()
                 moves = planner.step(pts[j - 1] if j else None, pts[j], j, executor.joints(), current_paper,
-                                     _path(pts, j, pen.contact_z, curve))
+                                     curve_path(pts, j, pen.contact_z, curve))
                 ik_s += time.perf_counter() - ta
                 for m in moves:
                     executor.execute(m)
@@ -139,7 +139,7 @@ def write_sample(policy: Policy, planner: Planner, executor: Executor, pen: Pen,
     return record
 
 
-def _path(pts: list, j: int, contact_z: float, curve) -> np.ndarray | None:
+def curve_path(pts: list, j: int, contact_z: float, curve) -> np.ndarray | None:
     """The curve of inked segment j (None: straight, the placing move or a pen-up move)."""
     if curve.kind == "polyline" or j == 0 or not pts[j][2] < contact_z:
         return None

@@ -32,3 +32,20 @@ def test_threads_do_not_change_the_result(tmp_path):
     a, b = results
     assert torch.equal(a["X"], b["X"]) and torch.equal(a["particle"], b["particle"])
     assert a["fitness_validation"] == b["fitness_validation"]
+
+
+def test_style_is_recorded_but_does_not_change_training_and_the_curve_trains(tmp_path):
+    """style_scale only adds the measured style to the result (training is in the canonical frame, so the
+    shipped weights stand for a run with it); a catmull-rom run trains and records its curve."""
+    base = replace(quick(TrainConfig(digit=2)), particles=12, generations=3, n_train=30, progress=False,
+                   vae=VAEConfig(epochs=1))
+    inputs = synthetic_inputs(base.k)
+    res = {}
+    for name, cfg in (("plain", base), ("styled", replace(base, style_scale=0.7)),
+                      ("curved", replace(base, curve="catmull-rom"))):
+        fit(cfg, tmp_path / name, inputs=inputs, plots=False)
+        res[name] = torch.load(tmp_path / name / "digit_2" / "result.pt", weights_only=False)
+    assert torch.equal(res["plain"]["particle"], res["styled"]["particle"])
+    assert res["plain"]["style"] is None and res["styled"]["style"]["scale"] == 0.7
+    assert res["curved"]["writer"]["curve"]["kind"] == "catmull-rom"
+    assert not torch.equal(res["plain"]["particle"], res["curved"]["particle"])  # the writer changed what it saw

@@ -14,7 +14,9 @@
    (the number in the last line is the one against cal-hil).
 
 Last line: `overhead_ratio=X generation_vs_paper=Y serial_setpoints_per_s=Z`.
-Run: `python -m tools.bench_runtime [--models DIR] [--quick]`.
+Run: `python -m tools.bench_runtime [--models DIR] [--quick] [--baseline-models DIR] [--step-only]`.
+With --baseline-models the per-step cost (bare run + host work, CPU time) of those models is measured
+in the same run and printed as `step_cost_vs_baseline=R` (e.g. the models before a contract change).
 """
 
 from __future__ import annotations
@@ -31,10 +33,11 @@ from firmware_proto.profile import load_profile
 from hil_sim.harness import HilProcess
 from runtime.arm import device_info_from_profile
 from runtime.digits import DIGITS
-from runtime.loop import SimulatedExecutor
+from runtime.loop import SimulatedExecutor, curve_path
 from runtime.planner import Planner, clip_to_box
 from runtime.policy import DEFAULT_MODELS_DIR, load_policy
 from runtime.session import simulate
+from runtime.vision import canonical_image
 
 PAPER_GENERATION_S = 0.57
 SYNC_WRITE_FRAME_BYTES = 29  # SYNC WRITE of 4-byte goal positions to 3 ids, Protocol 2.0 (no stuffing)
@@ -49,6 +52,9 @@ def bench_step_overhead(models: Path, reps: int) -> tuple[float, float, float, f
     sampling, clip to the box, planning (IK + limit checks of every waypoint, ticks). Interleaving
     the two keeps them under the same machine load. Both are also timed in CPU time of this thread
     (the session runs in it: one intra-op thread), which other processes' preemptions do not inflate.
+    A model with a style (runtime/style.py) also pays, per step, the styling of its point and the mapping
+    of the view back to the canonical frame (vision.canonical_image); a model with a curve plans its
+    segments one step late along the curve (runtime/curve.py): all of it counts as host work.
     """
     info = device_info_from_profile(load_profile())
     planner = Planner(info.geom, info.box)
@@ -64,25 +70,37 @@ def bench_step_overhead(models: Path, reps: int) -> tuple[float, float, float, f
             rng = np.random.default_rng(r)
             ex.reset(home)
             h = pol.initial_hidden(rng)
+            style = pol.info.style.sample(rng) if pol.info.style is not None else None
+            curve = pol.info.curve
             img = np.zeros((1, 784), np.float32)
-            prev = None
+            pts: list = []
             for i in range(pol.k):
                 feeds = {"image": img, "h": h}
                 c0, t0 = cpu(), clock()
                 mean, h = sess.run(outs, feeds)
                 t1, c1 = clock(), cpu()
                 q = clip_to_box(pol.sample_point(mean[0], rng))
-                motions = planner.step(prev, q, i, ex.joints(), prev)
-                t2, c2 = clock(), cpu()
-                for m in motions:
-                    ex.execute(m)
-                img = ex.observe().image.reshape(1, 784)
-                prev = q
+                if style is not None:
+                    q = clip_to_box(style.apply(np.asarray(q)))
+                pts.append(q)
+                work, work_cpu = t1 - t1, c1 - c1
+                for j in curve.due(i, pol.k):  # the moves this point completes, as the loop plans them
+                    ta, ca = clock(), cpu()
+                    prev = pts[j - 1] if j else None
+                    path = curve_path(pts, j, info.pen.contact_z, curve)
+                    motions = planner.step(prev, pts[j], j, ex.joints(), prev, path)
+                    work, work_cpu = work + clock() - ta, work_cpu + cpu() - ca
+                    for m in motions:
+                        ex.execute(m)
+                obs = ex.observe()
+                t3, c3 = clock(), cpu()
+                img = (obs.image if style is None else canonical_image(obs.ink, style)).reshape(1, 784)
+                t4, c4 = clock(), cpu()
                 if r:  # the first rollout of a model warms its caches
                     bare.append(t1 - t0)
-                    host.append(t2 - t1)
+                    host.append(work + t4 - t3)
                     bare_cpu.append(c1 - c0)
-                    host_cpu.append(c2 - c1)
+                    host_cpu.append(work_cpu + c4 - c3)
     return tuple(float(np.median(x) * 1e6) for x in (bare, host, bare_cpu, host_cpu))
 
 
@@ -165,13 +183,22 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--models", type=Path, default=DEFAULT_MODELS_DIR)
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
+    ap.add_argument("--baseline-models", type=Path, default=None, help="compare the per-step cost with these")
+    ap.add_argument("--step-only", action="store_true", help="only the per-step measurements")
     a = ap.parse_args(argv)
     bare, host, bare_cpu, host_cpu = bench_step_overhead(a.models, 6 if a.quick else 40)
+    if a.baseline_models is not None:
+        b = bench_step_overhead(a.baseline_models, 6 if a.quick else 40)
+        print(f"per step (CPU time): {bare_cpu + host_cpu:.1f} us vs {b[2] + b[3]:.1f} us for {a.baseline_models} "
+              f"(host {host_cpu:.1f} vs {b[3]:.1f} us)")
+        print(f"step_cost_vs_baseline={(bare_cpu + host_cpu) / (b[2] + b[3]):.3f}")
     ratio = host / bare
     print(f"per step: bare InferenceSession.run {bare:.1f} us, host overhead (sample + IK + plan) {host:.1f} us "
           f"-> ratio {ratio:.2f} (goal <= 2)")
     print(f"per step in CPU time of this thread: bare {bare_cpu:.1f} us, host {host_cpu:.1f} us "
           f"-> ratio {host_cpu / bare_cpu:.2f}")
+    if a.step_only:
+        return 0
     best, medians = bench_generation(a.models, 5 if a.quick else 20)
     gen = float(np.median(list(best.values())))
     print("generation per digit, best of runs (ms): " + " ".join(f"{d}:{t * 1000:.2f}" for d, t in best.items()))

@@ -17,7 +17,6 @@ import sys
 from pathlib import Path
 
 from firmware_proto.atomic import atomic_write_bytes
-
 from runtime.curve import POLYLINE, Curve
 from runtime.policy import FORMAT_VERSION, ModelError, Policy, model_path
 from runtime.style import measure
@@ -40,6 +39,9 @@ def restyle(src: Path, dst: Path, digit: int, with_style: bool = True, data_dir:
         train, _ = training_split(digit, n=int(cfg.get("n_train", 200)), seed=int(cfg.get("data_seed", 0)),
                                   data_dir=data_dir)
         meta["style"] = json.dumps(measure(train, scale).as_metadata())
+        # the style is not part of training (the GRU writes its canonical frame), so a run with this
+        # style_scale trains the same particle: record it as if it had been set
+        meta["train_config"] = json.dumps({**cfg, "style_scale": scale, "restyled_by": "tools.restyle"})
     del proto.metadata_props[:]
     for key, value in meta.items():
         e = proto.metadata_props.add()
