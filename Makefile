@@ -37,7 +37,8 @@ models: $(STAMP)
 	$(BIN)/python -m tools.make_models --recipe shipped --jobs $(JOBS)
 
 report: $(STAMP)
-	$(BIN)/cal-eval --models runtime/models --out report --samples 100 --through hil --hil-samples 30 --threads 2
+	$(BIN)/cal-eval --models runtime/models --out report --samples 100 --through hil --hil-samples 30 --threads 2 \
+		--before report/fig8_before.npz
 
 clean:
 	rm -rf $(VENV) build *.egg-info

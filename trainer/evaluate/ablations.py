@@ -91,6 +91,32 @@ def tradeoff_figure(variants: list[tuple[str, dict]], path: Path, title: str) ->
     return f"Diversity against recognisability (one dot per variant): ![tradeoff]({path.name})\n"
 
 
+def people_rows(variants: list[tuple[str, dict]]) -> str:
+    """Per digit: curvature (RMS turning, ours / the pen-digits writers') and start error / DTW against the
+    writers' own leave-one-writer-out figures (trainer/evaluate/human.py); n/a where a run predates them."""
+    def ratio(d, a, b):
+        try:
+            return f"{a(d) / b(d):.2f}x"
+        except (KeyError, TypeError, ZeroDivisionError):
+            return "n/a"
+
+    digits = sorted({int(d) for _, r in variants for d in r["digits"]})
+    out = []
+    for title, a, b in (
+            ("Curvature, ours / writers' (RMS turning angle; 1.00x = as round as people, goal within 0.75-1.25x)",
+             lambda d: d["curvature"]["turning_rms_median"], lambda d: d["curvature"]["humans"]["turning_rms_median"]),
+            ("Start error, ours / writers' (goal <= 1.25x)",
+             lambda d: d["order"]["start_error"], lambda d: d["order"]["writers"]["start_error"]),
+            ("DTW to the writers, ours / writers' (goal <= 1.25x)",
+             lambda d: d["order"]["dtw"], lambda d: d["order"]["writers"]["dtw"])):
+        out += ["", f"{title}:", "", "| variant | " + " | ".join(map(str, digits)) + " |",
+                "|---|" + "---:|" * len(digits)]
+        for name, r in variants:
+            cells = [ratio(r["digits"][str(d)], a, b) if str(d) in r["digits"] else "" for d in digits]
+            out.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
 INDEX = "ablations.json"
 
 
@@ -121,7 +147,8 @@ def from_index(index: Path) -> str:
     """Sections for the index file (``report/ablations.json``), rendered beside it.
 
     ``sections``: [{"title", "note", "variants": [[row name, variant key], ...]}, ...], optional
-    ``"hil": true`` (the HIL rows) and ``"tradeoff": "NAME.png"`` (variance against recognisability,
+    ``"hil": true`` (the HIL rows), ``"people": true`` (curvature and order ratios) and
+    ``"tradeoff": "NAME.png"`` (variance against recognisability,
     drawn into the index's directory). ``variants``: {key: {"committed_in", "reproduce_at", "digits",
     "sets", "train", "evaluate", "results"}}, where ``results`` holds the part of cal-eval's results.json
     the tables read."""
@@ -132,6 +159,8 @@ def from_index(index: Path) -> str:
         text = render(variants, sec["title"])
         if sec.get("hil"):
             text += "\n" + hil_rows(variants)
+        if sec.get("people"):
+            text += people_rows(variants)
         if sec.get("tradeoff"):  # a figure of diversity against recognisability, written beside the report
             text += "\n" + tradeoff_figure(variants, index.parent / sec["tradeoff"], sec["title"])
         text += "\n" + rerun_rows(doc, sec["variants"])

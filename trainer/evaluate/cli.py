@@ -44,8 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--render-only", action="store_true",
                     help="rewrite OUT/README.md from OUT/results.json (e.g. after adding ablations); no sampling")
     ap.add_argument("--title", default="", help="title line for README.md (e.g. an ablation name)")
-    ap.add_argument("--old-models", type=Path, default=None,
-                    help="also draw fig8_compare.png: these models' samples beside the new ones and real MNIST")
+    ap.add_argument("--before", type=Path, default=None,
+                    help="samples.npz of an earlier run (images_D arrays): fig8_compare.png puts its first 9 per "
+                         "digit beside these and real MNIST")
     return ap
 
 
@@ -143,12 +144,13 @@ def run(args: argparse.Namespace) -> dict:
         from .report_people import curvature_figure
 
         figures.grid(written, args.out / "fig8_grid.png", title=args.title)
-        if args.old_models is not None:
-            old = {d: sampling.write_digit(args.old_models, d, 9, args.seed).images for d in digits}
+        if args.before is not None:
+            with np.load(args.before) as z:
+                old = {d: z[f"images_{d}"][:9].astype(np.float32) for d in digits if f"images_{d}" in z}
             new = {d: written[d].images for d in digits}
             real = {d: E.splits.eval_images(d)[:9] for d in digits}
             figures.grid_compare([("before", old), ("now", new), ("real MNIST", real)], args.out / "fig8_compare.png")
-            res["config"]["fig8_compare"] = {"old_models": str(args.old_models)}
+            res["config"]["fig8_compare"] = {"before": str(args.before)}
         if not args.no_order:
             curvature_figure(res, args.out / "fig_curvature.png")
         figures.process(written, args.out / "fig9_process.png")

@@ -129,6 +129,7 @@ def nearest(paths: np.ndarray, hp: np.ndarray, exclude: np.ndarray | None = None
             lock[np.concatenate([exclude[c:c + chunk]] * 2)] = np.inf
         cand = np.argsort(lock, axis=1)[:, :PRESELECT]  # [2c, P]
         d = dtw_many(np.repeat(both, cand.shape[1], axis=0), hp[cand.ravel()]).reshape(cand.shape)
+        d[~np.isfinite(np.take_along_axis(lock, cand, 1))] = np.inf  # fewer candidates than PRESELECT
         order_ = np.argsort(d, axis=1)
         near = np.take_along_axis(d, order_[:, :NEAREST], 1).mean(1).reshape(2, len(s))
         fwd[c:c + chunk], rev[c:c + chunk] = near

@@ -191,8 +191,8 @@ def render_readme(res: dict, extra_sections: list[str] | None = None) -> str:
 
     out += section(res)
     if cfg.get("fig8_compare"):
-        out += [f"Fig. 8 before (`{cfg['fig8_compare']['old_models']}`), now, and real MNIST evaluation images: "
-                "![compare](fig8_compare.png)", ""]
+        out += [f"Fig. 8 before (samples of the previous models, `{cfg['fig8_compare']['before']}`), now, and real "
+                "MNIST evaluation images: ![compare](fig8_compare.png)", ""]
     out += ["## Summary: recognisability and writing order against real people", "",
             f"Classifier: LeNet trained here on {clf.get('train_images', '?')} t10k images (the evaluation "
             f"images excluded), accuracy on the {clf.get('eval_images', '?')} evaluation images "
