@@ -17,6 +17,8 @@ import sys
 import numpy as np
 import torch
 
+from firmware_proto.atomic import atomic_write_text
+
 from . import classifier as C
 from . import splits
 
@@ -61,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
            "eval_accuracy": C.accuracy(net, ev_x, ev_y),
            "eval_accuracy_pen_redrawn": C.accuracy(net, pen_redraw(ev_x, np.random.default_rng(99)), ev_y),
            "epochs": args.epochs, "seed": args.seed, "width_px": list(WIDTH_PX)}
-    PEN_INFO.write_text(json.dumps(out, indent=1) + "\n")
+    atomic_write_text(PEN_INFO, json.dumps(out, indent=1) + "\n")
     print(json.dumps(out, indent=1))
     return 0
 
