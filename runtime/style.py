@@ -14,7 +14,9 @@ Rotation is not separate: with second moments only it is not distinguishable fro
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -35,7 +37,11 @@ class Style:
 
     def matrix(self) -> np.ndarray:
         """2x2 A with (x', y') - c = A ((x, y) - c)."""
-        return np.array([[np.exp(self.log_width), self.slant], [0.0, np.exp(self.log_height)]])
+        return self._a.copy()
+
+    @cached_property
+    def _a(self) -> np.ndarray:
+        return np.array([[math.exp(self.log_width), self.slant], [0.0, math.exp(self.log_height)]])
 
     @property
     def identity(self) -> bool:
@@ -43,16 +49,17 @@ class Style:
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         """[..., 3] canonical paper points -> styled ones (z unchanged). Not clipped: the caller clips."""
-        return _affine(points, self.matrix())
+        return _affine(points, self._a)
 
     def invert(self, points: np.ndarray) -> np.ndarray:
         """The inverse of `apply`."""
         return _affine(points, np.linalg.inv(self.matrix()))
 
+    @lru_cache(maxsize=4)  # noqa: B019 (a few frozen styles per sample, each asked once per step)
     def canonical_from_paper(self, px_per_unit: float) -> np.ndarray:
         """2x3 affine (cv2.warpAffine's M) taking an image of the styled paper, ``px_per_unit`` pixels per
         paper unit (pixel centres at (j + 0.5) / px_per_unit), to the canonical frame: dst(p) = src(M p)."""
-        a = self.matrix()
+        a = self._a
         c = CENTRE * px_per_unit
         # src = c + A (dst - c) in pixel-centre coordinates u = px_per_unit * x - 0.5
         off = (c - 0.5) - a @ np.array([c - 0.5, c - 0.5])

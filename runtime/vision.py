@@ -137,13 +137,15 @@ def white_level(board: np.ndarray, q: float = 0.95) -> float:
 
 def canonical_image(ink: np.ndarray, style) -> np.ndarray:
     """The 28x28 the GRU sees when its points were written with ``style`` (runtime/style.py): the 280x280
-    ink mapped back into the canonical frame (inverse of the style's affine), then `to_canvas`."""
+    ink mapped back into the canonical frame (inverse of the style's affine, nearest sample), then pooled
+    as `to_canvas` does. The mask is carried as 0/100 in uint8, so INTER_AREA's 10x10 mean is the exact
+    ink count of each pixel (one uint8 warp instead of a float one: the step's cost)."""
     if style.identity:
         return to_canvas(ink)
-    m = style.canonical_from_paper(PX_PER_UNIT)
-    back = cv2.warpAffine(ink.astype(np.float32), m, (RECT_PX, RECT_PX),
-                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderValue=0.0)
-    return to_canvas(back >= 0.5)
+    src = ink.view(np.uint8) * np.uint8(100)
+    back = cv2.warpAffine(src, style.canonical_from_paper(PX_PER_UNIT), (RECT_PX, RECT_PX),
+                          flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0)
+    return cv2.resize(back, (CANVAS, CANVAS), interpolation=cv2.INTER_AREA).astype(np.float32) * np.float32(0.01)
 
 
 def to_canvas(ink: np.ndarray) -> np.ndarray:

@@ -156,7 +156,7 @@ def test_hil_camera_path_agrees_with_renderer(hil_factory, models: Path, tmp_pat
                          "--no-home"]) == 0
         doc = check_outputs(out, digit)
         cam = cv2.imread(str(out / f"digit{digit}_000.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0
-        ref = render_trajectory(np.array(doc["points"]), PROFILE.pen)
+        ref = render_trajectory(np.array(doc["points"]), PROFILE.pen, curve=_curve(models, digit))
         if ref.sum() < 5.0:
             continue  # (almost) no ink: nothing to compare
         corr = float(np.corrcoef(cam.ravel(), ref.ravel())[0, 1])
@@ -176,9 +176,16 @@ def test_mjpeg_stream_camera_through_videocapture(hil_factory, models: Path, tmp
     doc = check_outputs(tmp_path, 3)
     assert doc["camera"] == stream
     cam = cv2.imread(str(tmp_path / "digit3_000.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0
-    ref = render_trajectory(np.array(doc["points"]), PROFILE.pen)
+    ref = render_trajectory(np.array(doc["points"]), PROFILE.pen, curve=_curve(models, 3))
     if ref.sum() > 5.0:  # a stale frame would miss the last strokes and lose this agreement
         assert np.corrcoef(cam.ravel(), ref.ravel())[0, 1] >= 0.85
+
+
+def _curve(models: Path, digit: int):
+    """The model's path through its points (runtime/curve.py): what the arm drew."""
+    from runtime.policy import load_policy
+
+    return load_policy(models, digit).info.curve
 
 
 def run_runtime_subprocess(args: list[str], tmp_path: Path, **kw) -> subprocess.Popen:

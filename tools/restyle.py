@@ -41,7 +41,9 @@ def restyle(src: Path, dst: Path, digit: int, with_style: bool = True, data_dir:
         meta["style"] = json.dumps(measure(train, scale).as_metadata())
         # the style is not part of training (the GRU writes its canonical frame), so a run with this
         # style_scale trains the same particle: record it as if it had been set
-        meta["train_config"] = json.dumps({**cfg, "style_scale": scale, "restyled_by": "tools.restyle"})
+        cfg["style_scale"] = scale
+    cfg.pop("style", None)  # the option's name (a bool) in the code some runs were trained with
+    meta["train_config"] = json.dumps(cfg)
     del proto.metadata_props[:]
     for key, value in meta.items():
         e = proto.metadata_props.add()

@@ -7,9 +7,10 @@ Only the pen-digits TRAINING writers (pendigits-orig.tra, writers 1-30) are used
   between the chords ``WINDOW`` steps before and after it. A sample's statistic is the RMS of those
   angles (degrees): a polygon (all its turning in a few corners) scores high, a round curve of the
   same shape low. A written sample's strokes are its path along the model's curve (runtime/curve.py).
-- Writers' own order figures (``writer_figures``): each human sample scored against the other writers'
-  paths exactly as cal-eval scores a written sample against all of them (order.nearest: start error and
-  forward DTW of the nearest five), i.e. leave one writer out. A robot's figure is comparable to these.
+- Writers' own order figures (``writer_figures``): each of ``WRITER_SAMPLES`` evenly spaced human samples
+  scored against the other writers' paths exactly as cal-eval scores a written sample against all of
+  them (order.nearest: start error and forward DTW of the nearest five), i.e. leave one writer out. A
+  robot's figure is comparable to these.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from runtime.curve import POLYLINE, Curve
 from .order import human_paths, nearest, pen_path, strokes_from_trajectory
 
 STEP = 1.0 / 32  # resampling step, in units of the digit's longer side
+WRITER_SAMPLES = 240  # human samples per digit scored leave-one-writer-out (evenly spaced: a mean, not all ~750)
 WINDOW = 2  # chord length (in steps) on each side of a turning point
 
 
@@ -102,17 +104,19 @@ def writer_figures(digit: int, data_dir: str | None = None) -> dict:
 
     from . import order
 
-    tag = hashlib.sha256(json.dumps([order.RESAMPLE, order.NEAREST, order.PRESELECT, digit]).encode()).hexdigest()
-    cache = cache_dir(data_dir) / f"eval_writer_figures_v1_{tag[:16]}.json"
+    key = [order.RESAMPLE, order.NEAREST, order.PRESELECT, WRITER_SAMPLES, digit]
+    tag = hashlib.sha256(json.dumps(key).encode()).hexdigest()
+    cache = cache_dir(data_dir) / f"eval_writer_figures_v2_{tag[:16]}.json"
     if cache.is_file():
         return json.loads(cache.read_text())
     paths, writers = _human_paths_with_writers(digit, data_dir)
     hp, _ = human_paths(int(digit), data_dir)
     if len(hp) != len(paths):
         raise RuntimeError("pen-digits paths disagree between order.human_paths and human.writer_figures")
-    exclude = writers[:, None] == writers[None, :]
-    fwd, _, start = nearest(paths, hp, exclude=exclude)
-    out = {"digit": digit, "samples": int(len(paths)), "writers": int(len(set(writers.tolist()))),
+    pick = np.unique(np.linspace(0, len(paths) - 1, min(WRITER_SAMPLES, len(paths))).round().astype(int))
+    exclude = writers[pick, None] == writers[None, :]
+    fwd, _, start = nearest(paths[pick], hp, exclude=exclude)
+    out = {"digit": digit, "samples": int(len(pick)), "of": int(len(paths)), "writers": int(len(set(writers.tolist()))),
            "start_error": float(start.mean()), "dtw": float(fwd.mean())}
     atomic_write_bytes(cache, json.dumps(out).encode())
     return out
