@@ -83,7 +83,7 @@ def bench_step_overhead(models: Path, reps: int) -> tuple[float, float, float, f
                 if style is not None:
                     q = clip_to_box(style.apply(np.asarray(q)))
                 pts.append(q)
-                work, work_cpu = t1 - t1, c1 - c1
+                work = work_cpu = 0.0
                 for j in curve.due(i, pol.k):  # the moves this point completes, as the loop plans them
                     ta, ca = clock(), cpu()
                     prev = pts[j - 1] if j else None
