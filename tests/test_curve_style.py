@@ -213,13 +213,17 @@ def test_runtime_loop_writes_the_styled_curve_and_feeds_the_gru_the_canonical_vi
     rec = write_sample(pol, Planner(GEOM, BOX), ex, PROFILE.pen, np.random.default_rng(5), SampleRecord(3, 0, 5, pol.k))
     pts = rec.points
     np.testing.assert_array_equal(rec.final.image, render_trajectory(pts, PROFILE.pen, curve=pol.info.curve))
-    # the styled sample differs from its canonical view; the last input is the canonical view of all but the
-    # last two segments (lag 1: segment k-2 waits for point k-1)
+    # the last input is the canonical view of segments 1..k-3 (lag 1: at step k-2 segment k-3 was drawn),
+    # each along its curve with its real neighbours
     st = _style_of(pol, 5)
     canon = st.invert(pts)
-    upto = canon[:-1].copy()
-    expect = render_trajectory(upto, PROFILE.pen, curve=pol.info.curve) if len(upto) > 1 else np.zeros((28, 28))
-    assert np.abs(inputs[-1] - expect).mean() < 0.03
+    canvas = CoverageCanvas(PROFILE.pen)
+    for i, path in trajectory_paths(canon, PROFILE.pen.contact_z, pol.info.curve):
+        if i <= pol.k - 3:
+            canvas.add_path(path, canon[i, 2])
+    expect = canvas.image()
+    assert np.abs(inputs[-1] - expect).mean() < 0.02
+    assert np.abs(inputs[-1] - expect).mean() < 0.5 * np.abs(rec.final.image - expect).mean()
     assert [len(s.motions) > 0 for s in rec.steps][0] is False  # step 0 moves nothing: its placing waits a step
 
 
