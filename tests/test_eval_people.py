@@ -56,3 +56,13 @@ def test_the_people_section_states_each_goal_from_the_numbers() -> None:
     assert "Variance >= 0.8x real: not met on digits [3]" in text
     assert "Curvature within 25% of the writers': not met on digits [3]" in text
     assert "FID <= 3x real: met on every digit" in text and "ours 80.0%" in text and "91.0%" in text
+
+
+def test_only_a_watchdog_trip_is_retried_in_the_hil_evaluation() -> None:
+    from firmware_proto.control_table import StatusWord
+    from runtime.arm import DeviceFault
+    from trainer.evaluate.hil import _watchdog_trip
+
+    assert _watchdog_trip(DeviceFault("device fault: watchdog", {"status_word": int(StatusWord.WATCHDOG)}))
+    assert not _watchdog_trip(DeviceFault("device fault: e-stop latched", {"status_word": int(StatusWord.ESTOP)}))
+    assert not _watchdog_trip(RuntimeError("watchdog"))

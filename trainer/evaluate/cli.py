@@ -128,7 +128,8 @@ def run(args: argparse.Namespace) -> dict:
         from .hil import write_hil
 
         hil_w = {d: write_hil(args.models, d, args.hil_samples, args.seed) for d in digits}
-        res["hil"] = {str(d): E.digit_metrics(hil_w[d], net, net200, with_order=not args.no_order, net_pen=net_pen)
+        res["hil"] = {str(d): {**E.digit_metrics(hil_w[d], net, net200, with_order=not args.no_order,
+                                                 net_pen=net_pen), "retried_after_watchdog": hil_w[d].retried}
                       for d in digits}
         if not args.no_figures:
             figures.grid(hil_w, args.out / "hil_grid.png", title="written through the HIL loop (cal-hil + cal-runtime)")

@@ -34,21 +34,43 @@ def write_hil(models_dir: Path, digit: int, n: int, seed: int) -> Written:
     k = pol.k
     traj = np.zeros((n, k, 3))
     images = np.zeros((n, 28, 28), np.float32)
+    retried = 0
     for i in range(n):
-        try:
-            with emulator("--fast", "--serial", "pty", "--seed", str(seed + i), timeout_s=START_TIMEOUT_S) as h:
-                if not h.serial:
-                    raise HilError(f"cal-hil reported no serial endpoint ({sorted(h.endpoints)})")
-                with Session.open("serial", h.serial, warn=lambda _msg: None) as s:
-                    res = s.write(pol, seed * 1000 + i, sample=0)
-                    s.home()
-        except HilStartError as e:
-            raise HilError(str(e)) from None
-        except RUNTIME_ERRORS as e:
-            raise HilError(f"cal-runtime failed on digit {digit} sample {i}: {e}") from None
+        for attempt in range(1 + WATCHDOG_RETRIES):
+            try:
+                with emulator("--fast", "--serial", "pty", "--seed", str(seed + i), timeout_s=START_TIMEOUT_S) as h:
+                    if not h.serial:
+                        raise HilError(f"cal-hil reported no serial endpoint ({sorted(h.endpoints)})")
+                    with Session.open("serial", h.serial, warn=lambda _msg: None) as s:
+                        res = s.write(pol, seed * 1000 + i, sample=0)
+                        s.home()
+                break
+            except HilStartError as e:
+                raise HilError(str(e)) from None
+            except RUNTIME_ERRORS as e:
+                # a starved host (a loaded machine) lets the bridge watchdog drop torque: the same sample
+                # again on a fresh emulator, counted in the results; any other fault is the result
+                if _watchdog_trip(e) and attempt < WATCHDOG_RETRIES:
+                    retried += 1
+                    continue
+                raise HilError(f"cal-runtime failed on digit {digit} sample {i}: {e}") from None
         traj[i] = np.round(res.record.points, 4).reshape(k, 3)  # as the saved JSON carries them
         # the saved PNG's 8-bit quantisation, so numbers match what cal-runtime --save writes
         images[i] = canvas_to_png(res.image).astype(np.float32) / 255.0
     frames = np.zeros((n, k, 28, 28), np.float32)
     frames[:, -1] = images
-    return Written(digit, traj, images, frames, pen_of(pol).contact_z, through="hil", curve=pol.info.curve)
+    return Written(digit, traj, images, frames, pen_of(pol).contact_z, through="hil", curve=pol.info.curve,
+                   retried=retried)
+
+
+WATCHDOG_RETRIES = 1
+
+
+def _watchdog_trip(e: BaseException) -> bool:
+    from firmware_proto.control_table import StatusWord
+    from runtime.arm import DeviceFault
+
+    if not isinstance(e, DeviceFault):
+        return False
+    word = e.status.get("status_word", e.status.get("bridge", {}).get("status_word")) if e.status else None
+    return bool(word & StatusWord.WATCHDOG) if isinstance(word, int) else "watchdog" in str(e)

@@ -33,6 +33,7 @@ class Written:
     through: str = "sim"
     canonical: np.ndarray | None = None  # [n, k, 3] the GRU's own points when a style moved them
     curve: Curve = POLYLINE  # the pen's path through traj (runtime/curve.py)
+    retried: int = 0  # HIL samples written again after a watchdog trip of a starved host (trainer/evaluate/hil.py)
 
 
 def pen_of(policy: Policy) -> Pen:
