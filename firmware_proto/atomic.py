@@ -30,7 +30,8 @@ def temp_beside(path: str | os.PathLike, suffix: str = "") -> Path:
 
 def publish(tmp: str | os.PathLike, path: str | os.PathLike, executable: bool = False) -> None:
     """Make the finished ``tmp`` the file ``path``: fsync it, give it normal permissions (0644, or 0755 for
-    a program), rename, fsync the dir."""
+    a program), rename. (The directory is not fsynced: a crash may lose the rename, never the data of the
+    old or the new file, and the runtime writes its outputs while the bridge watchdog counts host silence.)"""
     fd = os.open(tmp, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -40,14 +41,6 @@ def publish(tmp: str | os.PathLike, path: str | os.PathLike, executable: bool = 
     os.umask(umask)
     os.chmod(tmp, (0o777 if executable else 0o666) & ~umask)  # mkstemp makes 0600; umask 022: 0644 / 0755
     os.replace(tmp, path)
-    try:
-        dfd = os.open(Path(path).parent, os.O_RDONLY)
-    except OSError:  # a directory that cannot be opened (some platforms): the rename is still atomic
-        return
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
 
 
 @contextmanager

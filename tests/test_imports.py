@@ -100,12 +100,8 @@ def test_the_cycle_finder_finds_a_cycle() -> None:
     assert find_cycles({"a": {"b"}, "b": set()}) == []
 
 
-# Cycles being broken elsewhere right now; delete the entry with the cycle (never add one to pass a test).
-BEING_BROKEN: set[tuple[str, ...]] = set()
-
-
 def test_no_import_cycles_among_our_modules() -> None:
-    cycles = [c for c in find_cycles({m: _ours(deps) for m, deps in GRAPH.items()}) if tuple(c) not in BEING_BROKEN]
+    cycles = find_cycles({m: _ours(deps) for m, deps in GRAPH.items()})
     assert not cycles, "import cycles: " + "; ".join(" <-> ".join(c) for c in cycles)
 
 

@@ -13,8 +13,10 @@ import can
 
 from firmware_proto import can_codec
 from firmware_proto.control_table import (
+    BRIDGE_TABLE,
     DEFAULT_BRIDGE_ID,
     DEFAULT_SERVO_IDS,
+    SERVO_TABLE,
     Field,
     StatusWord,
     hardware_error_text,
@@ -71,8 +73,9 @@ def status_error_text(error: int) -> str:
         except ValueError:
             parts.append(f"unknown error number {code}")
     if error & ALERT_BIT:
-        parts.append("ALERT: the device flags a fault (a servo: read hardware_error_status, 70; "
-                     "the bridge: e-stop or watchdog, read status_word, 180)")
+        parts.append("ALERT: the device flags a fault (a servo: read hardware_error_status, "
+                     f"{SERVO_TABLE['hardware_error_status'].address}; the bridge: e-stop or watchdog, read "
+                     f"status_word, {BRIDGE_TABLE['status_word'].address})")
     return "; ".join(parts) if parts else "ok"
 
 
