@@ -16,6 +16,7 @@ only, so the same functions run on numpy arrays and torch tensors.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -111,8 +112,7 @@ def neighbours(points, inked, i: int):
 def _where(cond, a, b):
     if isinstance(cond, (np.ndarray, bool, np.bool_)):
         return np.where(np.asarray(cond)[..., None], a, b)
-    import torch  # only reached with torch inputs (the trainer); the runtime passes numpy
-
+    torch = sys.modules["torch"]  # a tensor came in, so the caller (the trainer) loaded torch; never imported here
     return torch.where(cond[..., None], a, b)
 
 
@@ -123,9 +123,7 @@ def segment_path(points, inked, i: int, curve: Curve):
     u = unit_params(curve.samples)
     p0, p1, p2, p3 = neighbours(points, inked, i)
     if not isinstance(p1, np.ndarray):
-        import torch
-
-        u = torch.as_tensor(u, dtype=p1.dtype)
+        u = sys.modules["torch"].as_tensor(u, dtype=p1.dtype)  # torch inputs: the trainer's (see _where)
     path = spline(p0, p1, p2, p3, u)
     path[..., 0, :] = p1  # the ends exactly (the pyramid reproduces them only up to rounding)
     path[..., -1, :] = p2

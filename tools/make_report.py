@@ -15,8 +15,8 @@ import json
 import sys
 from pathlib import Path
 
+from firmware_proto.atomic import atomic_write_text
 from trainer.evaluate.ablations import load, render
-from trainer.evaluate.report import atomic_write_text
 
 
 def main(argv: list[str] | None = None) -> int:

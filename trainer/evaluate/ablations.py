@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .report import f, pct
+from .numbers import f, pct
 
 
 def load(path: Path) -> dict:

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 from firmware_proto.atomic import atomic_write_text
 
 from . import metrics as M
 from . import paper, splits
+from .numbers import f, pct
 
 METRIC_TITLES = {"fid": "FID (LeNet features; lower better)", "mae": "MAE (lower better)",
                  "psnr": "PSNR dB (higher better)", "ssim": "SSIM (higher better)",
@@ -30,16 +30,6 @@ def _jsonable(o):
     if isinstance(o, np.ndarray):
         return o.tolist()
     raise TypeError(type(o))
-
-
-def f(x, nd: int = 3) -> str:
-    if x is None or (isinstance(x, float) and math.isnan(x)):
-        return "n/a"
-    return f"{x:.{nd}f}"
-
-
-def pct(x) -> str:
-    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.1f}%"
 
 
 def _metric(q: dict, name: str, how: str):

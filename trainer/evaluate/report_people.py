@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .report import f, pct
+from .numbers import f, pct
 
 GOALS = {"recognisability": 0.97, "direction": 0.95, "variance_x": 0.8, "fid_x": 3.0, "turning": 0.25,
          "order_x": 1.25, "gan_train": 0.93, "strokes": 0.90}
