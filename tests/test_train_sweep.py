@@ -167,3 +167,16 @@ def test_without_ray_the_default_backend_says_what_to_install(tmp_path, capsys, 
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: Ray is not installed") and "[cluster]" in err and "--local" in err and "\n" not in err
     assert not (tmp_path / "store" / "paper" / "seed_0" / "digit_1" / "attempts.log").exists()
+
+
+def test_a_failing_task_is_reported_and_the_others_finish(tmp_path, capsys):
+    """A task dir holding an unfinished run of another config (the spec changed under it): that task fails
+    with the trainer's one-line reason, the other task finishes, the exit code says a task failed."""
+    spec_path = write_spec(tmp_path / "s.toml", tmp_path / "store", digits=(1, 2))
+    stale = next(t for t in load_spec(spec_path).tasks if t.digit == 2)
+    fit(replace(stale.cfg, phi=0.3), stale.out, plots=False)  # a checkpoint, but no sweep record
+    assert main(["sweep", str(spec_path), "--local", "--workers", "2"]) == 1
+    res = json.loads((tmp_path / "store" / "results.json").read_text())
+    status = {r["digit"]: r["status"] for r in res["tasks"]}
+    assert status[1] == "done" and status[2].startswith("FAILED: ") and "another config" in status[2]
+    assert "phi" in status[2] and "1 failed" in capsys.readouterr().err
