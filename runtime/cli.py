@@ -5,6 +5,8 @@
   cal-runtime --link serial --channel /dev/ttyUSB0 --digit 3      # any backend by name (link_backends.py)
   cal-runtime --digit 3 --preview --save out/                     # no hardware: the coverage renderer
   cal-runtime --digit 3 --dry-run                                 # plan, IK, limits, time estimate
+  cal-runtime --digit 3 --dry-run --export d3.svg --export d3.gcode   # also .npz (stroke-3), .json
+  cal-runtime --port PORT --replay out/digit3_000.json            # write a saved trajectory again
   cal-runtime --port PORT --status | --home | --pen up | --estop
 
 Ctrl-C or SIGTERM while writing: pen up, hold position, partial record saved, exit 130 (143 for SIGTERM).
@@ -14,6 +16,7 @@ The writing itself is runtime.session (the library API); this module is its comm
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -26,9 +29,11 @@ from runtime import kinematics as K
 from runtime.arm import Arm, ArmError, device_info_from_profile
 from runtime.camera import CameraError
 from runtime.digits import DIGITS
+from runtime.exports import ExportError, check_exports, export_sample
 from runtime.outputs import ascii_canvas, save_sample
 from runtime.planner import DEFAULT_SPEED_MM_S, Planner
 from runtime.policy import DEFAULT_MODELS_DIR, ModelError, Policy, load_policy
+from runtime.replay import ReplayPolicy
 from runtime.session import (
     DEFAULT_RETRIES,
     OutputError,
@@ -42,7 +47,7 @@ from runtime.session import (
 from runtime.vision import VisionError
 
 TYPED_ERRORS = (LinkError, ArmError, ModelError, CameraError, VisionError, K.KinematicsError, ProfileError,
-                OutputError)
+                OutputError, ExportError)
 MAX_SPEED_MM_S = 500.0
 
 
@@ -67,6 +72,11 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--seed", type=integer(0, 2**32 - 1), default=0,
                    help="seed of sample 0; sample i uses seed + i (default 0)")
     w.add_argument("--save", type=Path, help="write digitD_iii.png/_board.png/.json here (docs/outputs.md)")
+    w.add_argument("--export", type=Path, action="append", default=[], metavar="FILE",
+                   help="also write each sample as FILE, format by extension: .svg .gcode .npz (stroke-3) .json; "
+                        "with --count N, FILE_iii.EXT per sample (docs/outputs.md); repeatable")
+    w.add_argument("--replay", type=Path, metavar="FILE",
+                   help="write a saved trajectory (.json from --save/--export, or .npz) instead of a model's sample")
     w.add_argument("--speed", type=number(0.5, MAX_SPEED_MM_S), default=DEFAULT_SPEED_MM_S,
                    help=f"pen speed along a segment, mm/s (0.5..{MAX_SPEED_MM_S:g}, default {DEFAULT_SPEED_MM_S:g})")
     w.add_argument("--pace", choices=("auto", "realtime", "asap"), default="auto",
@@ -154,6 +164,10 @@ def run_simulated(a: argparse.Namespace, pol: Policy) -> int:
                    "motion_estimate_s": round(est, 4)}
             paths = save_sample(a.save, rec, ctx)
             _log(f"  saved {', '.join(str(p) for p in paths.values())}")
+        ctx = {"mode": mode, "model": {"path": str(pol.path)}, "device": info.as_json(), "speed_mm_s": a.speed,
+               "motion_estimate_s": round(est, 4)}
+        for p in export_sample(a.export, rec, info, a.speed, a.count, ctx, a.profile):
+            _log(f"  exported {p}")
     return 0
 
 
@@ -211,6 +225,9 @@ def run_arm(a: argparse.Namespace, pol: Policy | None) -> int:
                     _log(f"sample {i}: saved {', '.join(str(p) for p in session.last_paths.values())}")
             rec = res.record
             _log(f"sample {i} seed {seed}: {len(rec.steps)} points, {res.setpoints} setpoints, {rec.wall_s:.2f} s")
+            ctx = session.record_context(pol, res)
+            for p in export_sample(a.export, rec, session.info, a.speed, a.count, ctx):
+                _log(f"  exported {p}")
         if not a.no_home:
             session.home()
         return 0
@@ -223,13 +240,16 @@ def main(argv: list[str] | None = None) -> int:
     # Ctrl-C and SIGTERM are the user's stop (pen up, hold, partial record): see runtime.session.stop_signals
     with stop_signals():
         try:
-            if not commands and a.digit is None:
-                raise UsageError("pass --digit D (0-9), or an arm command (--status, --home, --pen, --estop)")
+            if not commands and a.digit is None and a.replay is None:
+                raise UsageError("pass --digit D (0-9) or --replay FILE, or an arm command (--status, --home, "
+                                 "--pen, --estop)")
+            check_exports(a.export)
             if commands and not _has_link(a):
                 raise UsageError("arm commands need a link: --port PORT, --can-channel CH or --link NAME --channel CH")
             if a.save is not None and not commands:
                 check_output_dir(a.save)  # before the model loads and long before torque goes on
-            pol = None if commands else load_policy(a.models, a.digit)
+            pol = None if commands else (ReplayPolicy(a.replay, a.digit) if a.replay else
+                                         load_policy(a.models, a.digit))
             if a.dry_run or a.preview:
                 if commands:
                     raise UsageError("--dry-run/--preview do not combine with arm commands")
@@ -244,6 +264,10 @@ def main(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt:
             print("interrupted: pen up, holding position", file=sys.stderr)
             return 130
+        except BrokenPipeError:
+            # the reader went away (`| head`): stop quietly; the session has already made the arm safe
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 141  # 128 + SIGPIPE, what a shell reports for a writer killed by a closed pipe
         except UsageError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2

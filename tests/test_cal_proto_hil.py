@@ -48,6 +48,20 @@ def test_ping_scan_table(link_args, capsys):
     assert rc == 0 and "camera_url" in out and "elbow_max                1500 x 0.1 deg = 150 deg" in out
 
 
+def test_ping_and_scan_json_are_one_parseable_object(link_args, capsys):
+    rc, out, _ = run(capsys, "ping", "--json", *link_args)
+    doc = json.loads(out)
+    assert rc == 0 and doc["failed"] == 0 and [r["id"] for r in doc["ping"]] == [1, 2, 3, 200]
+    assert [r["model"] for r in doc["ping"]] == [1060, 1060, 1060, 0x0CA1] and all(r["round_trip_ms"] > 0
+                                                                                  for r in doc["ping"])
+    rc, out, _ = run(capsys, "ping", "--json", "--id", "7", *link_args)
+    doc = json.loads(out)
+    assert rc == 1 and doc["failed"] == 1 and doc["ping"][0]["ok"] is False and "no reply" in doc["ping"][0]["error"]
+    rc, out, _ = run(capsys, "scan", "--json", "--ids", "1-5,200", *link_args)
+    doc = json.loads(out)
+    assert rc == 0 and doc["found"] == 4 and sorted(r["id"] for r in doc["scan"]) == [1, 2, 3, 200]
+
+
 def test_move_reaches_the_goal_and_limits_are_refused(link_args, capsys):
     rc, out, _ = run(capsys, "move", "--joint", "elbow", "--deg", "30", *link_args)
     assert rc == 0 and "elbow: settled at" in out

@@ -22,7 +22,7 @@ def parse_can_text(text: str) -> can.Message:
     """candump-style `ID#DATA` (3 hex digits = 11-bit, 8 = 29-bit; `ID#R` remote) -> can.Message."""
     m = re.fullmatch(r"\s*([0-9A-Fa-f]{1,8})#(R|r|[0-9A-Fa-f.]*)\s*", text)
     if not m:
-        raise ToolError(f"CAN frame {text!r} is not ID#DATA (e.g. 601#020074); use hex digits")
+        raise ToolError(f"CAN frame {text!r} is not ID#DATA (e.g. 601#028440); use hex digits")
     ident, data = m.group(1), m.group(2).replace(".", "")
     ext = len(ident) > 3
     if data.lower() == "r":
@@ -67,7 +67,13 @@ def describe_can(msg: can.Message) -> Event:
         value = s.get("Value") if fr.name in ("REG_READ_RESP", "REG_WRITE_REQ") else None
         if fr.name == "REG_READ_RESP" and s.get("Error"):
             value = None
-        det.append(f"  {id_label(s['ServoId'])}: {_reg_detail(s['ServoId'], s['Address'], s['Size'], value)}")
+        detail = _reg_detail(s['ServoId'], s['Address'], s['Size'], value)
+        if fr.name.endswith("_REQ") and (detail.endswith("(no field)") or not 1 <= s["Size"] <= 4):
+            # no device answers such a request: a frame of another layout (or a typo), not a good one
+            why = detail if detail.endswith("(no field)") else f"size {s['Size']} outside 1..4"
+            return Event("malformed", bytes(msg.data), f"CAN {can_text(msg)}: {fr.name} to "
+                         f"{id_label(s['ServoId'])}: {why}", can_msg=msg)
+        det.append(f"  {id_label(s['ServoId'])}: {detail}")
         if "Error" in s:
             det.append(f"  error: {status_error_text(s['Error'])}")
     elif fr.name in ("REBOOT_REQ", "REBOOT_RESP"):

@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("hex", nargs="*", help="frame bytes in hex (spaces, commas, 0x prefixes all fine)")
     sp.add_argument("--file", help="hex text, a raw capture, a pyserial spy:// log, a sniff .jsonl log, "
                     "or a CAN .log/.asc/.blf")
-    sp.add_argument("--can", action="append", default=[], metavar="ID#DATA", help="CAN frame, e.g. 601#020074 (repeat)")
+    sp.add_argument("--can", action="append", default=[], metavar="ID#DATA", help="CAN frame, e.g. 601#028440 (repeat)")
 
     sp = add("sniff", sniff.cmd_sniff, "man-in-the-middle: a pty for the host, forwarded to the device, frames printed",
              with_link=False)
@@ -88,10 +88,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = add("ping", commands.cmd_ping, "ping one id (default: servos 1-3 and the bridge)")
     sp.add_argument("--id", type=int_auto, action="append", help="id to ping (repeat; default 1 2 3 200)")
+    sp.add_argument("--json", action="store_true", help="print one JSON object {ping: [...], failed: N}")
 
     sp = add("scan", commands.cmd_scan, "find ids (and, on serial, baud rates) that answer")
     sp.add_argument("--ids", default="0-252", help="id range/list to probe (default 0-252)")
     sp.add_argument("--bauds", default=None, help="comma list of baud rates to try (serial; default: just --baud)")
+    sp.add_argument("--json", action="store_true", help="print one JSON object {scan: [...], found: N}")
 
     sp = add("read", commands.cmd_read, "read a control-table field by name or address")
     sp.add_argument("id", type=device_id(), help="servo or bridge id")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import time
 from collections.abc import Iterable, Iterator
 
@@ -172,24 +173,31 @@ def model_name(model: int) -> str:
 
 def cmd_ping(args: argparse.Namespace) -> int:
     ids = args.id or list(ALL_IDS)
-    failed = 0
+    rows: list[dict] = []
     with connect(args) as link:
         for i in ids:
             t0 = time.perf_counter()
+            row = {"id": i, "name": id_label(i), "ok": False, "model": None, "model_name": None,
+                   "round_trip_ms": None, "error": None}
+            rows.append(row)
             try:
                 model = link.ping(i)
             except DeviceStatusError as e:
-                print(f"{id_label(i)}: answered with error: {status_error_text(e.error)}")
-                failed += 1
-                continue
+                row["error"] = f"answered with error: {status_error_text(e.error)}"
             except PortError:
                 raise
             except LinkError as e:
-                print(f"{id_label(i)}: no reply ({e})")
-                failed += 1
-                continue
-            ms = (time.perf_counter() - t0) * 1000
-            print(f"{id_label(i)}: model {model} ({model_name(model)}), round trip {ms:.2f} ms")
+                row["error"] = f"no reply ({e})"
+            else:
+                row.update(ok=True, model=model, model_name=model_name(model),
+                           round_trip_ms=round((time.perf_counter() - t0) * 1000, 3))
+            if not args.json:
+                print(f"{row['name']}: {row['error']}" if row["error"] else
+                      f"{row['name']}: model {row['model']} ({row['model_name']}), "
+                      f"round trip {row['round_trip_ms']:.2f} ms")
+    failed = sum(not r["ok"] for r in rows)
+    if args.json:
+        print(json.dumps({"ping": rows, "failed": failed}))
     return 1 if failed else 0
 
 
@@ -222,7 +230,7 @@ def cmd_scan(args: argparse.Namespace) -> int:
             bauds = [int(b, 0) for b in args.bauds.split(",")] if args.bauds else [args.baud]
         except ValueError:
             raise ToolError(f"--bauds {args.bauds!r}: write rates like 57600,115200,1000000") from None
-    total = 0
+    total, rows = 0, []
     for baud in bauds:
         over = {"timeout_s": min(args.timeout, SCAN_TIMEOUT_S), "retries": 0}
         if baud is not None:
@@ -231,12 +239,15 @@ def cmd_scan(args: argparse.Namespace) -> int:
             found = _probe(link, ids)
         where = f"at {baud} baud" if baud else "on CAN"
         for i, m in sorted(found.items()):
+            rows.append({"baud": baud, "id": i, "name": id_label(i), "model": m if m >= 0 else None,
+                         "model_name": model_name(m) if m >= 0 else None, "status_error": m < 0})
             what = f"model {m} ({model_name(m)})" if m >= 0 else "answers with a status error"
-            print(f"{where}: {id_label(i)}: {what}")
-        if not found:
+            if not args.json:
+                print(f"{where}: {id_label(i)}: {what}")
+        if not found and not args.json:
             print(f"{where}: no id answered")
         total += len(found)
-    print(f"-- {total} found")
+    print(json.dumps({"scan": rows, "found": total}) if args.json else f"-- {total} found")
     return 0 if total else 1
 
 
