@@ -157,16 +157,14 @@ def run_simulated(a: argparse.Namespace, pol: Policy) -> int:
             _log(f"  Q{s.index + 1}: x={x:5.2f} y={y:5.2f} z={z:4.2f} {'ink' if s.pen_down else 'air'}")
         if a.preview:
             _log(ascii_canvas(rec.final.image))
+        model = {"path": str(pol.path), "fitness": pol.info.fitness, "versions": pol.info.versions,
+                 "preset": pol.info.raw.get("preset"), "curve": pol.info.curve.as_metadata()}
+        ctx = {"mode": mode, "model": model, "device": info.as_json(), "speed_mm_s": a.speed,
+               "motion_estimate_s": round(est, 4)}
         if a.save:
-            model = {"path": str(pol.path), "fitness": pol.info.fitness, "versions": pol.info.versions,
-                     "preset": pol.info.raw.get("preset")}
-            ctx = {"mode": mode, "model": model, "device": info.as_json(), "speed_mm_s": a.speed,
-                   "motion_estimate_s": round(est, 4)}
             paths = save_sample(a.save, rec, ctx)
             _log(f"  saved {', '.join(str(p) for p in paths.values())}")
-        ctx = {"mode": mode, "model": {"path": str(pol.path)}, "device": info.as_json(), "speed_mm_s": a.speed,
-               "motion_estimate_s": round(est, 4)}
-        for p in export_sample(a.export, rec, info, a.speed, a.count, ctx, a.profile):
+        for p in export_sample(a.export, rec, info, a.speed, a.count, ctx, a.profile, pol.info.curve):
             _log(f"  exported {p}")
     return 0
 
@@ -226,7 +224,7 @@ def run_arm(a: argparse.Namespace, pol: Policy | None) -> int:
             rec = res.record
             _log(f"sample {i} seed {seed}: {len(rec.steps)} points, {res.setpoints} setpoints, {rec.wall_s:.2f} s")
             ctx = session.record_context(pol, res)
-            for p in export_sample(a.export, rec, session.info, a.speed, a.count, ctx):
+            for p in export_sample(a.export, rec, session.info, a.speed, a.count, ctx, curve=pol.info.curve):
                 _log(f"  exported {p}")
         if not a.no_home:
             session.home()

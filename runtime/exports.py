@@ -22,6 +22,7 @@ import numpy as np
 
 from firmware_proto.atomic import atomic_open, atomic_write_bytes, atomic_write_text
 from firmware_proto.profile import DEFAULT_PROFILE, PAPER_SIZE, Pen
+from runtime.curve import POLYLINE, Curve, CurveError, trajectory_paths
 from runtime.outputs import sample_json
 
 STROKE3_SCHEMA = "cal-runtime/stroke3/1"
@@ -67,30 +68,33 @@ class Trajectory:
     speed_mm_s: float
     digit: int | None = None
     meta: dict | None = None  # the sample's JSON document (for .json), when there is one
+    curve: Curve = POLYLINE  # the path between points (runtime/curve.py): the model's
 
     @property
     def page_mm(self) -> float:
         return PAPER_SIZE * self.mm_per_unit
 
     def strokes(self) -> list[np.ndarray]:
-        """Each pen-down stroke as its [n, 3] points: a run of inked moves plus the point it starts from."""
-        out, cur = [], None
-        for i in range(1, len(self.points)):
-            if self.pen_down[i]:
-                cur = [self.points[i - 1]] if cur is None else cur
-                cur.append(self.points[i])
-            elif cur is not None:
-                out.append(np.array(cur))
-                cur = None
-        if cur is not None:
-            out.append(np.array(cur))
-        return out
+        """Each pen-down stroke as the [n, 3] points the pen passes through (x, y, and the z of the segment
+        each point ends): a run of inked segments along the model's curve (runtime/curve.py), joined."""
+        out: list[list] = []
+        last = -2
+        for i, path in trajectory_paths(self.points, self.pen.contact_z, self.curve):
+            z = float(self.points[i, 2])
+            rows = [[x, y, z] for x, y in np.asarray(path, np.float64)]
+            if i == last + 1:
+                out[-1].extend(rows[1:])  # the joint point is the previous segment's end
+            else:
+                out.append(rows)
+            last = i
+        return [np.array(r) for r in out]
 
 
-def from_record(rec, mm_per_unit: float, pen: Pen, speed_mm_s: float, meta: dict | None = None) -> Trajectory:
+def from_record(rec, mm_per_unit: float, pen: Pen, speed_mm_s: float, meta: dict | None = None,
+                curve: Curve = POLYLINE) -> Trajectory:
     """A runtime SampleRecord (written, previewed or planned) as a Trajectory."""
     return Trajectory(rec.points, np.array([s.pen_down for s in rec.steps], bool), mm_per_unit, pen,
-                      speed_mm_s, rec.digit, meta)
+                      speed_mm_s, rec.digit, meta, curve)
 
 
 # ---- writers ------------------------------------------------------------------------------------------
@@ -166,13 +170,15 @@ def write_npz(tr: Trajectory, path: Path) -> None:
         np.savez(f, train=s3[None], valid=np.zeros((0, 0, 3), np.float32), test=np.zeros((0, 0, 3), np.float32),
                  points=np.asarray(tr.points, np.float64), pen_down=np.asarray(tr.pen_down, bool),
                  mm_per_unit=np.float64(tr.mm_per_unit), digit=np.int64(-1 if tr.digit is None else tr.digit),
+                 curve=np.str_(json.dumps(tr.curve.as_metadata())),
                  schema=np.str_(STROKE3_SCHEMA))
 
 
 def write_json(tr: Trajectory, path: Path) -> None:
     """The sample's JSON document as --save writes it (docs/outputs.md), or its points when there is none."""
-    doc = tr.meta or {"digit": tr.digit, "points": np.round(tr.points, 4).tolist(),
-                      "pen_down": [bool(v) for v in tr.pen_down]}
+    doc = dict(tr.meta or {"digit": tr.digit, "points": np.round(tr.points, 4).tolist(),
+                           "pen_down": [bool(v) for v in tr.pen_down]})
+    doc["curve"] = tr.curve.as_metadata()  # --replay follows the same path
     atomic_write_bytes(path, (json.dumps(doc, indent=1) + "\n").encode())
 
 
@@ -202,42 +208,47 @@ def export(tr: Trajectory, path: Path) -> Path:
 
 
 # ---- readers (--replay, round trips) ----------------------------------------------------------------
-def read_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray, int | None]:
-    """(points [k, 3] paper units, pen_down [k], digit) of a saved .json or .npz (ExportError if not)."""
+def read_trajectory(path: str | Path) -> tuple[np.ndarray, np.ndarray, int | None, Curve]:
+    """(points [k, 3] paper units, pen_down [k], digit, curve) of a saved .json or .npz (ExportError if not).
+    A record without a curve (an older --save JSON) was written along straight segments."""
     p = Path(path)
+    curve_meta = None
     try:
         if p.suffix.lower() == ".json":
             doc = json.loads(p.read_text())
             pts, down, digit = doc["points"], doc["pen_down"], doc.get("digit")
+            curve_meta = doc.get("curve") or (doc.get("model") or {}).get("curve")
         elif p.suffix.lower() == ".npz":
             with np.load(p, allow_pickle=False) as z:
                 pts, down, digit = z["points"], z["pen_down"], int(z["digit"])
+                curve_meta = json.loads(str(z["curve"])) if "curve" in z.files else None
         else:
             raise ExportError(f"--replay {p}: unknown extension {p.suffix or '(none)'!r}; use a .json or .npz "
                               "written by --save or --export")
+        curve = POLYLINE if curve_meta is None else Curve.from_metadata(curve_meta)
     except FileNotFoundError:
         raise ExportError(f"--replay {p}: no such file") from None
-    except (OSError, ValueError, KeyError, TypeError) as e:
+    except (OSError, ValueError, KeyError, TypeError, CurveError) as e:
         if isinstance(e, ExportError):
             raise
         raise ExportError(f"--replay {p}: not a saved trajectory ({type(e).__name__}: {e})") from None
     pts, down = np.asarray(pts, np.float64).reshape(-1, 3), np.asarray(down, bool).reshape(-1)
     if len(pts) == 0 or len(pts) != len(down) or not np.isfinite(pts).all():
         raise ExportError(f"--replay {p}: points and pen_down must be non-empty, finite and of one length")
-    return pts, down, (None if digit is None or int(digit) < 0 else int(digit))
+    return pts, down, (None if digit is None or int(digit) < 0 else int(digit)), curve
 
 
 READERS = (".json", ".npz")
 
 
 def export_sample(paths: list[Path], rec, info, speed_mm_s: float, count: int = 1, context: dict | None = None,
-                  profile: str | Path | None = None) -> list[Path]:
+                  profile: str | Path | None = None, curve: Curve = POLYLINE) -> list[Path]:
     """Write every --export of one sample (rec: a runtime SampleRecord; info: the DeviceInfo it was
     written on) and return the files written."""
     if not paths or not rec.steps:
         return []
     tr = from_record(rec, info.box.mm_per_unit, info.pen, speed_mm_s,
-                     None if context is None else sample_json(rec, context))
+                     None if context is None else sample_json(rec, context), curve)
     style = gcode_style(profile) if any(p.suffix.lower() in (".gcode", ".nc") for p in paths) else None
     out = []
     for p in paths:

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from firmware_proto.profile import PAPER_SIZE, Z_MAX
+from runtime.curve import POLYLINE, Curve
 from runtime.exports import ExportError, read_trajectory
 
 
@@ -20,6 +21,8 @@ class ReplayInfo:
     fitness: float | None = None
     versions: dict = field(default_factory=dict)
     raw: dict = field(default_factory=dict)
+    curve: Curve = POLYLINE  # the path the saved sample followed
+    style: None = None  # the saved points are already the styled ones the arm wrote
 
 
 class ReplayPolicy:
@@ -27,7 +30,7 @@ class ReplayPolicy:
 
     def __init__(self, path: str | Path, digit: int | None = None) -> None:
         self.path = Path(path)
-        points, _, saved_digit = read_trajectory(self.path)
+        points, _, saved_digit, curve = read_trajectory(self.path)
         lo, hi = points.min(axis=0), points.max(axis=0)
         if lo[0] < 0 or lo[1] < 0 or hi[0] > PAPER_SIZE or hi[1] > PAPER_SIZE or lo[2] < 0 or hi[2] > Z_MAX:
             raise ExportError(f"--replay {self.path}: points leave the writing box (x, y in 0..{PAPER_SIZE:g}, "
@@ -35,7 +38,7 @@ class ReplayPolicy:
         self.points = points
         self.digit = digit if digit is not None else (saved_digit if saved_digit is not None else -1)
         self.k = len(points)
-        self.info = ReplayInfo()
+        self.info = ReplayInfo(curve=curve)
 
     def initial_hidden(self, rng: np.random.Generator) -> int:  # noqa: ARG002
         return 0

@@ -301,7 +301,7 @@ class Session:
 
     def record_context(self, policy: Policy, res: SampleResult, extra: dict | None = None) -> dict:
         model = {"path": str(policy.path), "fitness": policy.info.fitness, "versions": policy.info.versions,
-                 "preset": policy.info.raw.get("preset")}
+                 "preset": policy.info.raw.get("preset"), "curve": policy.info.curve.as_metadata()}
         return {"mode": "arm", "model": model, "device": self.info.as_json(), "speed_mm_s": self.planner.speed,
                 "link": {"channel": self.link.channel, "backend": type(self.link).__name__, "pace": self.arm.pace},
                 "camera": str(self.camera_source), **(extra or {}),

@@ -46,8 +46,9 @@ PX_PER_MM = 96 / 25.4  # svgelements' user unit is the CSS px (its mm constant i
 
 @pytest.fixture(scope="module", params=[0, 3, 4, 8])
 def traj(request, models: Path):  # noqa: F811
-    rec, _ = simulate(load_policy(models, request.param), INFO, seed=request.param)
-    tr = from_record(rec, S, INFO.pen, 80.0)
+    pol = load_policy(models, request.param)
+    rec, _ = simulate(pol, INFO, seed=request.param)
+    tr = from_record(rec, S, INFO.pen, 80.0, curve=pol.info.curve)  # shipped 0, 3, 8: Catmull-Rom; 4: polyline
     assert tr.strokes(), "a digit with no pen-down stroke tests nothing"
     return tr
 
@@ -178,7 +179,7 @@ def test_stroke3_npz_is_what_sketch_rnn_loads(traj, tmp_path: Path) -> None:
 
 # ---- round trips -------------------------------------------------------------------------------
 def test_round_trip_every_format_renders_the_same_28x28(traj, tmp_path: Path) -> None:
-    want = render_trajectory(traj.points, INFO.pen)
+    want = render_trajectory(traj.points, INFO.pen, curve=traj.curve)
     got = {}
     write_svg(traj, tmp_path / "d.svg")
     got["svg"] = render_strokes(svg_strokes(tmp_path / "d.svg")[1])
@@ -197,8 +198,9 @@ def test_round_trip_every_format_renders_the_same_28x28(traj, tmp_path: Path) ->
     got["gcode"] = render_strokes([(np.array(s), z_mean) for s in strokes if len(s) > 1])
     for suffix in (".json", ".npz"):
         write_json(traj, tmp_path / "d.json")
-        pts, _, _ = read_trajectory(tmp_path / f"d{suffix}")
-        got[suffix] = render_trajectory(pts, INFO.pen)
+        pts, _, _, curve = read_trajectory(tmp_path / f"d{suffix}")
+        assert curve == traj.curve
+        got[suffix] = render_trajectory(pts, INFO.pen, curve=curve)
     for name, img in got.items():
         print(f"round trip {traj.digit} {name}: corr {corr(img, want):.4f}")
         assert corr(img, want) >= 0.99, (name, corr(img, want))
@@ -215,6 +217,11 @@ def test_cli_exports_each_format_per_sample(models: Path, tmp_path: Path, capsys
             assert f.stat().st_size > 0 and (f.stat().st_mode & 0o777) == 0o644, f
     doc = json.loads((tmp_path / "d_001.json").read_text())
     assert doc["seed"] == 1 and doc["mode"] == "dry-run" and len(doc["points"]) == doc["k"]
+    # the files follow the model's own path between points (digit 3 ships with a Catmull-Rom curve)
+    curve = load_policy(models, 3).info.curve
+    assert doc["curve"] == doc["model"]["curve"] == curve.as_metadata()
+    want = render_trajectory(np.array(doc["points"]), INFO.pen, curve=curve)
+    assert corr(render_strokes(svg_strokes(tmp_path / "d_001.svg")[1]), want) >= 0.99
 
 
 @pytest.mark.parametrize("name,msg", [("d.png", "unknown extension '.png'"), ("d", "unknown extension '(none)'"),
@@ -233,6 +240,7 @@ def test_replay_dry_run_plans_the_saved_points(models: Path, tmp_path: Path, cap
     assert cli.main(["--digit", "5", "--models", str(models), "--dry-run", "--seed", "7",
                      "--export", str(tmp_path / "a.json"), "--export", str(tmp_path / "a.npz")]) == 0
     want = json.loads((tmp_path / "a.json").read_text())["points"]
+    assert read_trajectory(tmp_path / "a.npz")[3] == load_policy(models, 5).info.curve
     for src in ("a.json", "a.npz"):
         assert cli.main(["--replay", str(tmp_path / src), "--dry-run", "--export", str(tmp_path / f"r{src}.json")]) == 0
         doc = json.loads((tmp_path / f"r{src}.json").read_text())
