@@ -9,7 +9,6 @@ says what to do. SerialLink speaks DYNAMIXEL Protocol 2.0 over any pyserial URL
 from __future__ import annotations
 
 import importlib
-import termios
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Iterable
@@ -37,6 +36,18 @@ from firmware_proto.stream import DecodeError, StreamDecoder
 HOST_PROTOCOL_VERSION = 2  # the bridge table layout + Protocol 2.0 this host speaks
 MIN_FIRMWARE_MAJOR = 3  # oldest bridge firmware major this host accepts
 GOAL_POSITION = SERVO_TABLE["goal_position"]
+
+
+def _port_errors() -> tuple[type[BaseException], ...]:
+    """What opening/configuring a port raises; evaluated only when one was raised, so termios (POSIX only)
+    is imported only on a host that has it."""
+    import serial
+
+    try:
+        import termios
+    except ImportError:  # Windows
+        return (serial.SerialException, OSError)
+    return (serial.SerialException, OSError, termios.error)
 
 
 class LinkError(Exception):
@@ -234,11 +245,9 @@ class SerialLink(Link):
         return self._ser
 
     def _send(self, pkt: Packet) -> None:
-        import serial
-
         try:
             self._port().write(encode(pkt))
-        except (serial.SerialException, OSError, termios.error) as e:
+        except _port_errors() as e:
             raise PortError(f"write to '{self.channel}' failed: {e}; is the device still connected?") from None
 
     def _collect(self, sigs: dict[int, int], deadline: float, fences: dict[int, int] | None = None
@@ -248,7 +257,6 @@ class SerialLink(Link):
         waited for: it is counted off the ledger and dropped. An error status carries no data, so from an
         id being waited for it is taken as the answer. With `fences` (parameter count -> attempt) the first
         fence reply from the bridge ends the wait and is returned under key -1."""
-        import serial
 
         ser = self._port()
         got: dict[int, Status] = {}
@@ -258,7 +266,7 @@ class SerialLink(Link):
         while (fences or len(got) < len(sigs)) and time.perf_counter() < deadline:
             try:
                 chunk = ser.read(max(n, ser.in_waiting))
-            except (serial.SerialException, OSError, termios.error) as e:
+            except _port_errors() as e:
                 raise PortError(f"read from '{self.channel}' failed: {e}; is the device still connected?") from None
             n = 1
             for p in self._dec.feed(chunk):

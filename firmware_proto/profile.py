@@ -157,25 +157,54 @@ class DeviceProfile:
         return (deg - j.min_deg) / (j.max_deg - j.min_deg) * Z_MAX
 
 
+# Every key a profile may hold, per table: anything else is a typo or a field this release does not know,
+# and a profile is a claim about the arm, so it is refused rather than ignored.
+_JOINT_KEYS = frozenset({"id", "servo", "min_deg", "max_deg", "home_deg"})
+_KEYS: dict[str, frozenset[str] | None] = {
+    "device": frozenset({"name", "model_number", "firmware_version", "protocol_version", "watchdog_timeout_ms"}),
+    "links": frozenset({"upper_mm", "fore_mm", "elbow_branch"}),
+    "writing_box": frozenset({"center_mm", "size_mm", "marker_size_mm", "marker_dict", "marker_ids"}),
+    "pen": frozenset({"contact_z", "width_at_contact_px", "width_at_zero_px", "lift_mm_per_unit"}),
+    "joints": frozenset({"shoulder", "elbow", "pen"}),
+    "bridge": frozenset({"id"}),
+    "servos": frozenset(),  # any servo name
+    "camera": frozenset({"width", "height", "fov_deg", "position_mm", "look_at_mm", "distortion_k1", "fps"}),
+    "gcode": None,  # optional; its reader (runtime.exports.gcode_style) owns and checks its keys
+}
+_SERVO_KEYS = frozenset(f for f in ServoModel.__dataclass_fields__ if f != "name")
+
+
+def _unknown_key(raw: dict) -> str | None:
+    """The first key the schema above does not know, as `[table] key`, or None."""
+    for key, value in raw.items():
+        if key not in _KEYS:
+            return f"top-level table [{key}]"
+        allowed = _KEYS[key]
+        if allowed is None:
+            continue
+        if not isinstance(value, dict):
+            return f"'{key}' (a value where a [{key}] table belongs)"
+        for sub, v in value.items():
+            if key == "servos":
+                extra = sorted(set(v) - _SERVO_KEYS) if isinstance(v, dict) else []
+                if extra:
+                    return f"'{extra[0]}' in [servos.{sub}]"
+            elif sub not in allowed:
+                return f"'{sub}' in [{key}]"
+            elif key == "joints":
+                extra = sorted(set(v) - _JOINT_KEYS) if isinstance(v, dict) else []
+                if extra:
+                    return f"'{extra[0]}' in [joints.{sub}]"
+    return None
+
+
 def _req(table: dict, key: str, where: str):
     if key not in table:
         raise ProfileError(f"device profile: missing '{key}' in [{where}]; see firmware_proto/profiles/")
     return table[key]
 
 
-def load_profile(path: str | Path | None = None) -> DeviceProfile:
-    """Load a device profile TOML (default: the shipped hobby SCARA)."""
-    p = Path(path) if path else DEFAULT_PROFILE
-    try:
-        raw = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ProfileError(f"device profile not found: {p}; pass --profile with an existing TOML") from None
-    except (OSError, UnicodeDecodeError) as e:  # a directory, no permission, not text
-        why = "is a directory" if p.is_dir() else (getattr(e, "strerror", None) or str(e))
-        raise ProfileError(f"device profile {p} cannot be read ({why}); pass --profile with a TOML file") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ProfileError(f"device profile {p} is not valid TOML: {e}") from None
-
+def _build(raw: dict, p: Path) -> DeviceProfile:
     servos = {
         name: ServoModel(name=name, **{k: float(v) for k, v in spec.items()})
         for name, spec in _req(raw, "servos", "root").items()
@@ -196,7 +225,7 @@ def load_profile(path: str | Path | None = None) -> DeviceProfile:
         return j
 
     dev, links, box, pen, cam = (_req(raw, k, "root") for k in ("device", "links", "writing_box", "pen", "camera"))
-    prof = DeviceProfile(
+    return DeviceProfile(
         name=str(dev["name"]),
         model_number=int(dev["model_number"]),
         firmware_version=int(dev["firmware_version"]),
@@ -218,6 +247,34 @@ def load_profile(path: str | Path | None = None) -> DeviceProfile:
         servos=servos,
         source=str(p),
     )
+
+
+def load_profile(path: str | Path | None = None) -> DeviceProfile:
+    """Load a device profile TOML (default: the shipped hobby SCARA)."""
+    p = Path(path) if path else DEFAULT_PROFILE
+    try:
+        raw = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ProfileError(f"device profile not found: {p}; pass --profile with an existing TOML") from None
+    except (OSError, UnicodeDecodeError) as e:  # a directory, no permission, not text
+        why = "is a directory" if p.is_dir() else (getattr(e, "strerror", None) or str(e))
+        raise ProfileError(f"device profile {p} cannot be read ({why}); pass --profile with a TOML file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ProfileError(f"device profile {p} is not valid TOML: {e}") from None
+    unknown = _unknown_key(raw)
+    if unknown:
+        raise ProfileError(f"device profile {p}: unknown key {unknown}; fix the spelling or remove it "
+                           "(the keys are those of firmware_proto/profiles/scara_hobby_v1.toml)")
+
+    try:
+        prof = _build(raw, p)
+    except KeyError as e:
+        raise ProfileError(f"device profile {p}: missing key '{e.args[0]}'; see firmware_proto/profiles/") from None
+    except (TypeError, ValueError) as e:
+        if isinstance(e, ProfileError):
+            raise
+        raise ProfileError(f"device profile {p}: a value has the wrong type ({e}); see firmware_proto/profiles/"
+                           ) from None
     if not 0 < prof.pen.contact_z <= Z_MAX:
         raise ProfileError("device profile: pen.contact_z must be in (0, 5]")
     return prof

@@ -6,6 +6,10 @@
 - `pump(fd, handler, out, ...)`: one select round on a descriptor: read what came, hand it to
   `handler(bytes) -> bytes`, call `tick() -> bytes` when it is due, write what is queued without
   blocking. The serial PtyServer, hil_sim's slcan adapter on a pty and on TCP all run on it.
+- `serve_tcp(sock, stop, new_pump)`: the accept loop of a TCP transport, one client at a time, each on
+  a fresh Pump (the slcan TCP server and `TcpServer` use it).
+- `TcpServer(handler)`: the same byte handler on 127.0.0.1:PORT, the pyserial URL `socket://127.0.0.1:PORT`
+  (hosts without ptys: Windows, or a device on another machine).
 - `PtyServer(handler)`: serve a byte handler (e.g. ControlTableDevice.feed) on a pty in a thread:
   `with PtyServer(device.feed) as srv: open_link("serial", srv.port)` gives a real serial port
   (/dev/pts/N) that any pyserial / dynamixel-sdk client can open.
@@ -17,9 +21,9 @@ import contextlib
 import errno
 import os
 import select
+import socket
 import threading
 import time
-import tty
 from collections.abc import Callable
 
 Handler = Callable[[bytes], bytes]
@@ -30,6 +34,8 @@ class Pty:
     """A raw pseudo-terminal; a client opens `path` (the slave) as if it were a serial port."""
 
     def __init__(self) -> None:
+        import tty  # POSIX only: imported here so Windows can import this module (Pump, TcpServer)
+
         self.master, self._slave = os.openpty()
         tty.setraw(self._slave)  # no echo / line discipline before a client configures the port
         os.set_blocking(self.master, False)
@@ -193,6 +199,73 @@ class PtyServer:
         self._stop_r = self._stop_w = -1
 
     def __enter__(self) -> PtyServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def serve_tcp(sock: socket.socket, stop: threading.Event, new_pump: Callable[[], Pump]) -> None:
+    """Accept one client at a time on `sock` (a listening socket with a timeout) and pump bytes with it
+    until it leaves; then wait for the next. Returns once `stop` is set."""
+    while not stop.is_set():
+        try:
+            conn, _ = sock.accept()
+        except TimeoutError:
+            continue
+        with conn:
+            conn.setblocking(False)
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            pump = new_pump()
+            while not stop.is_set() and pump.round(conn.fileno()):
+                pass
+
+
+class TcpServer:
+    """Serve `handler(bytes) -> bytes` on a TCP port in a daemon thread: a serial port by pyserial URL
+    (`socket://127.0.0.1:PORT`, `.port`) for hosts without ptys. One client at a time; a client that
+    reconnects gets a fresh reply queue. A handler exception is kept in `.error`, as in PtyServer."""
+
+    def __init__(self, handler: Handler, name: str = "tcp-device", host: str = "127.0.0.1", port: int = 0) -> None:
+        self._name, self._handler = name, handler
+        self._sock = socket.create_server((host, port))
+        self._sock.settimeout(0.1)
+        self.host, self.tcp_port = self._sock.getsockname()[:2]
+        self.port = f"socket://{self.host}:{self.tcp_port}"
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._pump: Pump | None = None
+        self.error: BaseException | None = None
+
+    def _guarded(self, data: bytes) -> bytes:
+        try:
+            return self._handler(data)
+        except Exception as e:  # keep serving; the owner inspects .error
+            self.error = e
+            return b""
+
+    def _new_pump(self) -> Pump:
+        self._pump = Pump(self._guarded)
+        return self._pump
+
+    @property
+    def bytes_in(self) -> int:
+        return self._pump.bytes_in if self._pump else 0
+
+    def start(self) -> TcpServer:
+        self._thread = threading.Thread(target=serve_tcp, args=(self._sock, self._stop, self._new_pump),
+                                        name=self._name, daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        self._sock.close()
+
+    def __enter__(self) -> TcpServer:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

@@ -31,7 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--fast", dest="mode", action="store_const", const="fast",
                       help="simulated time moves only as the host observes it (default)")
     ap.set_defaults(mode="fast")
-    ap.add_argument("--serial", choices=["pty", "none"], default="pty", help="serial transport (default: pty)")
+    ap.add_argument("--serial", choices=["pty", "tcp", "none"], default="pty",
+                    help="serial transport (default: pty); tcp serves socket://127.0.0.1:PORT for hosts without ptys")
     ap.add_argument("--can", choices=["slcan", "none"], default="none", help="CAN transport (slcan on a pty)")
     ap.add_argument("--camera-port", type=integer(0, 65535), default=0, metavar="PORT",
                     help="camera HTTP port on 127.0.0.1 (default: any free port)")
@@ -72,8 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         emu.start()
         lines = []
-        if args.serial == "pty":
-            lines.append(f"serial: {emu.start_serial()}")
+        if args.serial != "none":
+            lines.append(f"serial: {emu.start_serial(args.serial)}")
         if args.can == "slcan":
             lines.append(f"can-slcan: {emu.start_slcan()}")
         if not args.no_camera:

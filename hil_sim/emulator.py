@@ -383,12 +383,14 @@ class Emulator:
             self.device.set_camera_url(self._camera_url)
         return srv.snapshot_url
 
-    def start_serial(self) -> str:
-        """Serve the serial protocol on a pty; returns its path (/dev/pts/N)."""
+    def start_serial(self, transport: str = "pty") -> str:
+        """Serve the serial protocol on a pty or on TCP; returns the port (/dev/pts/N or socket://HOST:PORT)."""
         if self.device.external_host:  # the firmware's own UART pty (qemu)
+            if transport != "pty":
+                raise OSError(f"--firmware {self.firmware} serves its own pty only, not {transport}")
             self.serial_port = self.device.host_port
             return self.serial_port
-        self.serial_port = self._services.serial()
+        self.serial_port = self._services.serial(transport)
         return self.serial_port
 
     def start_slcan(self) -> str:

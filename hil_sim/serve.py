@@ -58,10 +58,12 @@ class Services:
         self._closers.append(srv.close)
         return srv
 
-    def serial(self) -> str:
-        from firmware_proto.pty_serve import PtyServer
+    def serial(self, transport: str = "pty") -> str:
+        """The serial protocol on a pty (returns /dev/pts/N) or TCP (returns socket://127.0.0.1:PORT)."""
+        from firmware_proto.pty_serve import PtyServer, TcpServer
 
-        srv = PtyServer(self.emu.feed, name="hil-serial").start()
+        server = PtyServer if transport == "pty" else TcpServer
+        srv = server(self.emu.feed, name="hil-serial").start()
         self._closers.append(srv.stop)
         self._servers.append(("serial", srv))
         return srv.port

@@ -25,7 +25,7 @@ from collections.abc import Callable, Iterable
 
 import can
 
-from firmware_proto.pty_serve import Pty, Pump
+from firmware_proto.pty_serve import Pty, Pump, serve_tcp
 
 OK = b"\r"
 ERR = b"\a"
@@ -303,18 +303,11 @@ class SlcanTcpServer(_Server):
         return f"socket://{self.host}:{self.port}"
 
     def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                conn, _ = self._sock.accept()
-            except TimeoutError:
-                continue
-            with conn:
-                conn.setblocking(False)
-                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                self.adapter = SlcanAdapter(self._locked_frame)  # a new USB plug-in: fresh adapter state
-                pump = self._new_pump()
-                while not self._stop.is_set() and pump.round(conn.fileno()):
-                    pass
+        serve_tcp(self._sock, self._stop, self._new_connection)
+
+    def _new_connection(self) -> Pump:
+        self.adapter = SlcanAdapter(self._locked_frame)  # a new USB plug-in: fresh adapter state
+        return self._new_pump()
 
     def _close(self) -> None:
         self._sock.close()

@@ -8,6 +8,10 @@
   cal-runtime --digit 3 --dry-run --export d3.svg --export d3.gcode   # also .npz (stroke-3), .json
   cal-runtime --port PORT --replay out/digit3_000.json            # write a saved trajectory again
   cal-runtime --port PORT --status | --home | --pen up | --estop
+  cal-runtime --port PORT --profile arm.toml --digit 3            # refused unless the device is that arm
+
+Ports: /dev/ttyUSB0 or /dev/ttyACM0 (Linux), /dev/cu.usbserial-XXXX (macOS: cu.*, not tty.*), COM3
+(Windows; COM10 and up too), socket://HOST:PORT (cal-hil --serial tcp), loop:// (a loopback for tests).
 
 Ctrl-C or SIGTERM while writing: pen up, hold position, partial record saved, exit 130 (143 for SIGTERM).
 The writing itself is runtime.session (the library API); this module is its command line.
@@ -24,7 +28,7 @@ from pathlib import Path
 from firmware_proto.argtypes import Parser, integer, number
 from firmware_proto.link import LinkError
 from firmware_proto.link_backends import BACKENDS, LinkArgsError, add_link_arguments, chosen_links, link_target
-from firmware_proto.profile import ProfileError, load_profile
+from firmware_proto.profile import DeviceProfile, ProfileError, load_profile
 from runtime import kinematics as K
 from runtime.arm import Arm, ArmError, device_info_from_profile
 from runtime.camera import CameraError
@@ -33,6 +37,7 @@ from runtime.exports import ExportError, check_exports, export_sample
 from runtime.outputs import ascii_canvas, save_sample
 from runtime.planner import DEFAULT_SPEED_MM_S, Planner
 from runtime.policy import DEFAULT_MODELS_DIR, ModelError, Policy, load_policy
+from runtime.profile_check import profile_reach
 from runtime.replay import ReplayPolicy
 from runtime.session import (
     DEFAULT_RETRIES,
@@ -84,8 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "auto asks the device's clock")
     w.add_argument("--dry-run", action="store_true", help="plan, IK and limit checks, time estimate; no motion")
     w.add_argument("--preview", action="store_true", help="render what it would write, without hardware")
-    w.add_argument("--profile", help="device profile TOML for --dry-run/--preview without a device "
-                                     "(default: the shipped profile)")
+    w.add_argument("--profile", help="device profile TOML: what --dry-run/--preview plan against (default: the "
+                                     "shipped profile); with a link, the arm the device must be (refused, before "
+                                     "torque, where they disagree)")
     w.add_argument("--no-home", action="store_true", help="do not return home after writing")
     c = ap.add_argument_group("arm commands (instead of writing)")
     c.add_argument("--status", action="store_true", help="print the device's status and exit")
@@ -122,8 +128,8 @@ def _warn(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def run_simulated(a: argparse.Namespace, pol: Policy) -> int:
-    if _has_link(a) and not a.profile:
+def run_simulated(a: argparse.Namespace, pol: Policy, prof: DeviceProfile | None) -> int:
+    if _has_link(a) and prof is None:
         # plan against the connected device's own geometry, but never move it
         arm = Arm(_open_link(a))
         try:
@@ -132,7 +138,7 @@ def run_simulated(a: argparse.Namespace, pol: Policy) -> int:
             arm.close()
         source = f"device on {arm.link.channel}"
     else:
-        prof = load_profile(a.profile)
+        prof = prof or load_profile()
         info = device_info_from_profile(prof)
         source = f"profile {prof.name} ({prof.source})"
     why = K.box_fits(info.geom, info.box)
@@ -205,8 +211,8 @@ def run_commands(a: argparse.Namespace, arm: Arm, planner: Planner) -> int:
     return 0
 
 
-def run_arm(a: argparse.Namespace, pol: Policy | None) -> int:
-    session = Session(_open_link(a), pace=a.pace, speed_mm_s=a.speed, warn=_warn)
+def run_arm(a: argparse.Namespace, pol: Policy | None, prof: DeviceProfile | None) -> int:
+    session = Session(_open_link(a), pace=a.pace, speed_mm_s=a.speed, warn=_warn, profile=prof)
     with session:
         info, link = session.info, session.link
         _log(f"device: {info.profile_name} model 0x{info.model_number:04X} firmware {info.firmware_version} "
@@ -244,6 +250,10 @@ def main(argv: list[str] | None = None) -> int:
             check_exports(a.export)
             if commands and not _has_link(a):
                 raise UsageError("arm commands need a link: --port PORT, --can-channel CH or --link NAME --channel CH")
+            # a profile is read, and refused if wrong, before anything else: never silently ignored
+            prof = load_profile(a.profile) if a.profile else None
+            if prof is not None and (why := profile_reach(prof)):
+                raise ProfileError(why)
             if a.save is not None and not commands:
                 check_output_dir(a.save)  # before the model loads and long before torque goes on
             pol = None if commands else (ReplayPolicy(a.replay, a.digit) if a.replay else
@@ -251,11 +261,11 @@ def main(argv: list[str] | None = None) -> int:
             if a.dry_run or a.preview:
                 if commands:
                     raise UsageError("--dry-run/--preview do not combine with arm commands")
-                return run_simulated(a, pol)
+                return run_simulated(a, pol, prof)
             if not _has_link(a):
                 raise UsageError("no link: pass --port PORT, --can-channel CH or --link NAME --channel CH "
                                  "(or --preview / --dry-run to run without hardware)")
-            return run_arm(a, pol)
+            return run_arm(a, pol, prof)
         except Terminated:
             print("terminated: pen up, holding position", file=sys.stderr)
             return 143

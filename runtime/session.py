@@ -30,12 +30,14 @@ import numpy as np
 from firmware_proto.argtypes import OutputDirError, check_writable_dir
 from firmware_proto.link import Link, open_link
 from firmware_proto.link_backends import BACKENDS
+from firmware_proto.profile import DeviceProfile
 from runtime.arm import Arm, ArmError, DeviceInfo
 from runtime.camera import CameraError, open_camera
 from runtime.loop import Observation, SampleRecord, SimulatedExecutor, write_sample
 from runtime.outputs import save_sample
 from runtime.planner import DEFAULT_SPEED_MM_S, Planner
 from runtime.policy import Policy
+from runtime.profile_check import check_profile
 from runtime.vision import BoardVision, to_canvas
 
 DEFAULT_RETRIES = 8  # chosen by the fault campaign (docs/reliability.md); the timeouts are in link_backends.py
@@ -203,7 +205,7 @@ class Session:
     """One connected arm. `write()` a sample at a time; `close()` (or `with`) makes it safe and lets go."""
 
     def __init__(self, link: Link, *, pace: str = "auto", speed_mm_s: float = DEFAULT_SPEED_MM_S,
-                 warn: Callable[[str], None] = _stderr) -> None:
+                 warn: Callable[[str], None] = _stderr, profile: DeviceProfile | None = None) -> None:
         self.link = link
         self.arm = Arm(link)
         self.warn = warn
@@ -213,6 +215,8 @@ class Session:
         self.last_paths: dict[str, Path] = {}  # the files the latest write() saved (also after an error)
         try:
             self.info: DeviceInfo = self.arm.connect()
+            if profile is not None:  # the arm the user says this is: refused before torque where it is not
+                check_profile(profile, link, self.arm.table)
             self.arm.pace = detect_pace(self.arm) if pace == "auto" else pace
             self.planner = Planner(self.info.geom, self.info.box, speed_mm_s)
             self.watchdog_ms = int(link.read_field(link.bridge_id, "watchdog_timeout"))
@@ -223,10 +227,10 @@ class Session:
     @classmethod
     def open(cls, backend: str, channel: str, *, timeout_s: float | None = None, retries: int | None = None,
              pace: str = "auto", speed_mm_s: float = DEFAULT_SPEED_MM_S, warn: Callable[[str], None] = _stderr,
-             **link_options) -> Session:
+             profile: DeviceProfile | None = None, **link_options) -> Session:
         """Open the named link backend on `channel` (`Session.open("serial", "/dev/ttyUSB0")`) and connect."""
         link = open_arm_link(backend, channel, timeout_s=timeout_s, retries=retries, **link_options)
-        return cls(link, pace=pace, speed_mm_s=speed_mm_s, warn=warn)
+        return cls(link, pace=pace, speed_mm_s=speed_mm_s, warn=warn, profile=profile)
 
     def __enter__(self) -> Session:
         return self
