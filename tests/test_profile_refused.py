@@ -112,3 +112,9 @@ def test_the_right_profile_is_accepted(hil_factory, capsys) -> None:
     rc = cli.main(["--port", h.serial, "--profile", str(DEFAULT_PROFILE), "--home"])
     out = capsys.readouterr()
     assert rc == 0 and "home" in out.out, out.err
+
+
+def test_an_optional_gcode_table_is_left_to_its_reader(tmp_path: Path) -> None:
+    p = tmp_path / "plotter.toml"
+    p.write_text(SHIPPED + '\n[gcode]\npen = "m3"\n')
+    assert load_profile(p).name == "scara-hobby-v1"
