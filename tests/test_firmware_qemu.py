@@ -34,12 +34,13 @@ def test_qemu_image_answers_with_its_tables(hil_factory) -> None:
 
 def test_a_digit_through_the_qemu_image_reads_as_through_python(hil_factory, tmp_path: Path) -> None:
     digit = 3
+    models = hil_verdicts.ROOT / "runtime" / "models"
+    # the Python device's run first: a fast-mode emulator trips its watchdog if QEMU starves this process
+    want = classify(hil_verdicts.write_digit("python", digit, tmp_path / "python", models))
     h = hil_factory("--realtime", "--firmware", "qemu", "--seed", str(digit))
-    rc = cli.main(["--port", h.serial, "--digit", str(digit), "--models", str(hil_verdicts.ROOT / "runtime" / "models"),
-                   "--seed", str(digit), "--save", str(tmp_path / "qemu"), *QEMU_LINK])
+    rc = cli.main(["--port", h.serial, "--digit", str(digit), "--models", str(models), "--seed", str(digit),
+                   "--save", str(tmp_path / "qemu"), *QEMU_LINK])
     assert rc == 0
     got = classify(tmp_path / "qemu" / f"digit{digit}_000.png")
-    want = classify(hil_verdicts.write_digit("python", digit, tmp_path / "python", hil_verdicts.ROOT / "runtime"
-                                             / "models"))
     assert got is not None and want is not None
     assert got[0] == want[0] == digit

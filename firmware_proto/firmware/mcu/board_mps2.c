@@ -8,8 +8,10 @@
 #define REG(a) (*(volatile uint32_t *)(a))
 #define DATA(u) REG((u) + 0x0u)
 #define STATE(u) REG((u) + 0x4u) /* bit 0: TX full, bit 1: RX full */
-#define CTRL(u) REG((u) + 0x8u)  /* bit 0: TX enable, bit 1: RX enable */
+#define CTRL(u) REG((u) + 0x8u)  /* bit 0: TX enable, bit 1: RX enable, bit 3: RX interrupt */
+#define INTCLEAR(u) REG((u) + 0xCu) /* write 2: clear the RX interrupt */
 #define BAUDDIV(u) REG((u) + 0x10u)
+#define NVIC_ISER REG(0xE000E100u)
 #define SYST_CSR REG(0xE000E010u)
 #define SYST_RVR REG(0xE000E014u)
 #define SYST_CVR REG(0xE000E018u)
@@ -22,13 +24,23 @@ void SysTick_Handler(void) { ms++; }
 static void uart_init(uint32_t u)
 {
     BAUDDIV(u) = CORE_HZ / 1000000u; /* 1 Mbaud (QEMU passes bytes at the pty's pace anyway) */
-    CTRL(u) = 3u;
+    CTRL(u) = 3u | 8u;               /* TX, RX, RX interrupt (bit 3): a byte wakes board_idle's WFI */
 }
+
+/* UART0 RX is IRQ 0, UART1 RX IRQ 2 on the AN385; the loop reads the bytes, here only the flag clears */
+void board_irq(void)
+{
+    INTCLEAR(UART0) = 2u;
+    INTCLEAR(UART1) = 2u;
+}
+
+void board_idle(void) { __asm__ volatile("wfi"); }
 
 void board_init(void)
 {
     uart_init(UART0);
     uart_init(UART1);
+    NVIC_ISER = (1u << 0) | (1u << 2);
     SYST_RVR = CORE_HZ / 1000u - 1u;
     SYST_CVR = 0;
     SYST_CSR = 7u; /* core clock, interrupt, enable */

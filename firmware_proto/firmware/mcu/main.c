@@ -137,13 +137,16 @@ int main(void)
         uint16_t id;
         uint8_t data[8], dlc;
         while (board_can_recv(&id, data, &dlc))
-            fw_can_handle(&dev, id, data, dlc, now);
-        for (int c; (c = board_io_getc()) >= 0;)
+            fw_can_handle(&dev, id, data, dlc, now), n = 1;
+        int busy = n > 0;
+        for (int c; (c = board_io_getc()) >= 0; busy = 1)
             io_byte((uint8_t)c);
         if (board_estop_pressed())
             fw_estop_input(&dev);
         fw_tick(&dev, now);
         fw_can_poll(&dev, now);
         outputs(now);
+        if (!busy)
+            board_idle();
     }
 }

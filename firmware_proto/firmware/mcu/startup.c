@@ -25,9 +25,12 @@ static void fault(void)
         ;
 }
 
-__attribute__((section(".vectors"), used)) static void (*const vectors[16])(void) = {
+/* external interrupts 0..7 all go to the board (it enables and clears its own) */
+void board_irq(void);
+
+__attribute__((section(".vectors"), used)) static void (*const vectors[16 + 8])(void) = {
     (void (*)(void))(uintptr_t)&_estack, Reset_Handler, fault, fault, fault, fault, fault, 0, 0, 0, 0, fault, fault, 0,
-    fault, SysTick_Handler,
+    fault, SysTick_Handler, board_irq, board_irq, board_irq, board_irq, board_irq, board_irq, board_irq, board_irq,
 };
 
 /* the compiler may emit calls to these two for struct copies and clears (cantools' pack functions) */
