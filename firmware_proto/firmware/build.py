@@ -91,7 +91,7 @@ def sanitizer_runtime(cc: str = "gcc") -> list[str]:
 
 MCU_SOURCES = (*CORE_SOURCES, "fw_tables.c", "mcu/main.c", "mcu/board_mps2.c", "mcu/startup.c")
 MCU_TARGETS = {"cortex-m0plus": ("-mcpu=cortex-m0plus", "-mthumb"), "cortex-m3": ("-mcpu=cortex-m3", "-mthumb")}
-FLASH_BUDGET, RAM_BUDGET = 32 * 1024, 8 * 1024  # issue #17; mcu/image.ld links into exactly these
+FLASH_BUDGET, RAM_BUDGET = 32 * 1024, 8 * 1024  # a small Cortex-M0+; mcu/image.ld links into exactly these
 HEAP_SYMBOLS = ("malloc", "free", "calloc", "realloc", "_sbrk", "sbrk", "_malloc_r")
 ARM_GCC = "arm-none-eabi-gcc"
 
