@@ -93,6 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      "shipped profile); with a link, the arm the device must be (refused, before "
                                      "torque, where they disagree)")
     w.add_argument("--no-home", action="store_true", help="do not return home after writing")
+    w.add_argument("--overwrite", action="store_true",
+                   help="write even when the box is already inked (refused otherwise: with --count N on one "
+                        "board, wipe it between runs)")
     c = ap.add_argument_group("arm commands (instead of writing)")
     c.add_argument("--status", action="store_true", help="print the device's status and exit")
     c.add_argument("--home", action="store_true", help="pen up, move home, exit")
@@ -223,7 +226,7 @@ def run_arm(a: argparse.Namespace, pol: Policy | None, prof: DeviceProfile | Non
         for i in range(a.count):
             seed = a.seed + i
             try:
-                res = session.write(pol, seed, i, save=a.save)
+                res = session.write(pol, seed, i, save=a.save, overwrite=a.overwrite)
             finally:
                 if a.save and session.last_paths:
                     _log(f"sample {i}: saved {', '.join(str(p) for p in session.last_paths.values())}")

@@ -43,6 +43,13 @@ from runtime.vision import BoardVision, to_canvas
 DEFAULT_RETRIES = 8  # chosen by the fault campaign (docs/reliability.md); the timeouts are in link_backends.py
 
 
+DIRTY_BOX = 0.002  # inked fraction of the box above which it is not clean (a few stray camera pixels are)
+
+
+class DirtyBoxError(ArmError):
+    """The box holds ink before the sample began (an unwiped board, the previous sample of --count)."""
+
+
 OutputError = OutputDirError  # --save names a place the record cannot be written (checked before any motion)
 
 
@@ -270,9 +277,11 @@ class Session:
 
     # ---- writing ---------------------------------------------------------------------------------
     def write(self, policy: Policy, seed: int, sample: int = 0, save: str | Path | None = None,
-              context: dict | None = None, camera: str | int | None = None) -> SampleResult:
+              context: dict | None = None, camera: str | int | None = None, overwrite: bool = False
+              ) -> SampleResult:
         """Write one sample. On any error (or Ctrl-C / SIGTERM) the pen goes up, the partial record is
-        saved naming the error (when `save`), and the error propagates."""
+        saved naming the error (when `save`), and the error propagates. A box already inked (more than
+        DIRTY_BOX of it) is refused with DirtyBoxError before torque goes on, unless `overwrite`."""
         out = check_output_dir(save) if save is not None else None
         if self.executor is None:
             self.prepare(policy, camera)
@@ -285,9 +294,13 @@ class Session:
         try:
             # before torque on for the first sample: a missing camera or hidden markers stop us before any motion
             res.baseline_ink = ex.begin_sample()
-            if res.baseline_ink > 0.002:
+            if res.baseline_ink > DIRTY_BOX and not overwrite:
+                # a sample written over another is not that sample (issue: --count piled five 3s in one box)
+                raise DirtyBoxError(f"the writing box is already {res.baseline_ink:.1%} inked: wipe the board (or "
+                                    "change the paper) and run again, or pass --overwrite to write over it")
+            if res.baseline_ink > DIRTY_BOX:
                 self.warn(f"warning: the writing box is already {res.baseline_ink:.1%} inked; that ink is masked "
-                          "out (wipe the board for a clean result)")
+                          "out (--overwrite)")
             self._safe = False
             if not self.arm.torque_expected:
                 self.arm.torque(True)
@@ -345,5 +358,6 @@ def simulate(policy: Policy, info: DeviceInfo, seed: int, sample: int = 0, speed
     return rec, ex
 
 
-__all__ = ["DEFAULT_RETRIES", "ArmExecutor", "OutputError", "SampleResult", "Session", "Terminated",
+__all__ = ["DEFAULT_RETRIES", "DIRTY_BOX", "ArmExecutor", "DirtyBoxError",
+           "OutputError", "SampleResult", "Session", "Terminated",
            "check_output_dir", "open_arm_link", "simulate", "stop_signals"]

@@ -71,7 +71,7 @@ def test_slow_first_frame_after_a_watchdog_trip_is_no_device_fault(hil_factory, 
     """Item 2: the previous host's watchdog trip is expected before torque goes on, also while a slow camera
     is waited for; and an unreachable camera says so."""
     h = hil_factory("--fast", "--serial", "pty")
-    base = ["--port", h.serial, "--digit", "1", "--models", str(MODELS), "--no-home"]
+    base = ["--port", h.serial, "--digit", "1", "--models", str(MODELS), "--no-home", "--overwrite"]
     assert cli.main([*base, "--save", str(tmp_path / "a")]) == 0
     wait_for_watchdog_trip(h.serial)
     proxy = type("P", (_Proxy,), {"target": h.camera})

@@ -99,7 +99,7 @@ def test_second_session_recovers_from_the_watchdog_trip_the_first_left(hil_facto
     from firmware_proto.control_table import StatusWord
 
     h = hil_factory("--fast", "--serial", "pty")
-    args = ["--port", h.serial, "--digit", "1", "--models", str(models)]
+    args = ["--port", h.serial, "--digit", "1", "--models", str(models), "--overwrite"]  # one board, two runs
     assert cli.main([*args, "--save", str(tmp_path / "a")]) == 0
     deadline = time.monotonic() + 10
     while not device_counters(h.serial)["status_word"] & StatusWord.WATCHDOG:
