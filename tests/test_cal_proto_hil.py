@@ -57,6 +57,10 @@ def test_ping_and_scan_json_are_one_parseable_object(link_args, capsys):
     rc, out, _ = run(capsys, "ping", "--json", "--id", "7", *link_args)
     doc = json.loads(out)
     assert rc == 1 and doc["failed"] == 1 and doc["ping"][0]["ok"] is False and "no reply" in doc["ping"][0]["error"]
+    rc, out, _ = run(capsys, "monitor", "--once", "--json", *link_args)
+    doc = json.loads(out)
+    assert rc == 0 and [r["id"] for r in doc["servos"]] == [1, 2, 3] and all(r["ok"] for r in doc["servos"])
+    assert doc["bridge"]["id"] == 200 and "status_word" in doc["bridge"] and "present_deg" in doc["servos"][0]
     rc, out, _ = run(capsys, "scan", "--json", "--ids", "1-5,200", *link_args)
     doc = json.loads(out)
     assert rc == 0 and doc["found"] == 4 and sorted(r["id"] for r in doc["scan"]) == [1, 2, 3, 200]

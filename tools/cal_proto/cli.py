@@ -85,6 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--once", action="store_true", help="print one snapshot and exit")
     sp.add_argument("--interval", type=_positive_float, default=0.2, help="refresh period, s (default 0.2)")
     sp.add_argument("--ids", default="1,2,3", help="servo ids to show (default 1,2,3)")
+    sp.add_argument("--json", action="store_true", help="with --once: one JSON object {servos: [...], bridge: {...}}")
 
     sp = add("ping", commands.cmd_ping, "ping one id (default: servos 1-3 and the bridge)")
     sp.add_argument("--id", type=int_auto, action="append", help="id to ping (repeat; default 1 2 3 200)")

@@ -8,6 +8,7 @@ table, marked, instead of ending the monitor.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from datetime import datetime
@@ -16,6 +17,7 @@ from firmware_proto.control_table import BRIDGE_TABLE, ticks_to_deg
 from firmware_proto.link import Link, LinkError, PortError
 
 from .commands import connect, link_target, parse_ids, read_fields
+from .errors import ToolError
 from .words import ID_NAMES, format_value, hw_error_names
 
 SERVO_FIELDS = ("torque_enable", "hardware_error_status", "goal_position", "moving", "present_load",
@@ -74,11 +76,38 @@ def snapshot(link: Link, ids: list[int], title: str) -> tuple[str, int]:
     return "\n".join(lines) + "\n", answered + ok
 
 
+def snapshot_json(link: Link, ids: list[int]) -> dict:
+    """The same snapshot as data (`monitor --once --json`): raw field values, degrees, or the error per id."""
+    def fields(sid: int, names) -> dict:
+        try:
+            v = {k: int(x) if not isinstance(x, str) else x for k, x in read_fields(link, sid, names).items()}
+        except PortError:
+            raise
+        except LinkError as e:
+            return {"id": sid, "ok": False, "error": str(e)}
+        return {"id": sid, "ok": True, **v}
+
+    servos = []
+    for sid in ids:
+        row = {"name": ID_NAMES.get(sid, ""), **fields(sid, SERVO_FIELDS)}
+        if row["ok"]:
+            row.update(goal_deg=round(ticks_to_deg(row["goal_position"]), 3),
+                       present_deg=round(ticks_to_deg(row["present_position"]), 3))
+        servos.append(row)
+    return {"servos": servos, "bridge": fields(link.bridge_id, BRIDGE_FIELDS)}
+
+
 def cmd_monitor(args: argparse.Namespace) -> int:
     ids = parse_ids(args.ids)
+    if args.json and not args.once:
+        raise ToolError("monitor --json prints one snapshot: add --once")
     title = link_target(args)[1]
     live = not args.once and sys.stdout.isatty()
     with connect(args) as link:
+        if args.once and args.json:
+            doc = snapshot_json(link, ids)
+            print(json.dumps(doc))
+            return 0 if all(r["ok"] for r in [*doc["servos"], doc["bridge"]]) else 1
         if args.once:
             text, answered = snapshot(link, ids, title)
             sys.stdout.write(text)
