@@ -50,6 +50,7 @@ class Clock:
         self._host_seen = False  # fast mode's idle clock starts with the host's first request
         self._idle_mark = 0.0  # wall time up to which host silence has been turned into simulated time
         self._idle_clock = False  # fast mode with start(): quiet host time runs at wall speed
+        self.host_waiting: Callable[[], bool] = lambda: False  # unread host bytes on a transport (serve.py)
 
     # ---- the per-request rule (both host paths)
     def host_arrives(self) -> None:
@@ -104,6 +105,9 @@ class Clock:
         """Fast mode: run the physics for the wall time the host has been quiet beyond IDLE_GRACE_S
         (accounted exactly, whether the idle thread or the host's next request gets here first)."""
         if not self._idle_clock or not self._host_seen:
+            return
+        if self.host_waiting():  # the host has spoken; its bytes wait for a busy serving thread
+            self._last_host_wall = max(self._last_host_wall, now)
             return
         start = max(self._last_host_wall + IDLE_GRACE_S, self._idle_mark)
         n = int((now - start) / DT)

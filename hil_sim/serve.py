@@ -4,6 +4,7 @@ and the camera server. `Services.close()` stops every one it started."""
 from __future__ import annotations
 
 import contextlib
+import select
 import threading
 import time
 from collections.abc import Callable
@@ -40,6 +41,7 @@ class Services:
         self._threads: list[threading.Thread] = []
         self._closers: list[Callable[[], None]] = []
         self._servers: list[tuple[str, object]] = []  # transports that keep a handler exception in .error
+        self._host_fds: list[int] = []  # the ptys host bytes arrive on
 
     def spawn(self, target: Callable[[], None], name: str) -> None:
         t = threading.Thread(target=target, name=name, daemon=True)
@@ -66,6 +68,7 @@ class Services:
         srv = server(self.emu.feed, name="hil-serial").start()
         self._closers.append(srv.stop)
         self._servers.append(("serial", srv))
+        self._watch_host(srv._pty.master)
         return srv.port
 
     def slcan(self) -> str:
@@ -74,7 +77,21 @@ class Services:
         srv = SlcanPtyServer(self.emu.can_handle, self.emu.can_poll, tick_period_s=CAN_POLL_PERIOD_S).start()
         self._closers.append(srv.stop)
         self._servers.append(("can-slcan", srv))
+        self._watch_host(srv._pty.master)
         return srv.path
+
+    def _watch_host(self, fd: int) -> None:
+        """Bytes the host sent that no serving thread has read yet (it is busy: a latency fault, a loaded
+        machine) are no host silence: fast mode's idle clock, and so the watchdog, must not count them."""
+        self._host_fds.append(fd)
+
+        def waiting() -> bool:
+            try:
+                return bool(select.select(self._host_fds, [], [], 0)[0])
+            except (OSError, ValueError):  # a transport closed meanwhile
+                return False
+
+        self.emu.clock.host_waiting = waiting
 
     def virtual_bus(self, channel: str) -> None:
         import can

@@ -40,7 +40,7 @@ from runtime.policy import Policy
 from runtime.profile_check import check_profile
 from runtime.vision import BoardVision, to_canvas
 
-DEFAULT_RETRIES = 8  # chosen by the fault campaign (docs/reliability.md); the timeouts are in link_backends.py
+DEFAULT_RETRIES = 15  # chosen by the fault campaign (docs/reliability.md); the timeouts are in link_backends.py
 
 
 DIRTY_BOX = 0.002  # inked fraction of the box above which it is not clean (a few stray camera pixels are)

@@ -1,13 +1,16 @@
 """Long-running fuzzer for the Protocol 2.0 codec, streaming decoder and ControlTableDevice.
 
     python tools/fuzz_proto.py --minutes 60 [--seed 1]
+    python -m tools.fuzz_proto --frames 1000000 --seed 1      # the documented 10^6-frame run
 
 Each case builds random packets, wraps them in random garbage (including fake headers with
 random lengths), flips random bits in some frames, splits the stream at random points and checks:
 no exception escapes; exactly the intact frames come out, in order; no corrupted frame is ever
-accepted; memory stays bounded; and the device answers random byte streams with valid status
-packets only. Frames that CRC-16 lets through by chance (garbage forming a frame, or a damaged
-length field whose new "CRC" bytes match: odds 2^-16 each) are counted and printed, not hidden.
+accepted; memory stays bounded; and the device, fed the same bytes in other chunks, answers with
+valid status packets only, byte for byte as a twin device fed only the frames the host decoder found
+(so device and host decode the same corpus identically). Frames that CRC-16 lets through by chance
+(garbage forming a frame, or a damaged length field whose new "CRC" bytes match: odds 2^-16 each)
+are counted and printed, not hidden.
 Prints progress and `cases=N failures=F`; exits 1 on the first failure with its seed.
 """
 
@@ -93,6 +96,11 @@ def split_feed(dec: StreamDecoder, wire: bytes, r: random.Random) -> None:
 Span = tuple[int, int, str, P.Packet | None]  # start, end, kind ("garbage" | "frame" | "damaged"), packet sent
 
 
+def _chunks(n: int, r: random.Random) -> list[tuple[int, int]]:
+    cuts = sorted({0, n, *(r.randrange(n + 1) for _ in range(r.randrange(4)))})
+    return list(zip(cuts, cuts[1:], strict=False))
+
+
 def build_stream(pieces: list[tuple[bytes, str, P.Packet | None]]) -> tuple[bytes, list[Span]]:
     wire = bytearray()
     spans: list[Span] = []
@@ -146,12 +154,20 @@ def one_case(seed: int, profile) -> Counter:
     counts = check(spans, accepted)
     if dec.garbage_bytes + dec.frame_bytes != len(wire):
         raise AssertionError("byte accounting broken")
-    # the device must survive anything and answer only with well-formed status packets
+    # The device decodes the same corpus, in other random chunks: it must survive anything, answer only with
+    # well-formed status packets, and answer exactly as a twin fed only the frames the host decoder found.
     dev = ControlTableDevice(profile)
+    raw = bytearray()
+    for a, b in _chunks(len(wire), r):
+        raw += dev.feed(wire[a:b], now_s=1.0)
     replies = StreamDecoder()
-    out = replies.feed(dev.feed(wire, now_s=1.0))
+    out = replies.feed(bytes(raw))
     if sum(replies.errors.values()) or not all(isinstance(p, P.Status) for p in out):
         raise AssertionError(f"device produced a malformed reply: {replies.errors}")
+    twin = ControlTableDevice(profile)
+    expect = b"".join(twin.feed(wire[o:o + n], now_s=1.0) for _, o, n in accepted)
+    if bytes(raw) != expect:
+        raise AssertionError("the device decoded other frames than the host decoder from the same bytes")
     counts["frames_sent"] += len(pkts)
     counts["frames_damaged"] += sum(1 for s in spans if s[2] == "damaged")
     return counts
@@ -160,6 +176,8 @@ def one_case(seed: int, profile) -> Counter:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--minutes", type=float, default=1.0, help="how long to run (default 1)")
+    ap.add_argument("--frames", type=int, default=None,
+                    help="run until this many frames were sent instead (e.g. 1000000; overrides --minutes)")
     ap.add_argument("--seed", type=int, default=None, help="first case seed (default: from the clock)")
     ap.add_argument("--report-s", type=float, default=10.0, help="progress line every this many seconds")
     args = ap.parse_args(argv)
@@ -174,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     cases = 0
     totals: Counter = Counter()
     print(f"fuzz_proto: seed0={seed0} minutes={args.minutes:g}", flush=True)
-    while time.monotonic() < end:
+    while (totals["frames_sent"] < args.frames) if args.frames else (time.monotonic() < end):
         seed = seed0 + cases
         try:
             totals += one_case(seed, profile)

@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import sys
 
+from firmware_proto.argtypes import Parser
+
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="cal-train", description=__doc__)
+    ap = Parser(prog="cal-train", description=__doc__)
     sub = ap.add_subparsers(dest="cmd", metavar="COMMAND")
     from trainer.data.cli import add_parser as add_data_parser
 

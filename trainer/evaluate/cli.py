@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_proto.argtypes import Parser
 from firmware_proto.atomic import atomic_write_text
 from runtime.policy import ModelError, model_path
 
@@ -24,7 +25,7 @@ class EvalError(Exception):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="cal-eval", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap = Parser(prog="cal-eval", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--models", type=Path, required=True, help="directory with digit_D.onnx files")
     ap.add_argument("--out", type=Path, required=True, help="output directory (results.json, README.md, figures)")
     ap.add_argument("--samples", type=int, default=100, help="samples per digit through the simulated writer")

@@ -1,0 +1,23 @@
+"""The fault campaign (tools/fault_campaign.py) in the suite: one digit per link under 1% byte corruption,
+5% frame drops and reply latency up to twice the timeout, with the runtime's default options. All ten
+digits on both links: `python -m tools.fault_campaign` (figures in docs/reliability.md)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from runtime.policy import DEFAULT_MODELS_DIR
+from tools.fault_campaign import faults_for, run_one
+
+pytestmark = pytest.mark.hil
+
+
+@pytest.mark.parametrize("backend, digit", [("serial", 4), ("can", 1)])
+def test_digit_completes_on_a_faulty_line_with_the_defaults(tmp_path: Path, backend: str, digit: int) -> None:
+    r = run_one(backend, digit, 10 + digit, faults_for(backend, 0.01, 0.05), DEFAULT_MODELS_DIR, tmp_path, probes=30)
+    assert r.complete, r.error
+    assert r.wrong == 0 and r.probes > 20  # no reply taken for another request's
+    assert r.outside == 0  # no goal outside the limits sent, none refused by the device
+    assert r.retries > 0  # the faults did bite
