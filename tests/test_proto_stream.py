@@ -176,3 +176,11 @@ def test_stuffed_lengths_decode_to_unstuffed_data() -> None:
     wire = P.encode(P.Status(1, 0, data))
     assert wire[5] | wire[6] << 8 == 2 + len(data) + 5 + 2  # error byte + instr + 5 stuffing bytes + CRC
     assert StreamDecoder().feed(wire) == [P.Status(1, 0, data)]
+
+
+def test_fuzzer_small_count_has_no_failures(capsys) -> None:
+    """CI's count of tools/fuzz_proto.py (the documented run is --frames 1000000, docs/reliability.md)."""
+    from tools import fuzz_proto
+
+    assert fuzz_proto.main(["--frames", "400", "--seed", "7"]) == 0
+    assert "failures=0" in capsys.readouterr().out
