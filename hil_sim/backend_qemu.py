@@ -17,7 +17,6 @@ MPS2 has no CAN controller), and the brownout fault (a power cycle would be a ne
 from __future__ import annotations
 
 import atexit
-import contextlib
 import os
 import re
 import shutil
@@ -137,10 +136,13 @@ class QemuBackend(DeviceBackend):
                 setattr(self, name, None)
 
     # ---- the sensor link
-    def _send(self, kind: bytes, payload: bytes) -> None:
+    def _send(self, kind: bytes, payload: bytes) -> bool:
+        """One sensor-link frame, whole or not at all (a torn frame would desynchronise the firmware's parser)."""
         frame = b"\xa5" + kind + payload + bytes((sum(payload) & 0xFF,))
-        with contextlib.suppress(BlockingIOError):  # QEMU is behind: the next tick sends fresh values anyway
-            os.write(self._io, frame)
+        try:  # QEMU is behind: the next tick sends fresh values anyway
+            return os.write(self._io, frame) == len(frame)
+        except BlockingIOError:
+            return False
 
     def _read_pulses(self) -> None:
         try:
@@ -194,8 +196,7 @@ class QemuBackend(DeviceBackend):
             for role, fb in enumerate(self._feedback):
                 self._send(b"M", bytes((role,)) + int(fb.position).to_bytes(4, "little", signed=True)
                            + bytes((fb.moving & 1, fb.hw_error & 0xFF)))
-        if self._url != self._url_sent:
-            self._send(b"U", self._url)
+        if self._url != self._url_sent and self._send(b"U", self._url):
             self._url_sent = self._url
 
     def sense(self, feedback: Sequence[ServoFeedback], camera_ok: bool) -> None:
@@ -206,4 +207,45 @@ class QemuBackend(DeviceBackend):
         self.changes += 1
 
     def set_camera_url(self, url: str) -> None:
+        """Hand the URL to the firmware and return only once its bridge table holds it: cal-hil prints `ready`
+        after this, and a host that reads camera_url at once must not find it empty."""
         self._url = url.encode("ascii")[:64].ljust(64, b"\x00")
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while self._read_camera_url() != self._url:
+            if time.monotonic() > deadline or self._proc.poll() is not None:
+                raise BackendError(f"the firmware in QEMU did not take the camera URL within {START_TIMEOUT_S:.0f} s")
+            self._send(b"U", self._url)
+            time.sleep(0.05)
+        self._url_sent = self._url
+        self._drain_hold()
+
+    def _drain_hold(self, quiet_s: float = 0.2) -> None:
+        """Read away late copies of the READs above so the host's first read finds nothing stale."""
+        last = time.monotonic()
+        while time.monotonic() - last < quiet_s:
+            time.sleep(0.02)
+            try:
+                if os.read(self._hold, 4096):
+                    last = time.monotonic()
+            except (BlockingIOError, OSError):
+                pass
+
+    def _read_camera_url(self) -> bytes | None:
+        """camera_url as the firmware answers a READ on the held host port (before any host has opened it)."""
+        from firmware_proto.control_table import BRIDGE_TABLE
+        from firmware_proto.packet import Read, Status, encode
+        from firmware_proto.stream import StreamDecoder
+
+        f = BRIDGE_TABLE["camera_url"]
+        os.write(self._hold, encode(Read(self.bridge_id, f.address, f.size)))
+        decoder, end = StreamDecoder(), time.monotonic() + 0.5
+        while time.monotonic() < end:
+            time.sleep(0.01)
+            try:
+                chunk = os.read(self._hold, 4096)
+            except (BlockingIOError, OSError):
+                continue
+            for pkt in decoder.feed(chunk):
+                if isinstance(pkt, Status) and pkt.id == self.bridge_id and len(pkt.data) == f.size:
+                    return pkt.data
+        return None
