@@ -36,6 +36,8 @@ SERVO_IDS = (1, 2, 3)
 ALL_IDS = (*SERVO_IDS, DEFAULT_BRIDGE_ID)
 JOINTS = ("shoulder", "elbow", "pen")
 SCAN_TIMEOUT_S = 0.02
+CONFIRM_MAX_IDS = 16  # ids the fast pass missed that are asked again at the link's timeout
+CONFIRM_RETRIES = 2
 MOVE_SETTLE_S = 5.0
 PEN_DOWN_Z = 2.0  # brush height for `pen down` when --z is not given: halfway into the contact range
 
@@ -237,6 +239,13 @@ def cmd_scan(args: argparse.Namespace) -> int:
             over["baudrate"] = baud
         with connect(args, **over) as link:
             found = _probe(link, ids)
+        missing = [i for i in ids if i not in found]
+        if missing and len(missing) <= CONFIRM_MAX_IDS:
+            # the fast pass has no retries: a busy device misses a ping now and then, so the few ids it did not
+            # hear are asked again at the link's own timeout, with CONFIRM_RETRIES, before they count as absent
+            confirm = {k: v for k, v in over.items() if k == "baudrate"} | {"retries": CONFIRM_RETRIES}
+            with connect(args, **confirm) as link:
+                found.update(_probe(link, missing))
         where = f"at {baud} baud" if baud else "on CAN"
         for i, m in sorted(found.items()):
             rows.append({"baud": baud, "id": i, "name": id_label(i), "model": m if m >= 0 else None,
