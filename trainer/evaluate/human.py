@@ -23,7 +23,7 @@ import numpy as np
 
 from runtime.curve import POLYLINE, Curve
 
-from .order import human_paths, nearest, pen_path, strokes_from_trajectory
+from .order import human_paths, human_writers, nearest, strokes_from_trajectory
 
 STEP = 1.0 / 32  # resampling step, in units of the digit's longer side
 WRITER_SAMPLES = 240  # human samples per digit scored leave-one-writer-out (evenly spaced: a mean, not all ~750)
@@ -109,10 +109,8 @@ def writer_figures(digit: int, data_dir: str | None = None) -> dict:
     cache = cache_dir(data_dir) / f"eval_writer_figures_v2_{tag[:16]}.json"
     if cache.is_file():
         return json.loads(cache.read_text())
-    paths, writers = _human_paths_with_writers(digit, data_dir)
     hp, _ = human_paths(int(digit), data_dir)
-    if len(hp) != len(paths):
-        raise RuntimeError("pen-digits paths disagree between order.human_paths and human.writer_figures")
+    paths, writers = hp, human_writers(int(digit), data_dir)
     pick = np.unique(np.linspace(0, len(paths) - 1, min(WRITER_SAMPLES, len(paths))).round().astype(int))
     exclude = writers[pick, None] == writers[None, :]
     fwd, _, start = nearest(paths[pick], hp, exclude=exclude)
@@ -120,17 +118,3 @@ def writer_figures(digit: int, data_dir: str | None = None) -> dict:
            "start_error": float(start.mean()), "dtw": float(fwd.mean())}
     atomic_write_bytes(cache, json.dumps(out).encode())
     return out
-
-
-def _human_paths_with_writers(digit: int, data_dir: str | None) -> tuple[np.ndarray, np.ndarray]:
-    from trainer.data.pendigits import load_pendigits
-
-    paths, writers = [], []
-    for s in load_pendigits("tra", data_dir):
-        if s.label != digit:
-            continue
-        p = pen_path(s.strokes)
-        if p is not None:
-            paths.append(p)
-            writers.append(s.writer)
-    return np.asarray(paths), np.asarray(writers)

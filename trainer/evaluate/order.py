@@ -99,19 +99,23 @@ def dtw_many(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 @lru_cache(maxsize=10)
-def human_paths(digit: int, data_dir: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(paths [m,RESAMPLE,2], stroke counts [m]) of the pen-digits training writers for ``digit``."""
+def _human_samples(digit: int, data_dir: str | None) -> tuple[tuple[np.ndarray, object], ...]:
+    """(resampled path, sample) of each pen-digits training sample of ``digit`` whose path resamples."""
     from trainer.data.pendigits import load_pendigits
 
-    paths, counts = [], []
-    for s in load_pendigits("tra", data_dir):
-        if s.label != digit:
-            continue
-        p = pen_path(s.strokes)
-        if p is not None:
-            paths.append(p)
-            counts.append(len(s.strokes))
-    return np.asarray(paths), np.asarray(counts)
+    return tuple((p, s) for s in load_pendigits("tra", data_dir)
+                 if s.label == digit and (p := pen_path(s.strokes)) is not None)
+
+
+def human_paths(digit: int, data_dir: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(paths [m,RESAMPLE,2], stroke counts [m]) of the pen-digits training writers for ``digit``."""
+    pairs = _human_samples(digit, data_dir)
+    return np.asarray([p for p, _ in pairs]), np.asarray([len(s.strokes) for _, s in pairs])
+
+
+def human_writers(digit: int, data_dir: str | None = None) -> np.ndarray:
+    """Writer id [m] of each path of ``human_paths(digit)``, row for row."""
+    return np.asarray([s.writer for _, s in _human_samples(digit, data_dir)])
 
 
 def nearest(paths: np.ndarray, hp: np.ndarray, exclude: np.ndarray | None = None,
