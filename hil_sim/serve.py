@@ -68,7 +68,8 @@ class Services:
         srv = server(self.emu.feed, name="hil-serial").start()
         self._closers.append(srv.stop)
         self._servers.append(("serial", srv))
-        self._watch_host(srv._pty.master)
+        if transport == "pty":  # a TCP host's socket comes and goes with its connection: not watched
+            self._watch_host(srv._pty.master)
         return srv.port
 
     def slcan(self) -> str:
