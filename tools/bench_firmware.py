@@ -12,24 +12,13 @@ baseline measured in the same run. Host figures: an MCU is slower by its clock r
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import subprocess
 import sys
 
 from firmware_proto.firmware import build
+from tools.machine import machine
 
 BYTE_TIME_NS = 10_000  # 1 start + 8 data + 1 stop bit at 1 Mbaud
-
-
-def machine() -> str:
-    model = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            model = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), model)
-    except OSError:
-        pass
-    return f"{model}, {os.cpu_count()} CPUs, {platform.system()} {platform.release()}"
 
 
 def main(argv: list[str] | None = None) -> int:

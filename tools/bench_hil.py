@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import statistics
 import sys
 import time
@@ -39,6 +38,7 @@ from hil_sim.host import PacketHost
 from hil_sim.servo_model import rise_and_overshoot, step_response
 from runtime import kinematics as K
 from runtime.planner import Planner
+from tools.machine import print_machine
 
 # Hand-written trajectories in the paper frame (x, y, z): first point places the brush, z < 4 inks.
 DIGITS = {
@@ -242,15 +242,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.repeat < 1:
         print("error: --repeat must be at least 1", file=sys.stderr)
         return 2
+    print_machine()
     runs = [write_digit(args.digit, args.speed) for _ in range(args.repeat)]
     r = runs[0]
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"digit {args.digit}: {r['motions']} motions, {r['setpoints']} setpoints, {r['polls']} moving polls, "
           f"{r['sim_s']:.2f} s simulated, ink {r['ink_px']:.1f} paper px")
     print("wall s per run: " + ", ".join(f"{x['wall_s']:.3f}" for x in runs))
     factors = [x["factor"] for x in runs]
-    print(f"realtime factor median {statistics.median(factors):.1f}, best {max(factors):.1f} "
-          f"(load average {load:.2f} on {os.cpu_count()} cores)")
+    print(f"realtime factor median {statistics.median(factors):.1f}, best {max(factors):.1f}")
     cpu = [x["cpu_factor"] for x in runs]
     print(f"simulated s per CPU s of this thread (what an idle core would give): median {statistics.median(cpu):.1f}, "
           f"best {max(cpu):.1f}")
@@ -262,6 +261,7 @@ def main(argv: list[str] | None = None) -> int:
           f"(ratio {split / whole:.2f})")
     if args.report:
         report()
+    print_machine("machine after")
     print(f"cpu_factor={max(cpu):.1f}")
     print(f"realtime_factor={max(factors):.1f}")
     return 0

@@ -25,6 +25,7 @@ from collections.abc import Callable
 
 from firmware_proto import packet as P
 from firmware_proto.stream import StreamDecoder
+from tools.machine import print_machine
 
 SETPOINT = (2100, 2200, 2500)
 BAUD = 1_000_000
@@ -182,6 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         print("error: dynamixel-sdk is not installed; pip install dynamixel-sdk (a dev dependency)", file=sys.stderr)
         return 2
 
+    print_machine()
     ours_c, sdk_c = [], []
     f_ours, f_sdk = codec_ours(), codec_sdk()
     for _ in range(args.rounds):
@@ -220,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
           f"(1 Mbaud wire bound {wire_bound_rt_per_s():,.0f}/s; a pty is not paced; "
           f"failed exchanges ours {FAILED['ours']}, sdk {FAILED['sdk']})")
     ratio = ((oc / sc) * (orr / srr)) ** 0.5
+    print_machine("machine after")
     print(f"ratio_vs_sdk={ratio:.2f}")
     return 0
 

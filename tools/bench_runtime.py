@@ -38,6 +38,7 @@ from runtime.planner import Planner, clip_to_box
 from runtime.policy import DEFAULT_MODELS_DIR, load_policy
 from runtime.session import simulate
 from runtime.vision import canonical_image
+from tools.machine import print_machine
 
 PAPER_GENERATION_S = 0.57
 SYNC_WRITE_FRAME_BYTES = 29  # SYNC WRITE of 4-byte goal positions to 3 ids, Protocol 2.0 (no stuffing)
@@ -186,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baseline-models", type=Path, default=None, help="compare the per-step cost with these")
     ap.add_argument("--step-only", action="store_true", help="only the per-step measurements")
     a = ap.parse_args(argv)
+    print_machine()
     bare, host, bare_cpu, host_cpu = bench_step_overhead(a.models, 6 if a.quick else 40)
     if a.baseline_models is not None:
         b = bench_step_overhead(a.baseline_models, 6 if a.quick else 40)
@@ -214,6 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"serial (pty, protocol device only, no physics): {bare_dev:.0f} setpoints/s")
     can_rate = bench_stream("can", ns // 4)
     print(f"can (slcan on a pty, cal-hil --fast): {can_rate:.0f} setpoints/s")
+    print_machine("machine after")
     print(f"overhead_ratio={ratio:.3f} generation_vs_paper={gen / PAPER_GENERATION_S:.5f} "
           f"serial_setpoints_per_s={ser:.0f}")
     return 0

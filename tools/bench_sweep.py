@@ -21,8 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import platform
 import shutil
 import sys
 import tempfile
@@ -31,18 +29,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from tools.machine import machine  # noqa: E402
 from trainer.sweep import load_spec  # noqa: E402
 from trainer.sweep.backends import Backend, LocalBackend, RayBackend  # noqa: E402
 from trainer.sweep.run import run_sweep  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = {"particles": 4, "generations": 1, "draws": 1, "validation_draws": 1, "n_train": 4, "vae.epochs": 1}
-
-
-def machine() -> str:
-    cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
-                if ln.startswith("model name")), platform.processor()) if Path("/proc/cpuinfo").exists() else "?"
-    return f"{cpu}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}, Python {platform.python_version()}"
 
 
 def spec_file(d: Path, storage: Path, digits: list[int], seeds: list[int], sets: dict) -> Path:

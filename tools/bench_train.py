@@ -31,6 +31,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from runtime.digits import K_PER_DIGIT, T_SCALE  # noqa: E402
+from tools.machine import print_machine  # noqa: E402
 from trainer import native  # noqa: E402
 from trainer.cso import CSO, stream_generator  # noqa: E402
 from trainer.fit import Problem, TrainConfig, bounds, make_problem  # noqa: E402
@@ -110,6 +111,7 @@ def main() -> int:
     ap.add_argument("--curve", default=None, help="also time the writer on this curve (catmull-rom)")
     ap.add_argument("--curve-samples", type=int, default=4)
     args = ap.parse_args()
+    print_machine()
     # torch's own ops stay on one thread as in `cal-train fit`; --threads drives our kernels / update pipeline
     torch.set_num_threads(1)
     cfg = TrainConfig(digit=DIGIT, draws=args.draws, threads=args.threads, progress=False)
@@ -139,6 +141,7 @@ def main() -> int:
     print(f"memory bandwidth (copy, read+write): {bw / 1e9:.2f} GB/s; bytes assumed {bytes_moved / 1e6:.1f} MB "
           f"-> roofline {roofline_s * 1e3:.1f} ms / generation")
     print(f"2400 generations at this rate: {ours * 2400 / 60:.1f} min (paper: 4.1 h on a GTX 1080 Ti)")
+    print_machine("machine after")
     print(f"speedup_vs_naive={naive / ours:.1f} roofline_efficiency={roofline_s / ours:.2f}")
     if args.curve:
         from dataclasses import replace
