@@ -10,7 +10,7 @@ End stops at the joint limits are RotaryLimitJoints, so a present position never
 
 Units inside the space are SI (m, kg, s, N.m); the public API speaks degrees and board mm.
 The step is fixed at 1 kHz; nothing here is random, so a run is a pure function of its inputs.
-Per-step Python work is kept to a few reads and writes of the bodies' memory (see `_Fast`) because
+Per-step Python work is kept to a few reads and writes of the bodies' memory (hil_sim/pymunk_fast.py) because
 the Python controller, not pymunk's solver, dominates the cost (measured while the emulator was prototyped).
 """
 
@@ -21,7 +21,13 @@ from dataclasses import dataclass
 
 import pymunk
 
-from firmware_proto.profile import DeviceProfile, Joint
+from firmware_proto.profile import DeviceProfile
+
+from .pymunk_fast import A as _A
+from .pymunk_fast import FastAccess
+from .pymunk_fast import T as _T
+from .pymunk_fast import W as _W
+from .servo_model import ServoGains
 
 DT = 0.001  # s, the fixed physics step (1 kHz)
 _RAD = math.pi / 180.0
@@ -56,85 +62,6 @@ def _rod_moment(mass: float, length: float, cog: float) -> float:
     return mass * length * length / 12.0 + mass * (length / 2.0 - cog) ** 2
 
 
-# Slots of a body's angle, angular velocity and torque in chipmunk's cpBody struct, counted in doubles
-# (after the two integration function pointers: m, m_inv, i, i_inv, cog, p, v, f, then a, w, t).
-_A, _W, _T = 14, 15, 16
-
-
-class _BodyView:
-    """The fallback for `_Fast.view`: the same three slots through pymunk's public properties."""
-
-    __slots__ = ("_b",)
-
-    def __init__(self, body: pymunk.Body) -> None:
-        self._b = body
-
-    def __getitem__(self, k: int) -> float:
-        return self._b.angle if k == _A else self._b.angular_velocity if k == _W else self._b.torque
-
-    def __setitem__(self, k: int, v: float) -> None:
-        if k != _T:
-            raise IndexError("only the torque slot is written")
-        self._b.torque = v
-
-
-class _Fast:
-    """Cheap access to pymunk bodies, falling back to the public properties if pymunk's layout differs.
-
-    A cffi call (cpBodyGetAngle ...) costs ~0.5 us here, an index into the body's memory ~0.1 us: with a
-    dozen accesses per 1 kHz step that is most of the step. `view(body)` is the body's struct seen as
-    doubles (`v[_A]` angle, `v[_W]` angular velocity, `v[_T] = torque`), used only when a probe body
-    reads and writes back exactly through it and body sleeping is off: cpBodySetTorque also wakes the
-    body, which only matters when bodies can sleep.
-    """
-
-    def __init__(self) -> None:
-        try:
-            from pymunk._chipmunk_cffi import ffi, lib
-
-            self.space_stepper = lambda sp: (lib.cpSpaceStep, sp._space)  # without pymunk's callback bookkeeping
-            self._ffi, self._lib = ffi, lib
-            self.direct = self._probe()
-        except (ImportError, AttributeError):  # pragma: no cover - only on a different pymunk layout
-            self.space_stepper = lambda sp: (lambda _h, dt: sp.step(dt), None)
-            self.direct = False
-
-    def _probe(self) -> bool:
-        ffi, lib = self._ffi, self._lib
-        b = pymunk.Body(1.25, 2.5)
-        b.angle, b.angular_velocity, b.torque = 0.123456789, -4.5678912, 7.891234
-        d = ffi.cast("double *", b._body)
-        if (d[_A], d[_W], d[_T]) != (0.123456789, -4.5678912, 7.891234):
-            return False
-        d[_T] = -3.25
-        return lib.cpBodyGetTorque(b._body) == -3.25 and lib.cpBodyGetAngle(b._body) == 0.123456789
-
-    def view(self, body: pymunk.Body, space: pymunk.Space):
-        if self.direct and space.sleep_time_threshold == float("inf"):
-            return self._ffi.cast("double *", body._body)
-        return _BodyView(body)
-
-
-@dataclass
-class ServoGains:
-    """Per-joint servo parameters in SI, derived from the profile's servo model."""
-
-    kp: float
-    kd: float
-    stall: float
-    wmax: float  # rad/s
-    deadband: float  # rad, full width
-    backlash: float  # rad
-    lo: float  # rad, joint limits
-    hi: float
-
-    @classmethod
-    def of(cls, j: Joint) -> ServoGains:
-        s = j.servo
-        return cls(s.kp, s.kd, s.stall_torque_nm, math.radians(s.speed_dps), math.radians(s.deadband_deg),
-                   math.radians(s.backlash_deg), math.radians(j.min_deg), math.radians(j.max_deg))
-
-
 class ArmPhysics:
     """Two-link arm + pen lift in one pymunk space, stepped at a fixed 1 kHz.
 
@@ -154,7 +81,7 @@ class ArmPhysics:
         self.load = [0.0, 0.0, 0.0]
         self.stalled = [False, False, False]
         self._stall_joints: list[pymunk.Constraint | None] = [None, None, None]
-        self._f = _Fast()
+        self._f = FastAccess()
         self._build()
 
     # ---- construction -------------------------------------------------------------------
@@ -253,7 +180,7 @@ class ArmPhysics:
         `on_tip(x_mm, y_mm, z)` is called after every other step in which the brush was below its
         contact height (the only steps that can ink), so pen-up travel costs nothing extra; `on_lift()`
         once when the brush leaves the board.
-        The servo law is inlined (see `servo_torque` for the readable version): a function call
+        The servo law is inlined (`servo_model.servo_torque` is the readable version): a function call
         per joint per step would cost more than the physics solver.
         """
         vu, vf, vrs, vre, vrp, vpl = self._v
@@ -413,18 +340,3 @@ class ArmPhysics:
                 return False
         return True
 
-
-def servo_torque(err: float, w: float, g: ServoGains) -> float:
-    """Torque of a hobby position servo: PD outside the deadband, clipped to the torque-speed envelope."""
-    if -g.deadband * 0.5 < err < g.deadband * 0.5:
-        return 0.0
-    tau = g.kp * err - g.kd * w
-    # motor torque-speed line: full stall torque at rest, none at no-load speed (in the direction of motion)
-    s = g.stall
-    hi = s * (1.0 - w / g.wmax)
-    lo = -s * (1.0 + w / g.wmax)
-    if hi > s:
-        hi = s
-    if lo < -s:
-        lo = -s
-    return hi if tau > hi else (lo if tau < lo else tau)

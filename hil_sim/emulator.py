@@ -3,8 +3,8 @@
 `Emulator(profile, mode="fast"|"realtime", seed=..., faults=..., firmware="python")` owns an
 ArmPhysics, a Whiteboard, the servos' own model (hil_sim/servos.py), a camera feed, a recorder and
 a firmware backend chosen by name from hil_sim/backend.py, and wires them together: after every
-host request or firmware tick it reads the backend's servo commands (goals become servo targets,
-torque switches the servos, a reboot clears a servo's latched error), and it hands the backend
+host request or firmware tick the servos follow the backend's commands (hil_sim/follow.py: goals
+become servo targets, torque switches the servos, a reboot clears a latched error), and it hands the backend
 the servos' measured state before anything the host can read is answered (observationally the
 same as writing it every 1 ms tick, at a fraction of the cost).
 
@@ -22,20 +22,20 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
-from firmware_proto.control_table import HardwareError, ticks_to_deg
+from firmware_proto.control_table import HardwareError
 from firmware_proto.packet import Status, encode
 from firmware_proto.profile import DeviceProfile, load_profile
 from firmware_proto.stream import StreamDecoder
 
 from .arm import DT, ArmPhysics, MechParams
-from .backend import DeviceBackend, ServoCommand, backend_class
+from .backend import DeviceBackend, backend_class
 from .board import Whiteboard
 from .camera import CameraEffects, CameraFeed, CameraServer, VirtualCamera
 from .clock import MODES, Clock
 from .faults import Fault, FaultSet
+from .follow import EmulatorEvents, Follower
 from .record import PathSample, Recorder
 from .requests import Request, classify, classify_can, classify_frame
 from .serve import Services
@@ -50,20 +50,6 @@ CHUNK_STEPS = 10  # physics steps between bookkeeping passes (heat, faults, watc
 WATCHDOG_CHECK_S = 0.010  # the firmware's tick period
 BROWNOUT_SAG_S = 0.200  # low-voltage warning before the supply collapses
 BROWNOUT_SILENT_S = 0.300  # reboot time: the bridge answers nothing
-
-
-@dataclass
-class EmulatorEvents:
-    """Counters a test or the checker can look at (host-invisible bookkeeping)."""
-
-    watchdog_trips: int = 0
-    estops: int = 0
-    brownouts: int = 0
-    overloads: int = 0
-    overheats: int = 0
-    setpoints: int = 0
-    packets: int = 0
-    torque_off_at: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
 
 
 class Emulator:
@@ -83,6 +69,8 @@ class Emulator:
         self.servos = Servos(self.profile, self.arm)
         self.clock = Clock(mode, lambda: self.arm.steps, self._advance_steps, self.settle, self.any_moving)
         self.events = EmulatorEvents()
+        self._follow = Follower(self.arm, self.servos, self.events, lambda: self.time_s)
+        self._obey = self._follow.obey
         self.camera_feed = CameraFeed(self.profile, self.board, seed, camera_effects, self.faults,
                                       lambda: self.time_s, self.lock)
         self._backend_class = backend_class(firmware)
@@ -105,81 +93,21 @@ class Emulator:
     def _power_on(self) -> None:
         """(Re)start the bridge firmware: a fresh backend instance; the servos reboot with it."""
         self.device: DeviceBackend = self._backend_class(self.profile)
-        self._seen: list[tuple | None] = [None, None, None]  # torque, reboots, settings last obeyed, per servo
-        self._seen_goal: list[int | None] = [None, None, None]
-        self._seen_counters = (0, 0)
-        self._seen_changes = -1
-        for s in self.servos.state:
-            s.rebooted()
+        self._follow.reset(self.device)
         if self._camera_url:
             self.device.set_camera_url(self._camera_url)
         self._obey()
         self._publish()
 
-    def _obey(self) -> None:
-        """Act on what the firmware now tells the servos (after every call that can change it)."""
-        dev, goals, goal_deg = self.device, self._seen_goal, self.arm.goal_deg
-        for i, c in enumerate(dev.commands):  # goals (the setpoint stream): compared every time
-            g = c.goal_ticks
-            if g != goals[i]:
-                goals[i] = g
-                goal_deg[i] = ticks_to_deg(g)
-        if dev.changes == self._seen_changes:
-            return
-        self._seen_changes = dev.changes
-        seen, torque_on = self._seen, self.arm.torque_on
-        for i, c in enumerate(dev.commands):
-            last = seen[i]
-            if (last is None or c.torque != last[0] or c.reboots != last[1] or c.moving_threshold != last[2]
-                    or c.temperature_limit_c != last[3] or c.torque != torque_on[i]):
-                self._obey_servo(i, c, last)
-        k = dev.counters
-        if (k.estops, k.watchdog_trips) != self._seen_counters:
-            e0, w0 = self._seen_counters
-            self.events.estops += k.estops - e0
-            self.events.watchdog_trips += k.watchdog_trips - w0
-            self._seen_counters = (k.estops, k.watchdog_trips)
-
-    def _obey_servo(self, i: int, c: ServoCommand, last: tuple | None) -> None:
-        s, arm = self.servos[i], self.arm
-        if last is None or c.reboots != last[1]:
-            s.rebooted()
-        if last is None or (c.moving_threshold, c.temperature_limit_c) != last[2:4]:
-            s.configure(c)
-        if c.torque != arm.torque_on[i]:
-            if not c.torque:
-                self.events.torque_off_at[i] = self.time_s
-                arm.torque_on[i] = False
-            elif s.hw_error:  # an XL430 in shutdown keeps its torque off until rebooted
-                self.device.shutdown(i, s.hw_error)
-                self._seen_changes = self.device.changes
-            else:
-                arm.torque_on[i] = True
-        self._seen[i] = (c.torque, c.reboots, c.moving_threshold, c.temperature_limit_c)
-
     def _publish(self) -> None:
         self.device.sense(self.servos.feedback(self._brownout_at is not None), self.camera_server is not None)
-
-    def _latch(self, i: int, bit: HardwareError) -> None:
-        """An XL430 shutdown: the error bit latches, torque drops, the status alert bit rises."""
-        s = self.servos[i]
-        s.hw_error = int(s.hw_error | bit)
-        if self.arm.torque_on[i]:
-            self.events.torque_off_at[i] = self.time_s
-        self.arm.torque_on[i] = False
-        self.device.shutdown(i, s.hw_error)
-        self._obey()
-        if bit & HardwareError.OVERLOAD:
-            self.events.overloads += 1
-        if bit & HardwareError.OVERHEATING:
-            self.events.overheats += 1
 
     # ---- FaultTarget: what a timed fault does (hil_sim/faults.py)
     def stall(self, joint: int) -> None:
         self.arm.set_stalled(joint, True)
 
     def overload(self, joint: int) -> None:
-        self._latch(joint, HardwareError.OVERLOAD)
+        self._follow.latch(joint, HardwareError.OVERLOAD)
 
     def heat(self, joint: int, watts: float) -> None:
         self.servos[joint].heater_w = watts
@@ -229,7 +157,7 @@ class Emulator:
         while timed and timed[0].at_s <= t + 1e-9:
             timed.pop(0).fire(self)
         for i, bit in self.servos.warm(dt):
-            self._latch(i, bit)
+            self._follow.latch(i, bit)
         if self._brownout_at is not None and t >= self._brownout_at + BROWNOUT_SAG_S:
             self._brownout_at = None
             self._silent_until = t + BROWNOUT_SILENT_S

@@ -110,3 +110,23 @@ def test_runs_are_deterministic_for_a_seed() -> None:
     assert a_ink.sum() > 0
     assert np.array_equal(a_ink, c_ink)  # the physics has no randomness
     assert a_jpg != c_jpg  # camera noise follows the seed
+
+
+@pytest.mark.parametrize("err_deg, w_dps", [(12.0, 0.0), (-30.0, 200.0), (4.0, -150.0), (0.05, 0.0)])
+def test_arm_loop_applies_the_readable_servo_law(err_deg: float, w_dps: float) -> None:
+    """The torque the arm's inlined loop applies in one step is `servo_torque` of that step's error and speed."""
+    import math
+
+    from hil_sim.arm import ArmPhysics
+    from hil_sim.servo_model import ServoGains, servo_torque
+
+    arm = ArmPhysics(PROFILE)
+    arm.upper.angular_velocity = math.radians(w_dps)
+    a1 = arm.upper.angle
+    arm.goal_deg[0] = math.degrees(a1 + math.radians(err_deg))
+    arm.torque_on[0] = True
+    g = ServoGains.of(PROFILE.shoulder)
+    want = servo_torque(math.radians(arm.goal_deg[0]) - a1, math.radians(w_dps), g)
+    arm.step(1)
+    assert arm.load[0] * g.stall == pytest.approx(want, rel=1e-12, abs=1e-15)
+    assert (want == 0.0) == (abs(err_deg) < PROFILE.shoulder.servo.deadband_deg / 2)
