@@ -33,6 +33,7 @@ from firmware_proto.packet import (
     FastSyncRead,
     Instruction,
     Packet,
+    PacketError,
     Ping,
     Read,
     Reboot,
@@ -154,12 +155,9 @@ class ControlTableDevice(WritePath):
     def feed(self, data: bytes, now_s: float | None = None) -> bytes:
         """Host bytes in (any chunking), reply bytes out."""
         if type(data) is bytes:
-            body = self._decoder.whole_frame(data, _SYNC_WRITE)
-            if body is not None:  # a chunk that is one whole SYNC WRITE (every setpoint): no packet object
-                self._now = self._last_rx = self._clock() if now_s is None else now_s
-                self.packets_handled += 1
-                self._sync_write_body(data[4], body)
-                return b""
+            body = self._decoder.whole_frame(data)
+            if body is not None:  # a chunk that is one whole frame (every request of a polling host)
+                return self.feed_checked(data[4], body, now_s)
         pkts = self._decoder.feed(data)
         if not pkts:
             return b""
@@ -173,6 +171,27 @@ class ControlTableDevice(WritePath):
             self.packets_handled += 1
             out += self.handle(p)
         return bytes(out)
+
+    def feed_checked(self, dev_id: int, body: bytes, now_s: float | None = None) -> bytes:
+        """One frame a StreamDecoder already accepted (header, length, CRC and stuffing checked), as its id
+        and unstuffed body (instruction + params): answered as `feed` answers that frame, without a
+        second check. The emulator's decoder splits the host's bytes, so its frames arrive this way."""
+        now = self._clock() if now_s is None else now_s
+        if body[0] == _SYNC_WRITE:  # every setpoint: applied from its bytes, no packet object
+            self._now = self._last_rx = now
+            self.packets_handled += 1
+            self._sync_write_body(dev_id, body)
+            return b""
+        try:
+            p = parse_body(dev_id, body)
+        except PacketError:  # a status without its error byte: the decoder drops it as malformed
+            return b""
+        self._now = now
+        if isinstance(p, Status):
+            return b""  # another device's reply on a shared bus
+        self._last_rx = now
+        self.packets_handled += 1
+        return self.handle(p)
 
     def _sync_write_body(self, dev_id: int, body: bytes) -> None:
         """A SYNC WRITE from its body, as `handle(SyncWrite.parse(...))` would apply it (and never replies)."""

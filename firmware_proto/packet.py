@@ -377,10 +377,15 @@ def _need_min(p: bytes, n: int, what: str) -> None:
         raise PacketError(f"{what}: expected at least {n} parameter bytes, got {len(p)}")
 
 
+def body_of(pkt: Packet) -> bytes:
+    """The unstuffed body of any packet: instruction byte + parameters."""
+    instr = pkt.instruction if isinstance(pkt, UnknownInstruction) else int(pkt.INSTRUCTION)
+    return bytes((instr,)) + pkt.params()
+
+
 def encode(pkt: Packet) -> bytes:
     """Wire bytes of any packet (instruction or status)."""
-    instr = pkt.instruction if isinstance(pkt, UnknownInstruction) else int(pkt.INSTRUCTION)
-    return build_frame(pkt.id, bytes((instr,)) + pkt.params())
+    return build_frame(pkt.id, body_of(pkt))
 
 
 def parse_body(dev_id: int, body: bytes) -> Packet:

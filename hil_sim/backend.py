@@ -7,6 +7,9 @@ state). The whole contract, in both directions:
 
 host side (the emulator passes on what the host sent, at simulated time `now_ms`):
     feed(data, now_ms) -> bytes       serial bytes in (whole instruction frames), status bytes out
+    feed_frame(frame, body, now_ms)   one frame the emulator's StreamDecoder accepted (CRC checked) and
+                                      its unstuffed body; default feed(frame): a backend that decodes
+                                      its own bytes (c, qemu) keeps doing so, python skips a 2nd check
     can_handle(msg, now_ms) -> [msg]  one CAN frame in (cal_robot.dbc), reply frames out
     can_poll(now_ms) -> [msg]         periodic frames due now (heartbeat, error onsets)
     tick(now_ms)                      the firmware's own timers (the host watchdog); every 10 ms
@@ -112,6 +115,10 @@ class DeviceBackend(ABC):
 
     @abstractmethod
     def feed(self, data: bytes, now_ms: int) -> bytes: ...
+
+    def feed_frame(self, frame: bytes, body: bytes, now_ms: int) -> bytes:
+        """An already-checked frame (`body`: its instruction + params, unstuffed); answered as feed(frame)."""
+        return self.feed(frame, now_ms)
 
     @abstractmethod
     def can_handle(self, msg: can.Message, now_ms: int) -> list[can.Message]: ...

@@ -32,6 +32,9 @@ class CBackend(PythonBackend):
         self._now_s = now_ms * DT
         return self.device.feed(data, now_ms=now_ms)
 
+    def feed_frame(self, frame: bytes, body: bytes, now_ms: int) -> bytes:
+        return self.feed(frame, now_ms)  # the C firmware decodes and checks every byte itself
+
     def can_handle(self, msg: can.Message, now_ms: int) -> list[can.Message]:
         self._now_s = now_ms * DT
         return self.can.handle(msg, now_ms=now_ms)

@@ -115,6 +115,10 @@ class PythonBackend(DeviceBackend):
         self._now_s = now_s = now_ms * DT
         return self.device.feed(data, now_s=now_s)
 
+    def feed_frame(self, frame: bytes, body: bytes, now_ms: int) -> bytes:
+        self._now_s = now_s = now_ms * DT
+        return self.device.feed_checked(frame[4], body, now_s=now_s)
+
     @property
     def can(self) -> CanDeviceAdapter:
         if self._can is None:

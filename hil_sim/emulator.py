@@ -25,7 +25,7 @@ import time
 from typing import TYPE_CHECKING
 
 from firmware_proto.control_table import HardwareError
-from firmware_proto.packet import Status, encode
+from firmware_proto.packet import Status, body_of, build_frame
 from firmware_proto.profile import DeviceProfile, load_profile
 from firmware_proto.stream import StreamDecoder
 
@@ -196,7 +196,8 @@ class Emulator:
         byte corruption and drops both ways, lost replies, reply latency (a wall-clock sleep).
         A chunk that is exactly one frame (the usual request/response case) goes to the firmware
         as it is; anything else is split into packets first, so the clock can act between them.
-        Framing is firmware_proto's StreamDecoder either way: bytes it rejects are no request.
+        Framing is firmware_proto's StreamDecoder either way: bytes it rejects are no request, and the
+        frames it accepts reach the backend through `feed_frame` (checked once, here).
         """
         faults = self.faults
         if faults.mangles_bytes:
@@ -209,11 +210,12 @@ class Emulator:
             if body is not None:
                 req = classify_frame(data[4], body, bid)
                 if req is not None:
-                    out += self._serial_request(req, data)
+                    out += self._serial_request(req, data, body)
             else:
                 for p in self._decoder.feed(data):
                     if not isinstance(p, Status):
-                        out += self._serial_request(classify(p, bid), encode(p))
+                        b = body_of(p)
+                        out += self._serial_request(classify(p, bid), build_frame(p.id, b), b)
         if not out:
             return b""
         if faults.latency is not None:
@@ -225,10 +227,10 @@ class Emulator:
             self.clock.reply_delayed(seconds)
         time.sleep(seconds)
 
-    def _serial_request(self, req: Request, frame: bytes) -> bytes:
+    def _serial_request(self, req: Request, frame: bytes, body: bytes) -> bytes:
         if not self._begin(req):
             return b""
-        reply = self.device.feed(frame, self.arm.steps)
+        reply = self.device.feed_frame(frame, body, self.arm.steps)  # checked once, by self._decoder
         self._end(req)
         if reply and self.faults.drops_replies and self.faults.reply_dropped():
             return b""

@@ -1,7 +1,7 @@
 """What a host request means to the clock: which goals it sets, whether it polls `moving`, whether it reads.
 
-Only fast mode's clock rule looks at this (hil_sim/clock.py); the firmware backend still decodes
-and checks every frame itself. Addresses come from the control tables.
+Only fast mode's clock rule looks at this (hil_sim/clock.py); the backend gets the frame the emulator's
+decoder checked (`feed_frame`) and applies it itself. Addresses come from the control tables.
 """
 
 from __future__ import annotations

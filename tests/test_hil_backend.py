@@ -12,7 +12,19 @@ import pytest
 
 from firmware_proto import can_codec as cc
 from firmware_proto.control_table import BRIDGE_TABLE, SERVO_TABLE, deg_to_ticks
-from firmware_proto.packet import Read, Reboot, Status, Write, encode
+from firmware_proto.packet import (
+    BulkRead,
+    Ping,
+    Read,
+    Reboot,
+    Status,
+    SyncRead,
+    SyncWrite,
+    Write,
+    body_of,
+    build_frame,
+    encode,
+)
 from firmware_proto.profile import load_profile
 from firmware_proto.stream import StreamDecoder
 from hil_sim.backend import BACKENDS, BackendError, DeviceBackend, ServoFeedback, backend_class
@@ -112,6 +124,41 @@ def test_can_frames_reach_the_same_tables(backend: DeviceBackend) -> None:
     assert [cc.decode(m).name for m in out] == ["STATUS"]
     assert [c.goal_ticks for c in backend.commands] == goals
     assert any(cc.decode(m).name == "DEVICE_HEARTBEAT" for m in backend.can_poll(6))
+
+
+def _checked_corpus() -> list[tuple[bytes, bytes]]:
+    """(frame, unstuffed body) of requests of every kind a host sends, good and refused."""
+    goal, torque, led = SERVO_TABLE["goal_position"], SERVO_TABLE["torque_enable"], SERVO_TABLE["led"]
+    pkts = [Ping(1), Ping(0xFE), Read(2, goal.address, 4), Read(200, 0, 64), Read(3, 0, 999),
+            Write(1, torque.address, b"\x01"), Write(2, torque.address, b"\x01"),
+            SyncWrite(goal.address, 4, {i: goal.encode(2048 + 30 * i) for i in IDS}),
+            SyncRead(SERVO_TABLE["present_position"].address, 4, IDS), BulkRead(((1, 0, 4), (200, 0, 8))),
+            Write(1, led.address, b"\xff\xff\xfd"[:led.size]), Write(1, 0, b"\x01"), Reboot(2), Status(1, 0, b"\x00")]
+    out = [(encode(p), body_of(p)) for p in pkts]
+    out.append((build_frame(1, b"\x55"), b"\x55"))  # a status without its error byte: no packet
+    stuffed = body_of(Write(1, goal.address, b"\xff\xff\xfd\x00"))
+    out.append((build_frame(1, stuffed), stuffed))  # FF FF FD in the body: stuffed on the wire
+    return out
+
+
+def test_a_checked_frame_is_answered_as_its_bytes() -> None:
+    """feed_frame (the emulator's path: its decoder checked the frame) answers and acts exactly as feed."""
+    for name in IN_PROCESS:
+        a, b = backend_class(name)(PROFILE), backend_class(name)(PROFILE)
+        for t, (frame, body) in enumerate(_checked_corpus(), start=1):
+            assert b.feed_frame(frame, body, t) == a.feed(frame, t), (name, frame.hex(" "))
+            assert list(b.commands) == list(a.commands) and b.changes == a.changes, name
+
+
+def test_the_c_backend_checks_a_checked_frame_itself() -> None:
+    """The C firmware decodes the frame's bytes (a corrupt CRC is refused), never the body it is handed."""
+    if "c" not in IN_PROCESS:
+        pytest.skip("no c backend")
+    frame, body = encode(Ping(1)), body_of(Ping(1))
+    bad = frame[:-1] + bytes((frame[-1] ^ 1,))
+    c = backend_class("c")(PROFILE)
+    assert c.feed_frame(bad, body, 1) == b""
+    assert c.feed_frame(frame, body, 2) != b""
 
 
 def test_unknown_backend_is_a_clear_error() -> None:
