@@ -107,6 +107,20 @@ class Link(ABC):
         copies it must answer in turn (late answers never pass for another request's: matching.py)."""
         return self.timeout_s * (2 if attempt else 1)
 
+    def backoff(self, attempt: int) -> float:
+        """The pause before retry `attempt` (1 = the first retry): backoff_s, doubled each retry, capped at
+        the timeout. Uncapped, the pause before the 8th retry alone was 0.64 s: a request that needed that
+        many retries left the line silent past the bridge's 500 ms watchdog and the arm dropped torque
+        (and a dead device took ~3 minutes to be reported with 15 retries). Capped, the longest silence
+        between two copies is attempt_timeout + backoff <= 3x the timeout, however many retries."""
+        return min(self.backoff_s * 2 ** (attempt - 1), self.timeout_s)
+
+    def longest_silence_s(self) -> float:
+        """The longest this link leaves the line quiet while it retries one request: the bridge's
+        watchdog must be longer (runtime.session warns when it is not)."""
+        gaps = [self.attempt_timeout(a - 1) + self.backoff(a) for a in range(1, self.retries + 1)]
+        return max([self.timeout_s, *gaps])
+
     def timeout_text(self) -> str:
         return f"{self.retries + 1} attempts (waiting {self.timeout_s:g} s, retries twice that)"
 
@@ -292,7 +306,7 @@ class SerialLink(Link):
             sizes[size] = attempt
             if attempt:
                 self.retries_used += 1
-                time.sleep(self.backoff_s * (2 ** (attempt - 1)))
+                time.sleep(self.backoff(attempt))
             self._port().reset_input_buffer()
             self._dec.reset()
             self._send(Read(self.bridge_id, 0, size))
@@ -326,7 +340,7 @@ class SerialLink(Link):
         for attempt in range(self.retries + 1):
             if attempt:
                 self.retries_used += 1
-                time.sleep(self.backoff_s * (2 ** (attempt - 1)))
+                time.sleep(self.backoff(attempt))
             # Unread bytes before a send are never its answer (a late reply to an earlier copy).
             self._port().reset_input_buffer()
             self._dec.reset()

@@ -167,6 +167,10 @@ class CanLink(Link):
             with contextlib.suppress(can.CanError, OSError):  # the adapter vanished; nothing left to close
                 bus.shutdown()
 
+    def longest_silence_s(self) -> float:
+        """The heartbeat thread talks whatever the requests do."""
+        return self.heartbeat_s if self.heartbeat_s > 0 else super().longest_silence_s()
+
     def _heartbeat_loop(self) -> None:
         counter = 0
         while not self._hb_stop.wait(self.heartbeat_s):
@@ -268,7 +272,7 @@ class CanLink(Link):
         for attempt in range(self.retries + 1):
             if attempt:
                 self.retries_used += 1
-                time.sleep(self.backoff_s * (2 ** (attempt - 1)))
+                time.sleep(self.backoff(attempt))
             self._send(name, signals)
             sent += 1
             got = self._wait_for(match, self.attempt_timeout(attempt))
@@ -315,7 +319,7 @@ class CanLink(Link):
             keys[key] = attempt
             if attempt:
                 self.retries_used += 1
-                time.sleep(self.backoff_s * (2 ** (attempt - 1)))
+                time.sleep(self.backoff(attempt))
             self._send("REG_READ_REQ", dict(key[1]))
             got = self._wait_for(answered, self.attempt_timeout(attempt))
             if got:
@@ -430,7 +434,7 @@ class CanLink(Link):
                 if attempt == self.retries:
                     raise
             self.retries_used += 1
-            time.sleep(self.backoff_s * (2 ** attempt))
+            time.sleep(self.backoff(attempt + 1))
             seq, sent = self._send_seq(name, goals)
         return seq
 
@@ -515,7 +519,7 @@ class CanLink(Link):
         for attempt in range(self.retries + 1):
             if attempt:
                 self.retries_used += 1
-                time.sleep(self.backoff_s * (2 ** (attempt - 1)))
+                time.sleep(self.backoff(attempt))
             self._send("ESTOP", {"Engage": int(engage)})
             if self._wait_for(confirmed, self.attempt_timeout(attempt)):
                 return

@@ -254,6 +254,11 @@ class Session:
         if self.watchdog_ms == 0:
             self.warn("warning: the bridge's watchdog_timeout is 0 (disabled): if this host dies the pen stays "
                       "where it is with torque on; set it back with `cal-proto write 200 watchdog_timeout 500`")
+        quiet_s = self.link.longest_silence_s()
+        if self.watchdog_ms and quiet_s * 1000 >= self.watchdog_ms:
+            self.warn(f"warning: retrying one request can leave the line quiet {quiet_s:.2f} s, as long as the "
+                      f"bridge's {self.watchdog_ms} ms watchdog: on a lossy line the arm may drop torque; use a "
+                      f"reply timeout below {self.watchdog_ms / 3000:.2f} s")
         source = camera if camera is not None else self.info.camera_url
         if source in (None, ""):
             raise CameraError("the device reports no camera endpoint; pass --camera (a USB index or URL)")

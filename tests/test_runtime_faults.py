@@ -173,3 +173,18 @@ def test_disabled_watchdog_is_warned_about(hil_factory, capsys) -> None:
     assert "watchdog_timeout is 0" in err
     assert cli.main(["--port", h.serial, "--home"]) == 0
     assert "watchdog_timeout is 0" in capsys.readouterr().err
+
+
+def test_a_reply_timeout_that_outlasts_the_watchdog_is_warned_about(hil_factory) -> None:
+    """Retrying with --timeout 0.2 can leave the serial line quiet 0.6 s, past the 500 ms watchdog: say so
+    (the defaults stay far inside it, tests/test_link_retries.py)."""
+    from runtime.policy import load_policy
+    from runtime.session import Session
+
+    h = hil_factory("--fast", "--serial", "pty")
+    pol = load_policy(MODELS, 1)
+    for timeout_s, warned in ((0.2, True), (None, False)):
+        said: list[str] = []
+        with Session.open("serial", h.serial, timeout_s=timeout_s, warn=said.append) as s:
+            s.prepare(pol)
+        assert any("quiet 0.60 s" in m and "below 0.17 s" in m for m in said) is warned, said
