@@ -6,7 +6,9 @@ the same generators for as long as asked).
 
 from __future__ import annotations
 
+import os
 import random
+import re
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -178,9 +180,32 @@ def test_stuffed_lengths_decode_to_unstuffed_data() -> None:
     assert StreamDecoder().feed(wire) == [P.Status(1, 0, data)]
 
 
-def test_fuzzer_small_count_has_no_failures(capsys) -> None:
-    """CI's count of tools/fuzz_proto.py (the documented run is --frames 1000000, docs/reliability.md)."""
+# CI fuzzes a small slice in this process; the nightly mode is the documented 10^6-frame run on every core:
+#   CAL_FUZZ_FRAMES=1000000 python -m pytest tests/test_proto_stream.py -k fuzzer
+FUZZ_FRAMES = int(os.environ.get("CAL_FUZZ_FRAMES", "3000"))
+
+
+def test_fuzzer_has_no_failures(capsys) -> None:
+    """tools/fuzz_proto.py: host decoder, Python device and C firmware on one corpus (docs/reliability.md)."""
     from tools import fuzz_proto
 
-    assert fuzz_proto.main(["--frames", "400", "--seed", "7"]) == 0
-    assert "failures=0" in capsys.readouterr().out
+    jobs = 1 if FUZZ_FRAMES <= 10_000 else os.cpu_count() or 1
+    assert fuzz_proto.main(["--frames", str(FUZZ_FRAMES), "--seed", "7", "--jobs", str(jobs)]) == 0
+    out = capsys.readouterr().out
+    assert "failures=0" in out and "devices=python+C" in out
+    assert int(re.search(r"frames=(\d+) failures", out).group(1)) >= FUZZ_FRAMES
+
+
+def test_fuzzer_catches_a_device_that_decodes_differently(monkeypatch, capsys) -> None:
+    """A C firmware that loses the last byte of every chunk it is fed is a failure, named, with its seed."""
+    from firmware_proto.firmware.cdevice import CFirmwareDevice
+    from tools import fuzz_proto
+
+    feed = CFirmwareDevice.feed
+    monkeypatch.setattr(CFirmwareDevice, "feed", lambda self, data, **kw: feed(self, data[:-1], **kw))
+    assert fuzz_proto.main(["--cases", "200", "--seed", "7", "--jobs", "1"]) == 1
+    out = capsys.readouterr().out
+    fail = re.search(r"FAIL seed=(\d+): AssertionError: the C firmware decoded other frames", out)
+    assert fail, out
+    monkeypatch.setattr(CFirmwareDevice, "feed", feed)
+    assert fuzz_proto.main(["--cases", "1", "--seed", fail.group(1), "--jobs", "1"]) == 0  # it was the device

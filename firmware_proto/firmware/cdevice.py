@@ -145,6 +145,13 @@ class CFirmwareDevice:
     def tick(self, now_s: float | None = None, now_ms: int | None = None) -> None:
         self._lib.fw_host_tick(self._h, self._t(now_s, now_ms))
 
+    def reset(self, now_ms: int = 0) -> None:
+        """Power-on state again (fw_init clears the whole device), hooks kept: cheaper than a new instance
+        for a fuzzer that wants a fresh device per case."""
+        self._lib.fw_host_init(self._h, now_ms & 0xFFFFFFFF, self._cb)
+        self._layout = -1
+        self._units = {}
+
     def estop_input(self) -> None:
         """The board's e-stop pin: latch as a host write of estop = 1 would."""
         self._lib.fw_host_estop_input(self._h)
