@@ -31,10 +31,14 @@ test: $(STAMP) firmware-tools
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
-# JOBS=2 trains two digits at once (one torch thread each), as the shipped models were on 2 cores.
-JOBS ?= 1
+# The shipped sweep (trainer/sweeps/shipped.toml: ten digits, one CPU each; a re-run skips finished digits and
+# resumes killed ones), then export + runtime/models/training.json (tools/make_models.py). SWEEP=--local (the
+# default) runs a process pool of CPUs tasks; SWEEP= runs the same tasks on a local Ray cluster, SWEEP="--address
+# HEAD:6379" on a running one (docs/training.md, "Sweeps").
+SWEEP ?= --local
 models: $(STAMP)
-	$(BIN)/python -m tools.make_models --recipe shipped --jobs $(JOBS)
+	$(BIN)/cal-train sweep trainer/sweeps/shipped.toml $(SWEEP)
+	$(BIN)/python -m tools.make_models --spec trainer/sweeps/shipped.toml
 
 report: $(STAMP)
 	$(BIN)/cal-eval --models runtime/models --out report --samples 100 --through hil --hil-samples 30 --threads 2 \

@@ -22,7 +22,8 @@ EXPORT_EXTRAS = {"chosen", "fitness_best_ever_train", "generations_done", "elaps
 # before an option existed does not record it, one trained while it existed records it off.
 OFF = {"h0_source": "digit", "init_affine": 0.0, "init_closed_loop": 0, "fitness.diversity": 0.0,
        "fitness.draw_combine": "mean", "fitness.shape_blur_px": 0.0, "fitness.seq_metric": "cosine",
-       "fitness.seq_sigma_px": 4.0, "curve": "polyline", "curve_samples": 4, "style_scale": 0.0}
+       "fitness.seq_sigma_px": 4.0, "curve": "polyline", "curve_samples": 4, "style_scale": 0.0,
+       "mixture": False, "cluster": -1}
 
 
 def without_off(cfg: dict) -> dict:
@@ -39,7 +40,7 @@ def shipped_config(digit: int) -> dict:
 
 @pytest.mark.parametrize("digit", range(10))
 def test_shipped_recipe_is_the_config_each_shipped_model_was_trained_with(digit):
-    # make_models runs each digit with one torch thread and no progress bar (tools/make_models.py)
+    # `make models` sweeps each digit with one thread and no progress bar (trainer/sweeps/shipped.toml)
     cfg = load_recipe("shipped", digit, ["threads=1", "progress=false"])
     assert without_off(cfg.as_dict()) == without_off(shipped_config(digit))
 
@@ -100,10 +101,11 @@ def test_unknown_recipe_name_lists_the_known_ones():
         load_recipe("paper", 10)
 
 
-def test_make_models_rejects_a_bad_set_before_training_anything(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "tools.make_models", "--digits", "3", "--set", "fitness.alpah=1",
-                        "--runs", str(tmp_path / "runs"), "--models", str(tmp_path / "models")],
-                       cwd=REPO, capture_output=True, text=True, timeout=120)
+def test_make_models_ships_nothing_from_a_sweep_that_has_not_run(tmp_path):
+    spec = tmp_path / "s.toml"
+    spec.write_text(f'storage = "{tmp_path / "store"}"\nrecipes = ["shipped"]\ndigits = [3]\nseeds = [0]\n')
+    p = subprocess.run([sys.executable, "-m", "tools.make_models", "--spec", str(spec), "--models",
+                        str(tmp_path / "models")], cwd=REPO, capture_output=True, text=True, timeout=120)
     err = p.stderr.strip()
     assert p.returncode == 2 and err.startswith("error: ") and "\n" not in err, err
-    assert "unknown key 'fitness.alpah'" in err and not (tmp_path / "models").exists()
+    assert "has not finished" in err and "cal-train sweep" in err and not (tmp_path / "models").exists()

@@ -139,6 +139,9 @@ def rerun_rows(doc: dict, keys: list[tuple[str, str]]) -> str:
     for name, key in keys:
         v = doc["variants"][key]
         train = f"`{v['train']}`" if v.get("train") else v.get("prepare", "n/a")
+        if v.get("sweep"):  # a row of a committed sweep spec (trainer/sweep/index.py): one command does both
+            lines.append(f"| {name} | sweep {v['sweep']}, run at {v['run_at']} | {train} | {v['evaluate']} |")
+            continue
         lines.append(f"| {name} | {v['committed_in']} (tag {v['reproduce_at']}) | {train} | `{v['evaluate']}` |")
     return "\n".join(lines) + "\n"
 

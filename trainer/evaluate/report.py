@@ -145,7 +145,7 @@ def goals(res: dict) -> list[str]:
         if str(d) in R and "order" in R[str(d)]:
             o = R[str(d)]["order"]
             lines.append(f"- Stroke count of {d}: {pct(o['stroke_agreement'])} of samples use the human mode of "
-                         f"{o['human_strokes_mode']} strokes ({o['strokes_hist']}).")
+                         f"{o['human_strokes_mode']} strokes ({ {int(n): c for n, c in o['strokes_hist'].items()} }).")
     if res.get("hil"):
         drops = {d: 100 * (R[str(d)]["recognisability"] - res["hil"][str(d)]["recognisability"])
                  for d in digs if str(d) in res["hil"]}

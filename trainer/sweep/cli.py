@@ -42,6 +42,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--eval", action="store_true", help="also export each model and measure cal-eval's headline "
                                                        "numbers (simulated writer)")
     p.add_argument("--eval-samples", type=_positive, default=100, help="samples per task with --eval (default 100)")
+    p.add_argument("--index", help="with --eval: write the sweep's rows as the spec's section of this ablation "
+                                   "index (e.g. report/ablations.json; trainer/sweep/index.py)")
     p.add_argument("--data-dir", help="data directory on every worker (default: each worker's own lookup)")
     p.add_argument("--dry-run", action="store_true", help="check the spec and list the tasks and their state; run none")
     p.add_argument("--no-progress", action="store_true", help="a line per finished task instead of progress bars")
@@ -54,6 +56,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     try:
         spec = load_spec(args.spec, storage=args.storage)
+        if args.index and not (args.eval and spec.title):
+            raise SweepError("--index needs --eval and a spec with a title = \"...\" (the section its rows form)")
         if args.dry_run:
             return _dry_run(spec, args.eval_samples if args.eval else 0)
         from .backends import LocalBackend, RayBackend
@@ -64,6 +68,14 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
         res = run_sweep(spec, backend, eval_samples=args.eval_samples if args.eval else 0, data_dir=args.data_dir,
                         progress="lines" if args.no_progress or not sys.stderr.isatty() else "bars")
+        failed = [r for r in res["tasks"] if r["status"].startswith("FAILED")]
+        if args.index and not failed:
+            from pathlib import Path
+
+            from .index import update_index
+
+            sec = update_index(Path(args.index), spec)
+            print(f"index {args.index}: section {sec['title']!r}, {len(sec['variants'])} rows", file=sys.stderr)
     except SweepError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -72,7 +84,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 130
     print(json.dumps(res, indent=1) if args.json else table(res))
-    failed = [r for r in res["tasks"] if r["status"].startswith("FAILED")]
     print(f"{len(res['tasks'])} tasks ({res['ran']} run, {len(res['tasks']) - res['ran']} skipped, {len(failed)} "
           f"failed) in {res['wall_s']:.1f} s on {res['backend'] or 'no backend'} ({res['workers']} workers); "
           f"results in {spec.storage / 'results.json'}", file=sys.stderr)

@@ -119,6 +119,7 @@ def run_sweep(spec: Spec, make_backend: Callable[[], Backend], eval_samples: int
            "cpus": backend.cpus if backend else 0, "workers": backend.workers if backend else 0,
            "wall_s": time.perf_counter() - t0, "ran": len(todo),
            "tasks": [rows[t.name] for t in spec.tasks]}
+    spec.storage.mkdir(parents=True, exist_ok=True)
     write_json(spec.storage / "results.json", res)
     return res
 

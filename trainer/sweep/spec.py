@@ -1,7 +1,8 @@
 """A sweep spec (TOML): recipes x digits x seeds x an optional grid of overrides -> a list of tasks.
 
     storage = "runs/sweeps/seeds"     # every task's run directory lives here (relative: to the current
-                                      # directory; shared storage on a cluster)
+                                      # directory, made when missing; absolute: shared storage on a cluster,
+                                      # whose parent must exist)
     recipes = ["shipped"]             # names in trainer/recipes/ or .toml paths (relative to the spec)
     digits = [0, 1, 2]
     seeds = [0, 1, 2, 3, 4]
@@ -9,6 +10,14 @@
     generations = 600
     [grid]                            # optional: one variant per combination
     "fitness.alpha" = [0.2, 0.4]
+    [variants.eq20]                   # optional: named variants (times the grid), each a table of overrides;
+    label = "Eq. 20"                  # its row name in the ablation index (default: the key),
+    replaces = "seedeq20_300"         # the hand-run index row(s) this one takes the place of (optional),
+    recipe = "paper"                  # only under this one of the recipes (optional),
+    digits = [2, 3]                   # a subset of the digits (default: all), and
+    "fitness.name" = "eq20"           # overrides, "D:key" for digit D only
+    title = "..."                     # (top level, optional) the ablation index section this sweep's rows form
+    note = "..."                      #   (cal-train sweep SPEC --eval --index report/ablations.json)
 
 Everything is checked here, before any task starts: a bad spec raises SweepError with one line
 naming the key and what to do. A task's run directory is ``<storage>/<recipe>[/<variant>]/seed_<S>/digit_<D>``,
@@ -25,7 +34,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import unquote, urlparse
 
-SPEC_KEYS = ("storage", "recipes", "digits", "seeds", "set", "grid")
+SPEC_KEYS = ("storage", "recipes", "digits", "seeds", "set", "grid", "variants", "title", "note")
 RECORD = "sweep_task.json"  # written last by a finished task (trainer/sweep/task.py)
 
 
@@ -54,11 +63,23 @@ class Task:
         return self.cfg.threads
 
 
+    variant: str = ""  # "<variant key>[_<grid point>]", the directory level under the recipe ("" for none)
+    label: str = ""  # the row name of the variant in an ablation index
+    replaces: tuple[str, ...] = ()  # index rows (variant keys) this variant's row takes the place of
+
+    @property
+    def row_key(self) -> str:
+        """Which index row this task belongs to: recipe, variant and seed (the digits of a row share it)."""
+        return str(Path(self.name).parent)
+
+
 @dataclass(frozen=True)
 class Spec:
     path: Path
     storage: Path
     tasks: tuple[Task, ...]
+    title: str = ""
+    note: str = ""
 
 
 def storage_path(value: object, where: str) -> Path:
@@ -72,8 +93,10 @@ def storage_path(value: object, where: str) -> Path:
     elif url.scheme and len(url.scheme) > 1:  # (one letter would be a Windows drive)
         raise SweepError(f"storage {value!r}: scheme {url.scheme}:// is not supported; give a path or file:// URI "
                          "of a shared filesystem mounted at the same place on every worker")
-    p = Path(value).expanduser().resolve()
-    if not p.parent.is_dir():
+    given = Path(value).expanduser()
+    p = given.resolve()
+    # an absolute path names a mount, which must be there; a relative one is made under the current directory
+    if given.is_absolute() and not p.parent.is_dir():
         raise SweepError(f"storage {p}: its parent directory {p.parent} does not exist; mount or create it first")
     if p.exists() and not p.is_dir():
         raise SweepError(f"storage {p} is not a directory; give a directory")
@@ -135,6 +158,48 @@ def _variants(grid: dict) -> list[tuple[tuple[str, str], ...]]:
     return [tuple(zip(keys, combo, strict=True)) for combo in itertools.product(*texts)]
 
 
+def _named_variants(spec: dict, digits: list[int], recipes: list[str]) -> list[tuple]:
+    """[variants.KEY] tables -> (key, label, digits, replaces, recipe or None, {override: value}); one unnamed
+    variant without any."""
+    table = spec.get("variants")
+    if table is None:
+        return [("", "", digits, (), None, {})]
+    if not isinstance(table, dict) or not table or not all(isinstance(v, dict) for v in table.values()):
+        raise SweepError("spec key 'variants' must hold tables, e.g. [variants.eq20] with \"fitness.name\" = \"eq20\"")
+    out = []
+    for key, body in table.items():
+        if "/" in key or key.startswith(".") or "=" in key:
+            raise SweepError(f"variant {key!r}: a variant key names a directory; use letters, digits, '_' or '-'")
+        body = dict(body)
+        label = body.pop("label", key)
+        if not isinstance(label, str):
+            raise SweepError(f"variant {key!r}: label must be a string")
+        sub = _int_list({"digits": body.pop("digits")}, "digits", 0, 9) if "digits" in body else digits
+        if set(sub) - set(digits):
+            raise SweepError(f"variant {key!r}: digits {sorted(set(sub) - set(digits))} are not in the spec's digits")
+        rep = body.pop("replaces", [])
+        rep = [rep] if isinstance(rep, str) else rep
+        if not isinstance(rep, list) or not all(isinstance(r, str) for r in rep):
+            raise SweepError(f"variant {key!r}: replaces must name index rows, e.g. replaces = \"seed300\"")
+        recipe = body.pop("recipe", None)
+        if recipe is not None and recipe not in recipes:
+            raise SweepError(f"variant {key!r}: recipe {recipe!r} is not one of the spec's recipes {recipes}")
+        out.append((key, label, sub, tuple(rep), recipe, _flatten(body)))
+    return out
+
+
+def _digit_sets(overrides: dict, digit: int, where: str) -> list[str]:
+    """KEY=VALUE texts of one variant for ``digit``: plain keys, and "D:key" ones of this digit."""
+    out = []
+    for k, v in overrides.items():
+        d, sep, rest = k.partition(":")
+        if sep and not (d.isdigit() and 0 <= int(d) <= 9):
+            raise SweepError(f"{where}: override {k!r}: a per-digit key is D:key with D in 0..9")
+        if not sep or int(d) == digit:
+            out.append(f"{rest if sep else k}={value_text(k, v)}")
+    return out
+
+
 def _recipe_ref(name: object, base: Path) -> tuple[str, str | Path]:
     """(label used in task names, what load_recipe is given)."""
     if not isinstance(name, str) or not name:
@@ -178,21 +243,35 @@ def load_spec(path: Path | str, storage: str | None = None) -> Spec:
     both = sorted(set(fixed) & set(grid))
     if both:
         raise SweepError(f"override {both[0]!r} is both in [set] and [grid]; keep it in one")
+    texts = {"title": spec.get("title", ""), "note": spec.get("note", "")}
+    for k, v in texts.items():
+        if not isinstance(v, str):
+            raise SweepError(f"spec key {k!r} must be a string")
     sets = [f"{k}={value_text(k, v)}" for k, v in fixed.items()]
+    named = _named_variants(spec, digits, recipes)
     tasks = []
-    for (label, ref), variant in itertools.product(refs, _variants(grid)):
-        vname = "_".join(f"{k}={v}" for k, v in variant)
-        for seed, digit in itertools.product(seeds, digits):
+    for (raw, (label, ref)), (vkey, vlabel, vdigits, vrep, vrecipe, vsets), variant in itertools.product(
+            zip(recipes, refs, strict=True), named, _variants(grid)):
+        if vrecipe is not None and vrecipe != raw:
+            continue
+        gname = "_".join(f"{k}={v}" for k, v in variant)
+        vname = "_".join(x for x in (vkey, gname) if x)
+        row = ", ".join(x for x in (label if len(refs) > 1 and vrecipe is None else "", vlabel,
+                                    ", ".join(f"{k}={v}" for k, v in variant)) if x) or label
+        for seed, digit in itertools.product(seeds, vdigits):
+            where = f"recipe {label}" + (f", variant {vkey}" if vkey else "") + f", digit {digit}"
             try:
-                cfg = load_recipe(ref, digit, [*sets, *(f"{k}={v}" for k, v in variant), f"seed={seed}"])
+                cfg = load_recipe(ref, digit, [*sets, *_digit_sets(vsets, digit, where),
+                                               *(f"{k}={v}" for k, v in variant), f"seed={seed}"])
             except (RecipeError, ValueError) as e:
-                raise SweepError(f"recipe {label}, digit {digit}: {' '.join(str(e).split())}") from None
+                raise SweepError(f"{where}: {' '.join(str(e).split())}") from None
             out = root / label / vname / f"seed_{seed}" if vname else root / label / f"seed_{seed}"
             name = str(out.relative_to(root) / f"digit_{digit}")
-            tasks.append(Task(name, label, digit, seed, variant, replace(cfg, progress=False), out))
+            tasks.append(Task(name, label, digit, seed, variant, replace(cfg, progress=False), out, vname, row,
+                              vrep))
     for t in tasks:
         check_finished_matches(t)
-    return Spec(path.resolve(), root, tuple(tasks))
+    return Spec(path.resolve(), root, tuple(tasks), texts["title"], texts["note"])
 
 
 def comparable_config(cfg: Any) -> dict:

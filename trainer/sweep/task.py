@@ -9,6 +9,7 @@ Files beside the fit's own in ``<run_dir>``: ``progress.json`` (the driver's pro
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import socket
@@ -81,12 +82,19 @@ def _fit(task: Task, data_dir: str | None, attempts: int) -> dict:
             "host": socket.gethostname(), "kernels": summary.get("kernels")}
 
 
+WRITTEN = "written.npz"  # the evaluated samples' images (float16), for GAN-train over a row's digits (sweep/index.py)
+
+
 def evaluate(task: Task, samples: int) -> dict:
-    """cal-eval's headline numbers of the task's model (exported to <run_dir>/model/): simulated writer only."""
+    """cal-eval's numbers of the task's model (exported to <run_dir>/model/), simulated writer only: the headline
+    ones at the top, cal-eval's whole per-digit entry under "metrics" (what the ablation index renders)."""
+    import numpy as np
     import torch
 
+    from firmware_proto.atomic import atomic_write_bytes
     from trainer.evaluate import classifier as C
     from trainer.evaluate.evaluate import digit_metrics
+    from trainer.evaluate.pen_classifier import PEN_WEIGHTS
     from trainer.evaluate.sampling import write_digit
     from trainer.export import export_digit
 
@@ -94,10 +102,15 @@ def evaluate(task: Task, samples: int) -> dict:
     models = task.run_dir / "model"
     export_digit(task.out, task.digit, models)
     written = write_digit(models, task.digit, samples, seed=0)
-    m = digit_metrics(written, C.load_classifier(C.MAIN_WEIGHTS), C.load_classifier(C.PAPER200_WEIGHTS))
+    net_pen = C.load_classifier(PEN_WEIGHTS) if PEN_WEIGHTS.is_file() else None
+    m = digit_metrics(written, C.load_classifier(C.MAIN_WEIGHTS), C.load_classifier(C.PAPER200_WEIGHTS),
+                      net_pen=net_pen)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, images=written.images.astype(np.float16))  # as cal-eval's samples.npz
+    atomic_write_bytes(task.run_dir / WRITTEN, buf.getvalue())
     return {"samples": samples, "recognisability": m["recognisability"], "gan_test": m["gan_test"],
             "human_direction": m["order"]["human_direction"], "fid": m["quality"]["fid"],
-            "variance": m["diversity"]["variance"]}
+            "variance": m["diversity"]["variance"], "metrics": m}
 
 
 def run_task(task: Task, eval_samples: int = 0, data_dir: str | None = None) -> dict:
