@@ -3,10 +3,12 @@
     python -m tools.bench_firmware [--reps 300]
 
 Builds firmware_proto/firmware/bench.c with the firmware core (gcc -O2) and feeds each worst-case
-frame one byte per call, as a UART delivers it. The call that receives a frame's last byte does all
-the work (decode, checks, execute, answer); its median time over the repetitions is compared with a
-byte time at 1 Mbaud (10 bits = 10 us: the budget before the next byte lands) and with the PING
-baseline measured in the same run. Host figures: an MCU is slower by its clock ratio (docs/firmware.md).
+frame as the MCU loop takes it (mcu/main.c): one byte per pass, each pass fw_feed then fw_poll, then
+passes of fw_poll until the instruction is done (SYNC READ, BULK READ/WRITE and FAST SYNC READ run as
+jobs, one bounded step per pass). Each pass position's median over the repetitions is taken; the
+largest is the frame's worst call, compared with a byte time at 1 Mbaud (10 bits = 10 us: the budget
+before the next byte lands) and with the PING baseline measured in the same run. Host figures: an
+MCU is slower by its clock ratio (docs/firmware.md).
 """
 
 from __future__ import annotations
@@ -37,11 +39,12 @@ def main(argv: list[str] | None = None) -> int:
     rows = [ln.split() for ln in out.splitlines()]
     base = next(float(r[2]) for r in rows if r[0] == "ping_baseline")
     print(f"machine: {machine()}")
-    print(f"{'frame':18} {'bytes':>5} {'last byte us':>12} {'/ byte time':>11} {'/ ping':>7} "
-          f"{'other bytes ns':>14} {'reply bytes':>11}")
-    for kind, n, med, _mx, other, reply in rows:
-        print(f"{kind:18} {n:>5} {float(med) / 1000:12.2f} {float(med) / BYTE_TIME_NS:11.2f} "
-              f"{float(med) / base:7.1f} {float(other):14.1f} {reply:>11}")
+    print(f"{'frame':20} {'bytes':>5} {'worst call us':>13} {'/ byte time':>11} {'/ ping':>7} {'at pass':>8} "
+          f"{'last byte us':>12} {'passes after':>12} {'reply bytes':>11}")
+    for kind, n, worst, at, last, after, _mean, reply in rows:
+        where = f"byte {int(at) + 1}" if int(at) < int(n) else f"+{int(at) - int(n) + 1}"
+        print(f"{kind:20} {n:>5} {float(worst) / 1000:13.2f} {float(worst) / BYTE_TIME_NS:11.2f} "
+              f"{float(worst) / base:7.1f} {where:>8} {float(last) / 1000:12.2f} {after:>12} {reply:>11}")
     return 0
 
 

@@ -131,23 +131,71 @@ def _recorder(log: list):
             "on_write": lambda i, n, v: log.append(("write", i, n, v))}
 
 
-def run(seed: int, frames: int, sanitize: bool = False, profile=None) -> int:
+class Pair:
+    """The Python device and the C firmware side by side, fed the same input at the same times; every call
+    raises Divergence when the replies, the hook calls or the state differ. The entry point for any corpus:
+
+        pair = Pair()
+        for chunk in corpus:
+            pair.feed(chunk, t_ms)
+
+    `storage=True` gives the firmware a storage image (its EEPROM record must change no reply)."""
+
+    def __init__(self, profile=None, sanitize: bool = False, storage: bool = False) -> None:
+        from firmware_proto.firmware.cdevice import new_storage
+
+        profile = profile or load_profile()
+        self.plog: list = []
+        self.clog: list = []
+        self.py = ControlTableDevice(profile, clock=lambda: 0.00025, **_recorder(self.plog))
+        self.py.on_watchdog = lambda: self.plog.append(("watchdog",))
+        self.c = CFirmwareDevice(profile, clock=lambda: 0.0, sanitize=sanitize, **_recorder(self.clog),
+                                 storage=new_storage(profile) if storage else None)
+        self.c.on_watchdog = lambda: self.clog.append(("watchdog",))
+        self.where = ""
+
+    def feed(self, chunk: bytes, t_ms: int) -> bytes:
+        """Host bytes at t_ms (both get t_ms + 0.25 ms: the firmware's whole ms is the Python model's floor)."""
+        now = (t_ms + 0.25) / 1000
+        a, b = self.py.feed(chunk, now_s=now), self.c.feed(chunk, now_s=now)
+        if a != b:
+            raise Divergence(f"{self.where}: reply to {chunk.hex(' ')}\n python {a.hex(' ')}\n c      {b.hex(' ')}")
+        self.check()
+        return a
+
+    def tick(self, t_ms: int) -> None:
+        self.py.tick((t_ms + 0.25) / 1000)
+        self.c.tick((t_ms + 0.25) / 1000)
+        self.check()
+
+    def set_internal(self, dev_id: int, name: str, value: int) -> None:
+        self.py.set_internal(dev_id, name, value)
+        self.c.set_internal(dev_id, name, value)
+        self.check()
+
+    def check(self) -> None:
+        if self.plog != self.clog:
+            raise Divergence(f"{self.where}: hook calls\n python {self.plog}\n c      {self.clog}")
+        ps, cs = py_state(self.py), c_state(self.c)
+        if ps != cs:
+            raise Divergence(f"{self.where}: state\n python {ps}\n c      {cs}")
+        self.plog.clear()
+        self.clog.clear()
+
+
+def run(seed: int, frames: int, sanitize: bool = False, profile=None, storage: bool = False) -> int:
     """Fuzz until `frames` frames were sent; return the number sent. Raises Divergence."""
     profile = profile or load_profile()
     r = random.Random(seed)
     sent = 0
     while sent < frames:
-        plog: list = []
-        clog: list = []
-        py = ControlTableDevice(profile, clock=lambda: 0.00025, **_recorder(plog))
-        py.on_watchdog = lambda log=plog: log.append(("watchdog",))
-        c = CFirmwareDevice(profile, clock=lambda: 0.0, sanitize=sanitize, **_recorder(clog))
-        c.on_watchdog = lambda log=clog: log.append(("watchdog",))
+        pair = Pair(profile, sanitize=sanitize, storage=storage)
+        py, c = pair.py, pair.c
         t = 0
         for step in range(r.randrange(20, 200)):
             t += r.choice((0, 1, 3, 10, 50, 200, 600))
             k = r.random()
-            where = f"seed={seed} step={step}"
+            pair.where = f"seed={seed} step={step}"
             if k < 0.8:
                 limits = tuple(int(py.get(i, n)) for i in py.servo_ids()
                                for n in ("min_position_limit", "max_position_limit"))
@@ -156,32 +204,19 @@ def run(seed: int, frames: int, sanitize: bool = False, profile=None) -> int:
                 pos = 0
                 while pos < len(data):
                     m = r.choice((1, 2, 7, 64, 1 << 12, r.randrange(1, 40)))
-                    chunk = data[pos:pos + m]
+                    pair.feed(data[pos:pos + m], t)
                     pos += m
-                    a, b = py.feed(chunk, now_s=(t + 0.25) / 1000), c.feed(chunk, now_s=(t + 0.25) / 1000)
-                    if a != b:
-                        raise Divergence(f"{where}: reply to {chunk.hex(' ')}\n python {a.hex(' ')}\n"
-                                         f" c      {b.hex(' ')}")
             elif k < 0.9:
                 timeout = int(py.get(py.bridge_id, "watchdog_timeout"))
                 if t - c.state()["last_rx_ms"] == timeout:
                     t += 1  # the float boundary (see the module docstring)
-                py.tick((t + 0.25) / 1000)
-                c.tick((t + 0.25) / 1000)
+                pair.tick(t)
             else:
                 i = r.choice(py.servo_ids())
                 name = r.choice(_MEASURED)
                 f = py.unit(i).table[name]
                 v = r.choice((0, 1, min(2048, f.max), r.randint(max(f.min, -40000), min(f.max, 40000))))
-                py.set_internal(i, name, v)
-                c.set_internal(i, name, v)
-            if plog != clog:
-                raise Divergence(f"{where}: hook calls\n python {plog}\n c      {clog}")
-            ps, cs = py_state(py), c_state(c)
-            if ps != cs:
-                raise Divergence(f"{where}: state\n python {ps}\n c      {cs}")
-            plog.clear()
-            clog.clear()
+                pair.set_internal(i, name, v)
             if sent >= frames:
                 break
     return sent

@@ -1,8 +1,11 @@
 /* Host benchmark of the firmware's worst cases (tools/bench_firmware.py builds and runs it).
- * For each max-size frame (length field up to 1024: 1028..1031 bytes on the wire) fed one byte per fw_feed call,
- * as a UART delivers it, prints: kind, median and max over the repetitions of the time the final
- * byte's call takes (that call decodes, checks, executes and answers the whole frame), and the mean
- * time of the other calls (the per-byte cost of the decoder). Not part of an MCU image. */
+ * Each max-size frame (length field up to 1024: 1028..1031 bytes on the wire) goes in as an MCU loop
+ * takes it (mcu/main.c): one byte per pass, each pass fw_feed then fw_poll, and after the last byte
+ * passes of fw_poll alone until the instruction is done. Every pass is timed; for each pass position the
+ * median over the repetitions is taken, and the largest of these medians is the frame's worst call
+ * (a median per position, so one preemption of this process does not count as the firmware's time).
+ * Prints: kind, bytes, worst call ns, its position, the last byte's pass ns, passes after the last
+ * byte, mean pass ns, reply bytes. Not part of an MCU image. */
 #define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
 #include <stdlib.h>
@@ -45,28 +48,43 @@ static int cmp(const void *a, const void *b)
     return (x > y) - (x < y);
 }
 
+#define MAX_PASSES 4096
+
 static void run(const char *kind, const uint8_t *wire, size_t n, int reps)
 {
     static fw_device d;
-    static double last[4096];
+    double *t = malloc(sizeof(double) * MAX_PASSES * (size_t)reps), col[4096];
+    size_t passes = 0;
     fw_hal hal = {0};
     hal.uart_write = sink;
-    double other = 0, other_n = 0;
     for (int r = 0; r < reps; r++) {
         fw_init(&d, &hal, 0);
         sink_n = 0;
-        for (size_t k = 0; k < n; k++) {
+        size_t k = 0;
+        for (; k < MAX_PASSES && (k < n || fw_busy(&d)); k++) {
             double t0 = now_ns();
-            fw_feed(&d, wire + k, 1, 1);
-            double dt = now_ns() - t0;
-            if (k + 1 == n)
-                last[r] = dt;
-            else
-                other += dt, other_n++;
+            if (k < n)
+                fw_feed(&d, wire + k, 1, 1);
+            fw_poll(&d);
+            t[(size_t)r * MAX_PASSES + k] = now_ns() - t0;
         }
+        passes = k;
     }
-    qsort(last, (size_t)reps, sizeof last[0], cmp);
-    printf("%s %zu %.0f %.0f %.1f %zu\n", kind, n, last[reps / 2], last[reps - 1], other / other_n, sink_n);
+    double worst = 0, last = 0, sum = 0;
+    size_t at = 0;
+    for (size_t k = 0; k < passes; k++) {
+        for (int r = 0; r < reps; r++)
+            col[r] = t[(size_t)r * MAX_PASSES + k];
+        qsort(col, (size_t)reps, sizeof col[0], cmp);
+        double med = col[reps / 2];
+        sum += med;
+        if (k + 1 == n)
+            last = med;
+        if (med > worst)
+            worst = med, at = k;
+    }
+    printf("%s %zu %.0f %zu %.0f %zu %.1f %zu\n", kind, n, worst, at, last, passes - n, sum / (double)passes, sink_n);
+    free(t);
 }
 
 int main(int argc, char **argv)
@@ -104,6 +122,21 @@ int main(int argc, char **argv)
         body[n++] = 1;
     m = frame(wire, FW_BROADCAST_ID, body, n);
     run("sync_read_1017", wire, m, reps);
+
+    /* BULK READ, 204 entries reading the whole table of ids 1..3 and the bridge: 204 status packets */
+    body[0] = FW_INS_BULK_READ, n = 1;
+    for (int k = 0; n + 5 <= 1022; k++) {
+        uint8_t id = k % 4 == 3 ? 200 : (uint8_t)(1 + k % 4);
+        body[n++] = id, body[n++] = 0, body[n++] = 0, body[n++] = id == 200 ? 192 : 148, body[n++] = 0;
+    }
+    m = frame(wire, FW_BROADCAST_ID, body, n);
+    run("bulk_read_204", wire, m, reps);
+
+    /* FAST SYNC READ of 16000 bytes from 4 units: one 64 KB packet, mostly filler past the tables */
+    body[0] = FW_INS_FAST_SYNC_READ, body[1] = 0, body[2] = 0, body[3] = 0x80, body[4] = 0x3E, n = 5;
+    body[n++] = 1, body[n++] = 2, body[n++] = 3, body[n++] = 200;
+    m = frame(wire, FW_BROADCAST_ID, body, n);
+    run("fast_sync_read_64k", wire, m, reps);
 
     /* WRITE of the servo's whole RAM area 64..147 of id 1 (37 fields checked, then ACCESS at a R field) */
     body[0] = FW_INS_WRITE, body[1] = 64, body[2] = 0, n = 3;

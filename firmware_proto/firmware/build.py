@@ -19,7 +19,8 @@ from firmware_proto.firmware.gen_tables import render
 from firmware_proto.profile import DeviceProfile, load_profile
 
 SRC_DIR = Path(__file__).resolve().parent
-CORE_SOURCES = ("dxl.c", "device.c", "writes.c", "can.c", "cal_robot.c")  # + the generated fw_tables.c
+# + the generated fw_tables.c
+CORE_SOURCES = ("dxl.c", "device.c", "writes.c", "jobs.c", "store.c", "can.c", "cal_robot.c")
 HEADERS = ("fw.h", "fw_internal.h", "cal_robot.h")
 WARNINGS = ("-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-Wshadow", "-Wconversion")
 SANITIZE = ("-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer")

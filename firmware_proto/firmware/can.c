@@ -25,6 +25,8 @@ static int transact(fw_device *d, uint8_t id, const uint8_t *body, uint16_t n, u
     d->now_ms = d->last_rx_ms = now_ms;
     d->packets_handled++;
     fw_handle_body(d, id, body, n);
+    while (fw_busy(d)) /* (a CAN request is one READ or WRITE: no job; but never leave one running) */
+        fw_poll(d);
     d->capture = 0;
     return d->cap_got;
 }

@@ -1,9 +1,11 @@
 """The C firmware behind the Python device's interface: `CFirmwareDevice` and `CCanAdapter` (ctypes).
 
-`CFirmwareDevice(profile, on_goal=..., clock=...)` answers `feed`, `tick`, `get`, `set_internal`,
+`CFirmwareDevice(profile, on_goal=..., clock=..., storage=None)` answers `feed`, `tick`, `get`, `set_internal`,
 `id_of`, `units`, `estop_latched` as `firmware_proto.device.ControlTableDevice` does, and calls the
 same hooks, but every byte is answered by the host build of the C firmware. Times are handed to
-the firmware as whole milliseconds (its tick), `int(now_s * 1000)`.
+the firmware as whole milliseconds (its tick), `int(now_s * 1000)`. With `storage` (a bytearray from
+`new_storage()`) the EEPROM fields persist in it as on a board's flash; without, every instance boots
+from the defaults as the Python device does.
 """
 
 from __future__ import annotations
@@ -28,7 +30,10 @@ def _bind(lib: ctypes.CDLL) -> ctypes.CDLL:
     P, U8, U16, U32, I = ctypes.c_void_p, ctypes.c_uint8, ctypes.c_uint16, ctypes.c_uint32, ctypes.c_int
     sig = {
         "fw_host_size": (ctypes.c_size_t, ()),
-        "fw_host_init": (None, (P, U32, _EVENT)),
+        "fw_host_init": (None, (P, U32, _EVENT, P)),
+        "fw_host_store_size": (ctypes.c_size_t, ()),
+        "fw_host_tear_next_write": (None, (P, ctypes.c_int32)),
+        "fw_host_store_writes": (U32, (P,)),
         "fw_host_set_event": (None, (P, _EVENT)),
         "fw_host_feed": (U32, (P, ctypes.c_char_p, U32, U32, P, U32)),
         "fw_host_tick": (None, (P, U32)),
@@ -68,6 +73,12 @@ def load_library(profile: DeviceProfile | None = None, sanitize: bool = False, p
     return _load(str(path))
 
 
+def new_storage(profile: DeviceProfile | None = None) -> bytearray:
+    """A blank storage image (erased flash: all 0xFF) for `CFirmwareDevice(storage=...)`; the same image
+    handed to a new instance is the same board powered up again."""
+    return bytearray(b"\xff" * load_library(profile).fw_host_store_size())
+
+
 def ms(now_s: float) -> int:
     return int(now_s * 1000) & 0xFFFFFFFF
 
@@ -90,7 +101,8 @@ class CFirmwareDevice:
 
     def __init__(self, profile: DeviceProfile | None = None, *, on_goal=None, on_torque=None, on_estop=None,
                  on_reboot=None, on_write=None, clock: Callable[[], float] = time.monotonic,
-                 sanitize: bool = False, library: str | Path | None = None) -> None:
+                 sanitize: bool = False, library: str | Path | None = None,
+                 storage: bytearray | None = None) -> None:
         self.profile = profile = profile or load_profile()
         self.on_goal, self.on_torque, self.on_estop, self.on_reboot, self.on_write = (
             on_goal, on_torque, on_estop, on_reboot, on_write)
@@ -102,13 +114,30 @@ class CFirmwareDevice:
         self.tables = (servo_table(profile, profile.shoulder), servo_table(profile, profile.elbow),
                        servo_table(profile, profile.pen_joint), bridge_table(profile))
         self._names = [{f.address: f.name for f in t.fields} for t in self.tables]
-        lib.fw_host_init(self._h, ms(clock()), self._cb)
+        self.storage = storage
+        store = None
+        if storage is not None:
+            if len(storage) != lib.fw_host_store_size():
+                raise ValueError(f"storage image of {len(storage)} bytes; this firmware's is "
+                                 f"{lib.fw_host_store_size()} (new_storage() makes one)")
+            self._store = (ctypes.c_uint8 * len(storage)).from_buffer(storage)  # the firmware writes into it
+            store = ctypes.addressof(self._store)
+        lib.fw_host_init(self._h, ms(clock()), self._cb, store)
         self._mem = [(ctypes.c_uint8 * t.size).from_address(lib.fw_host_mem(self._h, u))
                      for u, t in enumerate(self.tables)]
         self._out = ctypes.create_string_buffer(1 << 20)
         self.bridge_id = profile.bridge_id
         self._layout = -1
         self._units: dict[int, UnitView] = {}
+
+    # ---- persistent storage (store.c) -----------------------------------------------------------
+    def tear_next_write(self, after_bytes: int) -> None:
+        """The next storage write stops after `after_bytes` bytes of its record: power lost mid-write."""
+        self._lib.fw_host_tear_next_write(self._h, after_bytes)
+
+    @property
+    def storage_writes(self) -> int:
+        return int(self._lib.fw_host_store_writes(self._h))
 
     # ---- hooks from the firmware -----------------------------------------------------------
     def _event(self, kind: int, dev_id: int, a: int, b: int) -> None:

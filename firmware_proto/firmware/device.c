@@ -58,14 +58,14 @@ uint16_t fw_status_word(const fw_device *d)
 
 /* ------------------------------------------------------------------ replies */
 
-static uint8_t error_byte(const fw_device *d, int u, uint8_t code)
+uint8_t fw_error_byte(const fw_device *d, int u, uint8_t code)
 {
     int alert = is_bridge(u) ? (estop_latched(d) || d->watchdog_flag)
                              : d->units[u].mem[FW_S_HARDWARE_ERROR_STATUS] != 0;
     return (uint8_t)(code | (alert ? FW_ALERT_BIT : 0));
 }
 
-static void emit(fw_device *d, const uint8_t *b, size_t n)
+void fw_emit(fw_device *d, const uint8_t *b, size_t n)
 {
     if (!d->capture && d->hal.uart_write)
         d->hal.uart_write(d->hal.ctx, b, n);
@@ -76,7 +76,7 @@ static void reply(fw_device *d, int u, uint8_t code, const uint8_t *data, uint32
 {
     if (!is_bridge(u) && d->units[u].mem[FW_S_STATUS_RETURN_LEVEL] < level)
         return;
-    uint8_t err = error_byte(d, u, code);
+    uint8_t err = fw_error_byte(d, u, code);
     if (mute)
         return;
     if (d->capture && !d->cap_got) {
@@ -98,10 +98,10 @@ static void reply(fw_device *d, int u, uint8_t code, const uint8_t *data, uint32
     t[5] = (uint8_t)length, t[6] = (uint8_t)(length >> 8);
     uint16_t crc = fw_crc16(0, t, m);
     t[m++] = (uint8_t)crc, t[m++] = (uint8_t)(crc >> 8);
-    emit(d, t, m);
+    fw_emit(d, t, m);
 }
 
-static void read_bytes(fw_device *d, int u, uint32_t addr, uint32_t n)
+void fw_read_bytes(fw_device *d, int u, uint32_t addr, uint32_t n)
 {
     uint8_t *m = d->units[u].mem;
     uint32_t rt = is_bridge(u) ? FW_B_REALTIME_TICK : FW_S_REALTIME_TICK;
@@ -111,13 +111,13 @@ static void read_bytes(fw_device *d, int u, uint32_t addr, uint32_t n)
         put_le(m + FW_B_STATUS_WORD, 2, fw_status_word(d));
 }
 
-static void read_reply(fw_device *d, int u, uint32_t addr, uint32_t n, int mute)
+void fw_read_reply(fw_device *d, int u, uint32_t addr, uint32_t n, int mute)
 {
     if (addr + n > fw_table_size[u]) {
         reply(d, u, FW_ERR_ACCESS, 0, 0, 1, mute);
         return;
     }
-    read_bytes(d, u, addr, n);
+    fw_read_bytes(d, u, addr, n);
     reply(d, u, FW_ERR_NONE, d->units[u].mem + addr, n, 1, mute);
 }
 
@@ -187,7 +187,7 @@ static void handle_one(fw_device *d, int u, uint8_t ins, const uint8_t *p, uint3
     fw_unit *un = &d->units[u];
     switch (ins) {
     case FW_INS_READ:
-        read_reply(d, u, u16(p), u16(p + 2), mute);
+        fw_read_reply(d, u, u16(p), u16(p + 2), mute);
         return;
     case FW_INS_REG_WRITE: {
         wr w = {p + 2, u16(p), pl - 2};
@@ -208,7 +208,9 @@ static void handle_one(fw_device *d, int u, uint8_t ins, const uint8_t *p, uint3
     }
     case FW_INS_WRITE: {
         wr w = {p + 2, u16(p), pl - 2};
-        reply(d, u, fw_try_write(d, u, &w), 0, 0, 2, mute);
+        uint8_t code = fw_try_write(d, u, &w);
+        fw_store_flush(d); /* before the reply: an OK means stored */
+        reply(d, u, code, 0, 0, 2, mute);
         return;
     }
     case FW_INS_ACTION: {
@@ -220,7 +222,9 @@ static void handle_one(fw_device *d, int u, uint8_t ins, const uint8_t *p, uint3
         if (!is_bridge(u))
             un->mem[FW_S_REGISTERED_INSTRUCTION] = 0;
         wr w = {un->pend_data, un->pend_addr, un->pend_len};
-        reply(d, u, fw_try_write(d, u, &w), 0, 0, 2, mute);
+        uint8_t code = fw_try_write(d, u, &w);
+        fw_store_flush(d);
+        reply(d, u, code, 0, 0, 2, mute);
         return;
     }
     case FW_INS_REBOOT:
@@ -237,15 +241,26 @@ static void handle_one(fw_device *d, int u, uint8_t ins, const uint8_t *p, uint3
             reply(d, u, FW_ERR_ACCESS, 0, 0, 2, mute);
             return;
         }
-        reply(d, u, FW_ERR_NONE, 0, 0, 2, mute);
         uint8_t id = un->mem[FW_S_ID], baud = un->mem[FW_S_BAUD_RATE]; /* bridge id is at 7 too */
+        if (!is_bridge(u)) { /* stored before the reply, as a WRITE is */
+            uint8_t *m = un->mem, keep[FW_S_TORQUE_ENABLE];
+            for (uint32_t a = 0; a < FW_S_TORQUE_ENABLE; a++)
+                keep[a] = m[a], m[a] = fw_defaults[u][a];
+            if (opt != 0xFF)
+                m[FW_S_ID] = id;
+            if (opt == 0x02)
+                m[FW_S_BAUD_RATE] = baud;
+            d->store_dirty = 1;
+            fw_store_flush(d);
+            for (uint32_t a = 0; a < FW_S_TORQUE_ENABLE; a++)
+                m[a] = keep[a];
+        }
+        reply(d, u, FW_ERR_NONE, 0, 0, 2, mute);
         reboot(d, u, 0);
         if (opt != 0xFF)
             un->mem[FW_S_ID] = id;
         if (opt == 0x02 && !is_bridge(u))
             un->mem[FW_S_BAUD_RATE] = baud;
-        if (!is_bridge(u) && d->hal.storage_save)
-            d->hal.storage_save(d->hal.ctx, (uint8_t)u, un->mem, FW_S_TORQUE_ENABLE);
         return;
     }
     default:
@@ -290,48 +305,6 @@ static void ping(fw_device *d, uint8_t id)
     }
 }
 
-static void fast_sync_read(fw_device *d, uint32_t addr, uint32_t len, const uint8_t *ids, uint32_t n)
-{
-    int units[FW_NUM_UNITS], cnt = 0;
-    for (uint32_t k = 0; k < n; k++) { /* each device answers once, in request order */
-        int u = fw_unit_of(d, ids[k]), seen = 0;
-        for (int j = 0; j < cnt; j++)
-            seen |= units[j] == u;
-        if (u >= 0 && !seen)
-            units[cnt++] = u;
-    }
-    uint32_t length = 1 + (uint32_t)cnt * (len + 4);
-    if (!cnt || length > 0xFFFFu)
-        return; /* the length field cannot say it (device.py raises here): no reply */
-    uint8_t hdr[8] = {0xFF, 0xFF, 0xFD, 0x00, FW_BROADCAST_ID, (uint8_t)length, (uint8_t)(length >> 8),
-                      FW_INS_STATUS};
-    uint16_t crc = fw_crc16(0, hdr, 8);
-    emit(d, hdr, 8);
-    for (int j = 0; j < cnt; j++) { /* one CRC per device over the packet so far; not stuffed */
-        int u = units[j];
-        int ok = addr + len <= fw_table_size[u];
-        uint8_t head[2] = {error_byte(d, u, ok ? FW_ERR_NONE : FW_ERR_ACCESS), d->units[u].key};
-        crc = fw_crc16(crc, head, 2);
-        emit(d, head, 2);
-        if (ok) {
-            read_bytes(d, u, addr, len);
-            crc = fw_crc16(crc, d->units[u].mem + addr, len);
-            emit(d, d->units[u].mem + addr, len);
-        } else {
-            static const uint8_t zeros[64];
-            for (uint32_t left = len; left;) {
-                uint32_t step = left < sizeof zeros ? left : sizeof zeros;
-                crc = fw_crc16(crc, zeros, step);
-                emit(d, zeros, step);
-                left -= step;
-            }
-        }
-        uint8_t c[2] = {(uint8_t)crc, (uint8_t)(crc >> 8)};
-        crc = fw_crc16(crc, c, 2);
-        emit(d, c, 2);
-    }
-}
-
 static void sync_write(fw_device *d, const uint8_t *p, uint32_t pl)
 {
     uint32_t addr = u16(p), len = u16(p + 2), step = len + 1;
@@ -349,16 +322,6 @@ static void sync_write(fw_device *d, const uint8_t *p, uint32_t pl)
         wr w = {p + last + 1, addr, len};
         fw_try_write(d, u, &w);
     }
-}
-
-static int bulk_write_ok(const uint8_t *p, uint32_t pl)
-{
-    for (uint32_t k = 0; k < pl;) {
-        if (pl - k < 5 || pl - k - 5 < u16(p + k + 3))
-            return 0;
-        k += 5 + u16(p + k + 3);
-    }
-    return 1;
 }
 
 void fw_handle_body(fw_device *d, uint8_t id, const uint8_t *body, uint16_t n)
@@ -394,46 +357,22 @@ void fw_handle_body(fw_device *d, uint8_t id, const uint8_t *body, uint16_t n)
             addressed(d, id, ins, p, pl);
         break;
     case FW_INS_SYNC_READ:
-        if (pl < 4) {
-            unknown(d, id);
-            break;
-        }
-        for (uint32_t k = 4; k < pl; k++) {
-            int u = fw_unit_of(d, p[k]);
-            if (u >= 0)
-                read_reply(d, u, u16(p), u16(p + 2), 0);
-        }
+        pl >= 4 ? fw_job_start(d, ins, p, pl) : unknown(d, id);
         break;
     case FW_INS_FAST_SYNC_READ:
-        pl >= 4 ? fast_sync_read(d, u16(p), u16(p + 2), p + 4, pl - 4) : unknown(d, id);
+        pl >= 4 ? fw_job_start(d, ins, p, pl) : unknown(d, id);
         break;
     case FW_INS_BULK_READ:
-        if (pl % 5) {
-            unknown(d, id);
-            break;
-        }
-        for (uint32_t k = 0; k < pl; k += 5) {
-            int u = fw_unit_of(d, p[k]);
-            if (u >= 0)
-                read_reply(d, u, u16(p + k + 1), u16(p + k + 3), 0);
-        }
+        pl % 5 == 0 ? fw_job_start(d, ins, p, pl) : unknown(d, id);
         break;
     case FW_INS_BULK_WRITE:
-        if (!bulk_write_ok(p, pl)) {
-            unknown(d, id);
-            break;
-        }
-        for (uint32_t k = 0; k < pl; k += 5 + u16(p + k + 3)) {
-            int u = fw_unit_of(d, p[k]);
-            wr w = {p + k + 5, u16(p + k + 1), u16(p + k + 3)};
-            if (u >= 0)
-                fw_try_write(d, u, &w);
-        }
+        fw_bulk_write_ok(p, pl) ? fw_job_start(d, ins, p, pl) : unknown(d, id);
         break;
     default:
         unknown(d, id);
     }
-    fw_after_packet(d);
+    if (!d->job) /* else fw_poll ends the packet once the job is done */
+        fw_after_packet(d);
 }
 
 /* ------------------------------------------------------------------ board side */
@@ -452,13 +391,17 @@ void fw_init(fw_device *d, const fw_hal *hal, uint32_t now_ms)
             un->mem[a] = fw_defaults[u][a];
         un->key = un->next_key = keys[u];
         d->order[u] = (uint8_t)u;
-        if (!is_bridge(u) && d->hal.storage_load && d->hal.storage_load(d->hal.ctx, (uint8_t)u, un->mem,
-                                                                         FW_S_TORQUE_ENABLE)) {
-            uint8_t id = un->mem[FW_S_ID];
-            if (fw_unit_of(d, id) < 0)
-                un->key = un->next_key = id;
-        }
     }
+    if (fw_store_load(d)) /* the stored ids, where they do not collide (a collision keeps the default) */
+        for (int u = 0; u < FW_BRIDGE_UNIT; u++) {
+            uint8_t id = d->units[u].mem[FW_S_ID];
+            if (fw_unit_of(d, id) < 0)
+                d->units[u].key = d->units[u].next_key = id;
+            /* the power-on goal within the stored limits, as a reboot leaves it */
+            int64_t g = fw_get(d, u, FW_S_GOAL_POSITION), lo = fw_get(d, u, FW_S_MIN_POSITION_LIMIT),
+                    hi = fw_get(d, u, FW_S_MAX_POSITION_LIMIT);
+            put_le(d->units[u].mem + FW_S_GOAL_POSITION, 4, g < lo ? lo : g > hi ? hi : g);
+        }
     d->now_ms = d->last_rx_ms = d->feed_ms = now_ms;
     fw_can_init(d, FW_CAN_DEFAULT_NODE);
 }

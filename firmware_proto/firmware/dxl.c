@@ -61,11 +61,11 @@ static uint32_t unstuff(const uint8_t *raw, uint32_t n, uint8_t *out)
 }
 
 /* One CRC-valid frame's body (still stuffed): a packet for the device, or dropped as stream.py drops it. */
-static void take_frame(fw_device *d, uint8_t id, const uint8_t *raw, uint32_t n)
+static void take_frame(fw_device *d, uint8_t id, const uint8_t *raw, uint32_t n, int stuffed)
 {
     const uint8_t *body = raw;
     uint32_t bn = n;
-    if (has_ff_ff_fd(raw, n)) {
+    if (stuffed) {
         bn = unstuff(raw, n, d->body);
         if (!bn)
             return; /* bad stuffing */
@@ -81,12 +81,28 @@ static void take_frame(fw_device *d, uint8_t id, const uint8_t *raw, uint32_t n)
     fw_handle_body(d, id, body, (uint16_t)bn);
 }
 
-static void run(fw_device *d)
+/* Extend the running CRC of rx[0:] and the stuffing search of the body at rx[7:] up to `to`: each byte is
+ * looked at once, as it arrives, so the byte that ends a frame does not pay for the whole frame. */
+static void extend(fw_device *d, uint32_t to)
+{
+    if (d->rx_crc_n < to) {
+        d->rx_crc = fw_crc16(d->rx_crc, d->rx + d->rx_crc_n, to - d->rx_crc_n);
+        d->rx_crc_n = (uint16_t)to;
+    }
+    const uint8_t *b = d->rx;
+    uint32_t p = d->rx_ff_n < 7 ? 7 : d->rx_ff_n;
+    for (; p + 3 <= to; p++)
+        if (b[p] == 0xFF && b[p + 1] == 0xFF && b[p + 2] == 0xFD)
+            d->rx_stuffed = 1;
+    d->rx_ff_n = (uint16_t)p;
+}
+
+void fw_decode(fw_device *d)
 {
     uint8_t *buf = d->rx;
     uint32_t n = d->rx_n, pos = 0, scanned = d->rx_scanned;
     d->rx_scanned = 0;
-    for (;;) {
+    while (!d->job) { /* an instruction in progress keeps the rest of the buffer waiting */
         int32_t h = find_header(buf, pos, n);
         if (h < 0) {
             uint32_t keep = n >= 3 ? n - 3 : 0; /* a header may be split across chunks */
@@ -113,38 +129,46 @@ static void run(fw_device *d)
             pos = (uint32_t)j;
             continue;
         }
+        if (i == 0)
+            extend(d, n < total - 2 ? n : total - 2);
         if (n - i < total) {
             d->rx_scanned = (uint16_t)(n - i);
             break;
         }
         uint32_t end = i + total;
         uint16_t want = (uint16_t)(buf[end - 2] | (buf[end - 1] << 8));
-        if (fw_crc16(0, buf + i, total - 2) != want) {
+        /* a candidate further in (after a rejected one) has no running CRC: computed once, here */
+        uint16_t crc = i == 0 ? d->rx_crc : fw_crc16(0, buf + i, total - 2);
+        if (crc != want) {
             pos = i + 1;
             continue;
         }
-        take_frame(d, id, buf + i + 7, length - 2);
+        int stuffed = i == 0 ? d->rx_stuffed : has_ff_ff_fd(buf + i + 7, length - 2);
+        take_frame(d, id, buf + i + 7, length - 2, stuffed);
         pos = end - 4; /* garbage that passed the CRC by chance cannot hide a frame overlapping its tail */
     }
     if (pos) {
         for (uint32_t k = pos; k < n; k++)
             buf[k - pos] = buf[k];
         n -= pos;
+        d->rx_crc_n = 0, d->rx_crc = 0, d->rx_ff_n = 0, d->rx_stuffed = 0; /* rx[0] is another byte now */
     }
     d->rx_n = (uint16_t)n;
 }
 
-void fw_feed(fw_device *d, const uint8_t *data, size_t n, uint32_t now_ms)
+size_t fw_feed(fw_device *d, const uint8_t *data, size_t n, uint32_t now_ms)
 {
+    size_t taken = 0;
     d->feed_ms = now_ms;
-    while (n) {
-        size_t room = FW_RX_BUF - d->rx_n;
-        size_t take = n < room ? n : room;
+    while (taken < n && d->rx_n < FW_RX_BUF) {
+        size_t room = FW_RX_BUF - d->rx_n, left = n - taken;
+        size_t take = left < room ? left : room;
         for (size_t k = 0; k < take; k++)
-            d->rx[d->rx_n + k] = data[k];
+            d->rx[d->rx_n + k] = data[taken + k];
         d->rx_n = (uint16_t)(d->rx_n + take);
-        data += take;
-        n -= take;
-        run(d);
+        taken += take;
+        if (!d->job)
+            fw_decode(d);
     }
+    return taken;
 }

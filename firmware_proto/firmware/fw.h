@@ -14,6 +14,8 @@
 
 /* A pending candidate never exceeds 7 + FW_MAX_LENGTH bytes, so this leaves >= 69 free per step. */
 #define FW_RX_BUF 1100u
+/* "CAL1", seq u32, the three servos' EEPROM areas (64 bytes each), CRC-16 */
+#define FW_STORE_RECORD (10u + (FW_NUM_UNITS - 1u) * FW_S_TORQUE_ENABLE)
 #define FW_TX_BUF 300u /* one status packet: 11 + a 192-byte read stuffed (+1 FD per FF FF FD) */
 
 typedef struct {
@@ -25,10 +27,10 @@ typedef struct {
     void (*rebooted)(void *ctx, uint8_t id);
     void (*field_written)(void *ctx, uint8_t id, uint8_t addr, int32_t value); /* every applied field */
     void (*watchdog)(void *ctx);
-    /* persistent storage of a unit's EEPROM area (servo bytes 0..63): load at boot (return 1 if it
-     * filled `mem`), save after an EEPROM write or a factory reset */
-    int (*storage_load)(void *ctx, uint8_t unit, uint8_t *mem, uint8_t n);
-    void (*storage_save)(void *ctx, uint8_t unit, const uint8_t *mem, uint8_t n);
+    /* persistent storage (store.c): two slots of at least FW_STORE_RECORD bytes (a flash page each on an
+     * MCU). read: fill buf from the slot, 0 if it cannot; write: erase the slot, then program buf */
+    int (*storage_read)(void *ctx, uint8_t slot, uint8_t *buf, uint16_t n);
+    void (*storage_write)(void *ctx, uint8_t slot, const uint8_t *buf, uint16_t n);
     void *ctx;
 } fw_hal;
 
@@ -69,6 +71,17 @@ typedef struct {
     uint16_t rx_n;
     uint16_t rx_acc;     /* rx[:rx_acc] ended the last CRC-valid frame */
     uint16_t rx_scanned; /* the candidate at rx[0] was searched for a second header up to here */
+    uint16_t rx_crc_n;   /* rx_crc is the CRC of rx[:rx_crc_n] (kept per byte, so a frame's end costs O(1)) */
+    uint16_t rx_crc;
+    uint16_t rx_ff_n;    /* rx[7:rx_ff_n] searched for FF FF FD (stuffing to undo); found: rx_stuffed */
+    uint8_t rx_stuffed;
+    /* a multi-reply or multi-write instruction in progress (jobs.c): one bounded step per fw_poll, so
+     * no call handles more than one status packet or a few writes; its parameters are in body[] */
+    uint8_t job;      /* the instruction, 0: none */
+    uint8_t job_phase;
+    uint8_t job_cnt;  /* FAST SYNC READ: units answering */
+    uint8_t job_units[FW_NUM_UNITS];
+    uint16_t job_pl, job_k, job_addr, job_len, job_off, job_crc;
     uint8_t body[FW_MAX_LENGTH];
     uint8_t tx[FW_TX_BUF];
     /* the first status packet of a transaction, for the CAN side (it reads replies, not bytes) */
@@ -77,13 +90,21 @@ typedef struct {
     uint8_t cap_err;
     uint8_t cap_len;
     uint8_t cap_data[4];
+    /* persistent storage (store.c) */
+    uint8_t store_dirty; /* an EEPROM field changed since the record was written */
+    uint8_t store_slot;  /* the slot holding the newest record */
+    uint32_t store_seq;
     fw_can can;
     fw_hal hal;
 } fw_device;
 
 void fw_init(fw_device *d, const fw_hal *hal, uint32_t now_ms);
-/* host bytes in any chunking; replies go to hal.uart_write */
-void fw_feed(fw_device *d, const uint8_t *data, size_t n, uint32_t now_ms);
+/* host bytes in any chunking; replies go to hal.uart_write. Returns the bytes taken: all of them unless
+ * an instruction is in progress (fw_busy), which takes only what fits the buffer; the caller keeps the rest */
+size_t fw_feed(fw_device *d, const uint8_t *data, size_t n, uint32_t now_ms);
+/* one bounded step of the instruction in progress; once it is done the buffered bytes are decoded */
+void fw_poll(fw_device *d);
+static inline int fw_busy(const fw_device *d) { return d->job != 0; }
 /* the bridge watchdog */
 void fw_tick(fw_device *d, uint32_t now_ms);
 /* the e-stop input of the board: latch as a host write of estop = 1 would */
@@ -108,5 +129,6 @@ void fw_can_poll(fw_device *d, uint32_t now_ms);
 uint16_t fw_crc16(uint16_t crc, const uint8_t *data, size_t n);
 void fw_handle_body(fw_device *d, uint8_t id, const uint8_t *body, uint16_t n);
 void fw_after_packet(fw_device *d);
+void fw_decode(fw_device *d); /* dxl.c: decode what the buffer holds */
 
 #endif

@@ -47,4 +47,19 @@ void fw_apply(fw_device *d, int u, const fw_field *f, const uint8_t *src);
 /* unit u moves last in the dict order (it was renumbered) */
 void fw_move_last(fw_device *d, int u);
 
+uint8_t fw_error_byte(const fw_device *d, int u, uint8_t code);
+void fw_emit(fw_device *d, const uint8_t *b, size_t n);
+void fw_read_bytes(fw_device *d, int u, uint32_t addr, uint32_t n); /* realtime_tick / status_word first */
+void fw_read_reply(fw_device *d, int u, uint32_t addr, uint32_t n, int mute);
+/* jobs.c: SYNC READ, FAST SYNC READ, BULK READ and BULK WRITE run as jobs, one bounded step per fw_poll */
+int fw_bulk_write_ok(const uint8_t *p, uint32_t pl);
+void fw_job_start(fw_device *d, uint8_t ins, const uint8_t *p, uint32_t pl);
+
+static inline uint16_t fw_u16(const uint8_t *p) { return (uint16_t)(p[0] | (p[1] << 8)); }
+
+int fw_in_range(const fw_field *f, int64_t v); /* the field's static range */
+/* store.c: load the newest valid record into the servos' EEPROM areas (1 if one was), write if dirty */
+int fw_store_load(fw_device *d);
+void fw_store_flush(fw_device *d);
+
 #endif

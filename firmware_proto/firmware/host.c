@@ -14,7 +14,33 @@ typedef struct {
     uint32_t cap, n; /* n counts every byte, also those past cap (the caller retries with more room) */
     uint8_t *can_out; /* records of 11 bytes: id (LE 2), dlc, data[8] */
     uint32_t can_cap, can_n;
+    /* storage: two slots of FW_STORE_RECORD bytes owned by the caller (kept across instances = a power
+     * cycle), or NULL; tear >= 0: the next write stops after that many bytes (power lost mid-write) */
+    uint8_t *store;
+    int32_t tear;
+    uint32_t store_writes;
 } fw_host;
+
+static int store_read(void *ctx, uint8_t slot, uint8_t *buf, uint16_t n)
+{
+    fw_host *h = ctx;
+    for (uint16_t k = 0; k < n; k++)
+        buf[k] = h->store[slot * FW_STORE_RECORD + k];
+    return 1;
+}
+
+static void store_write(void *ctx, uint8_t slot, const uint8_t *buf, uint16_t n)
+{
+    fw_host *h = ctx;
+    uint8_t *s = h->store + slot * FW_STORE_RECORD;
+    uint32_t upto = h->tear >= 0 && (uint32_t)h->tear < n ? (uint32_t)h->tear : n;
+    for (uint16_t k = 0; k < FW_STORE_RECORD; k++) /* erase, as a flash page erases */
+        s[k] = 0xFF;
+    for (uint32_t k = 0; k < upto; k++)
+        s[k] = buf[k];
+    h->tear = -1;
+    h->store_writes++;
+}
 
 static void uart_write(void *ctx, const uint8_t *b, size_t n)
 {
@@ -52,19 +78,32 @@ static void on_watchdog(void *c) { ev(c, EV_WATCHDOG, 0, 0, 0); }
 
 size_t fw_host_size(void) { return sizeof(fw_host); }
 
-void fw_host_init(fw_host *h, uint32_t now_ms, fw_event_fn event)
+size_t fw_host_store_size(void) { return 2 * FW_STORE_RECORD; }
+
+/* store: NULL, or fw_host_store_size() bytes holding what the last instance left (all 0xFF: never written) */
+void fw_host_init(fw_host *h, uint32_t now_ms, fw_event_fn event, uint8_t *store)
 {
-    fw_hal hal = {uart_write, can_send, on_goal, on_torque, on_estop, on_reboot, on_write, on_watchdog, 0, 0, h};
+    fw_hal hal = {uart_write, can_send, on_goal, on_torque, on_estop, on_reboot, on_write, on_watchdog,
+                  store ? store_read : 0, store ? store_write : 0, h};
+    h->store = store, h->tear = -1, h->store_writes = 0;
     fw_init(&h->dev, &hal, now_ms);
     h->event = event;
 }
+
+void fw_host_tear_next_write(fw_host *h, int32_t after_bytes) { h->tear = after_bytes; }
+uint32_t fw_host_store_writes(const fw_host *h) { return h->store_writes; }
 
 void fw_host_set_event(fw_host *h, fw_event_fn event) { h->event = event; }
 
 uint32_t fw_host_feed(fw_host *h, const uint8_t *data, uint32_t n, uint32_t now_ms, uint8_t *out, uint32_t cap)
 {
     h->out = out, h->cap = cap, h->n = 0;
-    fw_feed(&h->dev, data, n, now_ms);
+    /* the host side wants every reply of a chunk at once: run each job to its end, then feed on */
+    for (uint32_t k = 0; k < n || fw_busy(&h->dev);) {
+        k += (uint32_t)fw_feed(&h->dev, data + k, n - k, now_ms);
+        while (fw_busy(&h->dev))
+            fw_poll(&h->dev);
+    }
     return h->n;
 }
 

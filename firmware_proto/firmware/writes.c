@@ -59,7 +59,7 @@ static int64_t after(const fw_device *d, int u, const wr *w, uint8_t addr)
     return decode(p, f->size, f->flags & FW_SIGNED);
 }
 
-static int in_range(const fw_field *f, int64_t v)
+int fw_in_range(const fw_field *f, int64_t v)
 {
     if (f->flags & FW_ASCII)
         return 1;
@@ -86,7 +86,7 @@ uint8_t fw_check_write(const fw_device *d, int u, const wr *w, uint8_t *idx, uin
             return FW_ERR_ACCESS;
         if (acc == FW_EEPROM && torque_on)
             return FW_ERR_ACCESS;
-        if (!in_range(f, decode(w->data + (f->addr - w->addr), f->size, f->flags & FW_SIGNED)))
+        if (!fw_in_range(f, decode(w->data + (f->addr - w->addr), f->size, f->flags & FW_SIGNED)))
             return FW_ERR_DATA_RANGE;
     }
     if (is_bridge(u))
@@ -147,6 +147,7 @@ void fw_after_packet(fw_device *d)
     d->n_moved = 0;
     for (int u = 0; u < FW_NUM_UNITS; u++)
         d->units[u].key = d->units[u].next_key;
+    fw_store_flush(d);
 }
 
 void fw_apply(fw_device *d, int u, const fw_field *f, const uint8_t *src)
@@ -176,8 +177,8 @@ void fw_apply(fw_device *d, int u, const fw_field *f, const uint8_t *src)
             if (v != old)
                 fw_hook_torque(d, un->key, (uint8_t)(v != 0));
         }
-        if ((f->flags & FW_ACCESS_MASK) == FW_EEPROM && d->hal.storage_save)
-            d->hal.storage_save(d->hal.ctx, (uint8_t)u, un->mem, FW_S_TORQUE_ENABLE);
+        if ((f->flags & FW_ACCESS_MASK) == FW_EEPROM && v != old)
+            d->store_dirty = 1; /* written before the reply (fw_store_flush), only when it changed */
     }
     if (d->hal.field_written)
         d->hal.field_written(d->hal.ctx, un->key, f->addr, (int32_t)v);

@@ -19,7 +19,8 @@ int board_has_feedback(void);                /* 1: measured values arrive on the
 int board_io_getc(void);                     /* the sensor link (QEMU: measured values from hil_sim) */
 void board_io_write(const uint8_t *b, size_t n);
 void board_idle(void); /* nothing to do: sleep until the next interrupt (a byte, the ms tick) */
-int board_storage_load(uint8_t unit, uint8_t *mem, uint8_t n);
-void board_storage_save(uint8_t unit, const uint8_t *mem, uint8_t n);
+/* two storage slots of >= FW_STORE_RECORD bytes (a flash page each): read (0: none), erase + program */
+int board_storage_read(uint8_t slot, uint8_t *buf, uint16_t n);
+void board_storage_write(uint8_t slot, const uint8_t *buf, uint16_t n);
 
 #endif

@@ -1,6 +1,6 @@
 /* Board: Arm MPS2 AN385 as QEMU models it (qemu-system-arm -M mps2-an385). UART0 = the host port,
  * UART1 = the sensor link to hil_sim, SysTick = the millisecond clock. No CAN, no e-stop pin, no
- * storage: a QEMU run boots fresh like the Python device. */
+ * storage: a QEMU run boots fresh like the Python device (a new QEMU is a new board). */
 #include "board.h"
 
 #define UART0 0x40004000u
@@ -75,10 +75,10 @@ void board_can_send(uint16_t id, const uint8_t *data, uint8_t dlc) { (void)id, (
 void board_servo_pulse(uint8_t channel, uint16_t us) { (void)channel, (void)us; } /* reported on UART1 */
 int board_estop_pressed(void) { return 0; }
 
-int board_storage_load(uint8_t unit, uint8_t *mem, uint8_t n)
+int board_storage_read(uint8_t slot, uint8_t *buf, uint16_t n)
 {
-    (void)unit, (void)mem, (void)n;
+    (void)slot, (void)buf, (void)n;
     return 0;
 }
 
-void board_storage_save(uint8_t unit, const uint8_t *mem, uint8_t n) { (void)unit, (void)mem, (void)n; }
+void board_storage_write(uint8_t slot, const uint8_t *buf, uint16_t n) { (void)slot, (void)buf, (void)n; }

@@ -1,6 +1,6 @@
 /* The firmware loop of a board (GRBL style: one loop, no interrupts needed, nothing allocated).
  *
- * Each pass: host UART bytes into fw_feed, CAN frames into fw_can_handle, the e-stop pin, the
+ * Each pass: one step of an instruction in progress (fw_poll), host UART bytes into fw_feed, CAN frames into fw_can_handle, the e-stop pin, the
  * watchdog, the CAN heartbeat, then the servo outputs. A servo's pulse follows only goals the
  * device accepted (fw_hal.servo_goal), so no out-of-limit goal ever reaches a pin; torque off = no
  * pulses. Where the board has a sensor link (QEMU + hil_sim: board_io_*), measured positions come
@@ -65,8 +65,8 @@ static void on_torque(void *ctx, uint8_t id, uint8_t on)
 
 static void uart_write(void *ctx, const uint8_t *b, size_t n) { (void)ctx, board_host_write(b, n); }
 static void can_send(void *ctx, uint16_t id, const uint8_t *d, uint8_t n) { (void)ctx, board_can_send(id, d, n); }
-static int load(void *ctx, uint8_t u, uint8_t *m, uint8_t n) { return (void)ctx, board_storage_load(u, m, n); }
-static void save(void *ctx, uint8_t u, const uint8_t *m, uint8_t n) { (void)ctx, board_storage_save(u, m, n); }
+static int load(void *ctx, uint8_t s, uint8_t *b, uint16_t n) { return (void)ctx, board_storage_read(s, b, n); }
+static void save(void *ctx, uint8_t s, const uint8_t *b, uint16_t n) { (void)ctx, board_storage_write(s, b, n); }
 
 /* the sensor link's receiver: fixed-size frames by kind, resynchronised on A5 */
 #define URL_SIZE 64
@@ -126,19 +126,24 @@ int main(void)
     fw_init(&dev, &hal, board_millis());
     for (int r = 0; r < 3; r++)
         goal[r] = (int32_t)fw_get(&dev, r, FW_S_GOAL_POSITION);
+    static uint8_t chunk[64];
+    static size_t chunk_n, chunk_off; /* host bytes read but not yet taken (an instruction in progress) */
     for (;;) {
         uint32_t now = board_millis();
-        uint8_t chunk[64];
-        size_t n = 0;
-        for (int c; n < sizeof chunk && (c = board_host_getc()) >= 0;)
-            chunk[n++] = (uint8_t)c;
+        fw_poll(&dev); /* one bounded step of a SYNC READ / BULK READ / BULK WRITE in progress */
+        if (chunk_off == chunk_n) {
+            chunk_n = chunk_off = 0;
+            for (int c; chunk_n < sizeof chunk && (c = board_host_getc()) >= 0;)
+                chunk[chunk_n++] = (uint8_t)c;
+        }
+        size_t n = chunk_n - chunk_off;
         if (n)
-            fw_feed(&dev, chunk, n, now);
+            chunk_off += fw_feed(&dev, chunk + chunk_off, n, now);
         uint16_t id;
         uint8_t data[8], dlc;
-        while (board_can_recv(&id, data, &dlc))
+        while (!fw_busy(&dev) && board_can_recv(&id, data, &dlc)) /* CAN waits for a UART job */
             fw_can_handle(&dev, id, data, dlc, now), n = 1;
-        int busy = n > 0;
+        int busy = n > 0 || fw_busy(&dev);
         for (int c; (c = board_io_getc()) >= 0; busy = 1)
             io_byte((uint8_t)c);
         if (board_estop_pressed())
