@@ -18,18 +18,13 @@ from __future__ import annotations
 
 import atexit
 import os
-import re
-import shutil
-import subprocess
-import tempfile
 import time
-import tty
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 from firmware_proto.control_table import deg_to_ticks, joint_tick_limits
-from firmware_proto.firmware import build
 from firmware_proto.firmware.gen_tables import render
+from firmware_proto.firmware.qemu import QemuBoard, QemuError
 from firmware_proto.profile import DeviceProfile, load_profile
 
 from .backend import BackendError, BridgeCounters, DeviceBackend, ServoCommand, ServoFeedback
@@ -38,7 +33,6 @@ if TYPE_CHECKING:
     import can
 
 START_TIMEOUT_S = 10.0
-_PTY = re.compile(rb"char device redirected to (/dev/pts/\d+) \(label (serial\d)\)")
 
 
 def pulse_to_ticks(us: int, lo: int, hi: int) -> int:
@@ -54,27 +48,17 @@ class QemuBackend(DeviceBackend):
         super().__init__(profile)
         if render(profile) != render(load_profile()):
             raise BackendError("the qemu image carries the shipped profile's tables; use the default --profile")
-        qemu = shutil.which("qemu-system-arm")
-        if not qemu:
-            raise BackendError("qemu-system-arm not found; install it (Debian: apt-get install qemu-system-arm)")
         try:
-            elf = build.mcu_image("cortex-m0plus")
-        except build.FirmwareBuildError as e:
-            raise BackendError(f"cannot build the firmware image: {e}") from None
-        # QEMU's own output goes to a file: an undrained pipe would stall it once full
-        self._log = tempfile.TemporaryFile()  # noqa: SIM115 (closed with the backend)
-        self._proc = subprocess.Popen([qemu, "-M", "mps2-an385", "-nographic", "-monitor", "none", "-kernel",
-                                       str(elf), "-serial", "pty", "-serial", "pty"],
-                                      stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT)
+            self._q = QemuBoard("mps2", serials=2, target="cortex-m0plus")
+        except QemuError as e:
+            raise BackendError(str(e)) from None
+        self._proc = self._q.proc
         atexit.register(self.close)
-        ptys = self._ptys()
-        self.host_port = ptys["serial0"]
-        # QEMU polls a pty for a reader only once a second and drops what it sends meanwhile: keep the host
-        # side open (raw, never read) so a host that opens the port and asks at once is answered
-        self._hold = os.open(self.host_port, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
-        tty.setraw(self._hold)
-        self._io = os.open(ptys["serial1"], os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
-        tty.setraw(self._io)
+        self.host_port = self._q.ptys[0]
+        # QEMU drops what the image sends while no reader holds a pty: keep the host side open (raw, never
+        # read) so a host that opens the port and asks at once is answered
+        self._hold = self._q.hold(0)
+        self._io = self._q.hold(1)
         self._lims = [joint_tick_limits(j) for j in profile.joints]
         self._commands = [ServoCommand(deg_to_ticks(min(max(j.home_deg, j.min_deg), j.max_deg)))
                           for j in profile.joints]
@@ -111,29 +95,8 @@ class QemuBackend(DeviceBackend):
                 else:
                     pulses += chunk
 
-    def _ptys(self) -> dict[str, str]:
-        found: dict[str, str] = {}
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while len(found) < 2:
-            self._log.seek(0)
-            out = self._log.read()
-            found = {m.group(2).decode(): m.group(1).decode() for m in _PTY.finditer(out)}
-            if len(found) < 2 and (time.monotonic() > deadline or self._proc.poll() is not None):
-                self.close()
-                raise BackendError(f"qemu-system-arm did not open its two serial ptys: {out.decode(errors='replace')}")
-            time.sleep(0.02)
-        return found
-
     def close(self) -> None:
-        if self._proc.poll() is None:
-            self._proc.kill()
-            self._proc.wait()
-        self._log.close()
-        for name in ("_io", "_hold"):
-            fd = getattr(self, name, None)
-            if fd is not None:
-                os.close(fd)
-                setattr(self, name, None)
+        self._q.close()
 
     # ---- the sensor link
     def _send(self, kind: bytes, payload: bytes) -> bool:

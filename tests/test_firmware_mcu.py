@@ -16,9 +16,9 @@ needs_arm = pytest.mark.skipif(not shutil.which(build.ARM_GCC),
 
 
 @needs_arm
-@pytest.mark.parametrize("target", sorted(build.MCU_TARGETS))
-def test_image_fits_the_budget_and_uses_no_heap(target, tmp_path):
-    elf = build.mcu_image(target, out=tmp_path / "fw.elf")
+@pytest.mark.parametrize(("board", "target"), build.IMAGES)
+def test_image_fits_the_budget_and_uses_no_heap(board, target, tmp_path):
+    elf = build.mcu_image(target, out=tmp_path / "fw.elf", board=board)
     s = build.section_sizes(elf)
     assert s[".text"] + s[".data"] <= build.FLASH_BUDGET
     assert s[".data"] + s[".bss"] + firmware_size.STACK <= build.RAM_BUDGET
@@ -42,15 +42,16 @@ def test_heap_use_fails_the_build(tmp_path, monkeypatch):
 def test_size_report_prints_every_target(capsys):
     assert firmware_size.main([]) == 0
     out = capsys.readouterr().out
-    for target in build.MCU_TARGETS:
-        assert f"{target}: .text=" in out and "OK" in out
+    for board, target in build.IMAGES:
+        assert f"{board}/{target}: .text=" in out and "OK" in out
 
 
 def test_benchmark_reports_each_worst_case_against_the_byte_time(capsys):
     assert bench_firmware.main(["--reps", "5"]) == 0
     out = capsys.readouterr().out
     assert out.startswith("machine: ")
-    for kind in ("ping_baseline", "sync_write_203", "bulk_write_170", "sync_read_1017", "stuffed_1019", "bad_crc_1031"):
+    for kind in ("ping_baseline", "sync_write_203", "bulk_write_170", "sync_read_1017", "bulk_read_204",
+                 "fast_sync_read_64k", "stuffed_1019", "bad_crc_1031"):
         assert kind in out
 
 

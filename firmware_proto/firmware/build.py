@@ -12,6 +12,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 from firmware_proto.atomic import atomic_path, publish
@@ -90,39 +91,80 @@ def sanitizer_runtime(cc: str = "gcc") -> list[str]:
     return libs
 
 
-MCU_SOURCES = (*CORE_SOURCES, "fw_tables.c", "mcu/main.c", "mcu/board_mps2.c", "mcu/startup.c")
+MCU_SOURCES = (*CORE_SOURCES, "fw_tables.c", "mcu/main.c", "mcu/startup.c")  # + the board's file
 MCU_TARGETS = {"cortex-m0plus": ("-mcpu=cortex-m0plus", "-mthumb"), "cortex-m3": ("-mcpu=cortex-m3", "-mthumb")}
+
+
+@dataclass(frozen=True)
+class Board:
+    source: str  # mcu/board_*.c: board.h for this board
+    linker: str  # its MEMORY, then mcu/sections.ld
+    defines: tuple[str, ...]
+    targets: tuple[str, ...]  # the cores it is built for
+    qemu: str  # the qemu-system-arm machine that runs its image
+
+
+BOARDS = {
+    # what QEMU models: Arm's MPS2 AN385; built for the M0+ the budget is set for, and its own M3
+    "mps2": Board("mcu/board_mps2.c", "mcu/image.ld", (), ("cortex-m0plus", "cortex-m3"), "mps2-an385"),
+    # a board to buy: STM32F103C8 "Blue Pill"; QEMU's stm32vldiscovery (STM32F100) runs the same image
+    "bluepill": Board("mcu/board_bluepill.c", "mcu/bluepill.ld", ("-DBOARD_IRQS=60",), ("cortex-m3",),
+                      "stm32vldiscovery"),
+}
+IMAGES = tuple((b, t) for b, board in BOARDS.items() for t in board.targets)
 FLASH_BUDGET, RAM_BUDGET = 32 * 1024, 8 * 1024  # a small Cortex-M0+; mcu/image.ld links into exactly these
 HEAP_SYMBOLS = ("malloc", "free", "calloc", "realloc", "_sbrk", "sbrk", "_malloc_r")
 ARM_GCC = "arm-none-eabi-gcc"
 
 
-def mcu_image(target: str = "cortex-m0plus", out: Path | None = None, cc: str = ARM_GCC) -> Path:
-    """Cross-build the board image (MPS2 board, the one QEMU runs) for `target`; returns the ELF path.
+def mcu_image(target: str = "cortex-m0plus", out: Path | None = None, cc: str = ARM_GCC, board: str = "mps2") -> Path:
+    """Cross-build `board`'s image for `target` (default: the MPS2, the board QEMU runs); returns the ELF path.
 
     Freestanding, -nostdlib (nothing from a libc: a malloc would not even link), warnings are errors, and
-    the linker script holds it to 32 KB flash / 8 KB RAM with a 1.5 KB stack."""
-    if target not in MCU_TARGETS:
-        raise FirmwareBuildError(f"unknown MCU target {target!r}; known: {', '.join(MCU_TARGETS)}")
+    the linker script holds it to its flash and 8 KB RAM with a 1.5 KB stack."""
+    if board not in BOARDS:
+        raise FirmwareBuildError(f"unknown board {board!r}; known: {', '.join(BOARDS)}")
+    b = BOARDS[board]
+    if target not in b.targets:
+        raise FirmwareBuildError(f"board {board} is built for {', '.join(b.targets)}, not {target!r}")
     gcc = _compiler(cc)
+    sources = (*MCU_SOURCES, b.source)
     if out is None:  # cached by content, like the host library
-        inputs = (*MCU_SOURCES, *HEADERS, "fw_tables.h", "mcu/board.h", "mcu/image.ld", "mcu/sections.ld")
+        inputs = (*sources, *HEADERS, "fw_tables.h", "mcu/board.h", b.linker, "mcu/sections.ld")
         key = hashlib.sha256(b"".join((SRC_DIR / s).read_bytes() for s in inputs))
-        key.update(f"{target} {gcc}".encode())
-        out = cache_dir() / f"fw_{target}_{key.hexdigest()[:16]}.elf"
+        key.update(f"{target} {gcc} {b}".encode())
+        out = cache_dir() / f"fw_{board}_{target}_{key.hexdigest()[:16]}.elf"
         if out.exists():
             return out
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(out, ".elf") as tmp:
-        _run([gcc, *WARNINGS, *MCU_TARGETS[target], "-Os", "-g", "-ffreestanding", "-ffunction-sections",
+        _run([gcc, *WARNINGS, *MCU_TARGETS[target], *b.defines, "-Os", "-g", "-ffreestanding", "-ffunction-sections",
               "-fdata-sections", "-nostdlib", f"-I{SRC_DIR}", f"-I{SRC_DIR / 'mcu'}", "-Wl,--gc-sections",
-              "-Wl,--fatal-warnings", f"-L{SRC_DIR / 'mcu'}", f"-T{SRC_DIR / 'mcu' / 'image.ld'}", "-o", str(tmp),
-              *(str(SRC_DIR / s) for s in MCU_SOURCES), "-lgcc"])
+              "-Wl,--fatal-warnings", f"-L{SRC_DIR / 'mcu'}", f"-T{SRC_DIR / b.linker}", "-o", str(tmp),
+              *(str(SRC_DIR / s) for s in sources), "-lgcc"])
         nm = subprocess.run([gcc.replace("gcc", "nm"), str(tmp)], capture_output=True, text=True, check=True).stdout
         heap = sorted({line.split()[-1] for line in nm.splitlines() if line.split()[-1] in HEAP_SYMBOLS})
         if heap:
-            raise FirmwareBuildError(f"the {target} image uses the heap ({', '.join(heap)}); the firmware must not")
+            raise FirmwareBuildError(f"the {board} {target} image uses the heap ({', '.join(heap)}); "
+                                     "the firmware must not")
     return out
+
+
+def flash_files(elf: Path, out_dir: Path, cc: str = ARM_GCC) -> dict[str, Path]:
+    """The ELF as the files flashing tools take: .bin (st-flash, at the flash origin) and .hex (stm32flash,
+    OpenOCD), written atomically beside a copy of the ELF in out_dir."""
+    objcopy = _compiler(cc.replace("gcc", "objcopy"))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = {}
+    for ext, fmt in ((".elf", None), (".bin", "binary"), (".hex", "ihex")):
+        dst = out_dir / f"cal-robot-fw{ext}"
+        with atomic_path(dst, ext) as tmp:
+            if fmt is None:
+                shutil.copyfile(elf, tmp)
+            else:
+                _run([objcopy, "-O", fmt, str(elf), str(tmp)])
+        files[ext] = dst
+    return files
 
 
 def section_sizes(elf: Path, cc: str = ARM_GCC) -> dict[str, int]:

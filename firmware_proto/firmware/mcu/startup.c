@@ -25,12 +25,25 @@ static void fault(void)
         ;
 }
 
-/* external interrupts 0..7 all go to the board (it enables and clears its own) */
+/* every external interrupt goes to the board (it enables and clears its own); BOARD_IRQS: how many the
+ * chip has (the MPS2 AN385 uses 8, the STM32F103 60) */
 void board_irq(void);
+#ifndef BOARD_IRQS
+#define BOARD_IRQS 8
+#endif
+#define IRQ4 board_irq, board_irq, board_irq, board_irq
+#define IRQ8 IRQ4, IRQ4
+#if BOARD_IRQS == 8
+#define IRQS IRQ8
+#elif BOARD_IRQS == 60
+#define IRQS IRQ8, IRQ8, IRQ8, IRQ8, IRQ8, IRQ8, IRQ8, IRQ4
+#else
+#error "BOARD_IRQS: 8 or 60"
+#endif
 
-__attribute__((section(".vectors"), used)) static void (*const vectors[16 + 8])(void) = {
+__attribute__((section(".vectors"), used)) static void (*const vectors[16 + BOARD_IRQS])(void) = {
     (void (*)(void))(uintptr_t)&_estack, Reset_Handler, fault, fault, fault, fault, fault, 0, 0, 0, 0, fault, fault, 0,
-    fault, SysTick_Handler, board_irq, board_irq, board_irq, board_irq, board_irq, board_irq, board_irq, board_irq,
+    fault, SysTick_Handler, IRQS,
 };
 
 /* the compiler may emit calls to these two for struct copies and clears (cantools' pack functions) */
