@@ -122,6 +122,7 @@ class CFirmwareDevice:
                                  f"{lib.fw_host_store_size()} (new_storage() makes one)")
             self._store = (ctypes.c_uint8 * len(storage)).from_buffer(storage)  # the firmware writes into it
             store = ctypes.addressof(self._store)
+        self._store_ptr = store
         lib.fw_host_init(self._h, ms(clock()), self._cb, store)
         self._mem = [(ctypes.c_uint8 * t.size).from_address(lib.fw_host_mem(self._h, u))
                      for u, t in enumerate(self.tables)]
@@ -175,9 +176,9 @@ class CFirmwareDevice:
         self._lib.fw_host_tick(self._h, self._t(now_s, now_ms))
 
     def reset(self, now_ms: int = 0) -> None:
-        """Power-on state again (fw_init clears the whole device), hooks kept: cheaper than a new instance
-        for a fuzzer that wants a fresh device per case."""
-        self._lib.fw_host_init(self._h, now_ms & 0xFFFFFFFF, self._cb)
+        """Power-on state again (fw_init clears the whole device, then reads the storage image if there is
+        one), hooks kept: cheaper than a new instance for a fuzzer that wants a fresh device per case."""
+        self._lib.fw_host_init(self._h, now_ms & 0xFFFFFFFF, self._cb, self._store_ptr)
         self._layout = -1
         self._units = {}
 
