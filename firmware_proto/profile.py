@@ -47,6 +47,9 @@ class Joint:
     min_deg: float
     max_deg: float
     home_deg: float
+    # The servo's reading (profile deg) when its link is at geometric 0 deg: servo deg = geometric deg + this.
+    # Written by `cal-proto calibrate arm` (a horn a spline tooth off, a pot mounted askew); 0 when not calibrated.
+    zero_offset_deg: float = 0.0
 
     def within(self, deg: float) -> bool:
         return self.min_deg <= deg <= self.max_deg
@@ -122,6 +125,12 @@ class Camera:
     look_at_mm: tuple[float, float, float]
     distortion_k1: float
     fps: int
+    # Written by `cal-proto calibrate camera` (OpenCV's calibrateCamera on ChArUco views); None / () before it.
+    # intrinsics_px = [fx, fy, cx, cy] of a width x height frame; distortion = OpenCV's (k1, k2, p1, p2, k3).
+    # The vision path undistorts with them when present. distortion_k1 above is the *emulated* lens (hil_sim).
+    intrinsics_px: tuple[float, float, float, float] | None = None
+    distortion: tuple[float, ...] = ()
+    calibration_rms_px: float | None = None
 
 
 @dataclass(frozen=True)
@@ -159,7 +168,7 @@ class DeviceProfile:
 
 # Every key a profile may hold, per table: anything else is a typo or a field this release does not know,
 # and a profile is a claim about the arm, so it is refused rather than ignored.
-_JOINT_KEYS = frozenset({"id", "servo", "min_deg", "max_deg", "home_deg"})
+_JOINT_KEYS = frozenset({"id", "servo", "min_deg", "max_deg", "home_deg", "zero_offset_deg"})
 _KEYS: dict[str, frozenset[str] | None] = {
     "device": frozenset({"name", "model_number", "firmware_version", "protocol_version", "watchdog_timeout_ms"}),
     "links": frozenset({"upper_mm", "fore_mm", "elbow_branch"}),
@@ -168,7 +177,8 @@ _KEYS: dict[str, frozenset[str] | None] = {
     "joints": frozenset({"shoulder", "elbow", "pen"}),
     "bridge": frozenset({"id"}),
     "servos": frozenset(),  # any servo name
-    "camera": frozenset({"width", "height", "fov_deg", "position_mm", "look_at_mm", "distortion_k1", "fps"}),
+    "camera": frozenset({"width", "height", "fov_deg", "position_mm", "look_at_mm", "distortion_k1", "fps",
+                        "intrinsics_px", "distortion", "calibration_rms_px"}),
     "gcode": None,  # optional; its reader (runtime.exports.gcode_style) owns and checks its keys
 }
 _SERVO_KEYS = frozenset(f for f in ServoModel.__dataclass_fields__ if f != "name")
@@ -204,6 +214,22 @@ def _req(table: dict, key: str, where: str):
     return table[key]
 
 
+def _camera(cam: dict) -> Camera:
+    intr = cam.get("intrinsics_px")
+    if intr is not None and (len(intr) != 4 or not all(float(v) > 0 for v in intr)):
+        raise ProfileError("device profile: [camera] intrinsics_px must be [fx, fy, cx, cy], all > 0; "
+                           "rerun cal-proto calibrate camera")
+    dist = tuple(float(v) for v in cam.get("distortion", ()))
+    if len(dist) not in (0, 4, 5, 8):
+        raise ProfileError(f"device profile: [camera] distortion has {len(dist)} terms; OpenCV takes 4, 5 or 8 "
+                           "(k1, k2, p1, p2[, k3 ...]); rerun cal-proto calibrate camera")
+    rms = cam.get("calibration_rms_px")
+    return Camera(int(cam["width"]), int(cam["height"]), float(cam["fov_deg"]), tuple(cam["position_mm"]),
+                  tuple(cam["look_at_mm"]), float(cam["distortion_k1"]), int(cam["fps"]),
+                  tuple(float(v) for v in intr) if intr is not None else None, dist,
+                  float(rms) if rms is not None else None)
+
+
 def _build(raw: dict, p: Path) -> DeviceProfile:
     servos = {
         name: ServoModel(name=name, **{k: float(v) for k, v in spec.items()})
@@ -216,7 +242,7 @@ def _build(raw: dict, p: Path) -> DeviceProfile:
         if sname not in servos:
             raise ProfileError(f"device profile: joint {name} names servo '{sname}' with no [servos.{sname}]")
         j = Joint(name, int(spec["id"]), servos[sname], float(spec["min_deg"]), float(spec["max_deg"]),
-                  float(spec["home_deg"]))
+                  float(spec["home_deg"]), float(spec.get("zero_offset_deg", 0.0)))
         if not j.min_deg < j.max_deg or not j.within(j.home_deg):
             raise ProfileError(f"device profile: joint {name} limits/home inconsistent")
         if not 0 <= deg_to_ticks(j.min_deg) < deg_to_ticks(j.max_deg) <= TICK_MAX:
@@ -242,8 +268,7 @@ def _build(raw: dict, p: Path) -> DeviceProfile:
         elbow=joint("elbow"),
         pen_joint=joint("pen"),
         bridge_id=int(_req(raw, "bridge", "root")["id"]),
-        camera=Camera(int(cam["width"]), int(cam["height"]), float(cam["fov_deg"]), tuple(cam["position_mm"]),
-                      tuple(cam["look_at_mm"]), float(cam["distortion_k1"]), int(cam["fps"])),
+        camera=_camera(cam),
         servos=servos,
         source=str(p),
     )

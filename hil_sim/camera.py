@@ -23,6 +23,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 import cv2
 import numpy as np
 
+from firmware_proto.profile import Camera as CameraSpec
 from firmware_proto.profile import DeviceProfile
 
 from .board import PX_PER_MM, Whiteboard
@@ -46,6 +47,27 @@ class CameraEffects:
     ink_texture: float = 0.12  # ink density variation (a streaky marker)
     paper_texture: float = 3.0  # whiteboard grain, 8-bit levels
     jpeg_quality: int = 90
+
+
+def intrinsics(cam: CameraSpec) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) in pixels of the emulated camera: square pixels, the horizontal field of view, the
+    principal point at the frame's centre. With `distortion_k1` (OpenCV's k1, no other terms) this is the
+    whole lens, what `cal-proto calibrate camera` should recover."""
+    f = (cam.width / 2) / math.tan(math.radians(cam.fov_deg) / 2)
+    return f, f, (cam.width - 1) / 2, (cam.height - 1) / 2
+
+
+def pixel_rays(cam: CameraSpec, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel (u, v) -> its undistorted normalised ray (x_n, y_n, 1) in the camera frame: inverts
+    x_d = x_n (1 + k1 r_n^2) by fixed-point iteration (k1 is small)."""
+    fx, fy, cx, cy = intrinsics(cam)
+    xd, yd = (u - cx) / fx, (v - cy) / fy
+    k1 = cam.distortion_k1
+    xn, yn = xd.copy(), yd.copy()
+    for _ in range(8):
+        f = 1.0 + k1 * (xn * xn + yn * yn)
+        xn, yn = xd / f, yd / f
+    return xn, yn
 
 
 def _look_at(pos: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -79,18 +101,11 @@ class VirtualCamera:
     def _build_maps(self) -> None:
         cam = self.profile.camera
         w, h = cam.width, cam.height
-        self.fx = self.fy = (w / 2) / math.tan(math.radians(cam.fov_deg) / 2)
-        self.cx, self.cy = (w - 1) / 2, (h - 1) / 2
+        self.fx, self.fy, self.cx, self.cy = intrinsics(cam)
         self.R = _look_at(np.array(cam.position_mm, float), np.array(cam.look_at_mm, float))
         self.C = np.array(cam.position_mm, float)
         u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-        xd, yd = (u - self.cx) / self.fx, (v - self.cy) / self.fy
-        # undistort x_d = x_n (1 + k1 r_n^2) by fixed-point iteration (k1 is small)
-        k1 = cam.distortion_k1
-        xn, yn = xd.copy(), yd.copy()
-        for _ in range(8):
-            f = 1.0 + k1 * (xn * xn + yn * yn)
-            xn, yn = xd / f, yd / f
+        xn, yn = pixel_rays(cam, u, v)
         rays = np.stack([xn, yn, np.ones_like(xn)], -1) @ self.R  # camera -> world directions
         t = -self.C[2] / np.where(rays[..., 2] < -1e-9, rays[..., 2], -1e-9)
         px = self.C[0] + t * rays[..., 0]

@@ -57,7 +57,7 @@ class Follower:
             g = c.goal_ticks
             if g != goals[i]:
                 goals[i] = g
-                goal_deg[i] = ticks_to_deg(g)
+                goal_deg[i] = ticks_to_deg(g) - self.servos.zero_offset_deg[i]  # servo frame -> the link's angle
         if dev.changes == self._seen_changes:
             return
         self._seen_changes = dev.changes

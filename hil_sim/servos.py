@@ -58,6 +58,9 @@ class Servos:
         self._tick_lo = [deg_to_ticks(j.min_deg) for j in profile.joints]
         self._tick_hi = [deg_to_ticks(j.max_deg) for j in profile.joints]
         self._window = [j.servo.deadband_deg + j.servo.backlash_deg + 0.2 for j in profile.joints]
+        # A servo reads the link's geometric angle + its zero offset (firmware_proto/profile.py, Joint): the
+        # physics turns the links, the control table speaks the servo's frame. The pen's map has no offset.
+        self.zero_offset_deg = (profile.shoulder.zero_offset_deg, profile.elbow.zero_offset_deg, 0.0)
 
     def __getitem__(self, i: int) -> ServoState:
         return self.state[i]
@@ -108,7 +111,7 @@ class Servos:
             in_pos = abs(arm.goal_deg[i] - ang[i]) <= self._window[i]
             out.append(ServoFeedback(
                 # the pot reads the end stop, not the solver's one-step overshoot past it (hil_sim/arm.py)
-                min(max(deg_to_ticks(ang[i]), self._tick_lo[i]), self._tick_hi[i]),
+                min(max(deg_to_ticks(ang[i] + self.zero_offset_deg[i]), self._tick_lo[i]), self._tick_hi[i]),
                 int(round(vel[i] / 6.0 / 0.229)),
                 max(-1000, min(1000, int(round(load[i] * 1000)))),
                 max(-885, min(885, int(round(load[i] * 885)))),

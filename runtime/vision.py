@@ -36,6 +36,34 @@ def marker_layout_paper(box: WritingBox, gap_mm: float = MARKER_GAP_MM) -> dict[
     return {mid: np.array([box.board_to_paper(x, y) for x, y in c]) for mid, c in marker_layout_mm(box, gap_mm).items()}
 
 
+@dataclass(frozen=True)
+class Lens:
+    """A calibrated camera (`cal-proto calibrate camera`): OpenCV's camera matrix and distortion terms, for
+    frames of `size` (width, height). The vision path undistorts whole frames with it before marker search."""
+
+    intrinsics_px: tuple[float, float, float, float]  # fx, fy, cx, cy
+    distortion: tuple[float, ...]  # k1, k2, p1, p2[, k3]
+    size: tuple[int, int]
+
+    @classmethod
+    def from_profile(cls, profile) -> Lens | None:
+        """The profile's [camera] calibration, or None when it has none."""
+        cam = profile.camera
+        if cam.intrinsics_px is None:
+            return None
+        return cls(tuple(cam.intrinsics_px), tuple(cam.distortion), (cam.width, cam.height))
+
+    @property
+    def matrix(self) -> np.ndarray:
+        fx, fy, cx, cy = self.intrinsics_px
+        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+    def undistort_maps(self) -> tuple[np.ndarray, np.ndarray]:
+        """remap() tables from the undistorted frame (same camera matrix) to the raw one."""
+        return cv2.initUndistortRectifyMap(self.matrix, np.array(self.distortion, float), None, self.matrix,
+                                           self.size, cv2.CV_16SC2)
+
+
 @dataclass
 class VisionResult:
     image: np.ndarray  # 28x28 float32 in [0, 1], 1 = ink
@@ -49,8 +77,11 @@ class BoardVision:
     """Finds the box in a frame and turns it into the GRU's input. Keeps the last good homography,
     so a frame where the arm hides a marker still rectifies (the camera is fixed to the board)."""
 
-    def __init__(self, box: WritingBox, gap_mm: float = MARKER_GAP_MM, ink_fraction: float = INK_FRACTION) -> None:
+    def __init__(self, box: WritingBox, gap_mm: float = MARKER_GAP_MM, ink_fraction: float = INK_FRACTION,
+                 lens: Lens | None = None) -> None:
         self.box = box
+        self.lens = lens
+        self._maps = lens.undistort_maps() if lens is not None else None
         self.ink_fraction = ink_fraction
         name = box.marker_dict
         if not hasattr(cv2.aruco, name):
@@ -110,8 +141,17 @@ class BoardVision:
         raise VisionError(f"board markers not found (saw ids {sorted(found)}, need >= 2 of "
                           f"{list(self.box.marker_ids)} from {self.box.marker_dict}); point the camera at the box")
 
+    def undistort(self, grey: np.ndarray) -> np.ndarray:
+        """The frame as a distortion-free pinhole camera would see it (unchanged without a Lens)."""
+        if self._maps is None:
+            return grey
+        if grey.shape[::-1] != self.lens.size:
+            raise VisionError(f"camera frames are {grey.shape[1]}x{grey.shape[0]}, the calibration is for "
+                              f"{self.lens.size[0]}x{self.lens.size[1]}; calibrate this camera mode again")
+        return cv2.remap(grey, *self._maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
     def rectify(self, frame: np.ndarray) -> tuple[np.ndarray, tuple[int, ...], bool]:
-        grey = frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+        grey = self.undistort(frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
         H, seen, reused = self.locate(grey)
         board = cv2.warpPerspective(grey, H, (RECT_PX, RECT_PX), flags=cv2.INTER_LINEAR,
                                     borderMode=cv2.BORDER_REPLICATE)

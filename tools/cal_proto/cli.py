@@ -52,7 +52,7 @@ def _link_options() -> argparse.ArgumentParser:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import check, commands, decode, monitor, replay, sniff
+    from . import calib_cmds, check, commands, decode, jog, monitor, replay, sniff
 
     ap = _Parser(prog="cal-proto", description="cal-proto: the servo-protocol debugging tool "
                  "(decode, sniff, monitor, one-shot commands, replay).")
@@ -134,6 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("log", help="a cal-proto sniff .jsonl log (or, for CAN, .log/.asc/.blf)")
     sp.add_argument("--speed", type=_positive_float, default=1.0, help="time scale: 2 = twice as fast (default 1)")
     sp.add_argument("--quiet", action="store_true", help="print only the summary")
+    jog.register(add)
+    calib_cmds.register(add)
     return ap
 
 
