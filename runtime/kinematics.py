@@ -265,6 +265,32 @@ def line_joints_into(c: tuple, g: ArmGeometry, x0: float, y0: float, x1: float, 
     if c_lo < -1.0 - _REACH_TOL_MM or c_hi > 1.0 + _REACH_TOL_MM:
         u = np.array([0.0, 1.0, fs])
         inverse(g, ax + u * dx, ay + u * dy)  # raises UnreachableError naming the point
+    # P as one complex array: one multiply-add gives both coordinates, abs() gives r (see _joints_into)
+    P = np.multiply(f, complex(dx, dy))  # (a Python complex operand: cheaper here than a numpy scalar)
+    np.add(P, complex(ax, ay), P)
+    return _joints_into(c, g, P, np.absolute(P), c_lo, c_hi, pen_deg_, out)
+
+
+def path_joints_into(c: tuple, g: ArmGeometry, x: np.ndarray, y: np.ndarray, pen_deg_: float,
+                     out: np.ndarray) -> np.ndarray:
+    """`line_joints_into` for any waypoints (x, y paper units [n], e.g. a curved segment's): the reach and elbow
+    extremes from the waypoints' own distances to the shoulder. Writes rows 0..2 of `out` [3, n], returns out.T."""
+    s, cx, cy = c[0], c[1], c[2]
+    k2, k0 = c[5], c[6]
+    P = np.multiply(x, s) + (cx - _HALF * s)
+    P = P + 1j * (np.multiply(y, -s) + (cy + _HALF * s))
+    r = np.absolute(P)
+    i_lo, i_hi = r.argmin(), r.argmax()
+    c_lo, c_hi = float(r[i_lo]) ** 2 * k2 - k0, float(r[i_hi]) ** 2 * k2 - k0
+    if not c_lo >= -1.0 - _REACH_TOL_MM or not c_hi <= 1.0 + _REACH_TOL_MM:  # (NaN counts as outside)
+        inverse(g, P.real, P.imag)  # raises UnreachableError naming the point
+    return _joints_into(c, g, P, r, c_lo, c_hi, pen_deg_, out)
+
+
+def _joints_into(c: tuple, g: ArmGeometry, P: np.ndarray, r: np.ndarray, c_lo: float, c_hi: float,
+                 pen_deg_: float, out: np.ndarray) -> np.ndarray:
+    """The checked joint angles of board points P (complex mm, |P| = r) whose elbow cosines span c_lo..c_hi."""
+    s, cx, cy, l1, l2, k2, k0, sign, c_ok_lo, c_ok_hi, cos_mul, cos_add, deg_mul, pen_lo, pen_hi, s_lo, s_hi = c
     if not c_ok_lo <= c_lo <= c_hi <= c_ok_hi:  # not clearly inside: the exact check on the elbow angles
         for c in (c_lo, c_hi):  # elbow extremes (monotone in r)
             e = sign * math.degrees(math.acos(min(max(c, -1.0), 1.0)))
@@ -277,9 +303,6 @@ def line_joints_into(c: tuple, g: ArmGeometry, x0: float, y0: float, x1: float, 
     # affine in r^2 (the shoulder's then divided by r), so they are formed as the two rows of one
     # [2, n] block by broadcasting, and one arccos / one degree scaling serves both rows.
     # (ufuncs called with positional `out` and array operands: cheaper per call than keywords and Python floats)
-    P = np.multiply(f, complex(dx, dy))  # (a Python complex operand: cheaper here than a numpy scalar)
-    np.add(P, complex(ax, ay), P)
-    r = np.absolute(P)
     cosines = out[:2]  # row 0: cos(beta), row 1: c2 = cos(q2)
     np.multiply(np.multiply(r, r), cos_mul, cosines)
     np.add(cosines, cos_add, cosines)
@@ -304,6 +327,8 @@ def line_joints_into(c: tuple, g: ArmGeometry, x0: float, y0: float, x1: float, 
         check_limits(g, q1, out[1], out[2])
         raise JointLimitError("shoulder angle is not finite")
     return out.T
+
+
 
 
 def box_fits(g: ArmGeometry, box: WritingBox, samples: int = 29) -> str | None:

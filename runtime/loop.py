@@ -23,7 +23,7 @@ from runtime.digits import CANVAS
 from runtime.planner import PEN_UP_Z, Motion, Planner, clip_to_box
 from runtime.policy import Policy
 from runtime.render import CoverageCanvas
-from runtime.vision import canonical_image
+from runtime.vision import CanonicalView
 
 
 @dataclass
@@ -32,6 +32,8 @@ class Observation:
     _board: np.ndarray | Callable[[], np.ndarray]  # 280x280 uint8 rectified view (camera) or rendered board
     info: dict = field(default_factory=dict)
     ink: np.ndarray | None = None  # 280x280 bool ink the image was pooled from (a styled model maps it back)
+    changed: tuple[int, int, int, int] | None = None  # paper pixels (r0, r1, c0, c1) of every ink change since
+    # the previous observation (None: unknown, as from a camera)
 
     @property
     def board(self) -> np.ndarray:
@@ -95,6 +97,7 @@ def write_sample(policy: Policy, planner: Planner, executor: Executor, pen: Pen,
     h = policy.initial_hidden(rng)
     curve, dist = policy.info.curve, policy.info.style
     style = dist.sample(rng) if dist is not None else None
+    view = CanonicalView(style) if style is not None else None
     image = np.zeros((CANVAS, CANVAS), np.float32)
     pts: list[tuple[float, float, float]] = []  # what the arm writes (styled)
     current_paper: np.ndarray | None = None
@@ -123,7 +126,7 @@ def write_sample(policy: Policy, planner: Planner, executor: Executor, pen: Pen,
             t3 = time.perf_counter()
             obs = executor.observe()
             t4 = time.perf_counter()
-            image = obs.image if style is None else canonical_image(obs.ink, style)
+            image = obs.image if view is None else view.image(obs.ink, obs.changed)
             record.steps.append(StepRecord(
                 index=i, mean=[float(v) for v in mean], point=[float(v) for v in q],
                 pen_down=bool(i > 0 and q[2] < pen.contact_z), motions=[motion_summary(m) for m in motions],
@@ -182,7 +185,8 @@ class SimulatedExecutor:
 
     def observe(self) -> Observation:
         mask = self.canvas.mask.copy()  # the board as it is now, rendered only if someone asks
-        return Observation(self.canvas.image(), lambda: np.where(mask, 0, 255).astype(np.uint8), ink=mask)
+        return Observation(self.canvas.image(), lambda: np.where(mask, 0, 255).astype(np.uint8), ink=mask,
+                           changed=self.canvas.take_changed())
 
     def make_safe(self) -> None:
         self._joints[2] = float(K.pen_deg(self.geom, PEN_UP_Z))

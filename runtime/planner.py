@@ -222,12 +222,10 @@ class Planner:
         """Move along ``path`` ([m + 1, 2] paper units, runtime/curve.py) at height z under one trapezoid
         over its arc length; every waypoint lies on the path and is IK'd and limit-checked."""
         path = np.asarray(path, dtype=np.float64)
-        s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
-        f = trapezoid(float(s[-1]) * self.box.mm_per_unit, self.speed, self.accel, self.period)
-        x, y = np.interp(f * s[-1], s, path[:, 0]), np.interp(f * s[-1], s, path[:, 1])
-        joints = K.paper_to_joints(self.geom, self.box, x, y, z)
-        m = self._motion("segment", idx, np.column_stack([x, y, np.full(len(f), z)]), joints,
-                         np.array((path[-1, 0], path[-1, 1], z)))
+        pen_lo, _, pen_span, _, mm, profile, period, line, geom = self._step_consts or self._derive_step_consts()
+        f, x, y = _along(path, profile, mm)
+        joints = K.path_joints_into(line, geom, x, y, self._pen_target(z), np.empty((3, len(f))))
+        m = self._motion("segment", idx, partial(_path_paper, x, y, z), joints, np.array((path[-1, 0], path[-1, 1], z)))
         m.path = path
         return m
 
@@ -235,9 +233,6 @@ class Planner:
              current_paper: np.ndarray | None, path: np.ndarray | None = None) -> list[Motion]:
         """The motions for trajectory point `idx`: placement for the first, pen + line for the rest; with
         ``path`` (an inked segment's curve, runtime/curve.py) pen + a move along it."""
-        if path is not None and prev_point is not None and len(path) > 2:
-            pen = self.pen_move(current_joints, prev_point, float(point[2]), idx)
-            return [pen, self.path_segment(path, float(point[2]), idx)]
         if prev_point is None:
             moves = []
             if current_joints[2] < float(K.pen_deg(self.geom, PEN_UP_Z)) - 1e-9:
@@ -246,11 +241,12 @@ class Planner:
                 current_joints = moves[-1].joints_deg[-1]
             moves.append(self.place(current_joints, point, idx))
             return moves
-        # pen_move(current_joints, prev_point, z) then segment(prev_point, point), fused: the same values, checks
-        # and errors, planned into one [3, pen + segment] buffer so the tick conversion (and the ends) are one
-        # numpy call each rather than one per motion. At ~30 waypoints the fixed cost of each numpy call and
-        # each Python builtin call is most of a step's overhead (tools/bench_runtime.py), hence the style below;
-        # tests/test_runtime_planner.py pins this path to pen_move + segment and to the reference IK.
+        # pen_move(current_joints, prev_point, z) then segment(prev_point, point) (or path_segment(path, z)), fused:
+        # the same values, checks and errors, planned into one [3, pen + segment] buffer so the tick conversion
+        # (and the ends) are one numpy call each rather than one per motion. At ~30 waypoints the fixed cost of each
+        # numpy call and each Python builtin call is most of a step's overhead (tools/bench_runtime.py), hence the
+        # style below; tests/test_runtime_planner.py and test_curve_style.py pin this path to pen_move + segment /
+        # path_segment and to the reference IK.
         pen_lo, pen_hi, pen_span, pen_step, mm, profile, period, line, geom = (self._step_consts
                                                                                or self._derive_step_consts())
         x0, y0, x1, y1 = float(prev_point[0]), float(prev_point[1]), float(point[0]), float(point[1])
@@ -262,7 +258,12 @@ class Planner:
         start = float(current_joints[2])
         span = target - start
         n_pen = math.ceil((-span if span < 0.0 else span) / pen_step) or 1  # |span| without the abs() call
-        f = _trapezoid(math.hypot(x1 - x0, y1 - y0) * mm, profile)
+        curved = path is not None and len(path) > 2
+        if curved:
+            path = np.asarray(path, dtype=np.float64)
+            f, px, py = _along(path, profile, mm)
+        else:
+            f = _trapezoid(math.hypot(x1 - x0, y1 - y0) * mm, profile)
         n = len(f)
         j0, j1 = float(current_joints[0]), float(current_joints[1])
         # rows shoulder, elbow, pen; columns: the pen move's setpoints, then the segment's
@@ -278,16 +279,38 @@ class Planner:
             buf[0, :n_pen] = j0
             buf[1, :n_pen] = j1
             buf[2, :n_pen] = ramp
-        seg_joints = line_joints_into(line, geom, x0, y0, x1, y1, f, target, buf[:, n_pen:])  # a view of buf
+        if curved:
+            seg_joints = K.path_joints_into(line, geom, px, py, target, buf[:, n_pen:])
+        else:
+            seg_joints = line_joints_into(line, geom, x0, y0, x1, y1, f, target, buf[:, n_pen:])  # a view of buf
         ticks = np.multiply(buf, _TICKS_PER_DEG)  # deg_to_ticks' two roundings, then the nearest tick
         np.add(ticks, _TICK_CENTER, ticks)
         ticks = np.rint(ticks, ticks).astype(np.int64).T
         pen_end = np.array((x0, y0, z))
-        # the paper waypoints stay lazy (partial objects: no closure cells for the step's locals)
-        return [Motion("pen", idx, buf[:, :n_pen].T, ticks[:n_pen], n_pen * period, pen_end,
-                       partial(_pen_paper, pen_end, n_pen)),
-                Motion("segment", idx, seg_joints, ticks[n_pen:], n * period, np.array((x1, y1, z)),
-                       partial(_segment_paper, x0, y0, x1, y1, z, f))]
+        pen = Motion("pen", idx, buf[:, :n_pen].T, ticks[:n_pen], n_pen * period, pen_end,
+                     partial(_pen_paper, pen_end, n_pen))  # the paper waypoints stay lazy (no closure cells)
+        if curved:
+            return [pen, Motion("segment", idx, seg_joints, ticks[n_pen:], n * period,
+                                np.array((path[-1, 0], path[-1, 1], z)), partial(_path_paper, px, py, z), path)]
+        return [pen, Motion("segment", idx, seg_joints, ticks[n_pen:], n * period, np.array((x1, y1, z)),
+                            partial(_segment_paper, x0, y0, x1, y1, z, f))]
+
+
+def _along(path: np.ndarray, profile: tuple, mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(f, x, y): a trapezoid over the arc length of ``path`` [m + 1, 2] and the waypoints at those fractions."""
+    d = np.diff(path, axis=0)
+    s = np.empty(len(path))
+    s[0] = 0.0
+    np.cumsum(np.hypot(d[:, 0], d[:, 1]), out=s[1:])
+    total = float(s[-1])
+    f = _trapezoid(total * mm, profile)
+    at = f * total
+    return f, np.interp(at, s, path[:, 0]), np.interp(at, s, path[:, 1])
+
+
+def _path_paper(x: np.ndarray, y: np.ndarray, z: float) -> np.ndarray:
+    """[n, 3] paper waypoints of a move along a path at height z (as path_segment builds them)."""
+    return np.column_stack([x, y, np.full(len(x), z)])
 
 
 def _pen_paper(end: np.ndarray, n: int) -> np.ndarray:

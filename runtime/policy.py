@@ -160,6 +160,16 @@ class Policy:
         self._h0m = self.info.h0_mean
         self._h0s = self.info.h0_std
         self._outputs = ["mean", "h_out"]
+        # The step runs through an IO binding with inputs and outputs bound once to buffers of this policy: a run
+        # then converts, allocates and looks up nothing (tools/bench_runtime.py prints it beside a plain `run`).
+        # A Policy is therefore used by one thread at a time.
+        self._image, self._h = np.zeros((1, CANVAS * CANVAS), np.float32), np.zeros((1, HIDDEN), np.float32)
+        self._mean, self._h_out = np.empty((1, 3), np.float32), np.empty((1, HIDDEN), np.float32)
+        self._binding = self.session.io_binding()
+        for name, buf in (("image", self._image), ("h", self._h)):
+            self._binding.bind_input(name, "cpu", 0, np.float32, list(buf.shape), buf.ctypes.data)
+        for name, buf in (("mean", self._mean), ("h_out", self._h_out)):
+            self._binding.bind_output(name, "cpu", 0, np.float32, list(buf.shape), buf.ctypes.data)
 
     def _check_io(self) -> None:
         """Names, shapes and types of the graph's inputs and outputs against the contract, at load: a wrong
@@ -196,9 +206,11 @@ class Policy:
 
     def step(self, image: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One GRU step: image 28x28 (or 784) float in [0,1], h [1,28] -> (mean [3] in 0..1, h_out [1,28])."""
-        x = np.ascontiguousarray(image, dtype=np.float32).reshape(1, CANVAS * CANVAS)
-        mean, h_out = self.session.run(self._outputs, {"image": x, "h": h})
-        return mean[0], h_out
+        # (copyto checks the shapes: a wrong size raises ValueError here, as the session would)
+        np.copyto(self._image, np.reshape(image, (1, CANVAS * CANVAS)), casting="same_kind")
+        np.copyto(self._h, h, casting="same_kind")
+        self.session.run_with_iobinding(self._binding)
+        return self._mean[0].copy(), self._h_out.copy()  # copies: the buffers are overwritten by the next step
 
     def sample_point(self, mean: np.ndarray, rng: np.random.Generator) -> tuple[float, float, float]:
         """Q = T * clip(N(mean, point_std), 0, 1) in paper units (x, y in 0..28, z in 0..5)."""

@@ -11,6 +11,8 @@ cv2.INTER_AREA does for an integer factor).
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -39,12 +41,20 @@ class CoverageCanvas:
         # Sample centres in paper units, shared by every segment.
         self._c = (np.arange(n, dtype=np.float64) + 0.5) / supersample
         self._image = np.zeros((size, size), np.float32)
-        self._dirty: list[int] | None = None  # [r0, r1, c0, c1] in paper pixels not yet pooled
+        # (r0, r1, c0, c1) paper pixels of each capsule since clear(), one append per capsule; image() and
+        # take_changed() fold the part they have not seen yet
+        self._rects: list[tuple[int, int, int, int]] = []
+        self._pooled = self._handed = 0  # how many of _rects image() / take_changed() have folded
+        self._erased: tuple[int, int, int, int] | None = None  # what clear() blanked, not yet handed out
 
     def clear(self) -> None:
+        erased = _union(self._rects, 0)
+        if erased is not None:  # what was inked is now blank: a change for take_changed()
+            self._erased = erased if self._erased is None else _union([self._erased, erased], 0)
         self.mask[:] = False
         self._image[:] = 0.0
-        self._dirty = None
+        self._rects = []
+        self._pooled = self._handed = 0
 
     def add_segment(self, p0: tuple[float, float], p1: tuple[float, float], z: float) -> None:
         """Ink the capsule from p0 to p1 (paper units) drawn at brush height z (no ink if pen up)."""
@@ -71,26 +81,43 @@ class CoverageCanvas:
         x1, y1 = float(p1[0]), float(p1[1])
         ss, n = self.ss, self.mask.shape[0]
         # Only the samples inside the capsule's bounding box can be inked.
-        c0 = max(int(np.floor((min(x0, x1) - radius) * ss)), 0)
-        c1 = min(int(np.ceil((max(x0, x1) + radius) * ss)) + 1, n)
-        r0 = max(int(np.floor((min(y0, y1) - radius) * ss)), 0)
-        r1 = min(int(np.ceil((max(y0, y1) + radius) * ss)) + 1, n)
+        c0 = max(math.floor((min(x0, x1) - radius) * ss), 0)
+        c1 = min(math.ceil((max(x0, x1) + radius) * ss) + 1, n)
+        r0 = max(math.floor((min(y0, y1) - radius) * ss), 0)
+        r1 = min(math.ceil((max(y0, y1) + radius) * ss) + 1, n)
         if c0 >= c1 or r0 >= r1:
             return
+        # the same arithmetic as the plain expressions (t = clip((p . d) / |d|^2, 0, 1), e = p - t d,
+        # |e|^2 <= r^2), in place: at these sizes numpy's per-call and allocation costs are most of the work
         px = self._c[c0:c1][None, :] - x0
         py = self._c[r0:r1][:, None] - y0
         dx, dy = x1 - x0, y1 - y0
         ll = dx * dx + dy * dy
         if ll > 0.0:
-            t = np.clip((px * dx + py * dy) / ll, 0.0, 1.0)
-            ex, ey = px - t * dx, py - t * dy
+            t = np.add(px * dx, py * dy)
+            np.divide(t, ll, t)
+            np.maximum(t, 0.0, out=t)
+            np.minimum(t, 1.0, out=t)  # = np.clip(t, 0, 1), NaN kept
+            ex = np.multiply(t, dx)
+            np.subtract(px, ex, ex)
+            np.multiply(t, dy, t)
+            ey = np.subtract(py, t, t)
         else:
-            ex, ey = px, py
-        self.mask[r0:r1, c0:c1] |= ex * ex + ey * ey <= radius * radius
-        pr0, pr1, pc0, pc1 = r0 // ss, -(-r1 // ss), c0 // ss, -(-c1 // ss)
-        d = self._dirty
-        self._dirty = [pr0, pr1, pc0, pc1] if d is None else [min(d[0], pr0), max(d[1], pr1), min(d[2], pc0),
-                                                              max(d[3], pc1)]
+            ex, ey = np.broadcast_arrays(px, py)
+        d2 = np.multiply(ex, ex)
+        np.add(d2, np.multiply(ey, ey), d2)
+        self.mask[r0:r1, c0:c1] |= d2 <= radius * radius
+        self._rects.append((r0 // ss, -(-r1 // ss), c0 // ss, -(-c1 // ss)))
+
+    def take_changed(self) -> tuple[int, int, int, int]:
+        """(r0, r1, c0, c1) paper pixels holding every sample inked (or erased by clear) since the last call
+        (all zero: none), so a consumer of the mask (vision.CanonicalView) redoes only that part."""
+        new = _union(self._rects, self._handed)
+        self._handed = len(self._rects)
+        if self._erased is not None:
+            new = self._erased if new is None else _union([self._erased, new], 0)
+            self._erased = None
+        return (0, 0, 0, 0) if new is None else new
 
     def board_image(self) -> np.ndarray:
         """The 280x280 binary view as uint8 (255 = ink), the renderer's analogue of the rectified camera view."""
@@ -99,12 +126,23 @@ class CoverageCanvas:
     def image(self) -> np.ndarray:
         """28x28 float32 in [0, 1], 1 = ink (fraction of each paper pixel covered). A copy; only the
         pixels a segment touched since the last call are pooled again."""
-        if self._dirty is not None:
-            r0, r1, c0, c1 = self._dirty
+        dirty = _union(self._rects, self._pooled)
+        if dirty is not None:
+            r0, r1, c0, c1 = dirty
             ss = self.ss
             self._image[r0:r1, c0:c1] = pool_coverage(self.mask[r0 * ss:r1 * ss, c0 * ss:c1 * ss], ss)
-            self._dirty = None
+            self._pooled = len(self._rects)
         return self._image.copy()
+
+
+def _union(rects: list[tuple[int, int, int, int]], start: int) -> tuple[int, int, int, int] | None:
+    """The bounding rectangle of rects[start:] (None if there are none)."""
+    if start >= len(rects):
+        return None
+    if start == len(rects) - 1:
+        return rects[start]
+    r0, r1, c0, c1 = zip(*rects[start:], strict=True)
+    return min(r0), max(r1), min(c0), max(c1)
 
 
 def pool_coverage(mask: np.ndarray, ss: int) -> np.ndarray:

@@ -11,6 +11,7 @@ The trainer imports this module, so it holds no device or link code.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -182,10 +183,76 @@ def canonical_image(ink: np.ndarray, style) -> np.ndarray:
     ink count of each pixel (one uint8 warp instead of a float one: the step's cost)."""
     if style.identity:
         return to_canvas(ink)
+    back = cv2.resize(_warp_back(ink, style), (CANVAS, CANVAS), interpolation=cv2.INTER_AREA)
+    return back.astype(np.float32) * np.float32(0.01)
+
+
+class CanonicalView:
+    """`canonical_image` for one sample's style, brought up to date from the part of the ink that changed.
+
+    The nearest-sample warp is a fixed gather for a fixed style: the source pixel of every destination pixel
+    is found once, by warping an image of source indices with the same matrix and flags (three uint8 planes,
+    the depth `canonical_image` warps, so OpenCV picks each pixel exactly as it does there). A step then
+    gathers and pools only the 10x10 blocks whose source pixels may lie in the changed rectangle; a step
+    with nothing new inked costs a copy. tests/test_runtime_vision.py checks it against `canonical_image`.
+    """
+
+    def __init__(self, style) -> None:
+        self.style = style
+        m = style.canonical_from_paper(PX_PER_UNIT)
+        inv = cv2.invertAffineTransform(m)
+        self._inv = tuple(float(v) for v in inv.ravel())
+        # one 4-channel uint8 warp of the source coordinates' bytes (x, y as little-endian int16; the border
+        # 0xFFFF = -1 outside the view): read back it is an exact map for cv2.remap (-1 reads its border, 0)
+        w = cv2.warpAffine(_index_planes(), m, (RECT_PX, RECT_PX), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                           borderValue=(255, 255, 255, 255))
+        self._map = w.view("<i2")  # [280, 280, 2] source (x, y) of each canonical sample
+        self._counts = np.zeros((CANVAS, CANVAS), np.uint8)  # inked samples of each canonical pixel
+
+    def image(self, ink: np.ndarray, changed: tuple[int, int, int, int] | None = None) -> np.ndarray:
+        """28x28 float32 as `canonical_image(ink, style)`. ``changed``: (r0, r1, c0, c1) paper pixels holding
+        every ink sample changed since the last call (None: anything may have changed)."""
+        if self.style.identity:
+            return to_canvas(ink)
+        box = (0, CANVAS, 0, CANVAS) if changed is None else self._dst_blocks(changed)
+        if box is not None:
+            b0, b1, a0, a1 = box
+            back = cv2.remap(ink.view(np.uint8), self._map[b0 * 10:b1 * 10, a0 * 10:a1 * 10], None,
+                             cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            self._counts[b0:b1, a0:a1] = cv2.resize(back * np.uint8(100), (a1 - a0, b1 - b0),
+                                                    interpolation=cv2.INTER_AREA)
+        return self._counts.astype(np.float32) * np.float32(0.01)
+
+    def _dst_blocks(self, changed: tuple[int, int, int, int]) -> tuple[int, int, int, int] | None:
+        """Canonical pixel blocks (rows b0:b1, columns a0:a1) whose nearest source sample can lie in
+        ``changed``: its corners (grown by a sample for the rounding) mapped forward, plus a margin."""
+        r0, r1, c0, c1 = changed
+        if r0 >= r1 or c0 >= c1:
+            return None
+        ss = RECT_PX // CANVAS
+        m00, m01, m02, m10, m11, m12 = self._inv
+        xs, ys = (c0 * ss - 1.5, c1 * ss + 0.5), (r0 * ss - 1.5, r1 * ss + 0.5)
+        dx = [m00 * x + m01 * y + m02 for x in xs for y in ys]
+        dy = [m10 * x + m11 * y + m12 for x in xs for y in ys]
+        a0, a1 = max(int((min(dx) - 1) // ss), 0), min(int(-(-(max(dx) + 2) // ss)), CANVAS)
+        b0, b1 = max(int((min(dy) - 1) // ss), 0), min(int(-(-(max(dy) + 2) // ss)), CANVAS)
+        return (b0, b1, a0, a1) if a0 < a1 and b0 < b1 else None
+
+
+@lru_cache(maxsize=1)
+def _index_planes() -> np.ndarray:
+    """[280, 280, 4] uint8: the little-endian int16 bytes of each sample's (x, y) (read-only)."""
+    xy = np.stack(np.meshgrid(np.arange(RECT_PX), np.arange(RECT_PX)), axis=-1).astype("<i2")
+    planes = np.ascontiguousarray(xy).view(np.uint8).copy()
+    planes.flags.writeable = False
+    return planes
+
+
+def _warp_back(ink: np.ndarray, style) -> np.ndarray:
+    """The 280x280 ink (as 0/100 uint8) mapped back into the canonical frame, nearest sample."""
     src = ink.view(np.uint8) * np.uint8(100)
-    back = cv2.warpAffine(src, style.canonical_from_paper(PX_PER_UNIT), (RECT_PX, RECT_PX),
+    return cv2.warpAffine(src, style.canonical_from_paper(PX_PER_UNIT), (RECT_PX, RECT_PX),
                           flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0)
-    return cv2.resize(back, (CANVAS, CANVAS), interpolation=cv2.INTER_AREA).astype(np.float32) * np.float32(0.01)
 
 
 def to_canvas(ink: np.ndarray) -> np.ndarray:

@@ -16,7 +16,7 @@ from runtime.curve import Curve, CurveError, inked_mask, segment_path, spline, t
 from runtime.planner import Planner
 from runtime.render import CoverageCanvas, render_trajectory
 from runtime.style import Style, StyleDistribution, StyleError, measure
-from runtime.vision import canonical_image
+from runtime.vision import CanonicalView, canonical_image
 from trainer import native
 from trainer.writer import BatchCanvas, WriterConfig, render_batch
 
@@ -231,3 +231,28 @@ def _style_of(pol, seed):
     rng = np.random.default_rng(seed)
     pol.initial_hidden(rng)
     return pol.info.style.sample(rng)
+
+
+def test_canonical_view_matches_the_full_warp_at_every_step() -> None:
+    """vision.CanonicalView (the loop's incremental mapping) gives exactly canonical_image after each segment,
+    for styles up to the extremes (strong slant, large and small scales), from the canvas's changed rectangle."""
+    rng = np.random.default_rng(3)
+    pen = PROFILE.pen
+    styles = [Style(log_height=0.1, slant=-0.3, log_width=-0.2), Style(log_height=-0.4, slant=0.6, log_width=0.3)]
+    styles += [Style(*rng.uniform([-0.5, -0.7, -0.5], [0.5, 0.7, 0.5])) for _ in range(6)]
+    for st in styles:
+        canvas = CoverageCanvas(pen)
+        view = CanonicalView(st)
+        assert np.array_equal(view.image(canvas.mask, canvas.take_changed()), canonical_image(canvas.mask, st))
+        pts = np.c_[rng.uniform(0, 28, (12, 2)), rng.uniform(0, 2.5, 12)]
+        for i, path in trajectory_paths(pts, pen.contact_z, CR):
+            canvas.add_path(path, pts[i, 2])
+            changed = canvas.take_changed()
+            assert changed[0] < changed[1] and changed[2] < changed[3]
+            assert np.array_equal(view.image(canvas.mask, changed), canonical_image(canvas.mask, st)), st
+        assert canvas.take_changed() == (0, 0, 0, 0)  # nothing new: the view's copy is the answer
+        assert np.array_equal(view.image(canvas.mask, (0, 0, 0, 0)), canonical_image(canvas.mask, st))
+        assert np.array_equal(CanonicalView(st).image(canvas.mask), canonical_image(canvas.mask, st))
+        canvas.clear()  # the erased ink is a change too
+        assert np.array_equal(view.image(canvas.mask, canvas.take_changed()), canonical_image(canvas.mask, st))
+        assert not view.image(canvas.mask, (0, 0, 0, 0)).any()

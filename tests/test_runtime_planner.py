@@ -209,3 +209,44 @@ def test_changing_a_planner_parameter_after_construction_takes_effect() -> None:
     fast = pl.step((5.0, 5.0, 1.0), (20.0, 5.0, 1.0), 1, at, None)
     assert fast[1].setpoints < slow[1].setpoints
     assert fast[1].setpoints == len(trapezoid(15.0 * BOX.mm_per_unit, pl.speed, pl.accel))
+
+
+def _curved(p0, p1, bend: float) -> np.ndarray:
+    """A 5-point path p0 -> p1 bowed sideways by `bend` paper units (a stand-in for a Catmull-Rom segment)."""
+    u = np.linspace(0.0, 1.0, 5)[:, None]
+    a, b = np.asarray(p0[:2], float), np.asarray(p1[:2], float)
+    normal = np.array([a[1] - b[1], b[0] - a[0]])
+    path = a + u * (b - a) + bend * np.sin(np.pi * u) * normal / max(np.hypot(*normal), 1e-9)
+    path[0], path[-1] = a, b
+    return path
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, len(_CASES) - 1), st.tuples(st.floats(0, 28), st.floats(0, 28), st.floats(0, 5)),
+       st.tuples(st.floats(0, 28), st.floats(0, 28), st.floats(-1, 6)), st.floats(-6, 6),
+       st.tuples(st.floats(-10, 100), st.floats(-100, 100), st.floats(0, 90)))
+def test_fused_curved_step_equals_pen_move_then_path_segment_and_reference_ik(case, p0, p1, bend, joints) -> None:
+    """Planner.step with a path plans pen move + path in one buffer: exactly pen_move + path_segment (values,
+    ticks, ends, waypoints, the same typed error), and the path's joints are the reference IK's."""
+    g, box = _CASES[case]
+    pl = Planner(g, box)
+    cur, path = np.array(joints), _curved(p0, p1, bend)
+    got, got_err = _outcome(lambda: pl.step(p0, p1, 3, cur, p0, path))
+    ref, ref_err = _outcome(lambda: [pl.pen_move(cur, np.array(p0), float(p1[2]), 3),
+                                     pl.path_segment(path, float(p1[2]), 3)])
+    assert got_err == ref_err
+    if ref is None:  # the reference IK refuses the same path (typed, if not word for word)
+        pen, ref_ik = _outcome(lambda: pl.pen_move(cur, np.array(p0), float(p1[2]), 3))
+        if ref_ik is None:
+            z = float(p1[2])
+            assert _outcome(lambda: K.paper_to_joints(g, box, path[:, 0], path[:, 1], min(max(z, 0.0), 5.0)))[1]
+        return
+    for m, r in zip(got, ref, strict=True):
+        assert (m.kind, m.setpoints, m.duration_s) == (r.kind, r.setpoints, r.duration_s)
+        assert np.array_equal(m.joints_deg, r.joints_deg) and np.array_equal(m.ticks, r.ticks)
+        assert np.array_equal(m.end, r.end) and np.array_equal(m.paper, r.paper)
+    seg = got[1]
+    assert np.array_equal(seg.path, path)
+    ref_j = K.paper_to_joints(g, box, seg.paper[:, 0], seg.paper[:, 1], seg.paper[0, 2].clip(0, 5))
+    assert np.allclose(seg.joints_deg, ref_j, atol=1e-9)
+    assert np.array_equal(seg.ticks, K.deg_to_ticks(ref_j))

@@ -4,8 +4,8 @@
    `InferenceSession.run` of the same model: goal <= 2x.
 2. Trajectory generation of a whole digit without arm motion (ONNX + sampling + planning + the
    coverage renderer as W(.)): per digit the best of 20 runs (the code's cost; medians, which
-   carry a shared machine's preemptions, are printed too), median over the ten digits, vs the
-   paper's 0.57 s: goal <= 1/100.
+   carry a shared machine's preemptions, and the best CPU time are printed too), the slowest of the
+   ten digits vs the paper's 0.57 s: goal <= 1/100.
 3. Setpoints per second streamed back to back to `cal-hil --fast`, over a pty (serial, 1 Mbaud
    configured; a pty does not pace bytes, so the 1 Mbaud wire bound is printed beside it) and over
    slcan on a pty; each count is confirmed by the device's setpoints_accepted counter. In fast mode
@@ -37,7 +37,7 @@ from runtime.loop import SimulatedExecutor, curve_path
 from runtime.planner import Planner, clip_to_box
 from runtime.policy import DEFAULT_MODELS_DIR, load_policy
 from runtime.session import simulate
-from runtime.vision import canonical_image
+from runtime.vision import CanonicalView
 from tools.machine import print_machine
 
 PAPER_GENERATION_S = 0.57
@@ -54,7 +54,7 @@ def bench_step_overhead(models: Path, reps: int) -> tuple[float, float, float, f
     the two keeps them under the same machine load. Both are also timed in CPU time of this thread
     (the session runs in it: one intra-op thread), which other processes' preemptions do not inflate.
     A model with a style (runtime/style.py) also pays, per step, the styling of its point and the mapping
-    of the view back to the canonical frame (vision.canonical_image); a model with a curve plans its
+    of the view back to the canonical frame (vision.CanonicalView); a model with a curve plans its
     segments one step late along the curve (runtime/curve.py): all of it counts as host work.
     """
     info = device_info_from_profile(load_profile())
@@ -72,6 +72,7 @@ def bench_step_overhead(models: Path, reps: int) -> tuple[float, float, float, f
             ex.reset(home)
             h = pol.initial_hidden(rng)
             style = pol.info.style.sample(rng) if pol.info.style is not None else None
+            view = CanonicalView(style) if style is not None else None
             curve = pol.info.curve
             img = np.zeros((1, 784), np.float32)
             pts: list = []
@@ -95,7 +96,7 @@ def bench_step_overhead(models: Path, reps: int) -> tuple[float, float, float, f
                         ex.execute(m)
                 obs = ex.observe()
                 t3, c3 = clock(), cpu()
-                img = (obs.image if style is None else canonical_image(obs.ink, style)).reshape(1, 784)
+                img = (obs.image if view is None else view.image(obs.ink, obs.changed)).reshape(1, 784)
                 t4, c4 = clock(), cpu()
                 if r:  # the first rollout of a model warms its caches
                     bare.append(t1 - t0)
@@ -105,24 +106,44 @@ def bench_step_overhead(models: Path, reps: int) -> tuple[float, float, float, f
     return tuple(float(np.median(x) * 1e6) for x in (bare, host, bare_cpu, host_cpu))
 
 
-def bench_generation(models: Path, reps: int) -> tuple[dict[int, float], dict[int, float]]:
-    """Per digit: (best, median) seconds over `reps` generations of its whole trajectory with the renderer
-    as the camera. The best of several runs is the cost of the code itself; on a shared machine the
-    median also carries other processes' preemptions, so both are reported."""
+def bench_model_call(models: Path, rounds: int = 30, n: int = 200) -> tuple[float, float, float]:
+    """CPU us per call, best of interleaved rounds: `InferenceSession.run` with a feed dict, the runtime's
+    `Policy.step` (buffers bound once, runtime/policy.py), and `run_with_iobinding` alone (onnxruntime's floor)."""
+    pol = load_policy(models, 3)
+    x, h = np.random.default_rng(0).random((1, 784), dtype=np.float32), pol.initial_hidden(np.random.default_rng(0))
+    calls = (lambda: pol.session.run(["mean", "h_out"], {"image": x, "h": h}), lambda: pol.step(x, h),
+             lambda: pol.session.run_with_iobinding(pol._binding))
+    best = [float("inf")] * 3
+    for _ in range(rounds):
+        for i, fn in enumerate(calls):
+            c = time.thread_time()
+            for _ in range(n):
+                fn()
+            best[i] = min(best[i], (time.thread_time() - c) / n * 1e6)
+    return best[0], best[1], best[2]
+
+
+def bench_generation(models: Path, reps: int) -> tuple[dict[int, float], dict[int, float], dict[int, float]]:
+    """Per digit: (best, median, best CPU) seconds over `reps` generations of its whole trajectory with the
+    renderer as the camera. The best of several runs is the cost of the code itself; on a shared machine the
+    median also carries other processes' preemptions, and the CPU time of this thread (the whole generation
+    runs in it) does not, so all three are reported."""
     info = device_info_from_profile(load_profile())
     planner = Planner(info.geom, info.box)
     home = np.array(info.home_deg)
-    best, med = {}, {}
+    best, med, cpu = {}, {}, {}
     for d in DIGITS:
         pol = load_policy(models, d)
         ex = SimulatedExecutor(info.geom, info.pen, home)
-        ts = []
+        ts, cs = [], []
         for r in range(reps + 1):
-            t0 = time.perf_counter()
+            c0, t0 = time.thread_time(), time.perf_counter()
             simulate(pol, info, r, executor=ex, planner=planner)  # the runtime's library call for a sample
             ts.append(time.perf_counter() - t0)
-        best[d], med[d] = float(np.min(ts[1:])), float(np.median(ts[1:]))  # the first run warms caches
-    return best, med
+            cs.append(time.thread_time() - c0)
+        # the first run warms caches
+        best[d], med[d], cpu[d] = float(np.min(ts[1:])), float(np.median(ts[1:])), float(np.min(cs[1:]))
+    return best, med, cpu
 
 
 _DEVICE_ONLY = """
@@ -199,14 +220,20 @@ def main(argv: list[str] | None = None) -> int:
           f"-> ratio {ratio:.2f} (goal <= 2)")
     print(f"per step in CPU time of this thread: bare {bare_cpu:.1f} us, host {host_cpu:.1f} us "
           f"-> ratio {host_cpu / bare_cpu:.2f}")
+    run, step, floor = bench_model_call(a.models)
+    print(f"model call (CPU us, best of rounds): InferenceSession.run {run:.1f}, Policy.step {step:.1f} "
+          f"(IO binding, buffers bound once), run_with_iobinding alone {floor:.1f}")
     if a.step_only:
         return 0
-    best, medians = bench_generation(a.models, 5 if a.quick else 20)
-    gen = float(np.median(list(best.values())))
+    best, medians, cpu = bench_generation(a.models, 5 if a.quick else 20)
+    gen, slowest = float(np.median(list(best.values()))), max(best.values())
     print("generation per digit, best of runs (ms): " + " ".join(f"{d}:{t * 1000:.2f}" for d, t in best.items()))
     print("generation per digit, median of runs (ms): " + " ".join(f"{d}:{t * 1000:.2f}" for d, t in medians.items()))
-    print(f"generation: {gen * 1000:.2f} ms for the median digit (best of runs; {max(best.values()) * 1000:.2f} ms "
-          f"the slowest digit) vs paper {PAPER_GENERATION_S} s -> {gen / PAPER_GENERATION_S:.4f} (goal <= 0.01)")
+    print("generation per digit, best CPU time (ms): " + " ".join(f"{d}:{t * 1000:.2f}" for d, t in cpu.items()))
+    print(f"generation: {slowest * 1000:.2f} ms the slowest digit ({max(best, key=best.get)}), {gen * 1000:.2f} ms the "
+          f"median digit (best of runs) vs paper {PAPER_GENERATION_S} s -> {slowest / PAPER_GENERATION_S:.4f} "
+          f"(goal <= 0.01 with the slowest); in CPU time the slowest {max(cpu.values()) * 1000:.2f} ms "
+          f"-> {max(cpu.values()) / PAPER_GENERATION_S:.4f}")
     ns = 1000 if a.quick else 4000
     ser = bench_stream("serial", ns)
     wire = 1_000_000 / (10 * SYNC_WRITE_FRAME_BYTES)
@@ -217,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     can_rate = bench_stream("can", ns // 4)
     print(f"can (slcan on a pty, cal-hil --fast): {can_rate:.0f} setpoints/s")
     print_machine("machine after")
-    print(f"overhead_ratio={ratio:.3f} generation_vs_paper={gen / PAPER_GENERATION_S:.5f} "
+    print(f"overhead_ratio={ratio:.3f} generation_vs_paper={slowest / PAPER_GENERATION_S:.5f} "
           f"serial_setpoints_per_s={ser:.0f}")
     return 0
 
