@@ -38,7 +38,7 @@ from runtime.outputs import save_sample
 from runtime.planner import DEFAULT_SPEED_MM_S, Planner
 from runtime.policy import Policy
 from runtime.profile_check import check_profile
-from runtime.vision import BoardVision, to_canvas
+from runtime.vision import BoardVision, Lens, to_canvas
 
 DEFAULT_RETRIES = 15  # chosen by the fault campaign (docs/reliability.md); the timeouts are in link_backends.py
 
@@ -216,6 +216,8 @@ class Session:
         self.link = link
         self.arm = Arm(link)
         self.warn = warn
+        # the profile's camera calibration (cal-proto calibrate-camera), when it has one: frames are undistorted
+        self.lens = Lens.from_profile(profile) if profile is not None else None
         self.executor: ArmExecutor | None = None
         self.camera_source: str | int | None = None
         self._safe = True  # nothing moved since the last make_safe
@@ -266,7 +268,7 @@ class Session:
             raise ArmError("the device's e-stop is latched; clear it with --clear-estop once the arm is safe")
         st = self.arm.check_before_session()
         if self.executor is None:
-            self.executor = ArmExecutor(self.arm, open_camera(source), BoardVision(self.info.box))
+            self.executor = ArmExecutor(self.arm, open_camera(source), BoardVision(self.info.box, lens=self.lens))
             self.camera_source = source
         return st
 
