@@ -59,7 +59,8 @@ def integer(lo: int, hi: int) -> Callable[[str], int]:
             raise argparse.ArgumentTypeError(f"{v} is outside {lo}..{hi}")
         return v
 
-    return _typed(parse, "integer", (f"{lo - 1}", f"{hi + 1}", "1.5", "nan", *COMMON_BAD))
+    below = (f"{lo - 1}",) + (("-1",) if lo > 0 else ())  # a count of -1 is what a careless user types
+    return _typed(parse, "integer", (*below, f"{hi + 1}", "1.5", "nan", *COMMON_BAD))
 
 
 def existing_file(text: str) -> Path:

@@ -26,6 +26,9 @@ def test_every_generated_bad_input_is_one_line_and_a_non_zero_exit(table: list[C
     ("cal-hil", "--record", "/proc/cal-robot-out"),
     ("cal-proto", "write id", "253"), ("cal-proto", "write id", "300"), ("cal-proto", "write id", "-3"),
     ("cal-proto", "reboot --id", "253"),
+    ("cal-eval", "--samples", "-1"), ("cal-eval", "--samples", "1.5"), ("cal-eval", "--digits", "10"),
+    ("cal-train", "fit --seed", "-1"), ("cal-train", "fit --threads", "0"), ("cal-train", "data --k", "1"),
+    ("cal-train", "sweep --workers", "0"), ("cal-train", "sweep --eval-samples", "1"),
 ])
 def test_the_issue_s_bad_inputs_are_in_the_table(table: list[Case], command: str, option: str, value: str) -> None:
     assert any(c.command == command and c.option == option and c.value == value for c in table)
@@ -35,6 +38,12 @@ def test_the_issue_s_bad_inputs_are_in_the_table(table: list[Case], command: str
     ("cal-runtime", ("--digit", "1", "--preview", "--profile", "/etc"), "is a directory"),
     ("cal-hil", ("--profile", "/etc"), "is a directory"),
     ("cal-hil", ("--faults", "corrupt=0.1,corrupt=0.2"), "given twice"),
+    # a recipe key's value is checked before the run starts (trainer/recipe.py, TrainConfig)
+    ("cal-train", ("fit", "--digit", "1", "--set", "particles=nan"), "particles must be int"),
+    ("cal-train", ("fit", "--digit", "1", "--set", "particles=1"), "particles must be >= 2"),
+    ("cal-train", ("fit", "--digit", "1", "--set", "generations=-1"), "generations must be >= 0"),
+    ("cal-train", ("fit", "--digit", "1", "--set", "seed=-1"), "seed must be 0..4294967295"),
+    ("cal-train", ("fit", "--digit", "1", "--set", "fitness.alpha=nan"), "finite"),
 ])
 def test_free_text_options_checked_where_used(command: str, argv: tuple[str, ...], expect: str) -> None:
     rc, err = run(Case(command, argv, "", ""))

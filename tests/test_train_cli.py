@@ -128,7 +128,7 @@ def test_export_parity_and_metadata(quick_run, tmp_path):
 
 
 @pytest.mark.parametrize("argv, needle", [
-    (["fit", "--digit", "12"], "digit must be 0..9"),
+    (["fit", "--digit", "12"], "--digit: 12 is outside 0..9"),
     (["fit", "--digit", "3", "--all"], "not allowed with"),
     (["fit"], "one of the arguments"),
     (["fit", "--digit", "3", "--set", "particles=many"], "particles must be int, got 'many'"),

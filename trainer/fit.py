@@ -89,6 +89,9 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.digit not in range(10):
             raise FitError(f"digit must be 0..9, got {self.digit}")
+        for name in ("seed", "data_seed", "label_seed"):  # numpy refuses others deep inside, without the key
+            if not 0 <= getattr(self, name) < 2**32:
+                raise FitError(f"{name} must be 0..{2**32 - 1}, got {getattr(self, name)}")
         if self.particles < 2:
             raise FitError(f"particles must be >= 2, got {self.particles}")
         if self.generations < 0:

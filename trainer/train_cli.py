@@ -7,6 +7,8 @@ import sys
 import types
 from pathlib import Path
 
+from firmware_proto.argtypes import integer
+
 from .data.paths import DATA_DIR_HELP
 
 # No torch at import: `cal-train --help` and `cal-train data` build this parser too (tests/test_train_cli.py).
@@ -20,19 +22,9 @@ def _one_line_error(self: argparse.ArgumentParser, message: str) -> None:
     sys.exit(2)
 
 
-def _digit(text: str) -> int:
-    try:
-        d = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"digit must be 0..9, got {text!r}") from None
-    if not 0 <= d <= 9:
-        raise argparse.ArgumentTypeError(f"digit must be 0..9, got {text!r}")
-    return d
-
-
 def _which_digits(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--digit", type=_digit, help="the digit 0..9")
+    g.add_argument("--digit", type=integer(0, 9), help="the digit 0..9")
     g.add_argument("--all", action="store_true", help="all ten digits, one after another")
 
 
@@ -46,14 +38,14 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override one recipe key, after the recipe's per-digit table: particles=50, "
                         "fitness.alpha=0.4, vae.epochs=20 (repeatable; the keys are documented in trainer/fit.py)")
-    p.add_argument("--seed", type=int, help="seed of the whole run (the same as --set seed=S)")
+    p.add_argument("--seed", type=integer(0, 2**32 - 1), help="seed of the whole run (the same as --set seed=S)")
     p.add_argument("--quick", action="store_true",
                    help="tiny smoke-test scale (seconds), applied after the recipe and before --set")
     p.add_argument("--out", default=DEFAULT_RUNS, help="runs directory; the run goes to OUT/digit_D (default runs)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in OUT/digit_D from its checkpoint (with --all: digits without one start)")
     p.add_argument("--data-dir", help=DATA_DIR_HELP)
-    p.add_argument("--threads", type=int, help="CPU threads (default 1; results do not depend on it)")
+    p.add_argument("--threads", type=integer(1, 1024), help="CPU threads (default 1; results do not depend on it)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_fit)
 

@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+from firmware_proto.argtypes import integer
+from runtime.digits import K_RANGE
+
 from .paths import DATA_DIR_HELP, DataError
 
 
@@ -14,8 +17,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--digit", type=int, choices=range(10), metavar="D", help="digit 0..9")
     p.add_argument("--out", help="PNG file to write")
     p.add_argument("--data-dir", default=None, help=DATA_DIR_HELP)
-    p.add_argument("--k", type=int, default=None, help="points per label (default: the digit spec's k)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the label derivation")
+    p.add_argument("--k", type=integer(K_RANGE.start, K_RANGE.stop - 1), default=None,
+                   help="points per label (default: the digit spec's k)")
+    p.add_argument("--seed", type=integer(0, 2**32 - 1), default=0, help="seed of the label derivation")
     p.set_defaults(func=run)
     sub = p.add_subparsers(dest="data_cmd", metavar="fetch")
     f = sub.add_parser("fetch", help="download the data files a data directory lacks (docs/data.md)",

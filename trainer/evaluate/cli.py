@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from firmware_proto.argtypes import Parser
+from firmware_proto.argtypes import Parser, integer
 from firmware_proto.atomic import atomic_write_text
 from runtime.policy import ModelError, model_path
 
@@ -28,18 +28,20 @@ def build_parser() -> argparse.ArgumentParser:
     ap = Parser(prog="cal-eval", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--models", type=Path, required=True, help="directory with digit_D.onnx files")
     ap.add_argument("--out", type=Path, required=True, help="output directory (results.json, README.md, figures)")
-    ap.add_argument("--samples", type=int, default=100, help="samples per digit through the simulated writer")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--samples", type=integer(2, 100_000), default=100,
+                    help="samples per digit through the simulated writer (>= 2: FID needs two)")
+    ap.add_argument("--seed", type=integer(0, 2**32 - 1), default=0)
     ap.add_argument("--through", choices=("sim", "hil"), default="sim",
                     help="sim: simulated writer only; hil: also --hil-samples per digit on the emulated arm")
-    ap.add_argument("--hil-samples", type=int, default=9, help="samples per digit through the HIL loop")
-    ap.add_argument("--digits", type=int, nargs="+", default=None, help="digits to evaluate (default: all present)")
+    ap.add_argument("--hil-samples", type=integer(1, 10_000), default=9, help="samples per digit through the HIL loop")
+    ap.add_argument("--digits", type=integer(0, 9), nargs="+", default=None,
+                    help="digits to evaluate (default: all present)")
     ap.add_argument("--runs", type=Path, default=None, help="training run directories (fitness curves, Fig. 11)")
-    ap.add_argument("--fig10-digit", type=int, default=2, help="digit of Fig. 10 (the paper uses 2)")
-    ap.add_argument("--gan-train-epochs", type=int, default=10)
+    ap.add_argument("--fig10-digit", type=integer(0, 9), default=2, help="digit of Fig. 10 (the paper uses 2)")
+    ap.add_argument("--gan-train-epochs", type=integer(1, 10_000), default=10)
     ap.add_argument("--no-order", action="store_true", help="skip the writing-order metrics")
     ap.add_argument("--no-figures", action="store_true")
-    ap.add_argument("--threads", type=int, default=2, help="torch threads")
+    ap.add_argument("--threads", type=integer(1, 1024), default=2, help="torch threads")
     ap.add_argument("--ablations", type=Path, default=None,
                     help="index of option/ablation runs to render (default OUT/ablations.json)")
     ap.add_argument("--render-only", action="store_true",
@@ -56,9 +58,6 @@ def _digits(args: argparse.Namespace) -> list[int]:
         raise EvalError(f"models directory {args.models} does not exist; pass --models DIR with digit_D.onnx files "
                         "(make models rebuilds them)")
     if args.digits is not None:
-        bad = [d for d in args.digits if not 0 <= d <= 9]
-        if bad:
-            raise EvalError(f"--digits must be 0..9, got {bad}")
         return sorted(set(args.digits))
     found = [d for d in range(10) if model_path(args.models, d).is_file()]
     if not found:
@@ -93,8 +92,6 @@ def run(args: argparse.Namespace) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
 
     torch.set_num_threads(args.threads)
-    if args.samples < 2:
-        raise EvalError(f"--samples must be >= 2 (FID needs two samples), got {args.samples}")
     digits = _digits(args)
     t0 = time.time()
     net, net200 = C.load_classifier(C.MAIN_WEIGHTS), C.load_classifier(C.PAPER200_WEIGHTS)

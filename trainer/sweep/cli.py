@@ -7,17 +7,9 @@ import json
 import sys
 import types
 
+from firmware_proto.argtypes import integer
+
 from .spec import SweepError
-
-
-def _positive(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
 
 
 def _one_line_error(self: argparse.ArgumentParser, message: str) -> None:
@@ -35,13 +27,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     where = p.add_mutually_exclusive_group()
     where.add_argument("--address", help="join this Ray cluster (e.g. HEAD:6379 or 'auto') instead of starting one")
     where.add_argument("--local", action="store_true", help="no Ray: a process pool on this machine")
-    p.add_argument("--num-cpus", type=_positive, help="CPUs of the local Ray cluster (default: all)")
-    p.add_argument("--workers", type=_positive, help="with --local: processes (default: CPUs / the largest threads)")
+    p.add_argument("--num-cpus", type=integer(1, 1024), help="CPUs of the local Ray cluster (default: all)")
+    p.add_argument("--workers", type=integer(1, 1024),
+                   help="with --local: processes (default: CPUs / the largest threads)")
     p.add_argument("--storage", help="override the spec's storage (a path or file:// URI every worker reaches)")
-    p.add_argument("--retries", type=int, default=3, help="Ray retries of a task whose worker died (default 3)")
+    p.add_argument("--retries", type=integer(0, 100), default=3,
+                   help="Ray retries of a task whose worker died (default 3)")
     p.add_argument("--eval", action="store_true", help="also export each model and measure cal-eval's headline "
                                                        "numbers (simulated writer)")
-    p.add_argument("--eval-samples", type=_positive, default=100, help="samples per task with --eval (default 100)")
+    p.add_argument("--eval-samples", type=integer(2, 100_000), default=100,
+                   help="samples per task with --eval (default 100)")
     p.add_argument("--index", help="with --eval: write the sweep's rows as the spec's section of this ablation "
                                    "index (e.g. report/ablations.json; trainer/sweep/index.py)")
     p.add_argument("--data-dir", help="data directory on every worker (default: each worker's own lookup)")
