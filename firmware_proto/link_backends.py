@@ -45,7 +45,7 @@ class Backend:
 
 BACKENDS: dict[str, Backend] = {
     "serial": Backend(
-        "firmware_proto.link:SerialLink", "--port",
+        "firmware_proto.link_serial:SerialLink", "--port",
         "serial port or any pyserial URL (/dev/ttyUSB0, /dev/pts/5, socket://host:port)",
         (Option("--baud", "baudrate", int_auto, 1_000_000, "serial baud rate (default 1000000)"),),
         reply_timeout_s=0.05),  # short: a lost reply is retried well inside the bridge's 500 ms watchdog

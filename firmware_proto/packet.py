@@ -75,6 +75,7 @@ _CRC_TABLE = _make_crc_table()
 
 
 _CRC_TABLE16: list[int] = []  # two bytes at a time, built on first use (65536 entries, ~20 ms)
+_WORDS: dict[int, object] = {}  # byte count -> struct unpack_from of its big-endian 16-bit words
 
 
 def _crc_table16() -> list[int]:
@@ -86,18 +87,18 @@ def _crc_table16() -> list[int]:
 
 
 def crc16(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
-    """CRC-16/BUYPASS (poly 0x8005, init 0, no reflection), table driven (16 bits per step for a frame)."""
-    t = _CRC_TABLE
+    """CRC-16/BUYPASS (poly 0x8005, init 0, no reflection), table driven, 16 bits per step."""
     n = len(data)
-    if n < 16:
-        for b in data:
-            crc = ((crc << 8) & 0xFFFF) ^ t[((crc >> 8) ^ b) & 0xFF]
-        return crc
+    words = _WORDS.get(n)
+    if words is None:
+        if len(_WORDS) >= 2048:  # frame sizes are few; arbitrary lengths must not grow it without bound
+            _WORDS.clear()
+        words = _WORDS[n] = struct.Struct(f">{n >> 1}H").unpack_from
     t16 = _CRC_TABLE16 or _crc_table16()
-    for w in struct.unpack_from(f">{n >> 1}H", data):
+    for w in words(data):
         crc = t16[crc ^ w]
     if n & 1:
-        crc = ((crc << 8) & 0xFFFF) ^ t[((crc >> 8) ^ data[n - 1]) & 0xFF]
+        crc = ((crc << 8) & 0xFFFF) ^ _CRC_TABLE[((crc >> 8) ^ data[n - 1]) & 0xFF]
     return crc
 
 
@@ -367,6 +368,9 @@ _PARSERS: dict[int, type] = {
 }
 
 
+_STATUS = int(Instruction.STATUS)
+
+
 def _need(p: bytes, n: int, what: str) -> None:
     if len(p) != n:
         raise PacketError(f"{what}: expected {n} parameter bytes, got {len(p)}")
@@ -391,9 +395,11 @@ def encode(pkt: Packet) -> bytes:
 def parse_body(dev_id: int, body: bytes) -> Packet:
     """Turn an unstuffed body into a typed packet. Status packets must carry an error byte."""
     instr = body[0]
+    if instr == _STATUS:  # every reply a host reads: built here, without the parser's slices
+        if len(body) < 2:
+            raise PacketError("STATUS: expected at least 1 parameter bytes, got 0")
+        return Status(dev_id, body[1], bytes(body[2:]))
     cls = _PARSERS.get(instr)
-    if cls is Status:
-        return Status.parse(dev_id, body[1:])  # raises PacketError without an error byte
     if cls is None:
         return UnknownInstruction(dev_id, instr, bytes(body[1:]), f"unknown instruction 0x{instr:02X}")
     try:

@@ -185,7 +185,7 @@ class StreamDecoder:
         return body
 
     def _parse(self, dev_id: int, buf: bytearray, i: int, end: int) -> Packet | None:
-        body = bytes(buf[i + 7:end - 2])
+        body = buf[i + 7:end - 2]  # a copy; the parsers copy what they keep
         if b"\xff\xff\xfd" in body:
             raw, body = body, unstuff(body)
             if stuff(body) != raw:

@@ -8,7 +8,7 @@ tests/test_link_backends.py registers it and drives both CLIs through it.
 from __future__ import annotations
 
 from firmware_proto.device import ControlTableDevice
-from firmware_proto.link import SerialLink
+from firmware_proto.link_serial import SerialLink
 from firmware_proto.profile import load_profile
 from firmware_proto.pty_serve import PtyServer
 

@@ -19,10 +19,10 @@ from firmware_proto.link import (
     LinkError,
     LinkTimeout,
     PortError,
-    SerialLink,
     VersionMismatch,
     open_link,
 )
+from firmware_proto.link_serial import SerialLink
 from firmware_proto.profile import load_profile
 from firmware_proto.pty_serve import PtyServer
 
@@ -210,3 +210,45 @@ def test_late_duplicate_reply_is_not_taken_for_the_next_request() -> None:
         # same id, same size, different field: a stale model-number reply would read as 1060 here
         assert int.from_bytes(link.read(1, 132, 2), "little") != 1060
         assert link.read_field(1, "model_number") == 1060
+
+
+def test_a_pty_is_read_and_written_through_its_fd_a_url_through_pyserial(arm) -> None:
+    _, link, _ = arm
+    assert link._fd is not None  # the direct path: one select + one read per reply
+    with open_link("serial", "loop://", timeout_s=0.05, retries=0) as url:
+        assert url._fd is None
+
+
+def test_a_port_nobody_reads_is_a_write_timeout_not_a_hang() -> None:
+    """The direct write waits for room at most the write timeout (max(timeout_s, 1 s)), then PortError."""
+    import os
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(master)
+    try:
+        with open_link("serial", os.ttyname(slave), timeout_s=0.05) as link:
+            t0 = time.monotonic()
+            with pytest.raises(PortError, match="write to .*failed: write timeout"):
+                for _ in range(100_000):  # the pty buffer fills: nobody reads the master
+                    link.send_setpoint(2048, 2048, 2048)
+            assert time.monotonic() - t0 < 30
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_a_vanished_device_is_a_port_error_on_read() -> None:
+    import os
+
+    master, slave = os.openpty()
+    try:
+        with open_link("serial", os.ttyname(slave), timeout_s=0.5, retries=0) as link:
+            os.close(master)
+            master = -1
+            with pytest.raises(PortError):
+                link.ping(1)
+    finally:
+        for fd in (master, slave):
+            if fd >= 0:
+                os.close(fd)

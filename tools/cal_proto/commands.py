@@ -25,7 +25,8 @@ from firmware_proto.control_table import (
     table_for,
     ticks_to_deg,
 )
-from firmware_proto.link import DeviceStatusError, Link, LinkError, PortError, SerialLink, open_link
+from firmware_proto.link import DeviceStatusError, Link, LinkError, PortError, open_link
+from firmware_proto.link_serial import SerialLink
 from firmware_proto.packet import BROADCAST_ID, MAX_ID
 from firmware_proto.profile import Z_MAX
 
