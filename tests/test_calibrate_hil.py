@@ -146,3 +146,41 @@ def test_jog_moves_by_mm_and_refuses_unreachable_and_out_of_limit_targets(hil, c
     assert main(["jog", *base, "--record", "tl"]) == 1
     assert "--points" in capsys.readouterr().err
     assert main(["jog", *base, "--to", "1,2", "--by", "1,1"]) == 1
+
+
+def test_keyboard_jog_on_a_terminal_moves_and_records(hil, tmp_path: Path) -> None:
+    """`cal-proto jog` with no step option reads keys from its terminal (a real pty here): up, up, shift+right,
+    Enter (records tl where the pen is), q. Steps add to the aim: 2 mm up and 0.1 mm right of the start."""
+    import os
+    import pty
+    import subprocess
+    import sys
+
+    assert main(["jog", "--port", hil.serial, "--to", "tl"]) == 0
+    points = tmp_path / "keys.json"
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "tools.cal_proto", "jog", "--port", hil.serial, "--points",
+                             str(points)], stdin=slave, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=Path(__file__).resolve().parents[1])
+    os.close(slave)
+    try:
+        first = proc.stdout.readline()  # the key help: the terminal is in cbreak mode from here on
+        assert "arrows" in first, first + proc.stderr.read()
+        lines = []
+        for key in (b"\x1b[A", b"\x1b[A", b"\x1b[1;2C", b"\r"):
+            os.write(master, key)
+            lines.append(proc.stdout.readline())
+            if key == b"\r":
+                lines.append(proc.stdout.readline())
+        os.write(master, b"q")
+        assert proc.wait(timeout=60) == 0, proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        os.close(master)
+    xy = [tuple(float(v) for v in ln.split("(")[1].split(")")[0].split(",")) for ln in lines if "pen at" in ln]
+    assert len(xy) == 4
+    assert np.hypot(xy[-1][0] - (-28.0 + 0.1), xy[-1][1] - (158.0 + 2.0)) < 1.5, xy
+    assert any("recorded tl" in ln for ln in lines), lines
+    rec = json.loads(points.read_text())["points"]
+    assert [r["name"] for r in rec] == ["tl"] and rec[0]["board_mm"] == [-28.0, 158.0]

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import select
 import sys
 import time
@@ -212,7 +213,46 @@ def cmd_jog(args: argparse.Namespace) -> int:
     return 0
 
 
-def keyboard_loop(jogger, args: argparse.Namespace) -> int:  # pragma: no cover - needs a terminal
+class KeyJog:
+    """What each key of the keyboard jog does (tested without a terminal): `press(key)` -> the line to show,
+    or None for q. Arrows step from where the last jog aimed, so 0.1 mm steps add up past the deadband."""
+
+    def __init__(self, jogger: Jogger, points: str | None) -> None:
+        self.j, self.points = jogger, Path(points) if points else None
+        self.corners = list(CORNERS)
+        self.pen_up = True
+
+    def press(self, key: str) -> str | None:
+        if key == "q":
+            return None
+        base = key.removeprefix("shift-")
+        note = ""
+        if base in KEY_STEPS:
+            k = 0.1 if key.startswith("shift-") else 1.0
+            ax, ay = self.j.aim()
+            try:
+                self.j.move_to((ax + k * KEY_STEPS[base][0], ay + k * KEY_STEPS[base][1]))
+            except ToolError as e:
+                note = f"  {e}\n"
+        elif key == "p":
+            self.pen_up = not self.pen_up
+            self.j.set_pen(pen_deg(self.j.p, "up" if self.pen_up else "down"))
+        elif key == "enter":
+            note = self._record()
+        x, y, _ = self.j.where()
+        return f"{note}pen at ({x:.2f}, {y:.2f}) mm"
+
+    def _record(self) -> str:
+        if not self.corners or self.points is None:
+            return "  nothing to record (all four corners done, or no --points FILE)\n"
+        name = self.corners.pop(0)
+        _, _, s = self.j.where()
+        record(self.points, name, s, self.j.p.box.corners_mm()[CORNERS.index(name)], self.j.p)
+        return f"  recorded {name} into {self.points}\n"
+
+
+def keyboard_loop(jogger: Jogger, args: argparse.Namespace) -> int:  # pragma: no cover - needs a terminal
+    """Terminal I/O around KeyJog: cbreak mode, and link traffic while idle so the watchdog keeps torque on."""
     if not sys.stdin.isatty():
         raise ToolError("keyboard jog needs a terminal; give --to X,Y or --by DX,DY instead")
     try:  # POSIX only, and imported only here: cal-proto starts on Windows too
@@ -220,43 +260,22 @@ def keyboard_loop(jogger, args: argparse.Namespace) -> int:  # pragma: no cover 
         import tty
     except ImportError:
         raise ToolError("keyboard jog needs a POSIX terminal here; use --to X,Y / --by DX,DY") from None
-    p = jogger.p
-    corners = list(CORNERS)
-    pen_up = True
+    keys = KeyJog(jogger, args.points)
     fd = sys.stdin.fileno()
     saved = termios.tcgetattr(fd)
     print("arrows: 1 mm, shift+arrows: 0.1 mm, p: pen up/down, Enter: record the next corner "
-          f"({', '.join(corners)}), q: quit", flush=True)
+          f"({', '.join(CORNERS)}), q: quit", flush=True)
     try:
         tty.setcbreak(fd)
         while True:
-            ready, _, _ = select.select([fd], [], [], IDLE_POLL_S)
-            if not ready:
+            if not select.select([fd], [], [], IDLE_POLL_S)[0]:
                 jogger.where()  # traffic for the watchdog
                 continue
-            for key in decode_keys(sys.stdin.buffer.raw.read(64)):
-                if key == "q":
+            for key in decode_keys(os.read(fd, 64)):
+                line = keys.press(key)
+                if line is None:
                     return 0
-                x, y, s = jogger.where()
-                if key.removeprefix("shift-") in KEY_STEPS:
-                    dx, dy = KEY_STEPS[key.removeprefix("shift-")]
-                    k = 0.1 if key.startswith("shift-") else 1.0
-                    try:
-                        x, y, s = jogger.move_to((x + k * dx, y + k * dy))
-                    except ToolError as e:
-                        print(f"  {e}", flush=True)
-                elif key == "p":
-                    pen_up = not pen_up
-                    jogger.set_pen(pen_deg(p, "up" if pen_up else "down"))
-                elif key == "enter":
-                    if not corners or not args.points:
-                        print("  nothing to record (all four done, or no --points FILE)", flush=True)
-                        continue
-                    name = corners.pop(0)
-                    at = p.box.corners_mm()[CORNERS.index(name)]
-                    record(Path(args.points), name, s, at, p)
-                    print(f"  recorded {name}", flush=True)
-                print(f"pen at ({x:.2f}, {y:.2f}) mm", flush=True)
+                print(line, flush=True)
     finally:
         termios.tcsetattr(fd, termios.TCSADRAIN, saved)
 
