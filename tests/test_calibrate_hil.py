@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from firmware_proto.control_table import deg_to_ticks
-from firmware_proto.link import SerialLink
+from firmware_proto.link_serial import SerialLink
 from firmware_proto.profile import DEFAULT_PROFILE, load_profile
 from firmware_proto.profile_edit import set_keys
 from runtime.calibrate_camera import CharucoSpec, calibrate
