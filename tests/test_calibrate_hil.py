@@ -87,6 +87,8 @@ def _targets(profile) -> list[tuple[float, float]]:
     return grid + [(cx, cy + h + 10), (cx, cy - h - 10), (cx - h - 10, cy), (cx + h + 10, cy)]
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(900)  # ~50 s on a quiet machine (29 points x 5 cal-proto calls + 12 camera frames)
 def test_planted_offsets_and_link_errors_are_recovered(hil_factory, tmp_path: Path, capsys) -> None:
     """Goal (issue 18): zero offsets to <= 0.3 deg and link lengths to <= 0.2 mm.
     Measured on this test (seedless emulator, 29 points): 0.04 / 0.05 deg, 0.07 / 0.03 mm."""

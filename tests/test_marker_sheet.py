@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from firmware_proto.profile import load_profile
-from runtime.marker_sheet import PAGES_MM, SheetError, board_to_sheet, marker_sheet_svg
+from runtime.marker_sheet import PAGES_MM, SheetError, board_to_sheet, sheet, to_svg
 from tools.cal_proto.cli import main
 
 svgelements = pytest.importorskip("svgelements")
@@ -65,10 +65,11 @@ def test_sheet_is_one_to_one_and_its_markers_are_where_the_profile_says(tmp_path
 
 
 def test_sheet_marks_the_shoulder_and_refuses_a_page_too_small(tmp_path: Path) -> None:
-    svg = marker_sheet_svg(PROFILE.box)
+    svg = to_svg(sheet(PROFILE.box))
     assert 'id="shoulder"' in svg  # the shoulder axis falls on an A4 page for the shipped profile
     with pytest.raises(SheetError, match="page"):
-        marker_sheet_svg(PROFILE.box, page="b0")
+        sheet(PROFILE.box, page="b0")
+    assert main(["sheet", "--out", str(tmp_path / "sheet.png")]) == 1
 
 
 def test_sheet_command_also_writes_a_charuco_board_that_opencv_detects(tmp_path: Path, capsys) -> None:

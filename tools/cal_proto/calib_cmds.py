@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from firmware_proto.atomic import atomic_write_bytes, atomic_write_text
+from firmware_proto.atomic import atomic_write_bytes
 from firmware_proto.profile import DeviceProfile, ProfileError, load_profile
 from firmware_proto.profile_edit import save_profile
 
@@ -48,14 +48,13 @@ def _saving(args: argparse.Namespace, updates: dict) -> str:
 
 
 def cmd_sheet(args: argparse.Namespace) -> int:
-    from runtime.marker_sheet import SheetError, marker_sheet_svg
+    from runtime.marker_sheet import SheetError, write_sheet
 
     p = _profile(args)
     try:
-        svg = marker_sheet_svg(p.box, args.page, p.name)
+        write_sheet(args.out, p.box, args.page, p.name)
     except SheetError as e:
         raise ToolError(str(e)) from None
-    atomic_write_text(args.out, svg)
     print(f"wrote {args.out}: {p.box.size_mm:g} mm box, markers {list(p.box.marker_ids)}; print at 100 % scale "
           "and check the 50 mm bar with a ruler")
     if args.charuco:
@@ -169,9 +168,9 @@ def register(add) -> None:
             sp.add_argument("--dry-run", action="store_true", help="print the result, do not save it")
             sp.add_argument("--json", action="store_true", help="print the result as one JSON object too")
 
-    sp = add("sheet", cmd_sheet, "write the marker sheet (SVG, 1:1 mm) of the profile's box", with_link=False)
+    sp = add("sheet", cmd_sheet, "write the marker sheet (SVG or PDF, 1:1 mm) of the profile's box", with_link=False)
     common(sp, False)
-    sp.add_argument("--out", required=True, metavar="FILE.svg", help="where to write the SVG")
+    sp.add_argument("--out", required=True, metavar="FILE", help="where to write it: .svg, or .pdf (needs fpdf2)")
     sp.add_argument("--page", default="a4", choices=["a4", "letter", "a5"], help="paper size (default a4)")
     sp.add_argument("--charuco", metavar="FILE.png", help="also write the camera calibration board (300 dpi)")
 
