@@ -3,13 +3,17 @@
     python tools/bench_proto.py [--seconds 2] [--rounds 3]
 
 1. codec: encode a setpoint (SYNC WRITE of goal position to ids 1, 2, 3) + decode a status packet
-   (4-byte read reply), frames/s. dynamixel-sdk does the same with syncWriteTxOnly / rxPacket on an
-   in-memory port, so no I/O is timed on either side.
+   (4-byte read reply). dynamixel-sdk does the same with syncWriteTxOnly / rxPacket on an in-memory
+   port, so no I/O is timed on either side. Timed in CPU time of this thread (`time.thread_time`),
+   in blocks of 50 calls that alternate ours/theirs, so other processes on a shared machine and load
+   drift between phases hit both sides alike.
 2. round trips over a pty opened at 1 Mbaud: one setpoint SYNC WRITE + one SYNC READ of the three
    present positions, answered by ControlTableDevice in a separate process (so neither client shares
-   a GIL with the device). Ours: SerialLink; theirs: GroupSyncWrite + GroupSyncRead.
-The phases alternate ours/theirs for --rounds rounds; the medians are compared. A pty does not pace
-bytes, so the 1 Mbaud wire bound of the same exchange is printed beside the measured rate.
+   a GIL with the device). Ours: SerialLink; theirs: GroupSyncWrite + GroupSyncRead. Wall clock (what
+   a host gets), in 4 x --rounds short phases alternating ours/theirs; the client's own CPU time per
+   round trip is printed beside it (the sdk polls the port, ours waits in select).
+Medians are compared. A pty does not pace bytes, so the 1 Mbaud wire bound of the same exchange is
+printed beside the measured rate.
 Last line: ratio_vs_sdk=X, the geometric mean of the codec and round-trip ratios (higher is better).
 """
 
@@ -59,9 +63,10 @@ class MemPort:
         pass
 
 
-def rate(fn: Callable[[], None], seconds: float) -> float:
+def rate(fn: Callable[[], None], seconds: float) -> tuple[float, float]:
+    """(calls per wall second, CPU seconds of this thread per call) over `seconds` of wall clock."""
     n = 0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     end = t0 + seconds
     while True:
         for _ in range(50):
@@ -69,7 +74,22 @@ def rate(fn: Callable[[], None], seconds: float) -> float:
         n += 50
         t = time.perf_counter()
         if t >= end:
-            return n / (t - t0)
+            return n / (t - t0), (time.thread_time() - c0) / n
+
+
+def cpu_per_call(fns: tuple[Callable[[], None], ...], seconds: float) -> list[float]:
+    """CPU seconds per call of each function, timed in alternating blocks of 50 calls for `seconds` in all."""
+    total = [0.0] * len(fns)
+    n = 0
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        for k, fn in enumerate(fns):
+            c = time.thread_time()
+            for _ in range(50):
+                fn()
+            total[k] += time.thread_time() - c
+        n += 50
+    return [t / n for t in total]
 
 
 def codec_ours() -> Callable[[], None]:
@@ -187,26 +207,32 @@ def main(argv: list[str] | None = None) -> int:
     ours_c, sdk_c = [], []
     f_ours, f_sdk = codec_ours(), codec_sdk()
     for _ in range(args.rounds):
-        ours_c.append(rate(f_ours, args.seconds / 2))
-        sdk_c.append(rate(f_sdk, args.seconds / 2))
+        o, t = cpu_per_call((f_ours, f_sdk), args.seconds)
+        ours_c.append(1 / o)
+        sdk_c.append(1 / t)
     oc, sc = statistics.median(ours_c), statistics.median(sdk_c)
-    print(f"codec  encode+decode frames/s: ours {oc:,.0f}  dynamixel-sdk {sc:,.0f}  ratio {oc / sc:.2f}")
+    print(f"codec  encode+decode per CPU s: ours {oc:,.0f}  dynamixel-sdk {sc:,.0f}  ratio {oc / sc:.2f}")
 
     child = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--serve"], stdin=subprocess.PIPE,
                              stdout=subprocess.PIPE, text=True)
+    phase = args.seconds / 4
     try:
         port_path = child.stdout.readline().strip()
         if not port_path:
             print("error: the pty device process did not start", file=sys.stderr)
             return 1
-        ours_r, sdk_r = [], []
+        ours_r, sdk_r, ours_cpu, sdk_cpu = [], [], [], []
         step_o, close_o = rt_ours(port_path)
         try:
-            for _ in range(args.rounds):  # alternate so machine-load drift hits both sides alike
-                ours_r.append(rate(step_o, args.seconds))
+            for _ in range(4 * args.rounds):  # alternate so machine-load drift hits both sides alike
+                r, c = rate(step_o, phase)
+                ours_r.append(r)
+                ours_cpu.append(c)
                 close_o()
                 step_s, close_s = rt_sdk(port_path)
-                sdk_r.append(rate(step_s, args.seconds))
+                r, c = rate(step_s, phase)
+                sdk_r.append(r)
+                sdk_cpu.append(c)
                 close_s()
                 step_o, close_o = rt_ours(port_path)
         finally:
@@ -219,8 +245,9 @@ def main(argv: list[str] | None = None) -> int:
             child.kill()
     orr, srr = statistics.median(ours_r), statistics.median(sdk_r)
     print(f"pty    setpoint round trips/s:  ours {orr:,.0f}  dynamixel-sdk {srr:,.0f}  ratio {orr / srr:.2f}  "
-          f"(1 Mbaud wire bound {wire_bound_rt_per_s():,.0f}/s; a pty is not paced; "
-          f"failed exchanges ours {FAILED['ours']}, sdk {FAILED['sdk']})")
+          f"(client CPU per round trip: ours {statistics.median(ours_cpu) * 1e6:.0f} us, "
+          f"sdk {statistics.median(sdk_cpu) * 1e6:.0f} us; 1 Mbaud wire bound {wire_bound_rt_per_s():,.0f}/s; "
+          f"a pty is not paced; failed exchanges ours {FAILED['ours']}, sdk {FAILED['sdk']})")
     ratio = ((oc / sc) * (orr / srr)) ** 0.5
     print_machine("machine after")
     print(f"ratio_vs_sdk={ratio:.2f}")
