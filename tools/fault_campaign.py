@@ -35,6 +35,7 @@ from firmware_proto.profile import load_profile
 from hil_sim.harness import emulator
 from runtime.policy import DEFAULT_MODELS_DIR, load_policy
 from runtime.session import Session
+from tools.machine import print_machine
 
 PROBE_FIELDS = ("min_position_limit", "max_position_limit", "model_number")
 _PROFILE = load_profile()
@@ -143,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models", type=Path, default=DEFAULT_MODELS_DIR)
     a = ap.parse_args(argv)
     runs: list[Run] = []
+    print_machine()
     print(f"{'link':6} {'digit':5} {'done':5} {'wall_s':>7} {'retries':>7} {'stale':>5} {'wrong':>5} "
           f"{'probes':>6} {'outside':>7} {'unsafe':>6}  error", flush=True)
     for backend in a.links:
@@ -159,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     wrong = sum(r.wrong for r in runs)
     outside = sum(r.outside for r in runs)
     unsafe = sum(r.unsafe for r in runs)
+    print_machine()
     print(f"runs={len(runs)} complete={n_ok} wrong_replies={wrong} outside_limits={outside} aborted_unsafe={unsafe}")
     return 0 if n_ok == len(runs) and not (wrong or outside or unsafe) else 1
 

@@ -35,6 +35,7 @@ from firmware_proto.argtypes import Parser, integer, number
 from firmware_proto.device import ControlTableDevice
 from firmware_proto.profile import DeviceProfile, load_profile
 from firmware_proto.stream import StreamDecoder
+from tools.machine import print_machine
 
 MAX_PACKETS = 24  # per case (uniform 1..MAX): long enough that a fresh device per case is cheap beside it
 BATCH = 100  # cases a worker runs per task
@@ -258,6 +259,7 @@ def main(argv: list[str] | None = None) -> int:
     goal = f"frames={a.frames}" if a.frames else f"cases={a.cases}" if a.cases else f"minutes={minutes:g}"
     t0 = time.monotonic()
     end = t0 + 60 * minutes
+    print_machine()
     print(f"fuzz_proto: seed0={seed0} jobs={a.jobs} devices=python{'' if a.no_c else '+C'} {goal}", flush=True)
     totals: Counter = Counter()
     cases = 0
@@ -304,6 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     print("  " + " ".join(f"{k}={v}" for k, v in sorted(totals.items())))
     if failure:
         print(f"FAIL {failure}", flush=True)
+    print_machine()
     print(f"cases={cases} frames={totals['frames_sent']} failures={int(failure is not None)} wall_s={dt:.0f} "
           f"frames_per_s={totals['frames_sent'] / max(dt, 1e-9):.0f} jobs={a.jobs} cpus={os.cpu_count()}")
     return 1 if failure else 0
