@@ -48,3 +48,15 @@ def test_plain_data_round_trips_and_anything_else_is_not_saved(tmp_path: Path) -
     with pytest.raises(TypeError, match=r"result.bad is a _Evil"):
         ckpt.atomic_torch_save({"bad": _Evil(tmp_path / "m")}, tmp_path / "no.pt")
     assert not (tmp_path / "no.pt").exists()
+
+
+def test_nothing_in_the_repository_unpickles_code() -> None:
+    """The shipped code reads every torch file through safe_torch_load (weights_only=True) and unpickles
+    nothing (tests may read back files they wrote themselves)."""
+    root = Path(__file__).resolve().parents[1]
+    parts = ("firmware_proto", "hil_sim", "runtime", "trainer", "tools")
+    files = [p for part in parts for p in (root / part).rglob("*.py")]
+    bad = [f"{p.relative_to(root)}:{i}" for p in files
+           for i, ln in enumerate(p.read_text(errors="replace").splitlines(), 1)
+           if "weights_only=False" in ln.replace(" ", "") or "pickle.load" in ln or "allow_pickle=True" in ln]
+    assert not bad, bad

@@ -26,9 +26,8 @@ FITS = {"paper_3": ("paper", 3), "shipped_4": ("shipped", 4), "shipped_9": ("shi
 
 
 def fingerprint() -> dict[str, np.ndarray]:
-    import torch
-
     from runtime.policy import DEFAULT_MODELS_DIR, load_policy
+    from trainer.checkpoint import safe_torch_load
     from trainer.evaluate.sampling import write_sim
     from trainer.fit import fit, quick
     from trainer.recipe import load_recipe
@@ -41,7 +40,7 @@ def fingerprint() -> dict[str, np.ndarray]:
         cfg = replace(quick(load_recipe(recipe, d)), progress=False)
         with tempfile.TemporaryDirectory() as tmp:
             fit(cfg, Path(tmp), plots=False)
-            res = torch.load(Path(tmp) / f"digit_{d}" / "result.pt", weights_only=False)
+            res = safe_torch_load(Path(tmp) / f"digit_{d}" / "result.pt")
         st = res["stats"]
         out[f"weights_{name}"] = res["particle"].numpy()
         out[f"stats_{name}"] = np.array(st["h0_mean"] + st["h0_std"] + st["point_std"])
