@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_proto.argtypes import OutputDirError, check_writable_dir
 from firmware_proto.atomic import atomic_open, atomic_write_bytes, atomic_write_text
 from firmware_proto.profile import DEFAULT_PROFILE, PAPER_SIZE, Pen
 from runtime.curve import POLYLINE, Curve, CurveError, trajectory_paths
@@ -194,6 +195,12 @@ def check_exports(paths: list[Path]) -> list[Path]:
                               f"{', '.join(WRITERS)}")
         if not p.parent.is_dir():
             raise ExportError(f"--export {p}: directory {p.parent} does not exist; create it first")
+        if p.is_dir():
+            raise ExportError(f"--export {p}: is a directory; name a file in it, e.g. {p / ('digit' + p.suffix)}")
+        try:  # an unwritable place is found now, not with a traceback after the digit
+            check_writable_dir(p.parent, "--export")
+        except OutputDirError as e:
+            raise ExportError(str(e)) from None
     return paths
 
 

@@ -236,6 +236,16 @@ def test_bad_export_is_refused_in_one_line_before_anything(models: Path, tmp_pat
         check_exports([tmp_path / name])
 
 
+@pytest.mark.parametrize("where,msg", [("/proc/cal-robot.svg", "cannot write there"), ("dir.svg", "is a directory")])
+def test_unwritable_export_is_refused_before_anything(models: Path, tmp_path: Path, capsys,  # noqa: F811
+                                                      where: str, msg: str) -> None:
+    (tmp_path / "dir.svg").mkdir()
+    rc = cli.main(["--digit", "3", "--models", str(models), "--dry-run", "--export", str(tmp_path / where)])
+    err = capsys.readouterr()
+    assert rc != 0 and msg in err.err and len(err.err.strip().splitlines()) == 1, err.err
+    assert "Traceback" not in err.err and "sample 0" not in err.out
+
+
 def test_replay_dry_run_plans_the_saved_points(models: Path, tmp_path: Path, capsys) -> None:  # noqa: F811
     assert cli.main(["--digit", "5", "--models", str(models), "--dry-run", "--seed", "7",
                      "--export", str(tmp_path / "a.json"), "--export", str(tmp_path / "a.npz")]) == 0
