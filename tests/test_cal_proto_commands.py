@@ -79,6 +79,14 @@ def test_write_eeprom_with_torque_on_is_an_access_error(device, capsys):
     assert rc == 1 and "ACCESS" in err and "turn torque off first" in err
 
 
+def test_renumbering_onto_a_taken_id_says_so(device, capsys):
+    """id 2 is within 0..252: "id accepts 0 .. 252" alone sent the user looking for a range problem."""
+    dev, port = device
+    rc, _, err = run(capsys, "write", "1", "id", "2", "--port", port)
+    assert rc == 1 and "DATA_RANGE" in err and "another device already has" in err and err.count("\n") == 1
+    assert dev.get(1, "id") == 1
+
+
 def test_move_refuses_outside_limits_and_sends_nothing(device, capsys):
     dev, port = device
     before = dev.packets_handled

@@ -306,6 +306,8 @@ def _write_hint(link: Link, dev_id: int, f: Field | None, e: DeviceStatusError) 
     if e.code == 7:
         return f"{f.name} is {f.access.value}" + ("; turn torque off first" if f.access.value == "RW-EEPROM" else "")
     if e.code == 4:
+        if f.name == "id":  # in range and still refused: another unit answers to that id
+            return f"id accepts {f.range_text()} and no id another device already has; `cal-proto scan` lists them"
         return f"{f.name} accepts {f.range_text()}"
     if e.code == 1 and f.name == "torque_enable":
         return "the e-stop is latched; release it with `cal-proto write 200 estop 0`"
