@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from firmware_proto.profile import load_profile
-from runtime.marker_sheet import PAGES_MM, SheetError, board_to_sheet, sheet, to_svg
+from runtime.marker_sheet import PAGES_MM, SheetError, board_to_sheet, marker_cells, sheet, to_svg
 from tools.cal_proto.cli import main
 
 svgelements = pytest.importorskip("svgelements")
@@ -84,3 +84,38 @@ def test_sheet_command_also_writes_a_charuco_board_that_opencv_detects(tmp_path:
     _, ids, _, _ = cv2.aruco.CharucoDetector(spec.board()).detectBoard(framed)
     assert ids is not None and len(ids) == (spec.squares[0] - 1) * (spec.squares[1] - 1)
     assert "300 dpi" in capsys.readouterr().out
+
+
+def test_pdf_sheet_is_one_to_one_and_its_markers_detect(tmp_path: Path) -> None:
+    """The PDF writer draws the same sheet: pypdf reads the page (A4 in pt) and its filled rectangles, which,
+    rendered, OpenCV detects at the layout's mm."""
+    pypdf = pytest.importorskip("pypdf")
+    pytest.importorskip("fpdf")
+    out = tmp_path / "sheet.pdf"
+    assert main(["sheet", "--out", str(out)]) == 0
+    page = pypdf.PdfReader(str(out)).pages[0]
+    k = 72 / 25.4  # pt per mm
+    w, h = PAGES_MM["a4"]
+    assert (float(page.mediabox.width) / k, float(page.mediabox.height) / k) == pytest.approx((w, h), abs=0.01)
+    ops = pypdf.generic.ContentStream(page.get_contents(), page.pdf).operations
+    rects, pending = [], None
+    for operands, op in ops:
+        if op == b"re":
+            pending = [float(v) / k for v in operands]
+        elif op == b"f" and pending is not None:
+            x, y, rw, rh = pending
+            rects.append((x, h - y, rw, -rh))  # PDF y grows up from the page's bottom
+            pending = None
+    box = PROFILE.box
+    cells = sum(int(np.count_nonzero(marker_cells(box.marker_dict, m))) for m in box.marker_ids)
+    assert len(rects) == cells
+    img = np.full((int(h * PX_PER_MM), int(w * PX_PER_MM)), 255, np.uint8)
+    for x, y, rw, rh in rects:
+        cv2.rectangle(img, (int(round(x * PX_PER_MM)), int(round(y * PX_PER_MM))),
+                      (int(round((x + rw) * PX_PER_MM)) - 1, int(round((y + rh) * PX_PER_MM)) - 1), 0, -1)
+    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, box.marker_dict)))
+    corners, ids, _ = det.detectMarkers(img)
+    assert ids is not None and sorted(ids.ravel().tolist()) == sorted(box.marker_ids)
+    for c, i in zip(corners, ids.ravel(), strict=True):
+        want = np.array([board_to_sheet(box, (w, h), x, y) for x, y in box.marker_corners_mm()[int(i)]])
+        assert np.abs(c.reshape(4, 2) / PX_PER_MM - want).max() < 2.0 / PX_PER_MM
