@@ -13,6 +13,7 @@ from dataclasses import dataclass, field, replace
 from enum import IntFlag, StrEnum
 
 from firmware_proto.profile import DeviceProfile, Joint
+from firmware_proto.servo_models import DXL_MODELS
 
 # the table speaks ticks: the unit helpers are re-exported here (defined once, in units.py)
 from firmware_proto.units import TICK_CENTER as TICK_CENTER
@@ -198,7 +199,9 @@ _SERVO_FIELDS = (
     Field("position_p_gain", 84, 2, RW, "", 0, 16383, 640),
     Field("feedforward_2nd_gain", 88, 2, RW, "", 0, 16383, 0),
     Field("feedforward_1st_gain", 90, 2, RW, "", 0, 16383, 0),
-    Field("bus_watchdog", 98, 1, RW, "20 ms", 0, 127, 0, doc="stored only; the bridge watchdog acts"),
+    Field("bus_watchdog", 98, 1, RW, "20 ms", 0, 127, 0,
+          doc="dxl-direct: host silence with torque on -> the servo stops, reads 255 (-1), refuses goals until 0 "
+              "is written; behind the bridge stored only (the bridge watchdog acts)"),
     Field("goal_pwm", 100, 2, RW, "0.113 %", -885, 885, 0, signed=True, doc="limit: +-pwm_limit"),
     Field("goal_velocity", 104, 4, RW, RPM, -1023, 1023, 0, signed=True, doc="limit: +-velocity_limit"),
     Field("profile_acceleration", 108, 4, RW, "214.577 rev/min^2", 0, 32767, 0),
@@ -276,6 +279,23 @@ _BRIDGE_FIELDS = (
 BRIDGE_TABLE = ControlTable("bridge", _BRIDGE_FIELDS, 192)
 
 
+def model_table(name: str) -> ControlTable:
+    """The control table of one DYNAMIXEL model: SERVO_TABLE with its row (servo_models.py) applied."""
+    try:
+        m = DXL_MODELS[name]
+    except KeyError:
+        raise KeyError(f"unknown DYNAMIXEL model '{name}'; known: {', '.join(DXL_MODELS)}") from None
+    new = tuple(Field(*spec[:3], Access(spec.access), *spec[4:8], signed=spec.signed)
+                for spec in (*m.replaces, *m.adds))
+    moved = {f.address for f in new}
+    vmin, vmax = m.voltage_limit
+    per_row = {"model_number": {"default": m.number, "doc": f"{m.number} = {m.name}"},
+               "max_voltage_limit": {"min": vmin, "max": vmax, "default": vmax},
+               "min_voltage_limit": {"min": vmin, "max": vmax, "default": vmin}}
+    kept = tuple(replace(f, **per_row.get(f.name, {})) for f in SERVO_TABLE.fields if f.address not in moved)
+    return ControlTable(f"servo ({m.name})", kept + new, SERVO_TABLE.size)
+
+
 def table_for(dev_id: int, bridge_id: int = DEFAULT_BRIDGE_ID) -> ControlTable:
     """The layout an id answers with: the bridge's at `bridge_id` (the profile may move it), else a servo's."""
     return BRIDGE_TABLE if dev_id == bridge_id else SERVO_TABLE
@@ -296,7 +316,7 @@ def servo_table(profile: DeviceProfile, joint: Joint) -> ControlTable:
         raise ValueError(f"joint {joint.name} limits map to ticks {lo}..{hi}, outside 0..4095")
     home = min(max(deg_to_ticks(joint.home_deg), lo), hi)
     rng = {"min": lo, "max": hi}
-    return SERVO_TABLE.with_ranges(
+    return model_table(joint.model).with_ranges(
         id={"default": joint.id},
         max_position_limit={**rng, "default": hi},
         min_position_limit={**rng, "default": lo},

@@ -150,8 +150,7 @@ class WritePath:
             spans = self._check_write(u, addr, data)
         except WriteRejected as e:
             if u.role != "bridge" and u.table.field_at(addr) is u.table["goal_position"]:
-                self._count("setpoints_rejected")
-                self.units[self.bridge_id].internal["limit_reject"] = 1
+                self._goal_rejected()
             return e.code
         for f, v in spans:
             self._apply(i, u, f, v)
@@ -167,8 +166,7 @@ class WritePath:
             if (int.from_bytes(mem[lo_a:lo_e], "little", signed=lo_signed) <= v
                     <= int.from_bytes(mem[hi_a:hi_e], "little", signed=hi_signed)):
                 mem[f.address:f.end] = data
-                self._count("setpoints_accepted")
-                self.units[self.bridge_id].internal["limit_reject"] = 0
+                self._goal_accepted()
                 if self.on_goal:
                     self.on_goal(i, v)
                 if self.on_write:
@@ -177,9 +175,22 @@ class WritePath:
             code = StatusError.DATA_LIMIT
         else:
             code = StatusError.DATA_RANGE
+        self._goal_rejected()
+        return code
+
+    # What the bridge keeps of each goal write (its counters and LIMIT_REJECT bit); a device without a bridge
+    # (firmware_proto/device_direct.py) keeps nothing.
+    def _goal_accepted(self) -> None:
+        self._count("setpoints_accepted")
+        self.units[self.bridge_id].internal["limit_reject"] = 0
+
+    def _goal_rejected(self) -> None:
         self._count("setpoints_rejected")
         self.units[self.bridge_id].internal["limit_reject"] = 1
-        return code
+
+    def _torque_enabled(self) -> None:
+        """Torque went on: the bridge's watchdog bit clears."""
+        self.units[self.bridge_id].internal["watchdog"] = 0
 
     def _count(self, name: str) -> None:
         b = self.units[self.bridge_id]
@@ -209,13 +220,12 @@ class WritePath:
 
     def _servo_effects(self, i: int, name: str, v: int | str, old: int | str) -> None:
         if name == "goal_position":
-            self._count("setpoints_accepted")
-            self.units[self.bridge_id].internal["limit_reject"] = 0
+            self._goal_accepted()
             if self.on_goal:
                 self.on_goal(i, int(v))
         if name == "torque_enable":
             if v:
-                self.units[self.bridge_id].internal["watchdog"] = 0
+                self._torque_enabled()
             if v != old and self.on_torque:
                 self.on_torque(i, bool(v))
 

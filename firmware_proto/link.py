@@ -72,6 +72,7 @@ class Link(ABC):
         self.retries = retries
         self.backoff_s = backoff_s
         self.bridge_id = bridge_id
+        self.fence_id = bridge_id  # whom a fence read asks: the bridge, or a servo on a bus without one
         self.servo_ids = tuple(servo_ids)
         self.alerts: dict[int, bool] = {}  # id -> hardware alert bit of its latest status
 

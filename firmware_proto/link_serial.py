@@ -168,7 +168,7 @@ class SerialLink(Link):
                 if not isinstance(p, Status):
                     continue
                 size = len(p.data)
-                if fences and p.id == self.bridge_id and size in fences:
+                if fences and p.id == self.fence_id and size in fences:
                     return {-1: p}
                 if p.id in sigs and p.id not in got and (size == sigs[p.id] or (not size and p.code)):
                     got[p.id] = p
@@ -183,22 +183,22 @@ class SerialLink(Link):
         corrupt_before = self._corrupt_count()
         for attempt in range(self.retries + 1):
             size = next(n for n in range(_FENCE_MIN, _FENCE_MAX)
-                        if n not in sizes and not self._owed.owes((self.bridge_id, n)))
+                        if n not in sizes and not self._owed.owes((self.fence_id, n)))
             sizes[size] = attempt
             if attempt:
                 self.retries_used += 1
                 time.sleep(self.backoff(attempt))
             self._drop_unread()
-            self._send(Read(self.bridge_id, 0, size))
+            self._send(Read(self.fence_id, 0, size))
             got = self._collect({}, time.perf_counter() + self.attempt_timeout(attempt), sizes)
             if got:
                 answered = sizes[len(got[-1].data)]
-                self._owed.fenced((self.bridge_id, n) for n, a in sizes.items() if a > answered)
+                self._owed.fenced((self.fence_id, n) for n, a in sizes.items() if a > answered)
                 self.fences += 1
                 return
         for n in sizes:
-            self._owed.expect((self.bridge_id, n))
-        raise self._silence(f"{what} (waiting out late replies first)", [self.bridge_id], corrupt_before)
+            self._owed.expect((self.fence_id, n))
+        raise self._silence(f"{what} (waiting out late replies first)", [self.fence_id], corrupt_before)
 
     def _silence(self, what: str, missing: list[int], corrupt_before: int) -> LinkError:
         if self._corrupt_count() > corrupt_before:

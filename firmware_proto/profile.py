@@ -12,6 +12,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from firmware_proto.servo_models import DEFAULT_MODEL, DXL_MODELS
 from firmware_proto.units import TICK_MAX, deg_to_ticks
 
 PROFILES_DIR = Path(__file__).parent / "profiles"
@@ -22,6 +23,10 @@ Z_MAX = 5.0  # paper units of the brush-height coordinate
 # Gap between a writing-box corner and the nearest corner of its ArUco marker, mm on the board (both
 # axes). 0: each marker has one corner *on* its box corner (docs/hil.md).
 MARKER_GAP_MM = 0.0
+# How the host reaches the servos: through our bridge board (id 200, its own table and watchdog), or straight
+# onto the DYNAMIXEL bus through a USB adapter (U2D2), where each servo's own control table is all there is.
+TOPOLOGIES = ("bridge", "dxl-direct")
+WATCHDOG_STEP_MS = 20  # a DYNAMIXEL Bus Watchdog counts in 20 ms (the direct topology's watchdog)
 
 
 class ProfileError(ValueError):
@@ -50,6 +55,7 @@ class Joint:
     # The servo's reading (profile deg) when its link is at geometric 0 deg: servo deg = geometric deg + this.
     # Written by `cal-proto calibrate arm` (a horn a spline tooth off, a pot mounted askew); 0 when not calibrated.
     zero_offset_deg: float = 0.0
+    model: str = DEFAULT_MODEL  # the DYNAMIXEL model whose control table the servo has (servo_models.DXL_MODELS)
 
     def within(self, deg: float) -> bool:
         return self.min_deg <= deg <= self.max_deg
@@ -131,6 +137,7 @@ class Camera:
     intrinsics_px: tuple[float, float, float, float] | None = None
     distortion: tuple[float, ...] = ()
     calibration_rms_px: float | None = None
+    url: str = ""  # where a host fetches frames when no bridge table says (the direct topology); "" = none given
 
 
 @dataclass(frozen=True)
@@ -152,6 +159,7 @@ class DeviceProfile:
     camera: Camera
     servos: dict[str, ServoModel] = field(default_factory=dict)
     source: str = ""
+    topology: str = "bridge"  # one of TOPOLOGIES
 
     @property
     def joints(self) -> tuple[Joint, Joint, Joint]:
@@ -168,9 +176,12 @@ class DeviceProfile:
 
 # Every key a profile may hold, per table: anything else is a typo or a field this release does not know,
 # and a profile is a claim about the arm, so it is refused rather than ignored.
-_JOINT_KEYS = frozenset({"id", "servo", "min_deg", "max_deg", "home_deg", "zero_offset_deg"})
+_JOINT_KEYS = frozenset({"id", "servo", "min_deg", "max_deg", "home_deg", "zero_offset_deg", "model"})
 _KEYS: dict[str, frozenset[str] | None] = {
-    "device": frozenset({"name", "model_number", "firmware_version", "protocol_version", "watchdog_timeout_ms"}),
+    # topology: TOPOLOGIES (default "bridge"); model_number / firmware_version / protocol_version describe the
+    # bridge and may be left out of a dxl-direct profile, whose watchdog_timeout_ms is the servos' Bus Watchdog
+    "device": frozenset({"name", "model_number", "firmware_version", "protocol_version", "watchdog_timeout_ms",
+                         "topology"}),
     "links": frozenset({"upper_mm", "fore_mm", "elbow_branch"}),
     "writing_box": frozenset({"center_mm", "size_mm", "marker_size_mm", "marker_dict", "marker_ids"}),
     "pen": frozenset({"contact_z", "width_at_contact_px", "width_at_zero_px", "lift_mm_per_unit"}),
@@ -178,7 +189,7 @@ _KEYS: dict[str, frozenset[str] | None] = {
     "bridge": frozenset({"id"}),
     "servos": frozenset(),  # any servo name
     "camera": frozenset({"width", "height", "fov_deg", "position_mm", "look_at_mm", "distortion_k1", "fps",
-                        "intrinsics_px", "distortion", "calibration_rms_px"}),
+                        "intrinsics_px", "distortion", "calibration_rms_px", "url"}),
     "gcode": None,  # optional; its reader (runtime.exports.gcode_style) owns and checks its keys
 }
 _SERVO_KEYS = frozenset(f for f in ServoModel.__dataclass_fields__ if f != "name")
@@ -227,7 +238,26 @@ def _camera(cam: dict) -> Camera:
     return Camera(int(cam["width"]), int(cam["height"]), float(cam["fov_deg"]), tuple(cam["position_mm"]),
                   tuple(cam["look_at_mm"]), float(cam["distortion_k1"]), int(cam["fps"]),
                   tuple(float(v) for v in intr) if intr is not None else None, dist,
-                  float(rms) if rms is not None else None)
+                  float(rms) if rms is not None else None, str(cam.get("url", "")))
+
+
+def _model(spec: dict, name: str) -> str:
+    model = str(spec.get("model", DEFAULT_MODEL))
+    if model not in DXL_MODELS:
+        raise ProfileError(f"device profile: joint {name} names DYNAMIXEL model '{model}'; known: "
+                           f"{', '.join(DXL_MODELS)}")
+    return model
+
+
+def _topology(dev: dict) -> str:
+    topo = str(dev.get("topology", "bridge"))
+    if topo not in TOPOLOGIES:
+        raise ProfileError(f"device profile: [device] topology = '{topo}'; choose one of {', '.join(TOPOLOGIES)}")
+    wd = int(dev["watchdog_timeout_ms"])
+    if topo == "dxl-direct" and not 0 <= wd <= 127 * WATCHDOG_STEP_MS:
+        raise ProfileError(f"device profile: watchdog_timeout_ms = {wd} does not fit a DYNAMIXEL Bus Watchdog "
+                           f"(0 = off, up to {127 * WATCHDOG_STEP_MS} ms in {WATCHDOG_STEP_MS} ms steps)")
+    return topo
 
 
 def _build(raw: dict, p: Path) -> DeviceProfile:
@@ -242,7 +272,8 @@ def _build(raw: dict, p: Path) -> DeviceProfile:
         if sname not in servos:
             raise ProfileError(f"device profile: joint {name} names servo '{sname}' with no [servos.{sname}]")
         j = Joint(name, int(spec["id"]), servos[sname], float(spec["min_deg"]), float(spec["max_deg"]),
-                  float(spec["home_deg"]), float(spec.get("zero_offset_deg", 0.0)))
+                  float(spec["home_deg"]), float(spec.get("zero_offset_deg", 0.0)),
+                  _model(spec, name))
         if not j.min_deg < j.max_deg or not j.within(j.home_deg):
             raise ProfileError(f"device profile: joint {name} limits/home inconsistent")
         if not 0 <= deg_to_ticks(j.min_deg) < deg_to_ticks(j.max_deg) <= TICK_MAX:
@@ -251,11 +282,17 @@ def _build(raw: dict, p: Path) -> DeviceProfile:
         return j
 
     dev, links, box, pen, cam = (_req(raw, k, "root") for k in ("device", "links", "writing_box", "pen", "camera"))
+    topology = _topology(dev)
+    direct = topology == "dxl-direct"  # no bridge: its keys may be left out
+
+    def bridge_key(key: str) -> int:
+        return int(dev.get(key, 0)) if direct else int(_req(dev, key, "device"))
+
     return DeviceProfile(
         name=str(dev["name"]),
-        model_number=int(dev["model_number"]),
-        firmware_version=int(dev["firmware_version"]),
-        protocol_version=int(dev["protocol_version"]),
+        model_number=bridge_key("model_number"),
+        firmware_version=bridge_key("firmware_version"),
+        protocol_version=bridge_key("protocol_version"),
         watchdog_timeout_ms=int(dev["watchdog_timeout_ms"]),
         upper_mm=float(links["upper_mm"]),
         fore_mm=float(links["fore_mm"]),
@@ -267,10 +304,11 @@ def _build(raw: dict, p: Path) -> DeviceProfile:
         shoulder=joint("shoulder"),
         elbow=joint("elbow"),
         pen_joint=joint("pen"),
-        bridge_id=int(_req(raw, "bridge", "root")["id"]),
+        bridge_id=int(raw.get("bridge", {}).get("id", 200) if direct else _req(raw, "bridge", "root")["id"]),
         camera=_camera(cam),
         servos=servos,
         source=str(p),
+        topology=topology,
     )
 
 

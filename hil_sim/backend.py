@@ -53,6 +53,7 @@ BACKENDS: dict[str, str | type[DeviceBackend]] = {
     "python": "hil_sim.backend_python:PythonBackend",
     "c": "hil_sim.backend_c:CBackend",
     "qemu": "hil_sim.backend_qemu:QemuBackend",
+    "dxl-direct": "hil_sim.backend_direct:DirectBackend",  # no bridge: `cal-hil --topology dxl-direct`
 }
 
 

@@ -16,7 +16,7 @@ import sys
 import threading
 
 from firmware_proto.argtypes import Parser, integer, writable_dir
-from firmware_proto.profile import ProfileError, load_profile
+from firmware_proto.profile import TOPOLOGIES, ProfileError, load_profile
 
 from .backend import BACKENDS, BackendError, backend_class
 from .faults import FAULTS, FaultError, FaultSet
@@ -43,9 +43,23 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--firmware", metavar="NAME", default="python",
                     help="firmware backend behind the wire (default: python); known: " + ", ".join(BACKENDS))
     ap.add_argument("--seed", type=integer(0, 2**32 - 1), default=0, help="seed of every random stream (default 0)")
+    ap.add_argument("--topology", choices=TOPOLOGIES, default=None,
+                    help="bridge: our bridge board (id 200) in front of the servos; dxl-direct: the servos alone on\n"
+                         "the bus, as behind a U2D2 (no bridge id, Bus Watchdog, no CAN). Default: the profile's")
     ap.add_argument("--record", metavar="DIR", type=writable_dir("--record"),
                     help="at exit write board.png, tip_path.csv and writing.gif here (checked at start)")
     return ap
+
+
+def _firmware_for(topology: str, args: argparse.Namespace) -> str:
+    """The backend that serves the topology: without a bridge there is no bridge firmware to choose."""
+    if topology != "dxl-direct":
+        return args.firmware
+    if args.firmware != "python":
+        raise BackendError(f"--firmware {args.firmware} is bridge firmware; --topology dxl-direct has no bridge")
+    if args.can != "none":
+        raise BackendError("--topology dxl-direct serves the DYNAMIXEL bus only: drop --can")
+    return "dxl-direct"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     try:  # check the inputs before the heavy imports, so a typo fails fast
         profile = load_profile(args.profile)
         faults = FaultSet.from_spec(args.faults, args.seed)
+        args.firmware = _firmware_for(args.topology or profile.topology, args)
         if backend_class(args.firmware).external_host and args.mode != "realtime":
             raise BackendError(f"--firmware {args.firmware} runs on the wall clock (QEMU's SysTick): add --realtime")
     except (ProfileError, FaultError, BackendError) as e:

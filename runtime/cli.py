@@ -180,7 +180,8 @@ def run_simulated(a: argparse.Namespace, pol: Policy, prof: DeviceProfile | None
 
 def _note_recovered(st: dict) -> None:
     if st.get("recovered_watchdog"):
-        _log("note: the bridge watchdog had dropped torque after the previous host went silent; re-enabling torque")
+        _log("note: the watchdog had tripped after the previous host went silent (a clean exit leaves that); "
+             "re-enabling torque")
 
 
 def run_commands(a: argparse.Namespace, arm: Arm, planner: Planner) -> int:
@@ -201,9 +202,9 @@ def run_commands(a: argparse.Namespace, arm: Arm, planner: Planner) -> int:
                  f"hw_error=0x{int(s['hardware_error_status']):02X}")
         return 0
     _note_recovered(arm.check_before_session())
-    if int(arm.link.read_field(arm.link.bridge_id, "watchdog_timeout")) == 0:
-        _warn("warning: the bridge's watchdog_timeout is 0 (disabled): if this host dies the arm keeps torque on "
-              "where it is; set it back with `cal-proto write 200 watchdog_timeout 500`")
+    if arm.driver.watchdog_ms() == 0:
+        _warn(f"warning: the watchdog is off (0 ms): if this host dies the arm keeps torque on where it is; "
+              f"{arm.driver.watchdog_hint}")
     arm.torque(True)
     if a.home:
         arm.home(planner)
@@ -217,9 +218,7 @@ def run_commands(a: argparse.Namespace, arm: Arm, planner: Planner) -> int:
 def run_arm(a: argparse.Namespace, pol: Policy | None, prof: DeviceProfile | None) -> int:
     session = Session(_open_link(a), pace=a.pace, speed_mm_s=a.speed, warn=_warn, profile=prof)
     with session:
-        info, link = session.info, session.link
-        _log(f"device: {info.profile_name} model 0x{info.model_number:04X} firmware {info.firmware_version} "
-             f"protocol {info.protocol_version} on {link.channel}")
+        _log(f"device: {session.arm.driver.describe()}")
         if pol is None:
             return run_commands(a, session.arm, session.planner)
         _note_recovered(session.prepare(pol, a.camera))

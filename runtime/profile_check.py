@@ -12,7 +12,7 @@ from firmware_proto.control_table import bridge_table, servo_table
 from firmware_proto.link import Link
 from firmware_proto.profile import DeviceProfile
 from runtime import kinematics as K
-from runtime.arm import DeviceMismatch
+from runtime.driver import DeviceMismatch
 
 # Bridge fields a profile fixes. Left out: firmware_version (a newer bridge is fine; versions are gated
 # apart), profile_name (a label), watchdog_timeout (a setting the user may tune with cal-proto), and the

@@ -37,7 +37,6 @@ from runtime.loop import Observation, SampleRecord, SimulatedExecutor, write_sam
 from runtime.outputs import save_sample
 from runtime.planner import DEFAULT_SPEED_MM_S, Planner
 from runtime.policy import Policy
-from runtime.profile_check import check_profile
 from runtime.vision import BoardVision, Lens, to_canvas
 
 DEFAULT_RETRIES = 15  # chosen by the fault campaign (docs/reliability.md); the timeouts are in link_backends.py
@@ -143,7 +142,7 @@ class ArmExecutor:
         if self.arm.torque_expected:
             self.arm.check()
         else:
-            self.arm.link.read_field(self.arm.link.bridge_id, "status_word")
+            self.arm.driver.status_word()
 
     def _grab_keeping_link_alive(self):
         """Grab a frame; if the camera is slow (an IP camera can take longer than the bridge's 500 ms
@@ -196,10 +195,9 @@ def open_arm_link(backend: str, channel: str, *, timeout_s: float | None = None,
 def detect_pace(arm: Arm) -> str:
     """An emulator in fast mode does not advance its clock with the wall clock: compare the two over a
     pause shorter than its idle grace (50 ms), after which even fast mode's clock follows the wall."""
-    bid = arm.link.bridge_id
-    t0, w0 = int(arm.link.read_field(bid, "realtime_tick")), time.perf_counter()
+    t0, w0 = arm.driver.clock_ms(), time.perf_counter()
     time.sleep(0.03)
-    t1, w1 = int(arm.link.read_field(bid, "realtime_tick")), time.perf_counter()
+    t1, w1 = arm.driver.clock_ms(), time.perf_counter()
     dev_ms = (t1 - t0) % 32768
     return "asap" if dev_ms < 0.5 * (w1 - w0) * 1000.0 else "realtime"
 
@@ -214,7 +212,7 @@ class Session:
     def __init__(self, link: Link, *, pace: str = "auto", speed_mm_s: float = DEFAULT_SPEED_MM_S,
                  warn: Callable[[str], None] = _stderr, profile: DeviceProfile | None = None) -> None:
         self.link = link
-        self.arm = Arm(link)
+        self.arm = Arm(link, profile=profile)  # the profile's topology picks the driver (runtime/driver.py)
         self.warn = warn
         # the profile's camera calibration (cal-proto calibrate-camera), when it has one: frames are undistorted
         self.lens = Lens.from_profile(profile) if profile is not None else None
@@ -223,12 +221,11 @@ class Session:
         self._safe = True  # nothing moved since the last make_safe
         self.last_paths: dict[str, Path] = {}  # the files the latest write() saved (also after an error)
         try:
+            # a profile is the arm the user says this is: the driver refuses it, before torque, where it is not
             self.info: DeviceInfo = self.arm.connect()
-            if profile is not None:  # the arm the user says this is: refused before torque where it is not
-                check_profile(profile, link, self.arm.table)
             self.arm.pace = detect_pace(self.arm) if pace == "auto" else pace
             self.planner = Planner(self.info.geom, self.info.box, speed_mm_s)
-            self.watchdog_ms = int(link.read_field(link.bridge_id, "watchdog_timeout"))
+            self.watchdog_ms = self.arm.driver.watchdog_ms()
         except BaseException:
             link.close()
             raise
@@ -254,16 +251,17 @@ class Session:
         self.arm.require_box_fits()
         self._warn_pen_mismatch(policy)
         if self.watchdog_ms == 0:
-            self.warn("warning: the bridge's watchdog_timeout is 0 (disabled): if this host dies the pen stays "
-                      "where it is with torque on; set it back with `cal-proto write 200 watchdog_timeout 500`")
+            self.warn("warning: the watchdog is off (0 ms): if this host dies the pen stays where it is with torque "
+                      f"on; {self.arm.driver.watchdog_hint}")
         quiet_s = self.link.longest_silence_s()
         if self.watchdog_ms and quiet_s * 1000 >= self.watchdog_ms:
             self.warn(f"warning: retrying one request can leave the line quiet {quiet_s:.2f} s, as long as the "
-                      f"bridge's {self.watchdog_ms} ms watchdog: on a lossy line the arm may drop torque; use a "
+                      f"{self.watchdog_ms} ms watchdog: on a lossy line the arm may drop torque; use a "
                       f"reply timeout below {self.watchdog_ms / 3000:.2f} s")
         source = camera if camera is not None else self.info.camera_url
         if source in (None, ""):
-            raise CameraError("the device reports no camera endpoint; pass --camera (a USB index or URL)")
+            raise CameraError("the device reports no camera endpoint; pass --camera (a USB index or URL), or set "
+                              "[camera] url in the profile")
         if "ESTOP" in self.arm.status()["flags"]:
             raise ArmError("the device's e-stop is latched; clear it with --clear-estop once the arm is safe")
         st = self.arm.check_before_session()
