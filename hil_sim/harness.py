@@ -68,7 +68,7 @@ class HilProcess:
         $CAL_HIL_FIRMWARE set (and no --firmware in ARGS) on that firmware backend, so every HIL test can
         run against another firmware: CAL_HIL_FIRMWARE=c pytest -m hil."""
         fw = os.environ.get("CAL_HIL_FIRMWARE")
-        if fw and "--firmware" not in args:
+        if fw and "--firmware" not in args and "--topology" not in args:  # a bus without a bridge has no firmware
             args = (*args, "--firmware", fw)
         return cls.start_command([sys.executable, "-m", "hil_sim.cli", *args], timeout_s, tuple(args))
 

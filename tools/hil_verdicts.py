@@ -1,10 +1,12 @@
 """Write digits through `cal-hil` once per firmware backend and compare what the classifier reads.
 
-    python -m tools.hil_verdicts [--firmware python c] [--digits 0-9] [--out DIR]
+    python -m tools.hil_verdicts [--firmware python c dxl-direct] [--digits 0-9] [--out DIR]
 
 For each digit and backend: a fresh `cal-hil --fast --serial pty --seed D --firmware F`, then
 cal-runtime writes the digit with the shipped model and seed D, and the project's MNIST classifier
-reads the 28x28 result. Prints one line per digit (verdict and probability per backend, and whether
+reads the 28x28 result. `dxl-direct` is no bridge firmware but the direct topology: three XL430s on
+the bus with no bridge (`firmware_proto/profiles/xl430_direct_v1.toml`, given to both sides, the camera
+URL by --camera). Prints one line per digit (verdict and probability per backend, and whether
 the written images are identical) and exits 1 if any verdict differs between backends.
 """
 
@@ -23,14 +25,18 @@ from runtime import cli
 from tools.demo import classify
 
 ROOT = Path(__file__).resolve().parents[1]
+DIRECT_PROFILE = ROOT / "firmware_proto" / "profiles" / "xl430_direct_v1.toml"
 
 
 def write_digit(firmware: str, digit: int, out: Path, models: Path) -> Path:
     """The 28x28 PNG cal-runtime saved for `digit` written through `firmware`."""
-    with HilProcess.start("--fast", "--serial", "pty", "--seed", str(digit), "--firmware", firmware) as h:
+    direct = firmware == "dxl-direct"
+    setup = ("--profile", str(DIRECT_PROFILE), "--topology", firmware) if direct else ("--firmware", firmware)
+    with HilProcess.start("--fast", "--serial", "pty", "--seed", str(digit), *setup) as h:
+        extra = ["--profile", str(DIRECT_PROFILE), "--camera", h.camera] if direct else []
         with contextlib.redirect_stdout(io.StringIO()):
             rc = cli.main(["--port", h.serial, "--digit", str(digit), "--models", str(models), "--seed", str(digit),
-                           "--save", str(out)])
+                           "--save", str(out), *extra])
         if rc != 0:
             raise RuntimeError(f"cal-runtime failed writing {digit} through --firmware {firmware} (exit {rc})")
     return out / f"digit{digit}_000.png"
