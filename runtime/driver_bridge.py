@@ -77,10 +77,10 @@ class BridgeDriver(ArmDriver):
         """Read the bridge table, gate on versions, learn geometry (narrowed to the servos' stored limits)."""
         bid = self.link.bridge_id
         try:
-            self.link.ping(bid)
+            self._quick(lambda: self.link.ping(bid))
         except LinkTimeout as e:
             self._no_bridge(e)
-            raise
+            self.link.ping(bid)  # a noisy line, perhaps: now with every retry the link has
         self.table = decode_bridge(self.read_chunked(bid, 0, BRIDGE_TABLE["profile_name"].end))
         check_versions(self.table)
         self.info = self._narrow_to_servo_limits(device_info_from_table(self.table, bid))
@@ -89,10 +89,19 @@ class BridgeDriver(ArmDriver):
             check_profile(self.profile, self.link, self.table)
         return self.info
 
+    QUICK_RETRIES = 2  # a first look with few retries: their exponential backoff makes 15 take minutes
+
+    def _quick(self, ask):
+        retries, self.link.retries = self.link.retries, min(self.link.retries, self.QUICK_RETRIES)
+        try:
+            return ask()
+        finally:
+            self.link.retries = retries
+
     def _no_bridge(self, err: LinkTimeout) -> None:
         """No bridge answers. If a DYNAMIXEL servo does, this is a direct arm run without its profile: say so."""
         try:
-            model = self.link.ping(self.link.servo_ids[0])
+            model = self._quick(lambda: self.link.ping(self.link.servo_ids[0]))
         except LinkError:
             return
         raise DeviceMismatch(f"no bridge (id {self.link.bridge_id}) answers on {self.link.channel}, but servo id "

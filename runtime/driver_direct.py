@@ -74,7 +74,7 @@ class DirectDriver(ArmDriver):
             raise DeviceMismatch(why)
         for j in p.joints:
             try:
-                number = self.link.ping(j.id)
+                number = self._ping(j.id)
             except LinkTimeout as e:
                 raise LinkTimeout(f"servo id {j.id} ({j.name}) does not answer on {self.link.channel}: check its id "
                                   "(cal-proto scan), baud rate (1 Mbps), cable and power") from e
@@ -92,6 +92,15 @@ class DirectDriver(ArmDriver):
         self._settle_modes()
         self.info = device_info_from_profile(p)
         return self.info
+
+    PING_RETRIES = 4  # enough for a noisy line; the link's 15, with their exponential backoff, take minutes
+
+    def _ping(self, sid: int) -> int:
+        retries, self.link.retries = self.link.retries, min(self.link.retries, self.PING_RETRIES)
+        try:
+            return self.link.ping(sid)
+        finally:
+            self.link.retries = retries
 
     def _settle_modes(self) -> None:
         """Position control and no servo-side profile. Operating mode is EEPROM: written only with torque off."""
