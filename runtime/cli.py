@@ -203,8 +203,8 @@ def run_commands(a: argparse.Namespace, arm: Arm, planner: Planner) -> int:
         return 0
     _note_recovered(arm.check_before_session())
     if arm.driver.watchdog_ms() == 0:
-        _warn(f"warning: the watchdog is off (0 ms): if this host dies the arm keeps torque on where it is; "
-              f"{arm.driver.watchdog_hint}")
+        _warn("warning: the watchdog is off (watchdog_timeout is 0): if this host dies the arm keeps torque on "
+              f"where it is; {arm.driver.watchdog_hint}")
     arm.torque(True)
     if a.home:
         arm.home(planner)

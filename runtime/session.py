@@ -251,8 +251,8 @@ class Session:
         self.arm.require_box_fits()
         self._warn_pen_mismatch(policy)
         if self.watchdog_ms == 0:
-            self.warn("warning: the watchdog is off (0 ms): if this host dies the pen stays where it is with torque "
-                      f"on; {self.arm.driver.watchdog_hint}")
+            self.warn("warning: the watchdog is off (watchdog_timeout is 0): if this host dies the pen stays where it "
+                      f"is with torque on; {self.arm.driver.watchdog_hint}")
         quiet_s = self.link.longest_silence_s()
         if self.watchdog_ms and quiet_s * 1000 >= self.watchdog_ms:
             self.warn(f"warning: retrying one request can leave the line quiet {quiet_s:.2f} s, as long as the "
