@@ -7,15 +7,24 @@
 (b) naive, same process, same work: per loser a `torch.nn.GRUCell` (+ Linear) built from its flat vector,
     rolled out in a Python loop over steps (batch = the draws) with the dense canvas as input and the torch
     writer, then a per-particle CSO update with torch.rand.
-Memory bandwidth is measured in the same run (a 400 MB float32 array copy; read + write bytes / time).
-Roofline: the bytes a generation cannot avoid moving, divided by that bandwidth, over the measured time.
-Bytes assumed: the loser update streams x_l, v_l, x_w in and x_l, v_l out = 5 * 4 * D * (N/2) bytes
-(205 MB at N=300), plus one read of each evaluated particle's parameters other than W_ih (9.5 KB each).
-W_ih rows that the incremental projection gathers, the images and the random numbers (generated in
-registers) are not counted, so the efficiency is if anything an overestimate of the true bound's distance.
+Two ceilings, measured in the same run at the kernels' thread count: memory bandwidth (a 400 MB float32
+copy, read + write bytes / time) and compute (a 1536^3 float32 GEMM through torch, 2 flops per
+multiply-add: what the cores' vector FMA units give at this precision). The work of one generation is
+counted from its shapes (`work`): the loser update streams x_l, v_l, x_w in and x_l, v_l out (5 * 4 * D
+bytes per loser) at ~16 float ops + ~30 int32 ops (its counter-based random numbers) per dimension; the
+rollout of the losers x draws reads each particle's parameters other than W_ih once (9.5 KB) and one W_ih
+row (336 B) per pixel any of its draws changes, and computes the GRU step (2 * 28 * 84 + 2 * 28 * 3
+flops), its gates (~25 ops per unit), the ink (~30 ops per sub-pixel of every changed pixel) and the
+incremental projection (2 * 84 flops per changed pixel); changed pixels are counted from a recorded
+rollout of the same losers. Ops are 32-bit vector-lane operations (float and int alike). The roofline
+time is max(bytes / bandwidth, ops / compute) (the binding ceiling is the larger), per phase and for the
+generation; efficiency = roofline time / measured time. Phases are timed apart too: the update alone
+(on copies) and the rollout + fitness alone.
 Wall-clock best-of-`repeats` (the machine is shared; the minimum is the least disturbed run).
-Last line: ``speedup_vs_naive=X roofline_efficiency=Y``. With ``--curve`` the same generation is also timed
-with the writer on that curve (runtime/curve.py), printed as ``curve_vs_polyline=R`` (same run, same swarm).
+Last line: ``speedup_vs_naive=X roofline_efficiency=Y`` (against the binding ceiling); with ``--scaling`` the
+generation is also timed at 1 and 2 threads in the same run: ``threads2_vs_1=R``. With ``--curve`` the same
+generation is also timed with the writer on that curve (runtime/curve.py), printed as ``curve_vs_polyline=R``
+(same run, same swarm).
 """
 
 from __future__ import annotations
@@ -97,6 +106,39 @@ def bandwidth(threads: int, repeats: int) -> float:
     return 2 * src.numel() * 4 / best
 
 
+def gemm_ceiling(threads: int, repeats: int, n: int = 1536) -> float:
+    """float32 flop/s of a large torch GEMM on `threads` threads (2 flops per multiply-add)."""
+    torch.set_num_threads(threads)
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(n, n, generator=g), torch.randn(n, n, generator=g)
+    c = torch.empty(n, n)
+    torch.mm(a, b, out=c)
+    best = min(_timed(lambda: torch.mm(a, b, out=c)) for _ in range(repeats))
+    torch.set_num_threads(1)
+    return 2.0 * n ** 3 / best
+
+
+def work(prob: Problem, X: torch.Tensor, losers: torch.Tensor, t: int) -> dict[str, tuple[float, float]]:
+    """(bytes, ops) per phase of one generation, from the shapes and a recorded rollout of the losers."""
+    from trainer.rollout import rollout
+
+    nl, D = losers.numel(), PARAM_COUNT
+    noise = prob.noise(t)
+    R, k, s = noise.draws, prob.cfg.k, prob.writer.supersample
+    ro = rollout(X, losers, noise, prob.h0_mean, prob.h0_std, prob.point_std, prob.T, k, prob.writer, record=True)
+    frames = ro.frames.reshape(nl, R, k, 784)
+    prev = torch.cat([torch.zeros(nl, R, 1, 784), frames[:, :, :-1]], dim=2)
+    changed = frames != prev  # [nl, R, k, 784]: pixels whose value a step changed
+    n_changed = float(changed.sum())
+    rows = float(changed.any(dim=2).any(dim=1).sum())  # distinct W_ih rows per particle, summed
+    small = PARAM_COUNT - (LAYOUT.w_ih[1] - LAYOUT.w_ih[0])
+    B = nl * R
+    update = (5 * 4 * D * nl, (16 + 30) * D * nl)
+    roll_bytes = 4 * small * nl + 84 * 4 * rows + B * (784 + 3 * k) * 4
+    roll_ops = B * k * (2 * 28 * 84 + 2 * 28 * 3 + 25 * 84) + n_changed * (2 * 84 + 30 * s * s)
+    return {"update": (float(update[0]), float(update[1])), "rollout": (float(roll_bytes), float(roll_ops))}
+
+
 def _timed(fn) -> float:
     t0 = time.perf_counter()
     fn()
@@ -110,6 +152,7 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--curve", default=None, help="also time the writer on this curve (catmull-rom)")
     ap.add_argument("--curve-samples", type=int, default=4)
+    ap.add_argument("--scaling", action="store_true", help="also time a generation at 1 and 2 threads")
     args = ap.parse_args()
     print_machine()
     # torch's own ops stay on one thread as in `cal-train fit`; --threads drives our kernels / update pipeline
@@ -129,20 +172,54 @@ def main() -> int:
     naive_generation(prob, X, V, fit, 1, cfg.phi, lo, hi)  # warm-up
     naive = min(_timed(lambda: naive_generation(prob, X, V, fit, 2, cfg.phi, lo, hi)) for _ in range(2))
 
+    losers = cso.pairs(state.generation + 1, state.fit)[1]
+    Xc, Vc, mc = state.X.clone(), state.V.clone(), state.mean.clone()
+    keys = native.generation_keys(0, state.generation + 1)
+    winners = cso.pairs(state.generation + 1, state.fit)[0]
+    t_update = min(_timed(lambda: native.cso_update(Xc, Vc, mc, losers, winners, cfg.phi, lo, hi, keys,
+                                                    threads=args.threads, moved=torch.zeros_like(mc)))
+                   for _ in range(args.repeats))
+    t_roll = min(_timed(lambda: prob.evaluate(state.X, losers, prob.noise(state.generation + 1)))
+                 for _ in range(args.repeats))
+    phases = work(prob, state.X, losers, state.generation + 1)
     bw = bandwidth(args.threads, 5)
-    n_losers = cfg.particles // 2
-    small = PARAM_COUNT - (LAYOUT.w_ih[1] - LAYOUT.w_ih[0])
-    bytes_moved = 5 * 4 * PARAM_COUNT * n_losers + 4 * small * n_losers
-    roofline_s = bytes_moved / bw
+    peak = gemm_ceiling(args.threads, 5)
     print(f"inputs: {source}; N={cfg.particles}, D={PARAM_COUNT}, k={cfg.k}, draws={cfg.draws}, "
-          f"threads={args.threads}, kernels={'native' if native.available() else 'torch'}, T={T_SCALE}")
+          f"threads={args.threads}, kernels={'native' if native.available() else 'torch'} "
+          f"({native.variant() if native.available() else '-'}), T={T_SCALE}")
+    print(f"ceilings: memory {bw / 1e9:.2f} GB/s (copy, read+write), compute {peak / 1e9:.1f} Gflop/s "
+          f"(float32 GEMM), at {args.threads} thread(s)")
     print(f"ours:  {ours * 1e3:8.1f} ms / generation (best of {args.repeats})")
     print(f"naive: {naive * 1e3:8.1f} ms / generation (GRUCell per particle, per-particle update; best of 2)")
-    print(f"memory bandwidth (copy, read+write): {bw / 1e9:.2f} GB/s; bytes assumed {bytes_moved / 1e6:.1f} MB "
-          f"-> roofline {roofline_s * 1e3:.1f} ms / generation")
+
+    def bound(b: float, f: float) -> tuple[float, str]:
+        return (b / bw, "memory") if b / bw >= f / peak else (f / peak, "compute")
+
+    total_b = sum(b for b, _ in phases.values())
+    total_f = sum(f for _, f in phases.values())
+    for name, (b, f), t in (("update", phases["update"], t_update), ("rollout", phases["rollout"], t_roll)):
+        r, which = bound(b, f)
+        print(f"  {name:8s} {b / 1e6:7.1f} MB {f / 1e9:6.2f} Gop -> {which}-bound, roofline {r * 1e3:6.1f} ms, "
+              f"measured {t * 1e3:6.1f} ms (efficiency {r / t:.2f})")
+    roof, which = bound(total_b, total_f)
+    print(f"generation: {total_b / 1e6:.1f} MB, {total_f / 1e9:.2f} Gop -> {which}-bound, roofline {roof * 1e3:.1f} "
+          f"ms (memory alone {total_b / bw * 1e3:.1f} ms, compute alone {total_f / peak * 1e3:.1f} ms)")
     print(f"2400 generations at this rate: {ours * 2400 / 60:.1f} min (paper: 4.1 h on a GTX 1080 Ti)")
+    if args.scaling:
+        from dataclasses import replace
+
+        times = {}
+        for th in (1, 2):
+            tp = make_problem(replace(cfg, threads=th), train, labels, stats)
+            tcso = CSO(lo, hi, particles=cfg.particles, phi=cfg.phi, seed=0, threads=th,
+                       evaluate=lambda X, idx, t, tp=tp: tp.evaluate(X, idx, tp.noise(t)))
+            tcso.step(state)
+            times[th] = min(_timed(lambda c=tcso: c.step(state)) for _ in range(args.repeats))
+            tcso.close()
+        print(f"threads: 1 -> {times[1] * 1e3:.1f} ms, 2 -> {times[2] * 1e3:.1f} ms / generation")
+        print(f"threads2_vs_1={times[1] / times[2]:.2f}")
     print_machine("machine after")
-    print(f"speedup_vs_naive={naive / ours:.1f} roofline_efficiency={roofline_s / ours:.2f}")
+    print(f"speedup_vs_naive={naive / ours:.1f} roofline_efficiency={roof / ours:.2f}")
     if args.curve:
         from dataclasses import replace
 

@@ -1,7 +1,12 @@
 """Build-on-first-use native kernels (trainer/kernels.c) with pure-torch fallbacks.
 
-The C kernels are compiled once per machine with the system compiler (``cc -O3 -march=native
--fopenmp -ffp-contract=off``) into the cache directory, keyed by the source hash. If no compiler
+The C kernels are compiled with the system compiler (``cc -O3 -fopenmp -ffp-contract=off`` plus the
+vector ISA of the CPU the process runs on, `variant()`) into the cache directory, keyed by the source
+hash and that ISA. On x86-64 the ISA is read from the running CPU at load time, not taken from the
+build machine's ``-march=native``: AVX-512 (x86-64-v4, 512-bit vectors), AVX2 + FMA (x86-64-v3) or
+SSE4.2 (x86-64-v2); ``CAL_TRAIN_ISA`` picks one by hand. Every variant gives bit-identical results (no
+FMA contraction, no reassociation: the vector width only changes how many lanes run at once;
+tests/test_native_kernels.py compares them). Elsewhere the build is ``-march=native``. If no compiler
 is available the torch implementations below are used (same random numbers, same results up to
 float summation order in the running mean; slower). ``CAL_TRAIN_NATIVE=0`` forces the fallback.
 """
@@ -24,7 +29,12 @@ import torch
 from firmware_proto.atomic import atomic_path
 
 SOURCE = Path(__file__).with_name("kernels.c")
-FLAGS = ["-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fopenmp", "-shared", "-fPIC", "-std=c11"]
+FLAGS = ["-O3", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math", "-fopenmp", "-shared", "-fPIC", "-std=c11"]
+# x86-64 vector ISAs, widest first: (name, the CPU flags it needs as Linux names them, compiler flags)
+ISAS = (("x86-64-v4", ("avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"),
+         ["-march=x86-64-v4", "-mprefer-vector-width=512"]),
+        ("x86-64-v3", ("avx2", "fma", "bmi2", "movbe"), ["-march=x86-64-v3"]),
+        ("x86-64-v2", ("sse4_2", "popcnt"), ["-march=x86-64-v2"]))
 MASK32 = 0xFFFFFFFF
 
 
@@ -41,9 +51,40 @@ def _cache_dir() -> Path:
     raise OSError("no writable directory for the trainer's compiled kernels")
 
 
+def _cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((set(ln.split(":", 1)[1].split()) for ln in f if ln.startswith("flags")), set())
+    except OSError:
+        return set()
+
+
 @lru_cache(maxsize=1)
-def load() -> ctypes.CDLL | None:
-    """The compiled kernel library, or None (fallback) if it cannot be built."""
+def variant() -> str:
+    """The ISA the kernels are built for on this CPU: an ISAS name, or "native" off x86-64 (or when the
+    CPU's flags cannot be read). CAL_TRAIN_ISA=<name> overrides (a name this CPU cannot run is refused)."""
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return "native"
+    flags = _cpu_flags()
+    fits = [name for name, need, _ in ISAS if flags and all(f in flags for f in need)]
+    want = os.environ.get("CAL_TRAIN_ISA")
+    if want:
+        known = [name for name, _, _ in ISAS] + ["native"]
+        if want not in known:
+            raise ValueError(f"CAL_TRAIN_ISA={want!r}: must be one of {', '.join(known)}")
+        if want != "native" and flags and want not in fits:
+            raise ValueError(f"CAL_TRAIN_ISA={want!r}: this CPU lacks its instructions (it runs {', '.join(fits)})")
+        return want
+    return fits[0] if fits else "native"
+
+
+def isa_flags(name: str) -> list[str]:
+    return next((f for n, _, f in ISAS if n == name), ["-march=native"])
+
+
+@lru_cache(maxsize=4)
+def load(isa: str | None = None) -> ctypes.CDLL | None:
+    """The compiled kernel library (for `variant()`, or the ISA named), or None (fallback) if it cannot be built."""
     if os.environ.get("CAL_TRAIN_NATIVE", "1") == "0":
         return None
     cc = shutil.which(os.environ.get("CC", "cc"))
@@ -51,7 +92,7 @@ def load() -> ctypes.CDLL | None:
         warnings.warn("no C compiler found; the trainer uses its (slower) torch kernels", stacklevel=2)
         return None
     try:
-        lib = _build(cc)
+        lib = _build(cc, isa or variant())
     except (subprocess.CalledProcessError, OSError) as e:
         msg = getattr(e, "stderr", "") or str(e)
         warnings.warn(f"building trainer/kernels.c failed ({msg.strip()[:200]}); using torch kernels", stacklevel=2)
@@ -69,22 +110,25 @@ def load() -> ctypes.CDLL | None:
     return dll
 
 
-def _build(cc: str) -> Path:
-    """Compile (once per source/flags/machine) and return the shared library's path.
+def _build(cc: str, isa: str) -> Path:
+    """Compile (once per source/flags/ISA) and return the shared library's path.
 
     Without OpenMP support the kernels still build (the pragmas are ignored: one thread).
     """
     src = SOURCE.read_bytes()
-    key = hashlib.sha256(src + " ".join(FLAGS).encode() + platform.machine().encode()
-                         + platform.node().encode()).hexdigest()[:16]
-    lib = _cache_dir() / f"cal_kernels_{key}.so"
+    flags = FLAGS + isa_flags(isa)
+    # "native" means this machine's CPU, so its builds are keyed by the machine too
+    host = platform.node() if isa == "native" else ""
+    key = hashlib.sha256(src + " ".join(flags).encode() + platform.machine().encode() + host.encode()
+                         + cc.encode()).hexdigest()[:16]
+    lib = _cache_dir() / f"cal_kernels_{isa}_{key}.so"
     if lib.exists():
         return lib
     with atomic_path(lib, ".so") as tmp:  # concurrent builders never load a half-written library
         try:
-            subprocess.run([cc, *FLAGS, "-o", tmp, str(SOURCE), "-lm"], check=True, capture_output=True, text=True)
+            subprocess.run([cc, *flags, "-o", tmp, str(SOURCE), "-lm"], check=True, capture_output=True, text=True)
         except subprocess.CalledProcessError:
-            flags = [f for f in FLAGS if f != "-fopenmp"]
+            flags = [f for f in flags if f != "-fopenmp"]
             subprocess.run([cc, *flags, "-o", tmp, str(SOURCE), "-lm"], check=True, capture_output=True, text=True)
     return lib
 
