@@ -148,10 +148,15 @@ static void ink_capsule(float *sb, int s, float x0, float y0, float x1, float y1
 }
 
 /* Refresh the 28x28 image ib inside the band bd (sub-pixel means), and when gi is not NULL add
- * W_ih @ (image change) to gi (wih: pixel-major [784, 84]). */
+ * W_ih @ (image change) to gi (wih: pixel-major [784, 84]). The changed pixels are found first and their
+ * W_ih rows prefetched, then added in the same (row-major) order: the rows are scattered through the
+ * particle's 263 KB W_ih, and waiting on them one at a time was most of the rollout. */
 static void commit_band(const float *sb, float *ib, int s, const Band *bd, float *gi, const float *wih) {
     const int W = 28 * s;
     const float inv_ss = 1.0f / (float)(s * s);
+    int px[784];
+    float dl[784];
+    int n = 0;
     for (int row = bd->r0; row <= bd->r1; row++) {
         if (bd->hi[row] <= bd->lo[row]) continue;
         int cc0 = bd->lo[row] / s, cc1 = (bd->hi[row] - 1) / s;
@@ -169,11 +174,18 @@ static void commit_band(const float *sb, float *ib, int s, const Band *bd, float
             if (delta != 0.0f) {
                 ib[row * 28 + col] = nv;
                 if (gi) {
-                    const float *wr = wih + (int64_t)(row * 28 + col) * 84;
-                    for (int q = 0; q < 84; q++) gi[q] += wr[q] * delta;
+                    const char *wr = (const char *)(wih + (int64_t)(row * 28 + col) * 84);
+                    for (int off = 0; off < 84 * 4; off += 64) __builtin_prefetch(wr + off);
+                    px[n] = row * 28 + col;
+                    dl[n++] = delta;
                 }
             }
         }
+    }
+    for (int c = 0; c < n; c++) {
+        const float *wr = wih + (int64_t)px[c] * 84;
+        const float delta = dl[c];
+        for (int q = 0; q < 84; q++) gi[q] += wr[q] * delta;
     }
 }
 
