@@ -157,6 +157,7 @@ def main() -> int:
     print_machine()
     # torch's own ops stay on one thread as in `cal-train fit`; --threads drives our kernels / update pipeline
     torch.set_num_threads(1)
+    t_setup = time.perf_counter()
     cfg = TrainConfig(digit=DIGIT, draws=args.draws, threads=args.threads, progress=False)
     train, labels, source = inputs(cfg)
     stats = {"h0_mean": [0.0] * 28, "h0_std": [1.0] * 28, "point_std": [0.02] * 3}
@@ -165,6 +166,7 @@ def main() -> int:
     cso = CSO(lo, hi, particles=cfg.particles, phi=cfg.phi, seed=0,
               evaluate=lambda X, idx, t: prob.evaluate(X, idx, prob.noise(t)), threads=args.threads)
     state = cso.init()
+    setup = time.perf_counter() - t_setup  # inputs, problem, the first evaluation of the whole swarm
     cso.step(state)  # warm-up (kernel build, caches)
     ours = min(_timed(lambda: cso.step(state)) for _ in range(args.repeats))
 
@@ -204,7 +206,8 @@ def main() -> int:
     roof, which = bound(total_b, total_f)
     print(f"generation: {total_b / 1e6:.1f} MB, {total_f / 1e9:.2f} Gop -> {which}-bound, roofline {roof * 1e3:.1f} "
           f"ms (memory alone {total_b / bw * 1e3:.1f} ms, compute alone {total_f / peak * 1e3:.1f} ms)")
-    print(f"2400 generations at this rate: {ours * 2400 / 60:.1f} min (paper: 4.1 h on a GTX 1080 Ti)")
+    print(f"paper-scale fit of one digit at this rate: setup {setup:.1f} s + 2400 generations = "
+          f"{(setup + ours * 2400) / 60:.1f} min (paper: 4.1 h on an i7-6850K + GTX 1080 Ti)")
     if args.scaling:
         from dataclasses import replace
 
