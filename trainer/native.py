@@ -6,9 +6,11 @@ hash and that ISA. On x86-64 the ISA is read from the running CPU at load time, 
 build machine's ``-march=native``: AVX-512 (x86-64-v4, 512-bit vectors), AVX2 + FMA (x86-64-v3) or
 SSE4.2 (x86-64-v2); ``CAL_TRAIN_ISA`` picks one by hand. Every variant gives bit-identical results (no
 FMA contraction, no reassociation: the vector width only changes how many lanes run at once;
-tests/test_native_kernels.py compares them). Elsewhere the build is ``-march=native``. If no compiler
-is available the torch implementations below are used (same random numbers, same results up to
-float summation order in the running mean; slower). ``CAL_TRAIN_NATIVE=0`` forces the fallback.
+tests/test_native_isa.py compares them; -fno-trapping-math lets GCC vectorise the loops with float
+selects, which it otherwise leaves scalar, without changing a result). Elsewhere the build is
+``-march=native``. If no compiler is available the torch implementations below are used (same random
+numbers, same results up to float summation order in the running mean; slower). ``CAL_TRAIN_NATIVE=0``
+forces the fallback.
 """
 
 from __future__ import annotations
@@ -29,7 +31,8 @@ import torch
 from firmware_proto.atomic import atomic_path
 
 SOURCE = Path(__file__).with_name("kernels.c")
-FLAGS = ["-O3", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math", "-fopenmp", "-shared", "-fPIC", "-std=c11"]
+FLAGS = ["-O3", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math", "-fopenmp", "-shared", "-fPIC",
+         "-std=c11"]
 # x86-64 vector ISAs, widest first: (name, the CPU flags it needs as Linux names them, compiler flags)
 ISAS = (("x86-64-v4", ("avx512f", "avx512bw", "avx512cd", "avx512dq", "avx512vl"),
          ["-march=x86-64-v4", "-mprefer-vector-width=512"]),
