@@ -78,11 +78,14 @@ def test_servo_frame_round_trip_and_limits_in_the_servo_frame(tmp_path: Path) ->
     q1, q2 = K.inverse(g0, bx, by)
     assert s[:, 0] == pytest.approx(q1 + 4.0) and s[:, 1] == pytest.approx(q2 - 2.5)
     # a point whose servo angle would pass the servo's own max (179 deg) once the offset is added
-    g = SF.geometric(p)
-    assert g.shoulder.max_deg == pytest.approx(175.0)
     x, y = K.forward(g0, 177.0, 10.0)
-    with pytest.raises(K.JointLimitError, match="shoulder"):
+    K.check_limits(g0, *K.inverse(g0, x, y), 45.0)  # fine without the offset
+    with pytest.raises(K.JointLimitError, match="shoulder would need 181"):
         SF.board_to_servo(p, x, y, 45.0)
+    # an offset that moves the servo limits past the tick range's edge in the geometric frame is fine
+    path.write_text(set_keys(DEFAULT_PROFILE.read_text(), {("joints.shoulder", "zero_offset_deg"): -3.0}))
+    q = SF.board_to_servo(load_profile(path), bx, by, 45.0)
+    assert q[:, 0] == pytest.approx(K.inverse(g0, bx, by)[0] - 3.0)
 
 
 def test_set_keys_replaces_in_place_keeps_comments_and_adds_missing_keys() -> None:
