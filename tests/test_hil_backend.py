@@ -11,7 +11,7 @@ from __future__ import annotations
 import pytest
 
 from firmware_proto import can_codec as cc
-from firmware_proto.control_table import BRIDGE_TABLE, SERVO_TABLE, deg_to_ticks
+from firmware_proto.control_table import BRIDGE_TABLE, SERVO_TABLE, HardwareError, deg_to_ticks
 from firmware_proto.packet import (
     BulkRead,
     Ping,
@@ -91,10 +91,10 @@ def test_serial_writes_move_the_commands_and_feedback_reads_back(backend: Device
 
 def test_shutdown_keeps_torque_off_until_reboot(backend: DeviceBackend) -> None:
     _write(backend, 1, "torque_enable", 1, 1)
-    backend.shutdown(0, 0x20)
+    backend.shutdown(0, HardwareError.OVERLOAD)
     assert not backend.commands[0].torque
     assert _read(backend, 1, "torque_enable", 2) == 0
-    assert _read(backend, 1, "hardware_error_status", 3) == 0x20
+    assert _read(backend, 1, "hardware_error_status", 3) == HardwareError.OVERLOAD
     reboots = backend.commands[0].reboots
     assert _status(backend, Reboot(1), 4) is not None
     assert backend.commands[0].reboots == reboots + 1

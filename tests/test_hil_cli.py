@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from dynamixel_sdk import COMM_SUCCESS, PacketHandler, PortHandler
 
+from firmware_proto.control_table import StatusWord
 from firmware_proto.link import open_link
 from firmware_proto.profile import load_profile
 from hil_sim.harness import HilProcess
@@ -34,7 +35,7 @@ def test_prints_one_line_per_endpoint_and_exits_cleanly_on_sigint(hil_factory) -
     assert h.stream == h.camera.replace("snapshot.jpg", "stream.mjpg")
     with open_link("serial", h.serial, timeout_s=0.5) as link:
         assert link.read_field(PROFILE.bridge_id, "camera_url") == h.camera
-        assert link.read_field(PROFILE.bridge_id, "status_word") & 0x80  # CAMERA_OK
+        assert link.read_field(PROFILE.bridge_id, "status_word") & StatusWord.CAMERA_OK
     h.proc.send_signal(signal.SIGINT)
     assert h.proc.wait(timeout=10) == 0
     assert not os.path.exists(h.serial) and not os.path.exists(h.can_slcan)  # the ptys went with it

@@ -12,14 +12,15 @@ import pytest
 from dynamixel_sdk import COMM_SUCCESS, GroupSyncRead, GroupSyncWrite, PacketHandler, PortHandler
 from dynamixel_sdk import port_handler as sdk_port_handler
 
-from firmware_proto.control_table import XL430_MODEL_NUMBER, deg_to_ticks, ticks_to_deg
+from firmware_proto.control_table import SERVO_TABLE, XL430_MODEL_NUMBER, deg_to_ticks, ticks_to_deg
 from firmware_proto.profile import load_profile
 from hil_sim.arm import ArmPhysics, MechParams
 from hil_sim.servo_model import rise_and_overshoot, step_response
 
 pytestmark = pytest.mark.hil
 PROFILE = load_profile()
-ADDR_TORQUE, ADDR_GOAL, ADDR_TICK, ADDR_MOVING, ADDR_PRESENT = 64, 116, 120, 122, 132
+ADDR_TORQUE, ADDR_GOAL, ADDR_TICK, ADDR_MOVING, ADDR_PRESENT = (
+    SERVO_TABLE[n].address for n in ("torque_enable", "goal_position", "realtime_tick", "moving", "present_position"))
 
 
 @pytest.fixture(autouse=True)

@@ -13,14 +13,13 @@ import urllib.request
 
 import pytest
 
-from firmware_proto.control_table import deg_to_ticks, ticks_to_deg
+from firmware_proto.control_table import HardwareError, StatusWord, deg_to_ticks, ticks_to_deg
 from firmware_proto.link import CorruptFrame, LinkError, LinkTimeout, open_link
 from firmware_proto.profile import load_profile
 from hil_sim.faults import FAULTS, FaultError, FaultSet, parse_faults
 
 pytestmark = pytest.mark.hil
 PROFILE = load_profile()
-HW_OVERHEATING, HW_OVERLOAD, HW_VOLTAGE = 0x04, 0x20, 0x01
 
 
 def _ok_reads(link, n: int) -> tuple[int, list[type]]:
@@ -129,7 +128,7 @@ def test_stalled_elbow_host_sees_no_progress_full_load_then_overload(hil_factory
                 break
         assert abs(ticks_to_deg(int(link.read_field(2, "present_position"))) - start) < 1.0  # it did not move
         assert max(loads) >= 950  # pushing at stall torque (0.1 % units)
-        assert hw & HW_OVERLOAD
+        assert hw & HardwareError.OVERLOAD
         assert link.read_field(2, "torque_enable") == 0  # the servo shut down
         assert link.alerts[2]  # and its status packets carry the alert bit
         assert link.read_field(1, "torque_enable") == 1  # the others carry on
@@ -140,11 +139,11 @@ def test_overload_on_the_pen_host_sees_error_bit_and_torque_that_will_not_stay_o
     with open_link("serial", h.serial, timeout_s=0.5) as link:
         _torque_on(link)
         _walk_clock_to(link, 0.25)
-        assert int(link.read_field(3, "hardware_error_status")) & HW_OVERLOAD
+        assert int(link.read_field(3, "hardware_error_status")) & HardwareError.OVERLOAD
         assert link.read_field(3, "torque_enable") == 0
         link.write_field(3, "torque_enable", 1)
         assert link.read_field(3, "torque_enable") == 0  # shut down until rebooted
-        assert link.read_field(PROFILE.bridge_id, "status_word") & 0x20  # HW_ERROR
+        assert link.read_field(PROFILE.bridge_id, "status_word") & StatusWord.HW_ERROR
         link.reboot(3)
         assert int(link.read_field(3, "hardware_error_status")) == 0
         link.write_field(3, "torque_enable", 1)
@@ -163,7 +162,7 @@ def test_overheat_host_sees_temperature_climb_past_the_limit(hil_factory) -> Non
             if int(link.read_field(1, "hardware_error_status")):
                 break
         assert temps[0] < limit <= temps[-1] + 1 and temps == sorted(temps)
-        assert int(link.read_field(1, "hardware_error_status")) & HW_OVERHEATING
+        assert int(link.read_field(1, "hardware_error_status")) & HardwareError.OVERHEATING
         assert link.read_field(1, "torque_enable") == 0
 
 
@@ -180,7 +179,7 @@ def test_brownout_host_sees_low_voltage_then_silence_then_a_rebooted_arm(hil_fac
             volts = int(link.read_field(1, "present_input_voltage"))
             if volts < 50:
                 break
-        assert volts < 50 and int(link.read_field(1, "hardware_error_status")) & HW_VOLTAGE
+        assert volts < 50 and int(link.read_field(1, "hardware_error_status")) & HardwareError.INPUT_VOLTAGE
         silent = 0
         link.timeout_s = 0.05  # silent phase: short waits, so the ~300 ms reboot spans several of them
         for _ in range(1000):  # 1 ms per answered read: through the rest of the sag, then the reboot

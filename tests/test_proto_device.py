@@ -11,6 +11,7 @@ from firmware_proto.control_table import (
     BRIDGE_TABLE,
     SERVO_TABLE,
     Access,
+    HardwareError,
     StatusWord,
     bridge_table,
     deg_to_ticks,
@@ -273,9 +274,9 @@ def test_id_change_takes_effect_after_reply() -> None:
 
 def test_hardware_error_sets_alert_and_unknown_instruction() -> None:
     h = Host()
-    h.dev.set_internal(2, "hardware_error_status", 0x04)
-    r = h.one(P.Read(2, 70, 1))
-    assert r.alert and r.code == 0 and r.data == b"\x04"
+    h.dev.set_internal(2, "hardware_error_status", HardwareError.OVERHEATING)
+    r = h.one(P.Read(2, SERVO_TABLE["hardware_error_status"].address, 1))
+    assert r.alert and r.code == 0 and r.data == bytes((HardwareError.OVERHEATING,))
     assert h.dev.get(200, "status_word") & StatusWord.HW_ERROR
     assert h.one(P.UnknownInstruction(1, 0x7F, b"")).code == P.StatusError.INSTRUCTION
     h.dev.set_internal(200, "camera_url", "http://127.0.0.1:8080/snapshot.jpg")

@@ -23,6 +23,7 @@ from dynamixel_sdk import (
     PacketHandler,
     PortHandler,
 )
+from dynamixel_sdk.robotis_def import INST_PING, INST_READ, INST_SYNC_READ, INST_SYNC_WRITE, INST_WRITE
 
 from firmware_proto.control_table import deg_to_ticks
 from firmware_proto.device import ControlTableDevice
@@ -199,23 +200,23 @@ class SdkDevice:
         if self.drop_first > 0:
             self.drop_first -= 1
             return
-        if instr == 0x01 and dev_id in self.mem:
+        if instr == INST_PING and dev_id in self.mem:
             self._status(dev_id, 0, bytes(self.mem[dev_id][0:2]) + bytes((self.mem[dev_id][6],)))
-        elif instr == 0x02 and dev_id in self.mem:
+        elif instr == INST_READ and dev_id in self.mem:
             a, ln = int.from_bytes(params[0:2], "little"), int.from_bytes(params[2:4], "little")
             self._status(dev_id, 0, bytes(self.mem[dev_id][a:a + ln]))
-        elif instr == 0x03 and dev_id in self.mem:
+        elif instr == INST_WRITE and dev_id in self.mem:
             a = int.from_bytes(params[0:2], "little")
             if a == 132:  # present position is read-only here too
                 self._status(dev_id, 7)
                 return
             self.mem[dev_id][a:a + len(params) - 2] = params[2:]
             self._status(dev_id, 0)
-        elif instr == 0x83:
+        elif instr == INST_SYNC_WRITE:
             a, ln = int.from_bytes(params[0:2], "little"), int.from_bytes(params[2:4], "little")
             for k in range(4, len(params), ln + 1):
                 self.mem[params[k]][a:a + ln] = params[k + 1:k + 1 + ln]
-        elif instr == 0x82:
+        elif instr == INST_SYNC_READ:
             a, ln = int.from_bytes(params[0:2], "little"), int.from_bytes(params[2:4], "little")
             for i in params[4:]:
                 self._status(i, 0, bytes(self.mem[i][a:a + ln]))
@@ -254,4 +255,4 @@ def test_link_retries_a_silent_first_attempt(sdk_device) -> None:
     with open_link("serial", port, timeout_s=0.1, retries=2, backoff_s=0.001) as link:
         assert link.ping(3) == 1060
         assert link.retries_used == 2
-    assert dev.seen.count(0x01) == 3
+    assert dev.seen.count(INST_PING) == 3
