@@ -26,6 +26,7 @@ from firmware_proto.control_table import (
     joint_tick_limits,
     servo_table,
 )
+from firmware_proto.frame import CRC_TABLE
 from firmware_proto.profile import DeviceProfile
 
 OUT_DIR = Path(__file__).resolve().parent
@@ -156,6 +157,6 @@ def render(profile: DeviceProfile) -> tuple[str, str]:
     c += ["};", "", "const uint8_t fw_servo_field_at[FW_SERVO_TABLE_SIZE] = {"]
     c += _bytes(bytes(_index(servo))) + ["};", "", "const uint8_t fw_bridge_field_at[FW_BRIDGE_TABLE_SIZE] = {"]
     c += _bytes(bytes(_index(bridge))) + ["};", "", "const uint16_t fw_crc_table[256] = {"]
-    crc = P._CRC_TABLE
+    crc = CRC_TABLE
     c += ["    " + ", ".join(f"0x{v:04X}" for v in crc[k:k + 8]) + "," for k in range(0, 256, 8)] + ["};", ""]
     return "\n".join(h), "\n".join(c)
