@@ -87,6 +87,11 @@ class BridgeDriver(ArmDriver):
         self.link.servo_ids = self.info.servo_ids
         if self.profile is not None:  # the arm the user says this is: refused before torque where it is not
             check_profile(self.profile, self.link, self.table)
+            # its calibration (cal-proto calibrate-arm): links finer than the table's 0.1 mm, and the servos'
+            # zero offsets, which the bridge table has no field for
+            p = self.profile
+            self.info = replace(self.info, geom=replace(self.info.geom, upper_mm=p.upper_mm, fore_mm=p.fore_mm,
+                                                        zero_deg=K.ArmGeometry.from_profile(p).zero_deg))
         return self.info
 
     QUICK_RETRIES = 2  # a first look with few retries: their exponential backoff makes 15 take minutes

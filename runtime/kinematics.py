@@ -49,6 +49,10 @@ class ArmGeometry:
     shoulder: Limits
     elbow: Limits
     pen: Limits  # pen servo: z=0 -> pen.min_deg (pressed), z=Z_MAX -> pen.max_deg (lifted)
+    # (shoulder, elbow) servo reading when the link is at its geometric 0 deg (profile [joints.X]
+    # zero_offset_deg, cal-proto calibrate-arm). Every joint angle in and out of this module is the
+    # servo's: forward/inverse add and remove the offsets, the limits stay in the servo's frame.
+    zero_deg: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         if self.elbow_branch not in ("right", "left"):
@@ -66,7 +70,8 @@ class ArmGeometry:
         return cls(p.upper_mm, p.fore_mm, p.elbow_branch,
                    Limits(p.shoulder.min_deg, p.shoulder.max_deg),
                    Limits(p.elbow.min_deg, p.elbow.max_deg),
-                   Limits(p.pen_joint.min_deg, p.pen_joint.max_deg))
+                   Limits(p.pen_joint.min_deg, p.pen_joint.max_deg),
+                   (p.shoulder.zero_offset_deg, p.elbow.zero_offset_deg))
 
     @property
     def reach_mm(self) -> tuple[float, float]:
@@ -79,9 +84,10 @@ class ArmGeometry:
 
 
 def forward(g: ArmGeometry, shoulder_deg, elbow_deg):
-    """Joint angles (deg, scalars or arrays) -> pen tip in board mm."""
-    q1 = np.radians(shoulder_deg)
-    q12 = q1 + np.radians(elbow_deg)
+    """Joint angles (servo deg, scalars or arrays) -> pen tip in board mm."""
+    o1, o2 = g.zero_deg
+    q1 = np.radians(np.subtract(shoulder_deg, o1))
+    q12 = q1 + np.radians(np.subtract(elbow_deg, o2))
     return (g.upper_mm * np.cos(q1) + g.fore_mm * np.cos(q12),
             g.upper_mm * np.sin(q1) + g.fore_mm * np.sin(q12))
 
@@ -92,7 +98,7 @@ _REACH_TOL_MM = 1e-9
 
 
 def inverse(g: ArmGeometry, bx, by) -> tuple[np.ndarray, np.ndarray]:
-    """Board mm (arrays) -> (shoulder_deg, elbow_deg) on the fixed elbow branch.
+    """Board mm (arrays) -> (shoulder_deg, elbow_deg) on the fixed elbow branch (servo degrees: + zero_deg).
 
     Raises UnreachableError naming the first point outside the reachable annulus.
     """
@@ -114,8 +120,9 @@ def inverse(g: ArmGeometry, bx, by) -> tuple[np.ndarray, np.ndarray]:
     # Wrap the shoulder into [min, min + 360) so a limit range like -10..190 is represented
     # contiguously (atan2 alone would report 185 deg as -175 deg).
     lo = g.shoulder.min_deg
-    q1d = (np.degrees(q1) - lo) % 360.0 + lo
-    return q1d, np.degrees(q2)
+    o1, o2 = g.zero_deg
+    q1d = (np.degrees(q1) + o1 - lo) % 360.0 + lo
+    return q1d, np.degrees(q2) + o2
 
 
 def pen_deg(g: ArmGeometry, z):
@@ -196,7 +203,9 @@ def line_consts(g: ArmGeometry, box: WritingBox) -> tuple:
         return hit[2]
     l1, l2 = g.upper_mm, g.fore_mm
     sign = g.branch_sign
-    lo, hi = (g.elbow.min_deg, g.elbow.max_deg) if sign > 0 else (-g.elbow.max_deg, -g.elbow.min_deg)
+    o1, o2 = g.zero_deg
+    e_lo, e_hi = g.elbow.min_deg - o2, g.elbow.max_deg - o2  # the elbow limits on the geometric angle
+    lo, hi = (e_lo, e_hi) if sign > 0 else (-e_hi, -e_lo)
     a_lo, a_hi = max(lo, 0.0), min(hi, 180.0)  # |q2| = acos(c2) in [0, 180] must lie in [a_lo, a_hi]
     if a_lo <= a_hi:
         c_ok = (math.cos(math.radians(a_hi)) + 1e-9, math.cos(math.radians(a_lo)) - 1e-9)
@@ -209,7 +218,7 @@ def line_consts(g: ArmGeometry, box: WritingBox) -> tuple:
     cos_add = np.array([[(l1 * l1 - l2 * l2) / (2.0 * l1)], [-k0]])
     deg_mul = np.array([[_DEG], [sign * _DEG]])
     consts = (box.mm_per_unit, cx, cy, l1, l2, k2, k0, sign, *c_ok, cos_mul, cos_add, deg_mul, g.pen.min_deg,
-              g.pen.max_deg, g.shoulder.min_deg, g.shoulder.max_deg)
+              g.pen.max_deg, g.shoulder.min_deg, g.shoulder.max_deg, o1, o2)
     if len(_LINE_CONSTS) > 64:  # a long-lived process meeting many geometries: keep the cache small
         _LINE_CONSTS.clear()
     _LINE_CONSTS[key] = (g, box, consts)
@@ -240,7 +249,7 @@ def line_joints_into(c: tuple, g: ArmGeometry, x0: float, y0: float, x1: float, 
                      pen_deg_: float, out: np.ndarray) -> np.ndarray:
     """`line_to_joints` with its constants (`line_consts(g, box)`) passed in: what the planner calls once a step.
     Writes rows 0..2 of `out` [3, n] and returns out.T."""
-    s, cx, cy, l1, l2, k2, k0, sign, c_ok_lo, c_ok_hi, cos_mul, cos_add, deg_mul, pen_lo, pen_hi, s_lo, s_hi = c
+    s, cx, cy, l1, l2, k2, k0, sign, c_ok_lo, c_ok_hi, cos_mul, cos_add, deg_mul, pen_lo, pen_hi, s_lo, s_hi, _, _ = c
     ax, ay = cx + (x0 - _HALF) * s, cy - (y0 - _HALF) * s
     dx, dy = (x1 - x0) * s, -(y1 - y0) * s
     dd = dx * dx + dy * dy
@@ -290,10 +299,10 @@ def path_joints_into(c: tuple, g: ArmGeometry, x: np.ndarray, y: np.ndarray, pen
 def _joints_into(c: tuple, g: ArmGeometry, P: np.ndarray, r: np.ndarray, c_lo: float, c_hi: float,
                  pen_deg_: float, out: np.ndarray) -> np.ndarray:
     """The checked joint angles of board points P (complex mm, |P| = r) whose elbow cosines span c_lo..c_hi."""
-    s, cx, cy, l1, l2, k2, k0, sign, c_ok_lo, c_ok_hi, cos_mul, cos_add, deg_mul, pen_lo, pen_hi, s_lo, s_hi = c
+    s, cx, cy, l1, l2, k2, k0, sign, c_ok_lo, c_ok_hi, cos_mul, cos_add, deg_mul, pen_lo, pen_hi, s_lo, s_hi, o1, o2 = c
     if not c_ok_lo <= c_lo <= c_hi <= c_ok_hi:  # not clearly inside: the exact check on the elbow angles
         for c in (c_lo, c_hi):  # elbow extremes (monotone in r)
-            e = sign * math.degrees(math.acos(min(max(c, -1.0), 1.0)))
+            e = sign * math.degrees(math.acos(min(max(c, -1.0), 1.0))) + o2
             if not g.elbow.min_deg <= e <= g.elbow.max_deg:
                 raise JointLimitError(f"elbow would need {e:.2f} deg (limits {g.elbow.min_deg:g}..{g.elbow.max_deg:g})")
     if not pen_lo <= pen_deg_ <= pen_hi:
@@ -316,6 +325,9 @@ def _joints_into(c: tuple, g: ArmGeometry, P: np.ndarray, r: np.ndarray, c_lo: f
     else:
         np.add(q1, np.arctan2(P.imag, P.real), q1)
     np.multiply(cosines, deg_mul, cosines)  # radians -> degrees, and the elbow's sign of the branch
+    if o1 or o2:  # geometric -> servo angles (a calibrated arm)
+        out[0] += o1
+        out[1] += o2
     out[2] = pen_deg_
     lo, hi = q1[q1.argmin()], q1[q1.argmax()]  # argmin/argmax: far cheaper than min/max here; NaN comes first
     if lo < s_lo or hi >= s_lo + 360.0:  # wrap into [min, min + 360) as `inverse` does

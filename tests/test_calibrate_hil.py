@@ -186,3 +186,37 @@ def test_keyboard_jog_on_a_terminal_moves_and_records(hil, tmp_path: Path) -> No
     assert any("recorded tl" in ln for ln in lines), lines
     rec = json.loads(points.read_text())["points"]
     assert [r["name"] for r in rec] == ["tl"] and rec[0]["board_mm"] == [-28.0, 158.0]
+
+
+def test_the_writer_applies_the_profiles_zero_offsets(hil_factory, tmp_path: Path) -> None:
+    """cal-runtime --profile on an arm whose servos are 3 / -3 deg off (planted in the emulator's profile):
+    with the offsets in the host's profile the digit lands where it was planned (the camera path meets the
+    bridge thresholds, corr >= 0.9, IoU >= 0.65); with the nominal profile it lands millimetres away."""
+    from test_runtime_hil import check_outputs
+
+    from runtime import cli
+    from runtime.policy import load_policy
+    from runtime.render import render_trajectory
+
+    offsets = {k: v for k, v in PLANTED.items() if k[1] == "zero_offset_deg"}
+    emu = tmp_path / "emulated_arm.toml"
+    emu.write_text(set_keys(DEFAULT_PROFILE.read_text(), offsets))
+    calibrated = tmp_path / "calibrated.toml"
+    calibrated.write_text(set_keys(DEFAULT_PROFILE.read_text(), offsets))
+    nominal = tmp_path / "nominal.toml"
+    nominal.write_text(DEFAULT_PROFILE.read_text())
+    models = Path(__file__).resolve().parents[1] / "runtime" / "models"
+    scores = {}
+    for name, prof in (("calibrated", calibrated), ("nominal", nominal)):
+        h = hil_factory("--fast", "--serial", "pty", "--profile", str(emu))
+        out = tmp_path / name
+        assert cli.main(["--port", h.serial, "--profile", str(prof), "--digit", "3", "--models", str(models),
+                         "--save", str(out), "--no-home"]) == 0
+        doc = check_outputs(out, 3)
+        cam = cv2.imread(str(out / "digit3_000.png"), cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0
+        ref = render_trajectory(np.array(doc["points"]), load_profile().pen, curve=load_policy(models, 3).info.curve)
+        scores[name] = (float(np.corrcoef(cam.ravel(), ref.ravel())[0, 1]),
+                        float(np.minimum(cam, ref).sum() / np.maximum(cam, ref).sum()))
+    print("corr, IoU:", scores)
+    assert scores["calibrated"][0] >= 0.9 and scores["calibrated"][1] >= 0.65, scores
+    assert scores["nominal"][1] < scores["calibrated"][1] - 0.2, scores

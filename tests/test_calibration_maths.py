@@ -132,3 +132,36 @@ def test_decode_keys_arrows_shift_pen_enter_quit() -> None:
     data = b"\x1b[A\x1b[1;2D\x1b[B\x1bOC p\rq\x1b[1;2"
     assert decode_keys(data) == ["up", "shift-left", "down", "right", "p", "enter", "q"]
     assert decode_keys(b"\x03") == ["q"]
+
+
+def test_kinematics_with_zero_offsets_fused_and_plain_paths_agree(tmp_path: Path) -> None:
+    """ArmGeometry.zero_deg: inverse / forward add and remove the offsets; the planner's fused line and path
+    kernels give the same servo angles and refuse the same limits (elbow limits shifted by the offset)."""
+    g = K.ArmGeometry(102.0, 98.0, "right", K.Limits(-10, 179), K.Limits(-150, 150), K.Limits(0, 90),
+                      zero_deg=(3.0, -3.0))
+    g0 = K.ArmGeometry(102.0, 98.0, "right", K.Limits(-10, 179), K.Limits(-150, 150), K.Limits(0, 90))
+    box = PROFILE.box
+    f = np.linspace(0.0, 1.0, 9)
+    joints = K.line_to_joints(g, box, (2.0, 3.0), (25.0, 20.0), f, 45.0)
+    bx, by = K.paper_to_board(box, 2.0 + f * 23.0, 3.0 + f * 17.0)
+    q1, q2 = K.inverse(g, bx, by)
+    assert joints[:, 0] == pytest.approx(q1) and joints[:, 1] == pytest.approx(q2)
+    p1, p2 = K.inverse(g0, bx, by)
+    assert q1 == pytest.approx(p1 + 3.0) and q2 == pytest.approx(p2 - 3.0)
+    x, y = K.forward(g, q1, q2)
+    assert x == pytest.approx(bx) and y == pytest.approx(by)
+    out = np.empty((3, len(f)))
+    px, py = 2.0 + f * 23.0, 3.0 + f * 17.0
+    assert K.path_joints_into(K.line_consts(g, box), g, px, py, 45.0, out)[:, :2] == pytest.approx(joints[:, :2])
+    # the elbow limit applies to the servo angle: a pose at geometric 148 deg passes without the offset (limit
+    # 150) and fails with a +3 deg offset (151)
+    near = K.ArmGeometry(100.0, 100.0, "right", K.Limits(-10, 179), K.Limits(-150, 150), K.Limits(0, 90))
+    x, y = K.forward(near, 60.0, 148.0)
+    K.check_limits(near, *K.inverse(near, x, y), 45.0)
+    off = K.ArmGeometry(100.0, 100.0, "right", K.Limits(-10, 179), K.Limits(-150, 150), K.Limits(0, 90),
+                        zero_deg=(0.0, 3.0))
+    b = box.board_to_paper(float(x), float(y))
+    with pytest.raises(K.JointLimitError, match="elbow would need 151"):
+        K.line_to_joints(off, box, b, b, np.array([0.0, 1.0]), 45.0)
+    with pytest.raises(K.JointLimitError, match="elbow"):
+        K.check_limits(off, *K.inverse(off, x, y), 45.0)
