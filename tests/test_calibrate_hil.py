@@ -220,3 +220,15 @@ def test_the_writer_applies_the_profiles_zero_offsets(hil_factory, tmp_path: Pat
     print("corr, IoU:", scores)
     assert scores["calibrated"][0] >= 0.9 and scores["calibrated"][1] >= 0.65, scores
     assert scores["nominal"][1] < scores["calibrated"][1] - 0.2, scores
+
+
+def test_jog_drives_a_direct_dynamixel_arm(hil_factory, capsys) -> None:
+    """The same jog on the direct topology (servo ids only, no bridge): the profile names the ids."""
+    from firmware_proto.profile import PROFILES_DIR
+
+    prof = str(PROFILES_DIR / "xl430_direct_v1.toml")
+    h = hil_factory("--fast", "--serial", "pty", "--topology", "dxl-direct", "--profile", prof)
+    corner = load_profile(prof).box.corners_mm()[0]
+    assert main(["jog", "--port", h.serial, "--profile", prof, "--to", "tl", "--json"]) == 0
+    got = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert np.hypot(got["x_mm"] - corner[0], got["y_mm"] - corner[1]) < 1.5, got
