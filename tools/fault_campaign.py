@@ -1,7 +1,8 @@
 """The fault campaign of docs/reliability.md: every digit over serial and over CAN on a faulty line.
 
-Each run starts a fresh `cal-hil --fast` with `--faults corrupt=C,drop_frames=D,latency=L~L` (L = the
-link's default reply timeout, so reply latency spans 0..2x the timeout), writes one sample through the
+Each run starts a fresh `cal-hil --fast` (realtime with --realtime) with
+`--faults corrupt=C,drop_frames=D,latency=L~L` (L = the link's default reply timeout, so reply latency
+spans 0..2x the timeout), writes one sample through the
 runtime's library API (runtime.session) with the DEFAULT options, and checks the goals:
 - the digit completes;
 - no goal outside the joint limits was sent or applied (every commanded tick against the device's
@@ -101,10 +102,11 @@ def _outside(session: Session) -> int:
     return bad
 
 
-def run_one(backend: str, digit: int, seed: int, faults: str, models: Path, out: Path, probes: int) -> Run:
+def run_one(backend: str, digit: int, seed: int, faults: str, models: Path, out: Path, probes: int,
+            realtime: bool = False) -> Run:
     pol = load_policy(models, digit)
     t0 = time.perf_counter()
-    with emulator("--fast", "--serial", "pty" if backend == "serial" else "none",
+    with emulator(*(() if realtime else ("--fast",)), "--serial", "pty" if backend == "serial" else "none",
                   "--can", "slcan" if backend == "can" else "none", "--faults", faults, "--seed", str(seed)) as h:
         channel = _endpoint(h, backend)
         error = None
@@ -142,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=integer(0, 2**31), default=1)
     ap.add_argument("--probes", type=integer(0, 10000), default=60, help="reads of known values after each digit")
     ap.add_argument("--models", type=Path, default=DEFAULT_MODELS_DIR)
+    ap.add_argument("--realtime", action="store_true", help="the emulator in realtime mode (default --fast)")
     a = ap.parse_args(argv)
     runs: list[Run] = []
     print_machine()
@@ -149,10 +152,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{'probes':>6} {'outside':>7} {'unsafe':>6}  error", flush=True)
     for backend in a.links:
         faults = faults_for(backend, a.corrupt, a.drop)
-        print(f"# {backend}: --faults {faults}", flush=True)
+        print(f"# {backend}: cal-hil {'' if a.realtime else '--fast '}--faults {faults}", flush=True)
         for d in a.digits:
             with tempfile.TemporaryDirectory() as tmp:
-                r = run_one(backend, d, a.seed + d, faults, a.models, Path(tmp), a.probes)
+                r = run_one(backend, d, a.seed + d, faults, a.models, Path(tmp), a.probes, a.realtime)
             runs.append(r)
             print(f"{r.link:6} {r.digit:5} {'yes' if r.complete else 'NO':5} {r.wall_s:7.1f} {r.retries:7} "
                   f"{r.stale:5} {r.wrong:5} {r.probes:6} {r.outside:7} {'YES' if r.unsafe else 'no':>6}  "
