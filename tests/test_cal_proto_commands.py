@@ -79,6 +79,17 @@ def test_write_eeprom_with_torque_on_is_an_access_error(device, capsys):
     assert rc == 1 and "ACCESS" in err and "turn torque off first" in err
 
 
+def test_broadcast_write_is_read_back_from_every_servo(device, capsys):
+    """Item 11: nobody answers a broadcast, so "wrote" is printed only when every servo holds the value."""
+    dev, port = device
+    before = [dev.get(i, "goal_position") for i in (1, 2, 3)]
+    rc, out, err = run(capsys, "write", "254", "goal_position", "4095", "--port", port)
+    assert rc == 1 and "wrote" not in out and "servo(s) 1, 2, 3 did not take it" in err and err.count("\n") == 1
+    assert [dev.get(i, "goal_position") for i in (1, 2, 3)] == before
+    rc, out, _ = run(capsys, "write", "254", "led", "1", "--port", port)
+    assert rc == 0 and "wrote" in out and all(dev.get(i, "led") == 1 for i in (1, 2, 3))
+
+
 def test_renumbering_onto_a_taken_id_says_so(device, capsys):
     """id 2 is within 0..252: "id accepts 0 .. 252" alone sent the user looking for a range problem."""
     dev, port = device
