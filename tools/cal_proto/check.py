@@ -13,7 +13,8 @@ import argparse
 from firmware_proto.control_table import SCALE_0_1, StatusWord, deg_to_ticks, ticks_to_deg
 from firmware_proto.link import DeviceStatusError, Link, LinkError, PortError, VersionMismatch
 
-from .commands import ALL_IDS, JOINTS, connect, read_fields
+from .access import connect, read_fields
+from .commands import ALL_IDS, JOINTS
 from .words import hw_error_names, id_label, status_error_text
 
 STATUS_ADVICE = {

@@ -32,7 +32,7 @@ from firmware_proto.profile import Z_MAX, DeviceProfile, ProfileError, load_prof
 from runtime import kinematics as K
 from runtime import servo_frame as SF
 
-from .commands import connect, refusal
+from .access import connect, refusal
 from .errors import ToolError
 from .jog_keys import decode_keys
 

@@ -16,7 +16,7 @@ from datetime import datetime
 from firmware_proto.control_table import BRIDGE_TABLE, ticks_to_deg
 from firmware_proto.link import Link, LinkError, PortError
 
-from .commands import connect, link_target, parse_ids, read_fields
+from .access import connect, link_target, parse_ids, read_fields
 from .errors import ToolError
 from .words import ID_NAMES, format_value, hw_error_names
 

@@ -23,8 +23,8 @@ import serial
 from firmware_proto.link_can import split_channel
 from firmware_proto.packet import Status
 
+from .access import link_target
 from .can_words import HeartbeatFilter, SlcanDecoder, describe_can
-from .commands import link_target
 from .decode import Decoder, print_events
 from .errors import ToolError
 from .ports import open_serial
