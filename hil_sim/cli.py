@@ -14,12 +14,16 @@ import argparse
 import signal
 import sys
 import threading
+from typing import TYPE_CHECKING
 
 from firmware_proto.argtypes import Parser, integer, writable_dir
-from firmware_proto.profile import TOPOLOGIES, ProfileError, load_profile
+from firmware_proto.profile import TOPOLOGIES, DeviceProfile, ProfileError, load_profile
 
 from .backend import BACKENDS, BackendError, backend_class
 from .faults import FAULTS, FaultError, FaultSet
+
+if TYPE_CHECKING:  # the emulator (pymunk, OpenCV) loads only once the inputs are checked
+    from .emulator import Emulator
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -62,23 +66,59 @@ def _firmware_for(topology: str, args: argparse.Namespace) -> str:
     return "dxl-direct"
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:  # check the inputs before the heavy imports, so a typo fails fast
-        profile = load_profile(args.profile)
-        faults = FaultSet.from_spec(args.faults, args.seed)
-        args.firmware = _firmware_for(args.topology or profile.topology, args)
-        if backend_class(args.firmware).external_host and args.mode != "realtime":
-            raise BackendError(f"--firmware {args.firmware} runs on the wall clock (QEMU's SysTick): add --realtime")
-    except (ProfileError, FaultError, BackendError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    from .emulator import Emulator
+def _inputs(args: argparse.Namespace) -> tuple[DeviceProfile, FaultSet]:
+    """The profile and faults, with the backend checked against them (ProfileError, FaultError, BackendError)."""
+    profile = load_profile(args.profile)
+    faults = FaultSet.from_spec(args.faults, args.seed)
+    args.firmware = _firmware_for(args.topology or profile.topology, args)
+    if backend_class(args.firmware).external_host and args.mode != "realtime":
+        raise BackendError(f"--firmware {args.firmware} runs on the wall clock (QEMU's SysTick): add --realtime")
+    return profile, faults
+
+
+def _start(emu: Emulator, args: argparse.Namespace) -> list[str]:
+    """Start the clock and the transports asked for; the endpoint lines to print."""
+    emu.start()
+    lines = []
+    if args.serial != "none":
+        lines.append(f"serial: {emu.start_serial(args.serial)}")
+    if args.can == "slcan":
+        lines.append(f"can-slcan: {emu.start_slcan()}")
+    if not args.no_camera:
+        lines.append(f"camera: {emu.start_camera(args.camera_port)}")
+        lines.append(f"stream: {emu.camera_server.stream_url}")
+    return [*lines, "ready"]
+
+
+def _serve(emu: Emulator, done: threading.Event) -> None:
+    reported: set[str] = set()
+    while not done.wait(0.25):
+        for err in emu.transport_errors():  # a bug, not the host's fault: say so, keep serving
+            if err not in reported:
+                reported.add(err)
+                print(f"error: emulator failed handling host data on {err}", file=sys.stderr, flush=True)
+
+
+def _record(emu: Emulator, out: str) -> int:
+    from .record import write_record
 
     try:
+        write_record(emu, out)
+    except OSError as e:
+        print(f"error: cannot write the record to {out}: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:  # the inputs are checked before the heavy imports, so a typo fails fast
+        profile, faults = _inputs(args)
+        from .emulator import Emulator
+
         emu = Emulator(profile, mode=args.mode, seed=args.seed, faults=faults, record_frames=bool(args.record),
-                       firmware=args.firmware)
-    except BackendError as e:  # e.g. qemu-system-arm missing
+                       firmware=args.firmware)  # BackendError: e.g. qemu-system-arm missing
+    except (ProfileError, FaultError, BackendError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     done = threading.Event()
@@ -86,38 +126,16 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: done.set())
     rc = 0
     try:
-        emu.start()
-        lines = []
-        if args.serial != "none":
-            lines.append(f"serial: {emu.start_serial(args.serial)}")
-        if args.can == "slcan":
-            lines.append(f"can-slcan: {emu.start_slcan()}")
-        if not args.no_camera:
-            url = emu.start_camera(args.camera_port)
-            lines.append(f"camera: {url}")
-            lines.append(f"stream: {emu.camera_server.stream_url}")
-        lines.append("ready")
-        for line in lines:
+        for line in _start(emu, args):
             print(line, flush=True)
-        reported: set[str] = set()
-        while not done.wait(0.25):
-            for err in emu.transport_errors():  # a bug, not the host's fault: say so, keep serving
-                if err not in reported:
-                    reported.add(err)
-                    print(f"error: emulator failed handling host data on {err}", file=sys.stderr, flush=True)
+        _serve(emu, done)
     except OSError as e:
         print(f"error: cannot start a transport: {e}", file=sys.stderr)
         rc = 1
     finally:
         emu.close()
     if args.record:
-        from .record import write_record
-
-        try:
-            write_record(emu, args.record)
-        except OSError as e:
-            print(f"error: cannot write the record to {args.record}: {e}", file=sys.stderr)
-            rc = 1
+        rc = _record(emu, args.record) or rc
     return rc
 
 
