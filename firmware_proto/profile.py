@@ -195,6 +195,9 @@ _KEYS: dict[str, frozenset[str] | None] = {
 _SERVO_KEYS = frozenset(f for f in ServoModel.__dataclass_fields__ if f != "name")
 
 
+_ENTRY_KEYS = {"servos": _SERVO_KEYS, "joints": _JOINT_KEYS}  # tables of tables: the keys each entry may hold
+
+
 def _unknown_key(raw: dict) -> str | None:
     """The first key the schema above does not know, as `[table] key`, or None."""
     for key, value in raw.items():
@@ -206,16 +209,12 @@ def _unknown_key(raw: dict) -> str | None:
         if not isinstance(value, dict):
             return f"'{key}' (a value where a [{key}] table belongs)"
         for sub, v in value.items():
-            if key == "servos":
-                extra = sorted(set(v) - _SERVO_KEYS) if isinstance(v, dict) else []
-                if extra:
-                    return f"'{extra[0]}' in [servos.{sub}]"
-            elif sub not in allowed:
+            if allowed and sub not in allowed:  # an empty set (servos) takes any entry name
                 return f"'{sub}' in [{key}]"
-            elif key == "joints":
-                extra = sorted(set(v) - _JOINT_KEYS) if isinstance(v, dict) else []
-                if extra:
-                    return f"'{extra[0]}' in [joints.{sub}]"
+            entry = _ENTRY_KEYS.get(key)
+            extra = sorted(set(v) - entry) if entry is not None and isinstance(v, dict) else []
+            if extra:
+                return f"'{extra[0]}' in [{key}.{sub}]"
     return None
 
 

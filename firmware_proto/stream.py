@@ -84,7 +84,7 @@ class StreamDecoder:
         if self._on_garbage is not None:
             self._on_garbage(self._base + start, bytes(self._buf[start:stop]))
 
-    def feed(self, data: bytes | bytearray | memoryview) -> list[Packet]:
+    def feed(self, data: bytes | bytearray | memoryview) -> list[Packet]:  # noqa: C901 - reason below
         # One loop on purpose (ruff C901 counts 13): each branch is one resynchronisation rule of the module
         # docstring, and locals instead of method calls keep the per-candidate cost of the device's hot path low.
         buf = self._buf

@@ -174,7 +174,8 @@ class ArmPhysics:
              m.pen_damping_nms, pmin, z_per_rad, pmin + self.profile.pen.contact_z / z_per_rad),)
 
     # ---- stepping ------------------------------------------------------------------------
-    def step(self, n: int = 1, on_tip=None, on_lift=None) -> None:
+    # C901: three joints' servo law inlined in the 1 kHz loop; a call per joint per step costs more than the solver
+    def step(self, n: int = 1, on_tip=None, on_lift=None) -> None:  # noqa: C901
         """Advance n fixed steps.
 
         `on_tip(x_mm, y_mm, z)` is called after every other step in which the brush was below its

@@ -67,7 +67,8 @@ class Whiteboard:
         return int(round(c0)), int(round(r0)), int(round(self.profile.box.size_mm * PX_PER_MM))
 
     # ---- inking --------------------------------------------------------------------------------
-    def sample(self, x_mm: float, y_mm: float, z: float) -> None:
+    # C901: the per-sample inking hot path; its merge rules (dot, direction, chord, close) share locals on purpose
+    def sample(self, x_mm: float, y_mm: float, z: float) -> None:  # noqa: C901
         """One simulated tip sample with the brush at height z (called only while it touches).
 
         Consecutive samples are merged into one straight segment while every one of them stays within
