@@ -50,6 +50,51 @@ def _reg_detail(servo: int, address: int, size: int, value: int | None) -> str:
     return f"{size} B at {address} (in {where}) = 0x{value:X}"
 
 
+class _NoSuchRequest(Exception):
+    """A register request no device answers: a frame of another layout (or a typo), not a good one."""
+
+
+def _motion(name: str, s: dict) -> list[str]:
+    return [f"  {k} = {v} ticks = {ticks_to_deg(v):+.1f} deg" if ("Goal" in k or k.endswith("Pos")) else f"  {k} = {v}"
+            for k, v in s.items()]
+
+
+def _register(name: str, s: dict) -> list[str]:
+    value = s.get("Value") if name in ("REG_READ_RESP", "REG_WRITE_REQ") else None
+    if name == "REG_READ_RESP" and s.get("Error"):
+        value = None
+    detail = _reg_detail(s["ServoId"], s["Address"], s["Size"], value)
+    if name.endswith("_REQ") and (detail.endswith("(no field)") or not 1 <= s["Size"] <= 4):
+        raise _NoSuchRequest(detail if detail.endswith("(no field)") else f"size {s['Size']} outside 1..4")
+    lines = [f"  {id_label(s['ServoId'])}: {detail}"]
+    if "Error" in s:
+        lines.append(f"  error: {status_error_text(s['Error'])}")
+    return lines
+
+
+def _reboot(name: str, s: dict) -> list[str]:
+    err = f", error: {status_error_text(s['Error'])}" if "Error" in s else ""
+    return [f"  {id_label(s['ServoId'])}{err}"]
+
+
+def _error(name: str, s: dict) -> list[str]:
+    kind = _enum_name(can_codec.ErrorKind, s["Kind"], "kind")
+    return [f"  {kind} on {id_label(s['ServoId'])}, seq {s['Seq']}: {status_error_text(s['ErrorBits'])}"]
+
+
+def _heartbeat(name: str, s: dict) -> list[str]:
+    state = _enum_name(can_codec.ArmState, s["State"], "state")
+    sw = format_value(BRIDGE_TABLE["status_word"], s["StatusWord"])
+    return [f"  counter {s['Counter']}, state {state}, status_word {sw}, seq gaps {s['SeqGaps']}, "
+            f"watchdog {s['WatchdogTimeout']} ms"]
+
+
+# How each DBC message's signals are spelled out; any other message lists its signals as they are.
+_DETAILS = {"SETPOINT": _motion, "PEN": _motion, "STATUS": _motion, "REG_READ_REQ": _register,
+            "REG_READ_RESP": _register, "REG_WRITE_REQ": _register, "REG_WRITE_RESP": _register,
+            "REBOOT_REQ": _reboot, "REBOOT_RESP": _reboot, "ERROR": _error, "DEVICE_HEARTBEAT": _heartbeat}
+
+
 def describe_can(msg: can.Message) -> Event:
     """One CAN frame through our DBC: message name, signals, and field names for register access."""
     try:
@@ -57,39 +102,13 @@ def describe_can(msg: can.Message) -> Event:
     except can_codec.CanCodecError as e:
         return Event("malformed", bytes(msg.data), f"CAN {can_text(msg)}: {e}", can_msg=msg)
     s = fr.signals
-    head = f"CAN {can_text(msg)} {fr.name} (node {fr.node})"
-    det: list[str] = []
-    if fr.name in ("SETPOINT", "PEN", "STATUS"):
-        for k, v in s.items():
-            det.append(f"  {k} = {v} ticks = {ticks_to_deg(v):+.1f} deg" if ("Goal" in k or k.endswith("Pos"))
-                       else f"  {k} = {v}")
-    elif fr.name in ("REG_READ_REQ", "REG_READ_RESP", "REG_WRITE_REQ", "REG_WRITE_RESP"):
-        value = s.get("Value") if fr.name in ("REG_READ_RESP", "REG_WRITE_REQ") else None
-        if fr.name == "REG_READ_RESP" and s.get("Error"):
-            value = None
-        detail = _reg_detail(s['ServoId'], s['Address'], s['Size'], value)
-        if fr.name.endswith("_REQ") and (detail.endswith("(no field)") or not 1 <= s["Size"] <= 4):
-            # no device answers such a request: a frame of another layout (or a typo), not a good one
-            why = detail if detail.endswith("(no field)") else f"size {s['Size']} outside 1..4"
-            return Event("malformed", bytes(msg.data), f"CAN {can_text(msg)}: {fr.name} to "
-                         f"{id_label(s['ServoId'])}: {why}", can_msg=msg)
-        det.append(f"  {id_label(s['ServoId'])}: {detail}")
-        if "Error" in s:
-            det.append(f"  error: {status_error_text(s['Error'])}")
-    elif fr.name in ("REBOOT_REQ", "REBOOT_RESP"):
-        err = f", error: {status_error_text(s['Error'])}" if "Error" in s else ""
-        det.append(f"  {id_label(s['ServoId'])}{err}")
-    elif fr.name == "ERROR":
-        kind = _enum_name(can_codec.ErrorKind, s["Kind"], "kind")
-        det.append(f"  {kind} on {id_label(s['ServoId'])}, seq {s['Seq']}: {status_error_text(s['ErrorBits'])}")
-    elif fr.name == "DEVICE_HEARTBEAT":
-        state = _enum_name(can_codec.ArmState, s["State"], "state")
-        sw = format_value(BRIDGE_TABLE["status_word"], s["StatusWord"])
-        det.append(f"  counter {s['Counter']}, state {state}, status_word {sw}, seq gaps {s['SeqGaps']}, "
-                   f"watchdog {s['WatchdogTimeout']} ms")
-    else:
-        det.append("  " + ", ".join(f"{k} = {v}" for k, v in s.items()))
-    return Event("can", bytes(msg.data), head, det, can_msg=msg)
+    detail = _DETAILS.get(fr.name)
+    try:
+        det = detail(fr.name, s) if detail else ["  " + ", ".join(f"{k} = {v}" for k, v in s.items())]
+    except _NoSuchRequest as e:
+        return Event("malformed", bytes(msg.data), f"CAN {can_text(msg)}: {fr.name} to {id_label(s['ServoId'])}: {e}",
+                     can_msg=msg)
+    return Event("can", bytes(msg.data), f"CAN {can_text(msg)} {fr.name} (node {fr.node})", det, can_msg=msg)
 
 
 def _enum_name(enum: type[Enum], value: int, what: str) -> str:
