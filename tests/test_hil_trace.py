@@ -93,7 +93,8 @@ class _Recorder:
                            ev.packets, [repr(t) for t in ev.torque_off_at]]}
 
 
-def serial_run(faults: str | None, seed: int) -> dict:
+# C901: one scripted host session in wire order; split up, the order the golden trace records would be harder to read
+def serial_run(faults: str | None, seed: int) -> dict:  # noqa: C901
     emu = Emulator(PROFILE, mode="fast", seed=seed, faults=faults, record_frames=True)
     rec = _Recorder(emu)
     goal, moving, pos = _field("goal_position"), _field("moving"), _field("present_position")

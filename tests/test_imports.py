@@ -60,7 +60,8 @@ def _ours(mods: set[str]) -> set[str]:
     return {m for m in mods if m in MODULES}
 
 
-def find_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+# C901: Tarjan's strongly-connected-components algorithm in its textbook shape; each branch is one of its steps
+def find_cycles(graph: dict[str, set[str]]) -> list[list[str]]:  # noqa: C901
     """Strongly connected components with more than one module (Tarjan), each sorted."""
     index: dict[str, int] = {}
     low: dict[str, int] = {}
