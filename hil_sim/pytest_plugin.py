@@ -12,29 +12,71 @@ Fixtures
 - `hil_module`: one default emulator shared by a whole test module (cheaper; tests must not
   depend on each other's state).
 
+Every test that starts its emulator through these fixtures runs once per firmware backend:
+`--firmware python,c` (the default; `$CAL_HIL_FIRMWARE` when set, e.g. `CAL_HIL_FIRMWARE=c`) gives
+its test ids a `[python]` / `[c]` part, so every end-to-end test talks to both the Python device and
+the C firmware. `@pytest.mark.firmware("python")` pins a test (or a module, via `pytestmark`) to the
+backends it names: for tests of the emulator's own parts, which no firmware takes part in, and for
+tests that start a backend of their own choosing (`"qemu"`). `hil_firmware` is the backend name.
+
 Teardown stops each emulator (SIGTERM, kill after 5 s) and fails the test if it exited non-zero or
 wrote `error:` / a traceback to stderr (e.g. the emulator failed on host data it was fed).
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator
 
 import pytest
 
 from .harness import HilProcess
 
+DEFAULT_FIRMWARES = "python,c"
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption("--firmware", default=None, metavar="NAMES",
+                     help="firmware backends the HIL tests run against, comma separated "
+                          f"(default {DEFAULT_FIRMWARES}, or $CAL_HIL_FIRMWARE)")
+
 
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "hil: end-to-end tests that start the emulator (cal-hil) as a subprocess")
+    config.addinivalue_line("markers", "firmware(*names): run this test's emulators on these backends only")
+
+
+def firmwares(config: pytest.Config) -> list[str]:
+    """The backends of --firmware / $CAL_HIL_FIRMWARE; an unknown name is a usage error naming the known ones."""
+    from .backend import BACKENDS
+
+    text = config.getoption("--firmware") or os.environ.get("CAL_HIL_FIRMWARE") or DEFAULT_FIRMWARES
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    bad = [n for n in names if n not in BACKENDS]
+    if bad or not names:
+        raise pytest.UsageError(f"--firmware {text!r}: unknown backend {', '.join(bad) or '(none)'}; "
+                                f"known: {', '.join(BACKENDS)}")
+    return names
+
+
+def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
+    if "hil_firmware" not in metafunc.fixturenames:
+        return
+    mark = metafunc.definition.get_closest_marker("firmware")
+    names = list(mark.args) if mark else firmwares(metafunc.config)
+    metafunc.parametrize("hil_firmware", names, scope="module")
+
+
+def _with_firmware(args: tuple[str, ...], firmware: str) -> tuple[str, ...]:
+    return args if "--firmware" in args else (*args, "--firmware", firmware)
 
 
 @pytest.fixture
-def hil_factory() -> Iterator[Callable[..., HilProcess]]:
+def hil_factory(hil_firmware: str) -> Iterator[Callable[..., HilProcess]]:
     started: list[HilProcess] = []
 
     def start(*args: str) -> HilProcess:
-        h = HilProcess.start(*args)
+        h = HilProcess.start(*_with_firmware(args, hil_firmware))
         started.append(h)
         return h
 
@@ -51,8 +93,8 @@ def hil(hil_factory: Callable[..., HilProcess]) -> HilProcess:
 
 
 @pytest.fixture(scope="module")
-def hil_module() -> Iterator[HilProcess]:
-    h = HilProcess.start()
+def hil_module(hil_firmware: str) -> Iterator[HilProcess]:
+    h = HilProcess.start(*_with_firmware((), hil_firmware))
     yield h
     h.stop()
     problem = h.problems()

@@ -23,8 +23,8 @@ pytestmark = pytest.mark.hil
 
 
 @pytest.fixture(scope="module")
-def emu():
-    with HilProcess.start("--can", "slcan", "--no-camera") as h:
+def emu(hil_firmware: str):
+    with HilProcess.start("--can", "slcan", "--no-camera", "--firmware", hil_firmware) as h:
         yield h
 
 
@@ -270,10 +270,10 @@ def test_torque_and_check(link_args, capsys):
         run(capsys, "write", "200", "watchdog_timeout", "500", *link_args)
 
 
-def test_scan_asks_again_for_ids_the_fast_pass_missed(capsys):
+def test_scan_asks_again_for_ids_the_fast_pass_missed(capsys, hil_firmware: str):
     """Replies 30 ms late miss the scan's 20 ms fast pass every time; the confirmation pass at the link's own
     timeout must still find every id (a busy device used to lose ids from the scan now and then)."""
-    with HilProcess.start("--no-camera", "--faults", "latency=30ms") as h:
+    with HilProcess.start("--no-camera", "--faults", "latency=30ms", "--firmware", hil_firmware) as h:
         rc, out, _ = run(capsys, "scan", "--json", "--ids", "1-5,200", "--port", h.serial)
     doc = json.loads(out)
     assert rc == 0 and doc["found"] == 4 and sorted(r["id"] for r in doc["scan"]) == [1, 2, 3, 200]

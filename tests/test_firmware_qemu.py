@@ -15,7 +15,7 @@ from runtime import cli
 from tools import hil_verdicts
 from tools.demo import classify
 
-pytestmark = [pytest.mark.hil, pytest.mark.skipif(
+pytestmark = [pytest.mark.hil, pytest.mark.firmware("qemu"), pytest.mark.skipif(
     not (shutil.which("qemu-system-arm") and shutil.which(build.ARM_GCC)),
     reason="qemu-system-arm or arm-none-eabi-gcc not installed (make firmware-tools installs them)")]
 # QEMU shares the machine with the emulator and the host: a reply can take longer than a USB adapter's

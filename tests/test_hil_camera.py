@@ -19,7 +19,8 @@ from firmware_proto.profile import load_profile
 from runtime import kinematics as K
 from runtime.vision import BoardVision
 
-pytestmark = pytest.mark.hil
+# the camera server's own behaviour: no firmware takes part: on the Python device only
+pytestmark = [pytest.mark.hil, pytest.mark.firmware("python")]
 PROFILE = load_profile()
 GEOM = K.ArmGeometry.from_profile(PROFILE)
 

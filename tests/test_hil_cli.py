@@ -23,7 +23,8 @@ from firmware_proto.profile import load_profile
 from hil_sim.harness import HilProcess
 from runtime import kinematics as K
 
-pytestmark = pytest.mark.hil
+# cal-hil's own process life (signals, ports, clock): no firmware takes part: on the Python device only
+pytestmark = [pytest.mark.hil, pytest.mark.firmware("python")]
 PROFILE = load_profile()
 
 

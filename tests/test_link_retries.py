@@ -44,11 +44,11 @@ def _answered(call, tries: int = 4):
 
 
 @pytest.mark.hil
-def test_many_retries_do_not_trip_the_watchdog() -> None:
+def test_many_retries_do_not_trip_the_watchdog(hil_firmware: str) -> None:
     # 80% of replies lost: a read needs 8 or more retries about one time in six. Every copy reaches the
     # device (only replies are dropped), so only the pauses between copies can starve the watchdog.
     # the same short timeout throughout: a check made with a long one would itself starve the watchdog
-    with emulator("--fast", "--faults", "drop_frames=0.8", "--seed", "5") as h, \
+    with emulator("--fast", "--faults", "drop_frames=0.8", "--seed", "5", "--firmware", hil_firmware) as h, \
             open_link("serial", h.serial, timeout_s=0.02, retries=15) as link:
         _answered(lambda: link.write_field(1, "torque_enable", 1))
         answered = 0

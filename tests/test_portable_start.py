@@ -76,8 +76,9 @@ def test_dry_run_and_a_port_error_without_posix_modules(no_posix_env: dict[str, 
 
 
 @pytest.mark.hil
-def test_runtime_writes_a_digit_against_cal_hil_serial_tcp(no_posix_env: dict[str, str], tmp_path: Path) -> None:
-    with emulator("--fast", "--serial", "tcp") as hil:
+def test_runtime_writes_a_digit_against_cal_hil_serial_tcp(no_posix_env: dict[str, str], tmp_path: Path,
+                                                           hil_firmware: str) -> None:
+    with emulator("--fast", "--serial", "tcp", "--firmware", hil_firmware) as hil:
         assert hil.serial.startswith("socket://127.0.0.1:")
         out = tmp_path / "out"
         r = run_main(no_posix_env, "runtime.cli", "--port", hil.serial, "--digit", "3", "--save", str(out))

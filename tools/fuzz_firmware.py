@@ -1,6 +1,6 @@
 """Differential fuzzer: the C firmware (host build) against the Python device, byte for byte.
 
-    python -m tools.fuzz_firmware --frames 1000000 [--seed 1] [--sanitize] [--can]
+    python -m tools.fuzz_firmware --frames 1000000 [--seed 1] [--sanitize] [--can] [--storage]
 
 Both devices get the same byte stream in the same random chunks, the same ticks and the same
 measured values (set_internal). Times are whole milliseconds plus 0.25 ms, so the Python model's
@@ -154,24 +154,28 @@ class Pair:
         self.c.on_watchdog = lambda: self.clog.append(("watchdog",))
         self.where = ""
 
-    def feed(self, chunk: bytes, t_ms: int) -> bytes:
-        """Host bytes at t_ms (both get t_ms + 0.25 ms: the firmware's whole ms is the Python model's floor)."""
+    def feed(self, chunk: bytes, t_ms: int, check: bool = True) -> bytes:
+        """Host bytes at t_ms (both get t_ms + 0.25 ms: the firmware's whole ms is the Python model's floor);
+        the replies are always compared, hooks and state too unless check=False (then call check())."""
         now = (t_ms + 0.25) / 1000
         a, b = self.py.feed(chunk, now_s=now), self.c.feed(chunk, now_s=now)
         if a != b:
             raise Divergence(f"{self.where}: reply to {chunk.hex(' ')}\n python {a.hex(' ')}\n c      {b.hex(' ')}")
-        self.check()
+        if check:
+            self.check()
         return a
 
-    def tick(self, t_ms: int) -> None:
+    def tick(self, t_ms: int, check: bool = True) -> None:
         self.py.tick((t_ms + 0.25) / 1000)
         self.c.tick((t_ms + 0.25) / 1000)
-        self.check()
+        if check:
+            self.check()
 
-    def set_internal(self, dev_id: int, name: str, value: int) -> None:
+    def set_internal(self, dev_id: int, name: str, value: int, check: bool = True) -> None:
         self.py.set_internal(dev_id, name, value)
         self.c.set_internal(dev_id, name, value)
-        self.check()
+        if check:
+            self.check()
 
     def check(self) -> None:
         if self.plog != self.clog:
@@ -204,19 +208,20 @@ def run(seed: int, frames: int, sanitize: bool = False, profile=None, storage: b
                 pos = 0
                 while pos < len(data):
                     m = r.choice((1, 2, 7, 64, 1 << 12, r.randrange(1, 40)))
-                    pair.feed(data[pos:pos + m], t)
+                    pair.feed(data[pos:pos + m], t, check=False)
                     pos += m
             elif k < 0.9:
                 timeout = int(py.get(py.bridge_id, "watchdog_timeout"))
                 if t - c.state()["last_rx_ms"] == timeout:
                     t += 1  # the float boundary (see the module docstring)
-                pair.tick(t)
+                pair.tick(t, check=False)
             else:
                 i = r.choice(py.servo_ids())
                 name = r.choice(_MEASURED)
                 f = py.unit(i).table[name]
                 v = r.choice((0, 1, min(2048, f.max), r.randint(max(f.min, -40000), min(f.max, 40000))))
-                pair.set_internal(i, name, v)
+                pair.set_internal(i, name, v, check=False)
+            pair.check()  # hooks and state once per step, as the replies after every chunk
             if sent >= frames:
                 break
     return sent
@@ -327,6 +332,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=None, help="seed (default: from the clock)")
     ap.add_argument("--sanitize", action="store_true", help="use the ASan + UBSan build")
     ap.add_argument("--can", action="store_true", help="fuzz the CAN side (DBC frames) instead of the serial side")
+    ap.add_argument("--storage", action="store_true",
+                    help="give the firmware a storage image (its EEPROM record must change no reply)")
     args = ap.parse_args(argv)
     if args.frames <= 0:
         print("error: --frames must be > 0", file=sys.stderr)
@@ -337,7 +344,9 @@ def main(argv: list[str] | None = None) -> int:
     sent = 0
     try:
         while sent < args.frames:
-            sent += (run_can if args.can else run)(seed, min(10_000, args.frames - sent), sanitize=args.sanitize)
+            n = min(10_000, args.frames - sent)
+            sent += (run_can(seed, n, sanitize=args.sanitize) if args.can
+                     else run(seed, n, sanitize=args.sanitize, storage=args.storage))
             seed += 1
             print(f"  {sent} frames, {time.monotonic() - t0:.0f} s", flush=True)
     except Divergence as e:
