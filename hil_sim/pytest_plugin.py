@@ -12,12 +12,14 @@ Fixtures
 - `hil_module`: one default emulator shared by a whole test module (cheaper; tests must not
   depend on each other's state).
 
-Every test that starts its emulator through these fixtures runs once per firmware backend:
-`--firmware python,c` (the default; `$CAL_HIL_FIRMWARE` when set, e.g. `CAL_HIL_FIRMWARE=c`) gives
-its test ids a `[python]` / `[c]` part, so every end-to-end test talks to both the Python device and
-the C firmware. `@pytest.mark.firmware("python")` pins a test (or a module, via `pytestmark`) to the
-backends it names: for tests of the emulator's own parts, which no firmware takes part in, and for
-tests that start a backend of their own choosing (`"qemu"`). `hil_firmware` is the backend name.
+Every test that starts its emulator through these fixtures runs once per firmware backend named by
+`--firmware`, else `$CAL_HIL_FIRMWARE`, else the ini option `hil_firmware`, else `python`; with
+more than one its test ids get a `[python]` / `[c]` part. cal-robot's own suite sets
+`hil_firmware = "python,c"` (pyproject.toml), so every end-to-end test talks to both the Python
+device and the C firmware; a user project gets the Python device unless it asks.
+`@pytest.mark.firmware("python")` pins a test (or a module, via `pytestmark`) to the backends it
+names: for tests of the emulator's own parts, which no firmware takes part in, and for tests that
+start a backend of their own choosing (`"qemu"`). `hil_firmware` is the backend name.
 
 Teardown stops each emulator (SIGTERM, kill after 5 s) and fails the test if it exited non-zero or
 wrote `error:` / a traceback to stderr (e.g. the emulator failed on host data it was fed).
@@ -32,25 +34,26 @@ import pytest
 
 from .harness import HilProcess
 
-DEFAULT_FIRMWARES = "python,c"
-
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--firmware", default=None, metavar="NAMES",
-                     help="firmware backends the HIL tests run against, comma separated "
-                          f"(default {DEFAULT_FIRMWARES}, or $CAL_HIL_FIRMWARE)")
+                     help="firmware backends the HIL tests run against, comma separated, e.g. python,c "
+                          "(default: $CAL_HIL_FIRMWARE, else the ini option hil_firmware, else python)")
+    parser.addini("hil_firmware", "firmware backends the HIL tests run against (comma separated)", default="python")
 
 
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "hil: end-to-end tests that start the emulator (cal-hil) as a subprocess")
     config.addinivalue_line("markers", "firmware(*names): run this test's emulators on these backends only")
+    firmwares(config)  # a bad --firmware is a usage error before anything is collected
 
 
 def firmwares(config: pytest.Config) -> list[str]:
-    """The backends of --firmware / $CAL_HIL_FIRMWARE; an unknown name is a usage error naming the known ones."""
+    """The backends of --firmware / $CAL_HIL_FIRMWARE / hil_firmware; an unknown name is a usage error naming the
+    known ones."""
     from .backend import BACKENDS
 
-    text = config.getoption("--firmware") or os.environ.get("CAL_HIL_FIRMWARE") or DEFAULT_FIRMWARES
+    text = config.getoption("--firmware") or os.environ.get("CAL_HIL_FIRMWARE") or config.getini("hil_firmware")
     names = [n.strip() for n in text.split(",") if n.strip()]
     bad = [n for n in names if n not in BACKENDS]
     if bad or not names:
