@@ -60,40 +60,64 @@ class Host:
         return got
 
 
-def pulses(fd: int, settle_s: float = 0.15) -> tuple[int, int, int]:
-    """The latest 'S' telemetry frame (mcu/main.c: A5 'S' u16 x 3 sum) after `settle_s`."""
-    time.sleep(settle_s)
-    rx = read_all(fd)
-    k = rx.rfind(b"\xa5S", 0, len(rx) - 8)
-    assert k >= 0, f"no telemetry frame in {rx[-30:].hex(' ')}"
-    f = rx[k:k + 9]
-    assert sum(f[2:8]) & 0xFF == f[8]
-    return struct.unpack_from("<HHH", f, 2)
+class Telemetry:
+    """The 'S' frames of USART3 (mcu/main.c: A5 'S' u16 x 3 sum), every 20 ms of the image's time and on
+    each change. Waits poll the frames up to a deadline: QEMU shares the machine, so its time runs late."""
+
+    def __init__(self, fd: int) -> None:
+        self.fd = fd
+        self.rx = b""
+
+    def frames(self, at_least: int = 0, timeout_s: float = 10.0) -> list[tuple[int, int, int]]:
+        """The frames that arrived since the last call (waiting for `at_least` of them)."""
+        out: list[tuple[int, int, int]] = []
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.rx += read_all(self.fd)
+            while (k := self.rx.find(b"\xa5S")) >= 0 and len(self.rx) - k >= 9:
+                f, self.rx = self.rx[k:k + 9], self.rx[k + 9:]
+                if sum(f[2:8]) & 0xFF == f[8]:
+                    out.append(struct.unpack_from("<HHH", f, 2))
+            if len(out) >= at_least or time.monotonic() > deadline:
+                return out
+            time.sleep(0.02)
+
+    def wait(self, pred, timeout_s: float = 10.0) -> tuple[int, int, int]:
+        """The first frame from now on for which pred holds."""
+        self.frames()
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for f in self.frames():
+                if pred(f):
+                    return f
+            time.sleep(0.02)
+        raise AssertionError(f"no telemetry frame matched within {timeout_s} s")
 
 
 @needs_qemu
 def test_the_bluepill_image_in_qemu_answers_moves_refuses_and_trips_its_watchdog():
     with QemuBoard("bluepill", serials=3) as q:
-        q.wait_for_reply(0, P.encode(P.Ping(BRIDGE)), bytes((0xFF, 0xFF, 0xFD, 0x00, BRIDGE)))
-        tel = q.hold(2)
+        q.wait_for_reply(0, P.encode(P.Ping(BRIDGE)), bytes((0xFF, 0xFF, 0xFD, 0x00, BRIDGE)))  # and drained
+        tel = Telemetry(q.hold(2))
         h = Host(q.hold(0))
         (st,) = h.ask(P.Ping(1))
         assert struct.unpack_from("<H", st.data)[0] == XL430_MODEL_NUMBER
-        assert pulses(tel) == (0, 0, 0)  # torque off: no pulses
+        assert tel.wait(lambda f: True) == (0, 0, 0)  # torque off: no pulses
         lo, hi = joint_tick_limits(PROFILE.shoulder)
         goal = (lo + hi) // 2
         assert h.ask(P.Write(1, SERVO_TABLE["torque_enable"].address, b"\x01"))[0].code == 0
         assert h.ask(P.Write(1, SERVO_TABLE["goal_position"].address, goal.to_bytes(4, "little")))[0].code == 0
         want = 500 + (goal - lo) * 2000 // (hi - lo)
-        assert pulses(tel)[0] == want
+        tel.wait(lambda f: f[0] == want)
         beyond = h.ask(P.Write(1, SERVO_TABLE["goal_position"].address, (hi + 1).to_bytes(4, "little")))
         assert beyond[0].code == P.StatusError.DATA_LIMIT
-        assert pulses(tel)[0] == want  # the refused goal never reached the pin
         # SYNC READ: three replies, stepped out one per loop pass; no feedback: present = the accepted goal
         got = h.ask(P.SyncRead(SERVO_TABLE["present_position"].address, 4, (1, 2, 3)), replies=3)
         assert [s.id for s in got] == [1, 2, 3] and int.from_bytes(got[0].data, "little") == goal
-        time.sleep(1.0)  # silence beyond the 500 ms watchdog
-        assert pulses(tel)[0] == 0
+        seen = tel.frames(at_least=3)
+        assert len(seen) >= 3 and all(f[0] == want for f in seen)  # the refused goal never reached the pin
+        # silence beyond the 500 ms watchdog (nothing on the host link, which would feed it): pulses stop
+        tel.wait(lambda f: f[0] == 0)
         (sw,) = h.ask(P.Read(BRIDGE, 180, 2))
         assert int.from_bytes(sw.data, "little") & StatusWord.WATCHDOG
 

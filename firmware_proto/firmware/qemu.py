@@ -5,7 +5,8 @@
 
 QEMU's own output goes to a file (an undrained pipe would stall it once full). It polls a pty for a
 reader about once a second and drops what the image sends meanwhile, so `hold(k)` keeps pty k open
-(raw, never read) for the whole run, and `wait_for_reply` pings until the image answers.
+(raw, never read) for the whole run, and `wait_for_reply` pings until the image answers (then reads
+away the late answers to the other pings).
 """
 
 from __future__ import annotations
@@ -82,7 +83,18 @@ class QemuBoard:
             os.write(fd, request)
             time.sleep(0.05)
             got += read_all(fd)
-        return got
+        return got + self.drain(k)
+
+    def drain(self, k: int, quiet_s: float = 0.3) -> bytes:
+        """Read pty k until it stayed silent for quiet_s: late answers to the requests that waited above."""
+        fd, out = self.hold(k), b""
+        last = time.monotonic()
+        while time.monotonic() - last < quiet_s:
+            time.sleep(0.02)
+            if chunk := read_all(fd):
+                out += chunk
+                last = time.monotonic()
+        return out
 
     def close(self) -> None:
         if self.proc.poll() is None:
