@@ -44,9 +44,9 @@ PAPER_GENERATION_S = 0.57
 SYNC_WRITE_FRAME_BYTES = 29  # SYNC WRITE of 4-byte goal positions to 3 ids, Protocol 2.0 (no stuffing)
 
 
-def bench_step_overhead(models: Path, reps: int) -> tuple[float, float, float, float]:
-    """(bare run us, host overhead us, the same two in CPU time): medians over every step of `reps` rollouts
-    of each digit.
+def bench_step_overhead(models: Path, reps: int) -> tuple[float, ...]:
+    """(bare run us, host overhead us, the same two in CPU time, then the host's CPU time split into the curve,
+    the planning and the camera view): medians over every step of `reps` rollouts of each digit.
 
     Measured inside real rollouts (the renderer standing in for the camera), each step timing the
     bare `InferenceSession.run` on that step's inputs and then the host work of the same step:
@@ -61,7 +61,7 @@ def bench_step_overhead(models: Path, reps: int) -> tuple[float, float, float, f
     planner = Planner(info.geom, info.box)
     home = np.array(info.home_deg)
     outs = ["mean", "h_out"]
-    bare, host, bare_cpu, host_cpu = [], [], [], []
+    bare, host, bare_cpu, host_cpu, parts = [], [], [], [], []
     clock, cpu = time.perf_counter, time.thread_time
     for d in DIGITS:
         pol = load_policy(models, d)
@@ -85,13 +85,14 @@ def bench_step_overhead(models: Path, reps: int) -> tuple[float, float, float, f
                 if style is not None:
                     q = clip_to_box(style.apply(np.asarray(q)))
                 pts.append(q)
-                work = work_cpu = 0.0
+                work = work_cpu = curve_cpu = 0.0
                 for j in curve.due(i, pol.k):  # the moves this point completes, as the loop plans them
                     ta, ca = clock(), cpu()
                     prev = pts[j - 1] if j else None
                     path = curve_path(pts, j, info.pen.contact_z, curve)
+                    cb = cpu()
                     motions = planner.step(prev, pts[j], j, ex.joints(), prev, path)
-                    work, work_cpu = work + clock() - ta, work_cpu + cpu() - ca
+                    work, work_cpu, curve_cpu = work + clock() - ta, work_cpu + cpu() - ca, curve_cpu + cb - ca
                     for m in motions:
                         ex.execute(m)
                 obs = ex.observe()
@@ -103,7 +104,9 @@ def bench_step_overhead(models: Path, reps: int) -> tuple[float, float, float, f
                     host.append(work + t4 - t3)
                     bare_cpu.append(c1 - c0)
                     host_cpu.append(work_cpu + c4 - c3)
-    return tuple(float(np.median(x) * 1e6) for x in (bare, host, bare_cpu, host_cpu))
+                    parts.append((curve_cpu, work_cpu - curve_cpu, c4 - c3))
+    split = np.median(np.array(parts), axis=0) * 1e6
+    return tuple(float(np.median(x) * 1e6) for x in (bare, host, bare_cpu, host_cpu)) + tuple(map(float, split))
 
 
 def bench_model_call(models: Path, rounds: int = 30, n: int = 200) -> tuple[float, float, float]:
@@ -209,17 +212,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--step-only", action="store_true", help="only the per-step measurements")
     a = ap.parse_args(argv)
     print_machine()
-    bare, host, bare_cpu, host_cpu = bench_step_overhead(a.models, 6 if a.quick else 40)
+    bare, host, bare_cpu, host_cpu, s_curve, s_plan, s_view = bench_step_overhead(a.models, 6 if a.quick else 40)
     if a.baseline_models is not None:
         b = bench_step_overhead(a.baseline_models, 6 if a.quick else 40)
         print(f"per step (CPU time): {bare_cpu + host_cpu:.1f} us vs {b[2] + b[3]:.1f} us for {a.baseline_models} "
-              f"(host {host_cpu:.1f} vs {b[3]:.1f} us)")
+              f"(host {host_cpu:.1f} vs {b[3]:.1f} us; curve, planning, view {s_curve:.1f}, {s_plan:.1f}, "
+              f"{s_view:.1f} vs {b[4]:.1f}, {b[5]:.1f}, {b[6]:.1f} us)")
         print(f"step_cost_vs_baseline={(bare_cpu + host_cpu) / (b[2] + b[3]):.3f}")
     ratio = host / bare
     print(f"per step: bare InferenceSession.run {bare:.1f} us, host overhead (sample + IK + plan) {host:.1f} us "
           f"-> ratio {ratio:.2f} (goal <= 2)")
     print(f"per step in CPU time of this thread: bare {bare_cpu:.1f} us, host {host_cpu:.1f} us "
-          f"-> ratio {host_cpu / bare_cpu:.2f}")
+          f"-> ratio {host_cpu / bare_cpu:.2f}; host medians: curve {s_curve:.1f}, planning {s_plan:.1f}, "
+          f"camera view {s_view:.1f} us")
     run, step, floor = bench_model_call(a.models)
     print(f"model call (CPU us, best of rounds): InferenceSession.run {run:.1f}, Policy.step {step:.1f} "
           f"(IO binding, buffers bound once), run_with_iobinding alone {floor:.1f}")

@@ -19,7 +19,8 @@ incremental projection (2 * 84 flops per changed pixel); changed pixels are coun
 rollout of the same losers. Ops are 32-bit vector-lane operations (float and int alike). The roofline
 time is max(bytes / bandwidth, ops / compute) (the binding ceiling is the larger), per phase and for the
 generation; efficiency = roofline time / measured time. Phases are timed apart too: the update alone
-(on copies) and the rollout + fitness alone.
+(on copies) and the rollout + fitness alone, the latter also through the kernels built with the flags of
+before issue 21 (`-march=native`, no `-fno-trapping-math`), interleaved: ``rollout_vs_old_build=R``.
 Wall-clock best-of-`repeats` (the machine is shared; the minimum is the least disturbed run).
 Last line: ``speedup_vs_naive=X roofline_efficiency=Y`` (against the binding ceiling); with ``--scaling`` the
 generation is also timed at 1 and 2 threads in the same run: ``threads2_vs_1=R``. With ``--curve`` the same
@@ -139,6 +140,24 @@ def work(prob: Problem, X: torch.Tensor, losers: torch.Tensor, t: int) -> dict[s
     return {"update": (float(update[0]), float(update[1])), "rollout": (float(roll_bytes), float(roll_ops))}
 
 
+def rollout_vs_old_build(prob: Problem, X: torch.Tensor, losers: torch.Tensor, t: int, repeats: int,
+                         threads: int) -> tuple[float, float]:
+    """Best-of, interleaved: the rollout through the kernels as built now vs built as before issue 21
+    (-march=native, no -fno-trapping-math; the same source). Seconds (now, before)."""
+    builds = (native.load(), native.load("native", ("-fno-trapping-math",)))
+    noise = prob.noise(t)
+    best = [float("inf"), float("inf")]
+    real = native.load
+    try:
+        for _ in range(repeats):
+            for i, lib in enumerate(builds):
+                native.load = lambda isa=None, without=(), lib=lib: lib
+                best[i] = min(best[i], _timed(lambda: prob.evaluate(X, losers, noise)))
+    finally:
+        native.load = real
+    return best[0], best[1]
+
+
 def _timed(fn) -> float:
     t0 = time.perf_counter()
     fn()
@@ -184,6 +203,7 @@ def main() -> int:
     t_roll = min(_timed(lambda: prob.evaluate(state.X, losers, prob.noise(state.generation + 1)))
                  for _ in range(args.repeats))
     phases = work(prob, state.X, losers, state.generation + 1)
+    r_now, r_before = rollout_vs_old_build(prob, state.X, losers, state.generation + 1, args.repeats, args.threads)
     bw = bandwidth(args.threads, 5)
     peak = gemm_ceiling(args.threads, 5)
     print(f"inputs: {source}; N={cfg.particles}, D={PARAM_COUNT}, k={cfg.k}, draws={cfg.draws}, "
@@ -203,6 +223,8 @@ def main() -> int:
         r, which = bound(b, f)
         print(f"  {name:8s} {b / 1e6:7.1f} MB {f / 1e9:6.2f} Gop -> {which}-bound, roofline {r * 1e3:6.1f} ms, "
               f"measured {t * 1e3:6.1f} ms (efficiency {r / t:.2f})")
+    print(f"  rollout + fitness with the kernels built as before (-march=native, trapping math): "
+          f"{r_before * 1e3:.1f} ms vs {r_now * 1e3:.1f} ms now -> rollout_vs_old_build={r_before / r_now:.2f}")
     roof, which = bound(total_b, total_f)
     print(f"generation: {total_b / 1e6:.1f} MB, {total_f / 1e9:.2f} Gop -> {which}-bound, roofline {roof * 1e3:.1f} "
           f"ms (memory alone {total_b / bw * 1e3:.1f} ms, compute alone {total_f / peak * 1e3:.1f} ms)")

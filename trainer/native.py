@@ -86,8 +86,9 @@ def isa_flags(name: str) -> list[str]:
 
 
 @lru_cache(maxsize=4)
-def load(isa: str | None = None) -> ctypes.CDLL | None:
-    """The compiled kernel library (for `variant()`, or the ISA named), or None (fallback) if it cannot be built."""
+def load(isa: str | None = None, without: tuple[str, ...] = ()) -> ctypes.CDLL | None:
+    """The compiled kernel library (for `variant()`, or the ISA named; built without the FLAGS in `without`,
+    for a benchmark's baseline), or None (fallback) if it cannot be built."""
     if os.environ.get("CAL_TRAIN_NATIVE", "1") == "0":
         return None
     cc = shutil.which(os.environ.get("CC", "cc"))
@@ -95,7 +96,7 @@ def load(isa: str | None = None) -> ctypes.CDLL | None:
         warnings.warn("no C compiler found; the trainer uses its (slower) torch kernels", stacklevel=2)
         return None
     try:
-        lib = _build(cc, isa or variant())
+        lib = _build(cc, isa or variant(), without)
     except (subprocess.CalledProcessError, OSError) as e:
         msg = getattr(e, "stderr", "") or str(e)
         warnings.warn(f"building trainer/kernels.c failed ({msg.strip()[:200]}); using torch kernels", stacklevel=2)
@@ -113,13 +114,13 @@ def load(isa: str | None = None) -> ctypes.CDLL | None:
     return dll
 
 
-def _build(cc: str, isa: str) -> Path:
+def _build(cc: str, isa: str, without: tuple[str, ...] = ()) -> Path:
     """Compile (once per source/flags/ISA) and return the shared library's path.
 
     Without OpenMP support the kernels still build (the pragmas are ignored: one thread).
     """
     src = SOURCE.read_bytes()
-    flags = FLAGS + isa_flags(isa)
+    flags = [f for f in FLAGS if f not in without] + isa_flags(isa)
     # "native" means this machine's CPU, so its builds are keyed by the machine too
     host = platform.node() if isa == "native" else ""
     key = hashlib.sha256(src + " ".join(flags).encode() + platform.machine().encode() + host.encode()
