@@ -187,11 +187,11 @@ def _note_recovered(st: dict) -> None:
 def run_commands(a: argparse.Namespace, arm: Arm, planner: Planner) -> int:
     if a.estop:
         arm.estop()
-        _log("e-stop latched: torque off on all servos (clear with --clear-estop)")
+        _log(arm.driver.estop_text)
         return 0
     if a.clear_estop:
         arm.clear_estop()
-        _log("e-stop cleared (torque is still off; the next write turns it on)")
+        _log(arm.driver.clear_estop_text)
         return 0
     if a.status:
         st = arm.status()

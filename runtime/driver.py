@@ -123,6 +123,8 @@ class ArmDriver(ABC):
 
     topology: ClassVar[str] = ""
     watchdog_hint: ClassVar[str] = ""  # how a user turns the watchdog back on
+    estop_text: ClassVar[str] = ""  # what --estop did, and --clear-estop
+    clear_estop_text: ClassVar[str] = ""
 
     def __init__(self, link: Link, profile: DeviceProfile | None = None) -> None:
         self.link = link

@@ -72,6 +72,8 @@ def check_versions(t: dict[str, int | str]) -> None:
 class BridgeDriver(ArmDriver):
     topology = "bridge"
     watchdog_hint = "set it back with `cal-proto write 200 watchdog_timeout 500`"
+    estop_text = "e-stop latched: torque off on all servos (clear with --clear-estop)"
+    clear_estop_text = "e-stop cleared (torque is still off; the next write turns it on)"
 
     def connect(self) -> DeviceInfo:
         """Read the bridge table, gate on versions, learn geometry (narrowed to the servos' stored limits)."""

@@ -50,6 +50,9 @@ _LIMITS = (_F["max_position_limit"].address, _F["min_position_limit"].end)  # 48
 class DirectDriver(ArmDriver):
     topology = "dxl-direct"
     watchdog_hint = "set [device] watchdog_timeout_ms in the profile (500; each servo's Bus Watchdog)"
+    estop_text = ("stop: torque off on every servo (a DYNAMIXEL bus has no latch: the next write turns torque on; "
+                  "the power hub's switch is the hardware e-stop)")
+    clear_estop_text = "Bus Watchdog errors cleared (nothing else latches on a DYNAMIXEL bus)"
 
     def __init__(self, link, profile: DeviceProfile | None = None) -> None:
         if profile is None:

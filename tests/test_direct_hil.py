@@ -169,3 +169,25 @@ def test_bus_watchdog_left_by_a_silent_host_is_cleared_by_the_next(hil_factory, 
     out = capsys.readouterr()
     assert "re-enabling torque" in out.out
     assert '"complete": true' in (tmp_path / "b" / "digit1_000.json").read_text()
+
+
+def test_arm_commands_in_direct_mode(hil_factory, capsys) -> None:
+    """--status, --home, --pen, --estop and --clear-estop drive the servos' own tables (no bridge)."""
+    h = start(hil_factory)
+    base = ["--port", h.serial, "--profile", str(DIRECT)]
+    assert cli.main([*base, "--status"]) == 0
+    out = capsys.readouterr().out
+    assert "dxl-direct: shoulder id 1 XL430-W250" in out and "id 3:" in out and "faults: none" in out
+    assert cli.main([*base, "--home"]) == 0 and cli.main([*base, "--pen", "down"]) == 0
+    st = servo_state(h.serial)
+    assert all(s["torque_enable"] for s in st.values())
+    pen = PROFILE.pen_joint
+    assert ticks_to_deg(st[3]["goal_position"]) < pen.max_deg - 5, "the pen went down"
+    # armed (or, on a slow machine, already tripped by the silence since that run ended)
+    assert all(s["bus_watchdog"] in (PROFILE.watchdog_timeout_ms // 20, BUS_WATCHDOG_ERROR) for s in st.values())
+    capsys.readouterr()
+    assert cli.main([*base, "--estop"]) == 0
+    assert "torque off on every servo" in capsys.readouterr().out
+    assert not any(s["torque_enable"] for s in servo_state(h.serial).values())
+    assert cli.main([*base, "--clear-estop"]) == 0
+    assert all(s["bus_watchdog"] == 0 for s in servo_state(h.serial).values())
