@@ -191,3 +191,26 @@ def test_arm_commands_in_direct_mode(hil_factory, capsys) -> None:
     assert not any(s["torque_enable"] for s in servo_state(h.serial).values())
     assert cli.main([*base, "--clear-estop"]) == 0
     assert all(s["bus_watchdog"] == 0 for s in servo_state(h.serial).values())
+
+
+@pytest.mark.parametrize("fault, expect", [
+    ("overload=elbow@1.2s", "servo 2: overload"),
+    ("brownout=@1.2s", "brownout"),
+])
+def test_fault_mid_digit_in_direct_mode_lifts_the_pen(hil_factory, tmp_path: Path, capsys, fault: str,
+                                                      expect: str) -> None:
+    """The pen-up-on-error rule without a bridge: a servo fault mid-digit is one error line, the partial record
+    is saved, and the pen (still powered) ends above the board."""
+    import json
+
+    h = start(hil_factory, "--faults", fault)
+    rc = cli.main(["--port", h.serial, "--digit", "8", "--models", str(MODELS), "--profile", str(DIRECT),
+                   "--camera", h.camera, "--save", str(tmp_path)])
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error:")]
+    assert rc == 1 and len(err) == 1 and expect in err[0], err
+    doc = json.loads((tmp_path / "digit8_000.json").read_text())
+    assert doc["complete"] is False and expect in "error: " + doc["error"]
+    with open_link("serial", h.serial, timeout_s=0.05, retries=8, bridge_id=-1) as link:
+        link.fence_id = 1
+        pen_deg = ticks_to_deg(int(link.read_field(3, "present_position")))
+    assert pen_deg > PROFILE.pen_z_to_deg(PROFILE.pen.contact_z), "the pen was left on the board"
