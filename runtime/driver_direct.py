@@ -106,16 +106,19 @@ class DirectDriver(ArmDriver):
             self.link.retries = retries
 
     def _settle_modes(self) -> None:
-        """Position control and no servo-side profile. Operating mode is EEPROM: written only with torque off."""
+        """Position control and no servo-side profile. Operating mode is EEPROM: written only with torque off.
+        Each field is one SYNC READ of all three servos (4 round trips, not 12)."""
+        names = ("operating_mode", "torque_enable", "profile_velocity", "profile_acceleration")
+        now = {n: self.link.sync_read(_F[n].address, _F[n].size, self.ids) for n in names}
         for j in self.profile.joints:
-            mode = int(self.link.read_field(j.id, "operating_mode"))
+            mode, torque = (int(_F[n].decode(now[n][j.id])) for n in names[:2])
             if mode != POSITION_CONTROL:
-                if int(self.link.read_field(j.id, "torque_enable")):
+                if torque:
                     raise DeviceMismatch(f"servo {j.id} ({j.name}) is in operating mode {mode} with torque on; turn "
                                          "its torque off (cal-proto write) so it can be set to position control (3)")
                 self.link.write_field(j.id, "operating_mode", POSITION_CONTROL)
-            for name in ("profile_velocity", "profile_acceleration"):
-                if int(self.link.read_field(j.id, name)):
+            for name in names[2:]:
+                if int(_F[name].decode(now[name][j.id])):
                     self.link.write_field(j.id, name, 0)
 
     # ---- status, derived from the servos' own tables ----------------------------------------------------

@@ -112,3 +112,15 @@ def test_direct_profile_needs_no_bridge_keys() -> None:
     assert PROFILE.topology == "dxl-direct" and PROFILE.model_number == 0
     assert [j.model for j in PROFILE.joints] == ["XL430-W250"] * 3
     assert load_profile().topology == "bridge"
+
+
+@pytest.mark.parametrize("extra, why", [
+    (("--firmware", "c"), "--topology dxl-direct has no bridge"),
+    (("--can", "slcan"), "drop --can"),
+])
+def test_cal_hil_refuses_bridge_options_on_a_direct_bus(capsys, extra: tuple[str, ...], why: str) -> None:
+    from hil_sim import cli as hil_cli
+
+    assert hil_cli.main(["--topology", "dxl-direct", *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and why in err and len(err.splitlines()) == 1

@@ -174,8 +174,14 @@ def test_bus_watchdog_left_by_a_silent_host_is_cleared_by_the_next(hil_factory, 
 def test_arm_commands_in_direct_mode(hil_factory, capsys) -> None:
     """--status, --home, --pen, --estop and --clear-estop drive the servos' own tables (no bridge)."""
     h = start(hil_factory)
+    with open_link("serial", h.serial, timeout_s=0.05, retries=8, bridge_id=-1) as link:
+        link.fence_id = 1
+        link.write_field(2, "profile_velocity", 50)  # a servo-side profile left by another program
     base = ["--port", h.serial, "--profile", str(DIRECT)]
     assert cli.main([*base, "--status"]) == 0
+    with open_link("serial", h.serial, timeout_s=0.05, retries=8, bridge_id=-1) as link:
+        link.fence_id = 1
+        assert int(link.read_field(2, "profile_velocity")) == 0, "connect clears the servo-side profile"
     out = capsys.readouterr().out
     assert "dxl-direct: shoulder id 1 XL430-W250" in out and "id 3:" in out and "faults: none" in out
     assert cli.main([*base, "--home"]) == 0 and cli.main([*base, "--pen", "down"]) == 0
