@@ -25,7 +25,7 @@ import time
 from typing import TYPE_CHECKING
 
 from firmware_proto.control_table import HardwareError
-from firmware_proto.packet import Status, body_of, build_frame
+from firmware_proto.packet import Status, body_of, build_frame, crc16
 from firmware_proto.profile import DeviceProfile, load_profile
 from firmware_proto.stream import StreamDecoder
 
@@ -60,6 +60,7 @@ class Emulator:
                  camera_effects: CameraEffects | None = None, record_frames: bool = False,
                  firmware: str = "python") -> None:
         self.profile = profile if isinstance(profile, DeviceProfile) else load_profile(profile)
+        crc16(b"\0\0")  # builds the CRC table now: its first use (20-250 ms) must not delay a host's first reply
         self.mode = mode
         self.seed = seed
         self.faults = faults if isinstance(faults, FaultSet) else FaultSet.from_spec(faults, seed)
