@@ -239,35 +239,42 @@ def run_arm(a: argparse.Namespace, pol: Policy | None, prof: DeviceProfile | Non
         return 0
 
 
+def _checked(a: argparse.Namespace, commands: bool) -> DeviceProfile | None:
+    """Refuse a bad command line before anything loads; the profile is read (and refused if wrong) first."""
+    if not commands and a.digit is None and a.replay is None:
+        raise UsageError("pass --digit D (0-9) or --replay FILE, or an arm command (--status, --home, "
+                         "--pen, --estop)")
+    check_exports(a.export)
+    if commands and not _has_link(a):
+        raise UsageError("arm commands need a link: --port PORT, --can-channel CH or --link NAME --channel CH")
+    prof = load_profile(a.profile) if a.profile else None  # never silently ignored
+    if prof is not None and (why := profile_reach(prof)):
+        raise ProfileError(why)
+    if a.save is not None and not commands:
+        check_output_dir(a.save)  # before the model loads and long before torque goes on
+    return prof
+
+
+def _run(a: argparse.Namespace) -> int:
+    commands = bool(a.status or a.home or a.pen or a.estop or a.clear_estop)
+    prof = _checked(a, commands)
+    pol = None if commands else (ReplayPolicy(a.replay, a.digit) if a.replay else load_policy(a.models, a.digit))
+    if a.dry_run or a.preview:
+        if commands:
+            raise UsageError("--dry-run/--preview do not combine with arm commands")
+        return run_simulated(a, pol, prof)
+    if not _has_link(a):
+        raise UsageError("no link: pass --port PORT, --can-channel CH or --link NAME --channel CH "
+                         "(or --preview / --dry-run to run without hardware)")
+    return run_arm(a, pol, prof)
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = build_parser()
-    a = ap.parse_args(argv)
-    commands = a.status or a.home or a.pen or a.estop or a.clear_estop
+    a = build_parser().parse_args(argv)
     # Ctrl-C and SIGTERM are the user's stop (pen up, hold, partial record): see runtime.session.stop_signals
     with stop_signals():
         try:
-            if not commands and a.digit is None and a.replay is None:
-                raise UsageError("pass --digit D (0-9) or --replay FILE, or an arm command (--status, --home, "
-                                 "--pen, --estop)")
-            check_exports(a.export)
-            if commands and not _has_link(a):
-                raise UsageError("arm commands need a link: --port PORT, --can-channel CH or --link NAME --channel CH")
-            # a profile is read, and refused if wrong, before anything else: never silently ignored
-            prof = load_profile(a.profile) if a.profile else None
-            if prof is not None and (why := profile_reach(prof)):
-                raise ProfileError(why)
-            if a.save is not None and not commands:
-                check_output_dir(a.save)  # before the model loads and long before torque goes on
-            pol = None if commands else (ReplayPolicy(a.replay, a.digit) if a.replay else
-                                         load_policy(a.models, a.digit))
-            if a.dry_run or a.preview:
-                if commands:
-                    raise UsageError("--dry-run/--preview do not combine with arm commands")
-                return run_simulated(a, pol, prof)
-            if not _has_link(a):
-                raise UsageError("no link: pass --port PORT, --can-channel CH or --link NAME --channel CH "
-                                 "(or --preview / --dry-run to run without hardware)")
-            return run_arm(a, pol, prof)
+            return _run(a)
         except Terminated:
             print("terminated: pen up, holding position", file=sys.stderr)
             return 143

@@ -69,18 +69,40 @@ def _vector(meta: dict, key: str, n: int, path: Path) -> np.ndarray:
 
 def parse_metadata(meta: dict, path: Path, expect_digit: int | None = None) -> ModelInfo:
     """Validate metadata_props against the contract; raise ModelError naming the file and the field."""
+    curve, style = _format(meta, path)
+    digit, k = _digit_k(meta, path, expect_digit)
+    T = _scale(meta, path)
+    ps = _vector(meta, "point_std", 3, path)
+    h0s = _vector(meta, "h0_std", HIDDEN, path)
+    if (ps < 0).any() or (h0s < 0).any():
+        raise ModelError(f"{path}: point_std and h0_std must be >= 0")
+    if "h0_bank" in meta:  # h0_source="sample": its h0 came from per-image posteriors this runtime does not draw
+        raise ModelError(f"{path}: the model carries an h0 bank (trained with h0_source=sample, an option removed "
+                         "after git tag ablations-2026-12); run it with that tag's cal-runtime or retrain it")
+    fitness = _fitness(meta, path)
+    return ModelInfo(path=path, digit=digit, k=k, T=T, h0_mean=_vector(meta, "h0_mean", HIDDEN, path), h0_std=h0s,
+                     point_std=ps, curve=curve, style=style, pen=_object(meta, "pen", path),
+                     fitness=fitness, versions=_object(meta, "versions", path), raw=dict(meta))
+
+
+def _format(meta: dict, path: Path) -> tuple[Curve, StyleDistribution | None]:
+    """The format version, and what format 2 adds: the curve and an optional style."""
     fv = meta.get("format_version")
     if fv not in FORMAT_VERSIONS:
         known = " and ".join(map(repr, FORMAT_VERSIONS))
         raise ModelError(f"{path}: model format_version {fv!r}, this runtime reads {known}; "
                          "re-export the model or update cal-runtime")
-    curve, style = POLYLINE, None
-    if fv != "1":
-        try:
-            curve = Curve.from_metadata(_json(meta, "curve", path))
-            style = StyleDistribution.from_metadata(_json(meta, "style", path)) if "style" in meta else None
-        except (CurveError, StyleError) as e:
-            raise ModelError(f"{path}: {e}; re-export the model with cal-train export --onnx") from None
+    if fv == "1":
+        return POLYLINE, None
+    try:
+        curve = Curve.from_metadata(_json(meta, "curve", path))
+        style = StyleDistribution.from_metadata(_json(meta, "style", path)) if "style" in meta else None
+    except (CurveError, StyleError) as e:
+        raise ModelError(f"{path}: {e}; re-export the model with cal-train export --onnx") from None
+    return curve, style
+
+
+def _digit_k(meta: dict, path: Path, expect_digit: int | None) -> tuple[int, int]:
     try:
         digit, k = int(meta["digit"]), int(meta["k"])
     except (KeyError, ValueError):
@@ -92,31 +114,31 @@ def parse_metadata(meta: dict, path: Path, expect_digit: int | None = None) -> M
     if k not in K_RANGE:
         raise ModelError(f"{path}: metadata k must be {K_RANGE.start}..{K_RANGE.stop - 1} trajectory points, got {k}; "
                          "re-export the model with cal-train export --onnx")
+    return digit, k
+
+
+def _scale(meta: dict, path: Path) -> tuple[float, ...]:
     raw_T = _json(meta, "T", path)
     if not isinstance(raw_T, list) or len(raw_T) != 3 or not all(_is_number(t) for t in raw_T):
         raise ModelError(f"{path}: metadata 'T' must be a list of 3 numbers, got {meta['T']!r}; re-export the model")
     T = tuple(float(t) for t in raw_T)
     if T != T_SCALE:
         raise ModelError(f"{path}: metadata T={T} differs from the digit spec {T_SCALE}")
-    ps = _vector(meta, "point_std", 3, path)
-    h0s = _vector(meta, "h0_std", HIDDEN, path)
-    if (ps < 0).any() or (h0s < 0).any():
-        raise ModelError(f"{path}: point_std and h0_std must be >= 0")
-    if "h0_bank" in meta:  # h0_source="sample": its h0 came from per-image posteriors this runtime does not draw
-        raise ModelError(f"{path}: the model carries an h0 bank (trained with h0_source=sample, an option removed "
-                         "after git tag ablations-2026-12); run it with that tag's cal-runtime or retrain it")
+    return T
+
+
+def _fitness(meta: dict, path: Path) -> float | None:
+    """The training fitness, if recorded (absent or "" -> None)."""
     fitness = meta.get("fitness")
-    if fitness not in (None, ""):
-        try:
-            fitness = float(fitness)
-        except ValueError:
-            fitness = None
-        if fitness is None or not np.isfinite(fitness):
-            raise ModelError(f"{path}: metadata 'fitness' must be a number, got {meta['fitness']!r}; re-export it")
-    return ModelInfo(path=path, digit=digit, k=k, T=T, h0_mean=_vector(meta, "h0_mean", HIDDEN, path), h0_std=h0s,
-                     point_std=ps, curve=curve, style=style, pen=_object(meta, "pen", path),
-                     fitness=fitness if fitness != "" else None,
-                     versions=_object(meta, "versions", path), raw=dict(meta))
+    if fitness in (None, ""):
+        return None
+    try:
+        value = float(fitness)
+    except ValueError:
+        value = float("nan")
+    if not np.isfinite(value):
+        raise ModelError(f"{path}: metadata 'fitness' must be a number, got {meta['fitness']!r}; re-export it")
+    return value
 
 
 def _is_number(v) -> bool:
