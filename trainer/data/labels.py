@@ -134,6 +134,49 @@ def _common_lift_pattern(per_cluster: list[list[tuple[int, ...]]]) -> tuple[int,
     return max(order, key=lambda p: (sum(p in pats for pats in per_cluster), -order[p][0], -order[p][1]))
 
 
+def _best_group(counts: dict[int, list[int]], n_samples: int, k: int, digit: int, rng: np.random.Generator,
+                prep) -> int:
+    """Step 2: the feasible stroke-count group with the most well-represented samples."""
+    groups = [n for n, m in sorted(counts.items()) if 2 * n <= k and len(m) >= MIN_GROUP_FRACTION * n_samples]
+    best_group, best_score = (groups[0] if len(groups) == 1 else None), -1.0
+    for n_strokes in groups if len(groups) > 1 else []:
+        members = counts[n_strokes]
+        probe = rng.choice(members, size=min(GROUP_PROBE, len(members)), replace=False)
+        good = [r is not None and r[2] <= GOOD_RMS_PX for r in (_try_reduce(prep(int(i)), k) for i in probe)]
+        score = len(members) * (float(np.mean(good)) + 1e-3)  # the tiny term breaks ties by size
+        if score > best_score:
+            best_group, best_score = n_strokes, score
+    if best_group is None:  # k too small for every common group: use the single-stroke writers anyway
+        best_group = min(counts)
+        if 2 * best_group > k:
+            raise ValueError(f"k={k} is too small for digit {digit}: its samples have >= {best_group} strokes")
+    return best_group
+
+
+def _candidates(c: int, assign: np.ndarray, core: np.ndarray, core_dist: np.ndarray, pool: np.ndarray,
+                feats: np.ndarray, prep, k: int, digit: int) -> list:
+    """Cluster c's candidates, best first: (score, reduction, sample) for its most central members."""
+    members_c = np.flatnonzero(assign == c)
+    centrality = core_dist[np.ix_(members_c, members_c)].sum(axis=1)
+    ranked = members_c[np.argsort(centrality, kind="stable")][:CANDIDATES_PER_CLUSTER]
+    # The label is the k-point version of a central member; keep the one whose k-point polyline
+    # is closest (mean DTW) to the whole cluster, so a good reduction beats a slightly more central
+    # sample that k points cannot represent.
+    member_feats = feats[core[members_c]]
+    cands = []
+    for local in ranked:
+        sample_i = int(pool[core[local]])
+        red = _try_reduce(prep(sample_i), k)
+        if red is None:
+            continue
+        path = _dtw_features(_split_at_lifts(red[0], red[1]))
+        score = float(dtw_pairs(np.repeat(path[None], len(member_feats), 0), member_feats, DTW_BAND).mean())
+        cands.append((score, red, sample_i))
+    if not cands:
+        raise ValueError(f"no sample of cluster {c} of digit {digit} reduces to k={k} points")
+    return sorted(cands, key=lambda t: t[0])
+
+
 def derive_labels(digit: int, k: int | None = None, data_dir: str | os.PathLike[str] | None = None,
                   seed: int = 0, pen: Pen | None = None) -> LabelSet:
     """Run the derivation (no cache). See the module docstring."""
@@ -159,20 +202,7 @@ def derive_labels(digit: int, k: int | None = None, data_dir: str | os.PathLike[
     for i, st in enumerate(raw):
         counts.setdefault(len(st), []).append(i)
 
-    # Step 2: the feasible stroke-count group with the most well-represented samples.
-    groups = [n for n, m in sorted(counts.items()) if 2 * n <= k and len(m) >= MIN_GROUP_FRACTION * len(samples)]
-    best_group, best_score = (groups[0] if len(groups) == 1 else None), -1.0
-    for n_strokes in groups if len(groups) > 1 else []:
-        members = counts[n_strokes]
-        probe = rng.choice(members, size=min(GROUP_PROBE, len(members)), replace=False)
-        good = [r is not None and r[2] <= GOOD_RMS_PX for r in (_try_reduce(prep(int(i)), k) for i in probe)]
-        score = len(members) * (float(np.mean(good)) + 1e-3)  # the tiny term breaks ties by size
-        if score > best_score:
-            best_group, best_score = n_strokes, score
-    if best_group is None:  # k too small for every common group: use the single-stroke writers anyway
-        best_group = min(counts)
-        if 2 * best_group > k:
-            raise ValueError(f"k={k} is too small for digit {digit}: its samples have >= {best_group} strokes")
+    best_group = _best_group(counts, len(samples), k, digit, rng, prep)
     members = np.array(counts[best_group])
 
     # Step 3: the dominant mode of the group, five medoids in it.
@@ -185,28 +215,7 @@ def derive_labels(digit: int, k: int | None = None, data_dir: str | os.PathLike[
     core_dist = dist[np.ix_(core, core)]
     _, assign = k_medoids(core_dist, LABELS_PER_DIGIT, rng)
 
-    # Each cluster's candidates: (score, reduction, sample) for its most central members.
-    candidates = []
-    for c in range(LABELS_PER_DIGIT):
-        members_c = np.flatnonzero(assign == c)
-        centrality = core_dist[np.ix_(members_c, members_c)].sum(axis=1)
-        ranked = members_c[np.argsort(centrality, kind="stable")][:CANDIDATES_PER_CLUSTER]
-        # The label is the k-point version of a central member; keep the one whose k-point polyline
-        # is closest (mean DTW) to the whole cluster, so a good reduction beats a slightly more central
-        # sample that k points cannot represent.
-        member_feats = feats[core[members_c]]
-        cands = []
-        for local in ranked:
-            sample_i = int(pool[core[local]])
-            red = _try_reduce(prep(sample_i), k)
-            if red is None:
-                continue
-            path = _dtw_features(_split_at_lifts(red[0], red[1]))
-            score = float(dtw_pairs(np.repeat(path[None], len(member_feats), 0), member_feats, DTW_BAND).mean())
-            cands.append((score, red, sample_i))
-        if not cands:
-            raise ValueError(f"no sample of cluster {c} of digit {digit} reduces to k={k} points")
-        candidates.append(sorted(cands, key=lambda t: t[0]))
+    candidates = [_candidates(c, assign, core, core_dist, pool, feats, prep, k, digit) for c in range(LABELS_PER_DIGIT)]
     # Step 5b: the five labels lift the pen at the same vertices where the candidates allow it. The
     # fitness averages the similarity to the five labels, so labels that lift at different steps ask
     # for a z between up and down (i.e. ink) at each of those steps.
