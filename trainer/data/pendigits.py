@@ -67,66 +67,84 @@ def _coords(path: Path, first_lineno: int, lines: list[str]) -> np.ndarray:
     return a
 
 
-def _parse(path: Path, lines: Iterator[str]) -> list[PenSample]:
-    samples: list[PenSample] = []
-    label = writer = sample_no = -1
-    strokes: list[np.ndarray] | None = None
-    pts: list[str] | None = None
-    lineno = 0
+class _Reader:
+    """The UNIPEN state machine: one method per keyword (the table below), coordinates collected per stroke."""
 
-    def close_sample() -> None:
-        if strokes is None:
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.samples: list[PenSample] = []
+        self.label = self.writer = self.sample_no = -1
+        self.strokes: list[np.ndarray] | None = None  # of the open sample
+        self.pts: list[str] | None = None  # lines of the open stroke
+
+    def close_sample(self, lineno: int) -> None:
+        if self.strokes is None:
             return
-        if not strokes:
-            raise _bad(path, lineno, f"sample {len(samples)} has no strokes")
-        samples.append(PenSample(label, writer, len(samples), strokes, sample_no))
+        if not self.strokes:
+            raise _bad(self.path, lineno, f"sample {len(self.samples)} has no strokes")
+        self.samples.append(PenSample(self.label, self.writer, len(self.samples), self.strokes, self.sample_no))
 
-    for lineno, raw in enumerate(lines, 1):  # noqa: B007 - lineno is read by close_sample
+    def segment(self, line: str, lineno: int) -> None:
+        if self.pts is not None:
+            raise _bad(self.path, lineno, ".SEGMENT inside an open stroke (missing .PEN_UP)")
+        self.close_sample(lineno)
+        try:
+            self.label = int(line.rsplit('"', 2)[-2])
+        except (IndexError, ValueError):
+            raise _bad(self.path, lineno, f"cannot read the label of {line!r}") from None
+        self.strokes, self.writer, self.sample_no = [], -1, -1
+
+    def comment(self, line: str, lineno: int) -> None:
+        parts = line.split()
+        if self.strokes is None or len(parts) != 4:
+            raise _bad(self.path, lineno, f"unexpected {line!r}")
+        if int(parts[1]) != self.label:
+            raise _bad(self.path, lineno, f"comment label {parts[1]} differs from the segment label {self.label}")
+        self.writer, self.sample_no = int(parts[2]), int(parts[3])
+
+    def pen_down(self, line: str, lineno: int) -> None:
+        if self.strokes is None or self.pts is not None:
+            raise _bad(self.path, lineno, ".PEN_DOWN outside a sample or inside a stroke")
+        self.pts = []
+
+    def pen_up(self, line: str, lineno: int) -> None:
+        if self.pts is None or self.strokes is None:
+            raise _bad(self.path, lineno, ".PEN_UP without .PEN_DOWN")
+        if not self.pts:
+            raise _bad(self.path, lineno, "empty stroke")
+        self.strokes.append(_coords(self.path, lineno - len(self.pts), self.pts))
+        self.pts = None
+
+    def ignore(self, line: str, lineno: int) -> None:
+        pass
+
+
+_KEYWORDS = {".SEGMENT": _Reader.segment, ".COMMENT": _Reader.comment, ".PEN_DOWN": _Reader.pen_down,
+             ".PEN_UP": _Reader.pen_up, ".DT": _Reader.ignore, ".INCLUDE": _Reader.ignore,
+             ".LEXICON": _Reader.ignore, ".HIERARCHY": _Reader.ignore}
+
+
+def _parse(path: Path, lines: Iterator[str]) -> list[PenSample]:
+    r = _Reader(path)
+    lineno = 0
+    for lineno, raw in enumerate(lines, 1):
         line = raw.strip()
         if not line:
             continue
         if line[0] != ".":
-            if pts is None:
+            if r.pts is None:
                 raise _bad(path, lineno, "coordinates outside .PEN_DOWN/.PEN_UP")
-            pts.append(line)  # converted in one go at .PEN_UP (much faster than per line)
+            r.pts.append(line)  # converted in one go at .PEN_UP (much faster than per line)
             continue
         key = line.split(None, 1)[0]
-        if key == ".SEGMENT":
-            if pts is not None:
-                raise _bad(path, lineno, ".SEGMENT inside an open stroke (missing .PEN_UP)")
-            close_sample()
-            try:
-                label = int(line.rsplit('"', 2)[-2])
-            except (IndexError, ValueError):
-                raise _bad(path, lineno, f"cannot read the label of {line!r}") from None
-            strokes, writer, sample_no = [], -1, -1
-        elif key == ".COMMENT":
-            parts = line.split()
-            if strokes is None or len(parts) != 4:
-                raise _bad(path, lineno, f"unexpected {line!r}")
-            if int(parts[1]) != label:
-                raise _bad(path, lineno, f"comment label {parts[1]} differs from the segment label {label}")
-            writer, sample_no = int(parts[2]), int(parts[3])
-        elif key == ".PEN_DOWN":
-            if strokes is None or pts is not None:
-                raise _bad(path, lineno, ".PEN_DOWN outside a sample or inside a stroke")
-            pts = []
-        elif key == ".PEN_UP":
-            if pts is None or strokes is None:
-                raise _bad(path, lineno, ".PEN_UP without .PEN_DOWN")
-            if not pts:
-                raise _bad(path, lineno, "empty stroke")
-            a = _coords(path, lineno - len(pts), pts)
-            strokes.append(a)
-            pts = None
-        elif key in (".DT", ".INCLUDE", ".LEXICON", ".HIERARCHY"):
-            continue
-        else:
+        step = _KEYWORDS.get(key)
+        if step is None:
             raise _bad(path, lineno, f"unknown keyword {key}")
-    if pts is not None:
+        step(r, line, lineno)
+    if r.pts is not None:
         raise _bad(path, lineno, "file ends inside a stroke (truncated?)")
-    close_sample()
-    return samples
+    r.close_sample(lineno)
+    return r.samples
 
 
 def parse_unipen(path: str | os.PathLike[str], check: bool = True) -> list[PenSample]:
