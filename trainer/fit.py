@@ -92,26 +92,20 @@ class TrainConfig:
         for name in ("seed", "data_seed", "label_seed"):  # numpy refuses others deep inside, without the key
             if not 0 <= getattr(self, name) < 2**32:
                 raise FitError(f"{name} must be 0..{2**32 - 1}, got {getattr(self, name)}")
-        if self.particles < 2:
-            raise FitError(f"particles must be >= 2, got {self.particles}")
-        if self.generations < 0:
-            raise FitError(f"generations must be >= 0, got {self.generations}")
+        self._at_least(("particles", 2), ("generations", 0))
         if not (math.isfinite(self.phi) and self.phi >= 0):
             raise FitError(f"phi must be a finite number >= 0, got {self.phi}")
         if self.draws < 1 or self.validation_draws < 1:
             raise FitError(f"draws and validation_draws must be >= 1, got {self.draws} and {self.validation_draws}")
         if not (self.bound > 0 and self.bound_fc > 0):
             raise FitError(f"bound and bound_fc must be > 0, got {self.bound} and {self.bound_fc}")
-        if self.checkpoint_every < 1:
-            raise FitError(f"checkpoint_every must be >= 1, got {self.checkpoint_every}")
-        if self.threads < 1:
-            raise FitError(f"threads must be >= 1, got {self.threads}")
-        if self.supersample < 1:
-            raise FitError(f"supersample must be >= 1, got {self.supersample}")
-        if self.n_train < 2:
-            raise FitError(f"n_train must be >= 2, got {self.n_train}")
+        self._at_least(("checkpoint_every", 1), ("threads", 1), ("supersample", 1), ("n_train", 2))
         if self.init not in INITS or not 0 < self.init_fraction <= 1 or self.init_spread < 0:
             raise FitError(f"init must be one of {', '.join(INITS)}, init_fraction in (0, 1], init_spread >= 0")
+        self._check_trajectory()
+
+    def _check_trajectory(self) -> None:
+        """The written trajectory's options: its curve, style scale and number of points."""
         try:
             Curve(self.curve, self.curve_samples)
         except CurveError as e:
@@ -121,6 +115,11 @@ class TrainConfig:
         if self.points and self.points not in K_RANGE:
             raise FitError(f"points must be 0 (the paper's k) or {K_RANGE.start}..{K_RANGE.stop - 1}, "
                            f"got {self.points}")
+
+    def _at_least(self, *bounds: tuple[str, int]) -> None:
+        for name, lo in bounds:
+            if getattr(self, name) < lo:
+                raise FitError(f"{name} must be >= {lo}, got {getattr(self, name)}")
 
     @property
     def k(self) -> int:
@@ -214,6 +213,31 @@ def run_dir(out: Path, digit: int) -> Path:
     return Path(out) / f"digit_{digit}"
 
 
+def _start(cfg: TrainConfig, train: np.ndarray) -> tuple[dict, dict, None, float]:
+    """A new run: the VAE's noise statistics, an empty history, no swarm yet."""
+    _, vs = train_vae(train, cfg.vae, seed=cfg.seed)
+    return vs.as_dict(), {"best": [], "mean": [], "generation": []}, None, 0.0
+
+
+def _resume(cp_path: Path, config: dict) -> tuple[dict, dict, SwarmState, float]:
+    """A resumed run: statistics, history, swarm and elapsed time from its checkpoint."""
+    try:
+        saved = ckpt.load(cp_path, config, TRAINER_VERSION)
+    except ckpt.CheckpointError as e:
+        raise FitError(str(e)) from None
+    return saved["stats"], saved["history"], SwarmState.from_dict(saved["swarm"]), saved.get("elapsed_s", 0.0)
+
+
+def _first_swarm(cfg: TrainConfig, prob, cso: CSO) -> SwarmState:
+    """Generation 0: seeded from the labels (init="labels") or CSO's uniform draw."""
+    if cfg.init == "labels":
+        from .seed_labels import fit_seed, seeded_init
+
+        seed_x = fit_seed(prob.labels, prob.h0_mean, prob.h0_std, prob.T, prob.writer, cso.lo, cso.hi, cfg.seed)
+        return seeded_init(cso, seed_x, cfg.init_spread, cfg.init_fraction)
+    return cso.init()
+
+
 def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None = None,
         inputs: tuple[np.ndarray, np.ndarray] | None = None, plots: bool = True,
         on_generation: Callable[[int, float], None] | None = None) -> dict:
@@ -232,30 +256,13 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
         stale.unlink(missing_ok=True)
     train, labels = inputs if inputs is not None else load_inputs(cfg, data_dir)
     t_start = time.perf_counter()
-    if resume:
-        try:
-            saved = ckpt.load(cp_path, config, TRAINER_VERSION)
-        except ckpt.CheckpointError as e:
-            raise FitError(str(e)) from None
-        stats, history = saved["stats"], saved["history"]
-        swarm = SwarmState.from_dict(saved["swarm"])
-        elapsed0 = saved.get("elapsed_s", 0.0)
-    else:
-        _, vs = train_vae(train, cfg.vae, seed=cfg.seed)
-        stats = vs.as_dict()
-        swarm, history, elapsed0 = None, {"best": [], "mean": [], "generation": []}, 0.0
+    stats, history, swarm, elapsed0 = _resume(cp_path, config) if resume else _start(cfg, train)
     prob = make_problem(cfg, train, labels, stats)
     cso = CSO(*bounds(cfg), particles=cfg.particles, phi=cfg.phi, seed=cfg.seed,
               evaluate=lambda X, idx, t: prob.evaluate(X, idx, prob.noise(t)), reevaluate=cfg.reevaluate,
               threads=cfg.threads)
-    if swarm is None and cfg.init == "labels":
-        from .seed_labels import fit_seed, seeded_init
-
-        seed_x = fit_seed(prob.labels, prob.h0_mean, prob.h0_std, prob.T, prob.writer, cso.lo, cso.hi, cfg.seed)
-        swarm = seeded_init(cso, seed_x, cfg.init_spread, cfg.init_fraction)
-        _record(history, swarm)
     if swarm is None:
-        swarm = cso.init()
+        swarm = _first_swarm(cfg, prob, cso)
         _record(history, swarm)
 
     def save_checkpoint() -> None:
@@ -274,9 +281,7 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
             _record(history, swarm)
             if on_generation is not None:
                 on_generation(swarm.generation, swarm.best_f)
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(best=f"{swarm.best_f:.4f}", mean=f"{history['mean'][-1]:.4f}", refresh=False)
+            _show(bar, swarm, history)
             if swarm.generation % cfg.checkpoint_every == 0:
                 save_checkpoint()
     finally:
@@ -286,6 +291,12 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
     save_checkpoint()
     cso.close()
     return finish(cfg, prob, swarm, stats, history, rd, elapsed0 + time.perf_counter() - t_start, plots)
+
+
+def _show(bar, swarm: SwarmState, history: dict) -> None:
+    if bar is not None:
+        bar.update(1)
+        bar.set_postfix(best=f"{swarm.best_f:.4f}", mean=f"{history['mean'][-1]:.4f}", refresh=False)
 
 
 class _StopOnSigint:
