@@ -85,7 +85,7 @@ def test_sanitizer_build_runs_the_fuzzers_clean():
         pytest.skip(f"no sanitizer runtime: {e}")
     env = {**os.environ, "LD_PRELOAD": " ".join(preload), "ASAN_OPTIONS": "detect_leaks=0:abort_on_error=1",
            "UBSAN_OPTIONS": "print_stacktrace=1:halt_on_error=1"}
-    for extra in ([], ["--can"]):
+    for extra in ([], ["--storage"], ["--can"]):
         r = subprocess.run([sys.executable, "-m", "tools.fuzz_firmware", "--frames", "3000", "--seed", "5",
                             "--sanitize", *extra], capture_output=True, text=True, env=env, timeout=600)
         assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
