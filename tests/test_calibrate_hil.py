@@ -222,6 +222,7 @@ def test_the_writer_applies_the_profiles_zero_offsets(hil_factory, tmp_path: Pat
     assert scores["nominal"][1] < scores["calibrated"][1] - 0.2, scores
 
 
+@pytest.mark.firmware("python")  # the servos alone on the bus: no bridge firmware to choose
 def test_jog_drives_a_direct_dynamixel_arm(hil_factory, capsys) -> None:
     """The same jog on the direct topology (servo ids only, no bridge): the profile names the ids."""
     from firmware_proto.profile import PROFILES_DIR

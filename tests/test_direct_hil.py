@@ -21,7 +21,8 @@ from firmware_proto.profile import PROFILES_DIR, load_profile
 from firmware_proto.servo_models import DXL_MODELS
 from runtime import cli
 
-pytestmark = pytest.mark.hil
+# the servos alone on the bus: no bridge, so no bridge firmware to choose (cal-hil serves dxl-direct)
+pytestmark = [pytest.mark.hil, pytest.mark.firmware("python")]
 
 DIRECT = PROFILES_DIR / "xl430_direct_v1.toml"
 PROFILE = load_profile(DIRECT)
