@@ -83,34 +83,51 @@ def _download(entry: DataFile, url: str, dest: Path, out: TextIO, timeout_s: flo
         have = 0
     host = urllib.parse.urlsplit(url).netloc or url
     if have < entry.size:
-        req = urllib.request.Request(url, headers={"Range": f"bytes={have}-"} if have else {})
-        try:
-            resp = urllib.request.urlopen(req, timeout=timeout_s)
-        except urllib.error.HTTPError as e:
-            if e.code == 416 and have:  # the server refuses our range: start again
-                part.unlink()
-                return _download(entry, url, dest, out, timeout_s)
-            raise FetchError(f"{url}: HTTP {e.code} {e.reason}; the mirror does not serve {entry.path} "
-                             "(try again later or pass another --mirror)") from None
-        except (urllib.error.URLError, OSError) as e:
-            reason = getattr(e, "reason", e)
-            raise FetchError(f"cannot reach {host} ({reason}): check the network connection or proxy, or copy "
-                             f"the files by hand into {dest.parent.parent} (docs/data.md lists them)") from None
+        resp = _open(entry, url, host, have, dest, timeout_s)
+        if resp is None:  # the server refuses our range: start again
+            part.unlink()
+            return _download(entry, url, dest, out, timeout_s)
         with resp:
             if have and resp.status != 206:
                 have = 0  # the server ignored the range and sends the whole file
-            bar = _Progress(out, entry.path, entry.size, have)
-            try:
-                with open(part, "ab" if have else "wb") as f:
-                    while chunk := resp.read(CHUNK):
-                        f.write(chunk)
-                        bar.update(len(chunk))
-                        if f.tell() > entry.size:
-                            break
-            except (OSError, http.client.HTTPException):  # a dropped connection: IncompleteRead, reset
-                pass  # what arrived stays in .part; the size check below reports it
-            finally:
-                bar.close()
+            _receive(resp, part, have, entry, out)
+    _verify(part, entry, url, host)
+    publish(part, dest)
+
+
+def _open(entry: DataFile, url: str, host: str, have: int, dest: Path, timeout_s: float):
+    """The response from byte `have` on; None when the server refuses that range."""
+    req = urllib.request.Request(url, headers={"Range": f"bytes={have}-"} if have else {})
+    try:
+        return urllib.request.urlopen(req, timeout=timeout_s)
+    except urllib.error.HTTPError as e:
+        if e.code == 416 and have:
+            return None
+        raise FetchError(f"{url}: HTTP {e.code} {e.reason}; the mirror does not serve {entry.path} "
+                         "(try again later or pass another --mirror)") from None
+    except (urllib.error.URLError, OSError) as e:
+        reason = getattr(e, "reason", e)
+        raise FetchError(f"cannot reach {host} ({reason}): check the network connection or proxy, or copy "
+                         f"the files by hand into {dest.parent.parent} (docs/data.md lists them)") from None
+
+
+def _receive(resp, part: Path, have: int, entry: DataFile, out: TextIO) -> None:
+    """Append what the response carries to `part` (from scratch when have = 0), stopping past the size."""
+    bar = _Progress(out, entry.path, entry.size, have)
+    try:
+        with open(part, "ab" if have else "wb") as f:
+            while chunk := resp.read(CHUNK):
+                f.write(chunk)
+                bar.update(len(chunk))
+                if f.tell() > entry.size:
+                    break
+    except (OSError, http.client.HTTPException):  # a dropped connection: IncompleteRead, reset
+        pass  # what arrived stays in .part; the size check reports it
+    finally:
+        bar.close()
+
+
+def _verify(part: Path, entry: DataFile, url: str, host: str) -> None:
     got = part.stat().st_size
     if got < entry.size:
         raise FetchError(f"download of {entry.path} from {host} interrupted after {got} of {entry.size} bytes; "
@@ -120,7 +137,6 @@ def _download(entry: DataFile, url: str, dest: Path, out: TextIO, timeout_s: flo
         part.unlink()
         raise FetchError(f"{url} is not the expected file ({got} bytes, sha256 {sha[:12]}..., expected {entry.size} "
                          f"bytes, {entry.sha256[:12]}...); deleted it; try again later or pass another --mirror")
-    publish(part, dest)
 
 
 def fetch(target: Path, files: Iterable[DataFile], mirror: str | None = None, out: TextIO = sys.stderr,
