@@ -148,11 +148,7 @@ def _rollout(swarm, idx, noise, h0_mean, h0_std, point_std, T, k, writer, record
         mean = torch.sigmoid(torch.baddbmm(b_fc[:, None, :], h, w_fc))  # [n, R, 3]
         q = T * (mean + point_std * noise.point_eps[:, i]).clamp(0.0, 1.0)
         traj[:, :, i] = q
-        drawn[:, i] = q.reshape(B, 3)
-        if noise.point_jitter is not None:
-            drawn[:, i, :2] += noise.point_jitter[:, i].repeat(n, 1)
-        if i > 0:  # step 1 only places the brush
-            inked[:, i] = drawn[:, i, 2] < writer.pen.contact_z
+        _place(drawn, inked, q.reshape(B, 3), i, noise, n, writer.pen.contact_z)
         due = segments_due(i, k, writer.curve)
         if due:
             for j in due:
@@ -164,6 +160,15 @@ def _rollout(swarm, idx, noise, h0_mean, h0_std, point_std, T, k, writer, record
         if frames is not None:
             frames[:, :, i] = obs.view(n, R, INPUT)
     return Rollout(traj=traj, image=obs.view(n, R, INPUT), frames=frames)
+
+
+def _place(drawn: torch.Tensor, inked: torch.Tensor, q: torch.Tensor, i: int, noise, n: int, contact_z: float) -> None:
+    """Point i of every trajectory where the pen actually goes (commanded + jitter), and whether it inks."""
+    drawn[:, i] = q
+    if noise.point_jitter is not None:
+        drawn[:, i, :2] += noise.point_jitter[:, i].repeat(n, 1)
+    if i > 0:  # step 1 only places the brush
+        inked[:, i] = drawn[:, i, 2] < contact_z
 
 
 def _add_projection(gi: torch.Tensor, delta: torch.Tensor, w_ih: torch.Tensor, owner: torch.Tensor) -> None:
