@@ -214,18 +214,8 @@ def _recipe_ref(name: object, base: Path) -> tuple[str, str | Path]:
 
 def load_spec(path: Path | str, storage: str | None = None) -> Spec:
     """Parse and validate the spec at ``path``; every task's TrainConfig is built (and so checked) here."""
-    from trainer.recipe import RecipeError, load_recipe
-
     path = Path(path)
-    try:
-        spec = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise SweepError(f"sweep spec {path} does not exist; give a .toml file (examples in trainer/sweeps/)") from None
-    except tomllib.TOMLDecodeError as e:
-        raise SweepError(f"sweep spec {path} is not valid TOML: {e}") from None
-    unknown = sorted(set(spec) - set(SPEC_KEYS))
-    if unknown:
-        raise SweepError(f"spec {path}: unknown key {unknown[0]!r}; the keys are {', '.join(SPEC_KEYS)}")
+    spec = _read(path)
     root = storage_path(storage if storage is not None else spec.get("storage"), f"spec {path}")
     recipes = spec.get("recipes")
     if not isinstance(recipes, list) or not recipes:
@@ -235,14 +225,7 @@ def load_spec(path: Path | str, storage: str | None = None) -> Spec:
         raise SweepError(f"spec key 'recipes' names one recipe twice: {recipes}")
     digits = _int_list(spec, "digits", 0, 9)
     seeds = _int_list(spec, "seeds", 0, None)
-    fixed = _table(spec, "set")
-    grid = _table(spec, "grid")
-    for k in ("seed", "digit", "progress"):
-        if k in fixed or k in grid:
-            raise SweepError(f"override {k!r} is set by the sweep itself; use the spec's digits/seeds lists instead")
-    both = sorted(set(fixed) & set(grid))
-    if both:
-        raise SweepError(f"override {both[0]!r} is both in [set] and [grid]; keep it in one")
+    fixed, grid = _overrides(spec)
     texts = {"title": spec.get("title", ""), "note": spec.get("note", "")}
     for k, v in texts.items():
         if not isinstance(v, str):
@@ -260,18 +243,50 @@ def load_spec(path: Path | str, storage: str | None = None) -> Spec:
                                     ", ".join(f"{k}={v}" for k, v in variant)) if x) or label
         for seed, digit in itertools.product(seeds, vdigits):
             where = f"recipe {label}" + (f", variant {vkey}" if vkey else "") + f", digit {digit}"
-            try:
-                cfg = load_recipe(ref, digit, [*sets, *_digit_sets(vsets, digit, where),
-                                               *(f"{k}={v}" for k, v in variant), f"seed={seed}"])
-            except (RecipeError, ValueError) as e:
-                raise SweepError(f"{where}: {' '.join(str(e).split())}") from None
+            cfg = _task_config(ref, digit, [*sets, *_digit_sets(vsets, digit, where),
+                                            *(f"{k}={v}" for k, v in variant), f"seed={seed}"], where)
             out = root / label / vname / f"seed_{seed}" if vname else root / label / f"seed_{seed}"
             name = str(out.relative_to(root) / f"digit_{digit}")
-            tasks.append(Task(name, label, digit, seed, variant, replace(cfg, progress=False), out, vname, row,
-                              vrep))
+            tasks.append(Task(name, label, digit, seed, variant, cfg, out, vname, row, vrep))
     for t in tasks:
         check_finished_matches(t)
     return Spec(path.resolve(), root, tuple(tasks), texts["title"], texts["note"])
+
+
+def _read(path: Path) -> dict:
+    try:
+        spec = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise SweepError(f"sweep spec {path} does not exist; give a .toml file (examples in trainer/sweeps/)") from None
+    except tomllib.TOMLDecodeError as e:
+        raise SweepError(f"sweep spec {path} is not valid TOML: {e}") from None
+    unknown = sorted(set(spec) - set(SPEC_KEYS))
+    if unknown:
+        raise SweepError(f"spec {path}: unknown key {unknown[0]!r}; the keys are {', '.join(SPEC_KEYS)}")
+    return spec
+
+
+def _overrides(spec: dict) -> tuple[dict, dict]:
+    """The [set] and [grid] tables: neither may set what the sweep sets, nor both the same key."""
+    fixed = _table(spec, "set")
+    grid = _table(spec, "grid")
+    for k in ("seed", "digit", "progress"):
+        if k in fixed or k in grid:
+            raise SweepError(f"override {k!r} is set by the sweep itself; use the spec's digits/seeds lists instead")
+    both = sorted(set(fixed) & set(grid))
+    if both:
+        raise SweepError(f"override {both[0]!r} is both in [set] and [grid]; keep it in one")
+    return fixed, grid
+
+
+def _task_config(ref, digit: int, sets: list[str], where: str):
+    from trainer.recipe import RecipeError, load_recipe
+
+    try:
+        cfg = load_recipe(ref, digit, sets)
+    except (RecipeError, ValueError) as e:
+        raise SweepError(f"{where}: {' '.join(str(e).split())}") from None
+    return replace(cfg, progress=False)
 
 
 def comparable_config(cfg: Any) -> dict:
