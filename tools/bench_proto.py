@@ -28,10 +28,12 @@ import time
 from collections.abc import Callable
 
 from firmware_proto import packet as P
+from firmware_proto.control_table import SERVO_TABLE
 from firmware_proto.stream import StreamDecoder
 from tools.machine import print_machine
 
 SETPOINT = (2100, 2200, 2500)
+GOAL, PRESENT = SERVO_TABLE["goal_position"].address, SERVO_TABLE["present_position"].address
 BAUD = 1_000_000
 FAILED = {"ours": 0, "sdk": 0}  # round trips that timed out (counted in the rate as done; printed)
 
@@ -98,7 +100,7 @@ def codec_ours() -> Callable[[], None]:
     goal = SETPOINT
 
     def step() -> None:
-        P.encode(P.SyncWrite(116, 4, {1: goal[0].to_bytes(4, "little"), 2: goal[1].to_bytes(4, "little"),
+        P.encode(P.SyncWrite(GOAL, 4, {1: goal[0].to_bytes(4, "little"), 2: goal[1].to_bytes(4, "little"),
                                       3: goal[2].to_bytes(4, "little")}))
         (pkt,) = dec.feed(status)
         assert pkt.data
@@ -118,7 +120,7 @@ def codec_sdk() -> Callable[[], None]:
         param = []
         for i, g in zip((1, 2, 3), SETPOINT, strict=True):
             param += [i, *g.to_bytes(4, "little")]
-        ph.syncWriteTxOnly(port, 116, 4, param, len(param))
+        ph.syncWriteTxOnly(port, GOAL, 4, param, len(param))
         port.pos = 0
         pkt, res = ph.rxPacket(port, False)
         assert res == COMM_SUCCESS and pkt
@@ -134,7 +136,7 @@ def rt_ours(port_path: str) -> tuple[Callable[[], None], Callable[[], None]]:
     def step() -> None:
         link.send_setpoint(*SETPOINT)
         try:
-            link.sync_read(132, 4, (1, 2, 3))
+            link.sync_read(PRESENT, 4, (1, 2, 3))
         except LinkError:
             FAILED["ours"] += 1
 
@@ -152,8 +154,8 @@ def rt_sdk(port_path: str) -> tuple[Callable[[], None], Callable[[], None]]:
     if not (port.openPort() and port.setBaudRate(BAUD)):
         raise RuntimeError(f"dynamixel-sdk could not open {port_path}")
     ph = PacketHandler(2.0)
-    sw = GroupSyncWrite(port, ph, 116, 4)
-    sr = GroupSyncRead(port, ph, 132, 4)
+    sw = GroupSyncWrite(port, ph, GOAL, 4)
+    sr = GroupSyncRead(port, ph, PRESENT, 4)
     for i, g in zip((1, 2, 3), SETPOINT, strict=True):
         sw.addParam(i, list(g.to_bytes(4, "little")))
         sr.addParam(i)
@@ -167,8 +169,8 @@ def rt_sdk(port_path: str) -> tuple[Callable[[], None], Callable[[], None]]:
 
 def wire_bound_rt_per_s() -> float:
     """Round trips/s the bytes of one exchange allow at 1 Mbaud (10 bits per byte), ignoring latency."""
-    sw = P.encode(P.SyncWrite(116, 4, {i: bytes(4) for i in (1, 2, 3)}))
-    sr = P.encode(P.SyncRead(132, 4, (1, 2, 3)))
+    sw = P.encode(P.SyncWrite(GOAL, 4, {i: bytes(4) for i in (1, 2, 3)}))
+    sr = P.encode(P.SyncRead(PRESENT, 4, (1, 2, 3)))
     replies = 3 * len(P.encode(P.Status(1, 0, bytes(4))))
     return BAUD / 10 / (len(sw) + len(sr) + replies)
 

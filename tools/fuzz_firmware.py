@@ -24,7 +24,7 @@ import sys
 import time
 
 from firmware_proto import packet as P
-from firmware_proto.control_table import SERVO_TABLE
+from firmware_proto.control_table import BRIDGE_TABLE, DEFAULT_BRIDGE_ID, SERVO_TABLE
 from firmware_proto.device import ControlTableDevice
 from firmware_proto.firmware.cdevice import CFirmwareDevice
 from firmware_proto.profile import load_profile
@@ -43,15 +43,14 @@ def _value(r: random.Random, f, edges: tuple[int, ...] = ()) -> int:
     return min(max(int(edge), lo), hi)
 
 
-def aimed_packet(r: random.Random, ids: tuple[int, ...], limits: tuple[int, ...]) -> P.Packet:
+# C901: one branch per packet kind; the order of the random draws is the corpus, so a seed replays its cases
+def aimed_packet(r: random.Random, ids: tuple[int, ...], limits: tuple[int, ...]) -> P.Packet:  # noqa: C901
     """A request at a real field of a real id (or a neighbour of one), most of them plausible; `limits`:
     the live position limits (goals and limits are also drawn at and beside them)."""
     i = r.choice((*ids, *ids, P.BROADCAST_ID, r.randrange(253)))
     t = SERVO_TABLE if i != 200 else None
     k = r.randrange(16)
     if t is None or k == 0:
-        from firmware_proto.control_table import BRIDGE_TABLE
-
         f = r.choice(BRIDGE_TABLE.fields if r.random() < 0.7 else SERVO_TABLE.fields)
     else:
         f = r.choice(t.fields)
@@ -73,10 +72,10 @@ def aimed_packet(r: random.Random, ids: tuple[int, ...], limits: tuple[int, ...]
     if k == 10:
         goal = SERVO_TABLE["goal_position"]
         edges = tuple(v + e for v in limits for e in (-1, 0, 1))
-        return P.SyncWrite(116, 4, {j: goal.encode(_value(r, goal, edges))
+        return P.SyncWrite(goal.address, goal.size, {j: goal.encode(_value(r, goal, edges))
                                     for j in r.sample((1, 2, 3, 4), r.randrange(1, 4))})
     if k == 11:
-        return P.Write(200, 176, bytes((r.choice((0, 1, 1, 2)),)))  # e-stop
+        return P.Write(DEFAULT_BRIDGE_ID, BRIDGE_TABLE["estop"].address, bytes((r.choice((0, 1, 1, 2)),)))
     if k == 12:
         return r.choice((P.Reboot(i), P.FactoryReset(i, r.choice((1, 2, 0xFF, 3)))))
     if k == 13:
@@ -269,7 +268,8 @@ def _frames(msgs) -> list[tuple[int, bytes]]:
     return [(m.arbitration_id, bytes(m.data)) for m in msgs]
 
 
-def run_can(seed: int, frames: int, sanitize: bool = False, profile=None) -> int:
+# C901: one branch per kind of step (frame, poll, tick, measured value), drawn in corpus order (see above)
+def run_can(seed: int, frames: int, sanitize: bool = False, profile=None) -> int:  # noqa: C901
     """The CAN side: same frames, polls, ticks and measured values into both; replies must match."""
     from firmware_proto.can_device import CanDeviceAdapter
     from firmware_proto.firmware.cdevice import CCanAdapter

@@ -42,7 +42,8 @@ BATCH = 100  # cases a worker runs per task
 NOW_MS = 1000  # the devices' clock throughout (both read milliseconds alike)
 
 
-def rand_packet(r: random.Random) -> P.Packet:
+# C901: one branch per packet kind; the order of the random draws is the corpus, so a seed replays its cases
+def rand_packet(r: random.Random) -> P.Packet:  # noqa: C901
     i = r.choice([r.randrange(253), P.BROADCAST_ID, 1, 2, 3, 200])
     a = r.randrange(0x10000) if r.random() < 0.3 else r.randrange(200)
 
@@ -241,7 +242,8 @@ def _batches(seed0: int, batch: int, limit: int | None):
         k += n
 
 
-def main(argv: list[str] | None = None) -> int:
+# C901: three stop goals x in-process or pool dispatch, results taken in seed order so any --jobs replays alike
+def main(argv: list[str] | None = None) -> int:  # noqa: C901
     ap = Parser(prog="fuzz_proto", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     stop = ap.add_mutually_exclusive_group()
     stop.add_argument("--frames", type=integer(1, 10**9), help="run until this many frames were sent (e.g. 1000000)")
