@@ -244,9 +244,12 @@ _BRIDGE_FIELDS = (
     _geo("upper_link", 16, "0.1 mm", "shoulder -> elbow"),
     _geo("fore_link", 18, "0.1 mm", "elbow -> pen tip"),
     Field("elbow_branch", 20, 1, R, "0 right, 1 left", 0, 1, 0),
-    _geo("box_center_x", 22, "0.1 mm", "writing-box centre, board frame", signed=True),
-    _geo("box_center_y", 24, "0.1 mm", "", signed=True),
-    _geo("box_size", 26, "0.1 mm", "side of the 28 x 28 paper-unit box"),
+    # the box being written: the profile's writing box at power-on; a host writing glyphs on the page
+    # writes it before each glyph, and the range (from the page) refuses a centre off the page
+    Field("box_center_x", 22, 2, RW, "0.1 mm", *_I16, 0, signed=True,
+          doc="writing-box centre, board frame; the host moves it on the page"),
+    Field("box_center_y", 24, 2, RW, "0.1 mm", *_I16, 0, signed=True),
+    Field("box_size", 26, 2, RW, "0.1 mm", 0, 65535, 0, doc="side of the 28 x 28 paper-unit box"),
     _geo("marker_size", 28, "0.1 mm", "ArUco marker side"),
     Field("marker_id_tl", 30, 1, R, "", 0, 255, 0),
     Field("marker_id_tr", 31, 1, R, "", 0, 255, 1),
@@ -275,8 +278,18 @@ _BRIDGE_FIELDS = (
     Field("realtime_tick", 182, 2, R, "1 ms", 0, 32767, 0),
     Field("setpoints_accepted", 184, 4, R, "count", 0, 2**32 - 1, 0),
     Field("setpoints_rejected", 188, 4, R, "count", 0, 2**32 - 1, 0),
+    # the page (profile [page]; without one, the writing box itself): where the box registers may go
+    _geo("page_center_x", 192, "0.1 mm", "page centre, board frame", signed=True),
+    _geo("page_center_y", 194, "0.1 mm", "", signed=True),
+    _geo("page_width", 196, "0.1 mm"),
+    _geo("page_height", 198, "0.1 mm"),
+    Field("page_marker_id_tl", 200, 1, R, "", 0, 255, 0, doc="the page's own markers (255: none)"),
+    Field("page_marker_id_tr", 201, 1, R, "", 0, 255, 0),
+    Field("page_marker_id_br", 202, 1, R, "", 0, 255, 0),
+    Field("page_marker_id_bl", 203, 1, R, "", 0, 255, 0),
 )
-BRIDGE_TABLE = ControlTable("bridge", _BRIDGE_FIELDS, 192)
+BRIDGE_TABLE = ControlTable("bridge", _BRIDGE_FIELDS, 204)
+NO_MARKER = 255  # a page marker id register of a profile without [page]
 
 
 def model_table(name: str) -> ControlTable:
@@ -325,6 +338,29 @@ def servo_table(profile: DeviceProfile, joint: Joint) -> ControlTable:
     )
 
 
+MIN_BOX_MM = 10.0  # the smallest box a host may ask for
+
+
+def _box_ranges(p: DeviceProfile) -> dict[str, dict]:
+    """The box registers' power-on values (the writing box) and ranges: the centre on the page, the side
+    no larger than the page's height. That the whole box lies on the page and within reach is the host's
+    check (runtime/page.py); the device keeps a host from putting the box anywhere else."""
+    x0, y0, x1, y1 = p.page.bounds_mm if p.page is not None else (
+        *p.box.paper_to_board(0, 28), *p.box.paper_to_board(28, 0))
+    size_max = min(x1 - x0, y1 - y0)
+
+    def rng(v: float, lo: float, hi: float) -> dict:
+        return {"default": int(round(v * SCALE_0_1)), "min": int(round(lo * SCALE_0_1)),
+                "max": int(round(hi * SCALE_0_1))}
+
+    return {"box_center_x": rng(p.box.center_mm[0], x0, x1), "box_center_y": rng(p.box.center_mm[1], y0, y1),
+            "box_size": rng(p.box.size_mm, min(MIN_BOX_MM, p.box.size_mm), size_max),
+            "page_center_x": {"default": int(round((x0 + x1) / 2 * SCALE_0_1))},
+            "page_center_y": {"default": int(round((y0 + y1) / 2 * SCALE_0_1))},
+            "page_width": {"default": int(round((x1 - x0) * SCALE_0_1))},
+            "page_height": {"default": int(round((y1 - y0) * SCALE_0_1))}}
+
+
 def bridge_table(profile: DeviceProfile) -> ControlTable:
     """The bridge table with every geometry default taken from the profile."""
     p = profile
@@ -343,9 +379,7 @@ def bridge_table(profile: DeviceProfile) -> ControlTable:
         "upper_link": d(p.upper_mm, SCALE_0_1),
         "fore_link": d(p.fore_mm, SCALE_0_1),
         "elbow_branch": {"default": 0 if p.elbow_branch == "right" else 1},
-        "box_center_x": d(p.box.center_mm[0], SCALE_0_1),
-        "box_center_y": d(p.box.center_mm[1], SCALE_0_1),
-        "box_size": d(p.box.size_mm, SCALE_0_1),
+        **_box_ranges(p),
         "marker_size": d(p.box.marker_size_mm, SCALE_0_1),
         "pen_contact_z": d(p.pen.contact_z, SCALE_MILLI),
         "pen_width_at_contact": d(p.pen.width_at_contact_px, SCALE_MILLI),
@@ -356,8 +390,10 @@ def bridge_table(profile: DeviceProfile) -> ControlTable:
         "watchdog_timeout": {"default": p.watchdog_timeout_ms},
         "status_word": {"default": int(StatusWord.READY)},
     }
-    for k, mid in zip(("tl", "tr", "br", "bl"), p.box.marker_ids, strict=True):
+    page_ids = p.page.marker_ids if p.page is not None else (NO_MARKER,) * 4
+    for k, mid, pid in zip(("tl", "tr", "br", "bl"), p.box.marker_ids, page_ids, strict=True):
         ch[f"marker_id_{k}"] = {"default": int(mid)}
+        ch[f"page_marker_id_{k}"] = {"default": int(pid)}
     for j, key in ((p.shoulder, "shoulder"), (p.elbow, "elbow"), (p.pen_joint, "pen")):
         ch[f"{key}_min"] = d(j.min_deg, SCALE_0_1)
         ch[f"{key}_max"] = d(j.max_deg, SCALE_0_1)

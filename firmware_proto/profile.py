@@ -123,6 +123,53 @@ class WritingBox:
 
 
 @dataclass(frozen=True)
+class Page:
+    """The sheet several glyphs share (the optional [page] table): a band of the board with four more
+    ArUco markers diagonally outside its corners, and how a writer lays glyphs out on it.
+
+    Where the sheet is (`center_mm`, `size_mm` = width, height, `marker_ids` TL, TR, BR, BL) is a fact of
+    the rig: the device reports it (bridge table) and bounds the box registers by it. The layout
+    (`glyph_mm`, `spacing_mm`, `line_mm`, the jitter) is the writer's choice: the host reads it from the
+    profile (runtime/page.py). The writing box's own markers stay where they are, so a glyph is rectified
+    with the nearest four markers of both sets (runtime/vision.py).
+    """
+
+    center_mm: tuple[float, float]
+    size_mm: tuple[float, float]
+    marker_ids: tuple[int, int, int, int]
+    glyph_mm: float  # side of a glyph box before jitter
+    spacing_mm: float  # gap between neighbouring glyph boxes on a line
+    line_mm: float  # baseline to baseline
+    jitter_size: float = 0.0  # standard deviation of a glyph's size, relative (0.03 = 3%)
+    jitter_baseline_mm: float = 0.0  # standard deviation of a glyph's baseline, mm
+    jitter_slant: float = 0.0  # standard deviation of an added slant (shear of x by y, as runtime/style.py)
+
+    @property
+    def bounds_mm(self) -> tuple[float, float, float, float]:
+        """left, bottom (toward the base), right, top in board mm."""
+        (cx, cy), (w, h) = self.center_mm, self.size_mm
+        return cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2
+
+    def marker_corners_mm(self, marker_size_mm: float, gap_mm: float = MARKER_GAP_MM
+                          ) -> dict[int, list[tuple[float, float]]]:
+        """The page's four markers as WritingBox.marker_corners_mm places a box's: TL, TR, BR, BL corners each."""
+        x0, y0, x1, y1 = self.bounds_mm
+        m, g = marker_size_mm, gap_mm
+        tls = [(x0 - g - m, y1 + g + m), (x1 + g, y1 + g + m), (x1 + g, y0 - g), (x0 - g - m, y0 - g)]
+        return {int(mid): [(x, y), (x + m, y), (x + m, y - m), (x, y - m)]
+                for mid, (x, y) in zip(self.marker_ids, tls, strict=True)}
+
+
+def all_markers_mm(box: WritingBox, page: Page | None) -> dict[int, list[tuple[float, float]]]:
+    """Every marker on the board (the box's, and the page's when there is one): the one layout the
+    emulator's camera draws and the runtime's vision rectifies with."""
+    out = box.marker_corners_mm()
+    if page is not None:
+        out.update(page.marker_corners_mm(box.marker_size_mm))
+    return out
+
+
+@dataclass(frozen=True)
 class Camera:
     width: int
     height: int
@@ -160,6 +207,11 @@ class DeviceProfile:
     servos: dict[str, ServoModel] = field(default_factory=dict)
     source: str = ""
     topology: str = "bridge"  # one of TOPOLOGIES
+    page: Page | None = None  # the optional [page] table
+
+    @property
+    def markers_mm(self) -> dict[int, list[tuple[float, float]]]:
+        return all_markers_mm(self.box, self.page)
 
     @property
     def joints(self) -> tuple[Joint, Joint, Joint]:
@@ -190,6 +242,8 @@ _KEYS: dict[str, frozenset[str] | None] = {
     "servos": frozenset(),  # any servo name
     "camera": frozenset({"width", "height", "fov_deg", "position_mm", "look_at_mm", "distortion_k1", "fps",
                         "intrinsics_px", "distortion", "calibration_rms_px", "url"}),
+    "page": frozenset({"center_mm", "size_mm", "marker_ids", "glyph_mm", "spacing_mm", "line_mm", "jitter_size",
+                       "jitter_baseline_mm", "jitter_slant"}),  # Page above: what each key means
     "gcode": None,  # optional; its reader (runtime.exports.gcode_style) owns and checks its keys
 }
 _SERVO_KEYS = frozenset(f for f in ServoModel.__dataclass_fields__ if f != "name")
@@ -308,7 +362,38 @@ def _build(raw: dict, p: Path) -> DeviceProfile:
         servos=servos,
         source=str(p),
         topology=topology,
+        page=_page(raw["page"], box) if "page" in raw else None,
     )
+
+
+_PAGE_REQUIRED = ("center_mm", "size_mm", "marker_ids")
+
+
+def _page(t: dict, box: dict) -> Page:
+    for k in _PAGE_REQUIRED:
+        _req(t, k, "page")
+    pg = Page(tuple(float(v) for v in t["center_mm"]), tuple(float(v) for v in t["size_mm"]),
+              tuple(int(v) for v in t["marker_ids"]), float(t.get("glyph_mm", box["size_mm"])),
+              float(t.get("spacing_mm", 0.0)), float(t.get("line_mm", t["size_mm"][1])),
+              float(t.get("jitter_size", 0.0)), float(t.get("jitter_baseline_mm", 0.0)),
+              float(t.get("jitter_slant", 0.0)))
+    if len(pg.center_mm) != 2 or len(pg.size_mm) != 2 or len(pg.marker_ids) != 4:
+        raise ProfileError("device profile: [page] center_mm and size_mm take 2 numbers, marker_ids 4")
+    if set(pg.marker_ids) & {int(v) for v in box["marker_ids"]}:
+        raise ProfileError("device profile: [page] marker_ids repeat ids of [writing_box] marker_ids; each marker "
+                           "on the board needs its own id")
+    if min(pg.size_mm) <= 0 or not 0 < pg.glyph_mm <= min(pg.size_mm) or pg.spacing_mm < 0 or pg.line_mm <= 0:
+        raise ProfileError("device profile: [page] needs size_mm > 0, 0 < glyph_mm <= the page's height and "
+                           "width, spacing_mm >= 0 and line_mm > 0")
+    if min(pg.jitter_size, pg.jitter_baseline_mm, pg.jitter_slant) < 0 or pg.jitter_size > 0.2:
+        raise ProfileError("device profile: [page] jitter values are standard deviations: >= 0 (jitter_size <= 0.2)")
+    bx, by = box["center_mm"]
+    half = float(box["size_mm"]) / 2
+    x0, y0, x1, y1 = pg.bounds_mm
+    if not (x0 <= bx - half and bx + half <= x1 and y0 <= by - half and by + half <= y1):
+        raise ProfileError("device profile: the [writing_box] must lie on the [page] (a single sample is written "
+                           "there); move or grow the page")
+    return pg
 
 
 def load_profile(path: str | Path | None = None) -> DeviceProfile:

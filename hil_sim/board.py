@@ -1,4 +1,5 @@
-"""The whiteboard: an ink raster at 10 px/mm over the writing box plus a margin.
+"""The whiteboard: an ink raster at 10 px/mm over the writing box (or the page, when the profile has one)
+plus a margin.
 
 Ink is laid along the *simulated* tip path (what the pen actually did, not what it was told),
 only while the brush is below its contact height, as anti-aliased round-capped strokes of
@@ -15,7 +16,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from firmware_proto.profile import PAPER_SIZE, DeviceProfile
+from firmware_proto.profile import PAPER_SIZE, DeviceProfile, WritingBox
 
 PX_PER_MM = 10.0
 MARGIN_MM = 22.0  # room for the corner markers (and their quiet zone) around the box
@@ -27,16 +28,20 @@ _ONE = 1 << _SHIFT
 
 
 class Whiteboard:
-    """Ink coverage over the box + margin. Pixel (r, c) centre = board mm via `px_to_mm`."""
+    """Ink coverage over the box (or page) + margin. Pixel (r, c) centre = board mm via `px_to_mm`."""
 
     def __init__(self, profile: DeviceProfile) -> None:
         self.profile = profile
         box = profile.box
-        half = box.size_mm / 2 + MARGIN_MM
-        cx, cy = box.center_mm
-        self.x0_mm, self.y_top_mm = cx - half, cy + half  # board mm of the raster's top-left corner
-        self.size_px = int(round(2 * half * PX_PER_MM))
-        self.ink = np.zeros((self.size_px, self.size_px), np.uint8)
+        x0, y0 = box.paper_to_board(0, PAPER_SIZE)
+        x1, y1 = box.paper_to_board(PAPER_SIZE, 0)
+        if profile.page is not None:
+            px0, py0, px1, py1 = profile.page.bounds_mm
+            x0, y0, x1, y1 = min(x0, px0), min(y0, py0), max(x1, px1), max(y1, py1)
+        self.x0_mm, self.y_top_mm = x0 - MARGIN_MM, y1 + MARGIN_MM  # board mm of the raster's top-left corner
+        self.width_px = int(round((x1 - x0 + 2 * MARGIN_MM) * PX_PER_MM))
+        self.height_px = int(round((y1 - y0 + 2 * MARGIN_MM) * PX_PER_MM))
+        self.ink = np.zeros((self.height_px, self.width_px), np.uint8)
         self.mm_per_unit = box.mm_per_unit
         self._pen = profile.pen
         pen = profile.pen
@@ -61,10 +66,11 @@ class Whiteboard:
     def px_to_mm(self, col: float, row: float) -> tuple[float, float]:
         return self.x0_mm + col / PX_PER_MM, self.y_top_mm - row / PX_PER_MM
 
-    def box_px(self) -> tuple[int, int, int]:
-        """(col0, row0, size) of the writing box inside the raster."""
-        c0, r0 = self.mm_to_px(*self.profile.box.paper_to_board(0, 0))
-        return int(round(c0)), int(round(r0)), int(round(self.profile.box.size_mm * PX_PER_MM))
+    def box_px(self, box: WritingBox | None = None) -> tuple[int, int, int]:
+        """(col0, row0, size) of the writing box (default: the profile's) inside the raster."""
+        box = box or self.profile.box
+        c0, r0 = self.mm_to_px(*box.paper_to_board(0, 0))
+        return int(round(c0)), int(round(r0)), int(round(box.size_mm * PX_PER_MM))
 
     # ---- inking --------------------------------------------------------------------------------
     # C901: the per-sample inking hot path; its merge rules (dot, direction, chord, close) share locals on purpose
@@ -161,15 +167,16 @@ class Whiteboard:
         self.flush()
         return self.ink.astype(np.float32) / 255.0
 
-    def box_coverage(self) -> np.ndarray:
-        """Ink coverage of the writing box only, 10 px per mm, row 0 = paper y 0 (far from the base)."""
+    def box_coverage(self, box: WritingBox | None = None) -> np.ndarray:
+        """Ink coverage of a writing box only (default: the profile's), 10 px per mm, row 0 = paper y 0 (far
+        from the base)."""
         self.flush()
-        c0, r0, n = self.box_px()
+        c0, r0, n = self.box_px(box)
         return self.ink[r0:r0 + n, c0:c0 + n].astype(np.float32) / 255.0
 
-    def paper28(self) -> np.ndarray:
-        """The box resampled to the 28x28 paper frame (INTER_AREA), 1 = ink: the contract's W(.) done exactly."""
-        return cv2.resize(self.box_coverage(), (int(PAPER_SIZE), int(PAPER_SIZE)), interpolation=cv2.INTER_AREA)
+    def paper28(self, box: WritingBox | None = None) -> np.ndarray:
+        """A box resampled to the 28x28 paper frame (INTER_AREA), 1 = ink: the contract's W(.) done exactly."""
+        return cv2.resize(self.box_coverage(box), (int(PAPER_SIZE), int(PAPER_SIZE)), interpolation=cv2.INTER_AREA)
 
     def snapshot(self) -> np.ndarray:
         """A copy of the coverage raster (uint8), for the camera and the recorder."""

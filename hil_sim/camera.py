@@ -130,17 +130,18 @@ class VirtualCamera:
 
     # ---- board texture ---------------------------------------------------------------------------
     def _build_texture(self, rng: np.random.Generator) -> None:
-        n = int(round(self.board.size_px * TEXTURE_PX_PER_MM / PX_PER_MM))
-        self._tex_n = n
-        grain = rng.normal(0.0, self.effects.paper_texture, (n, n, 1))
-        bg = np.empty((n, n, 3), np.float32)
+        k = TEXTURE_PX_PER_MM / PX_PER_MM
+        n, nw = int(round(self.board.height_px * k)), int(round(self.board.width_px * k))
+        self._tex_hw = (n, nw)
+        grain = rng.normal(0.0, self.effects.paper_texture, (n, nw, 1))
+        bg = np.empty((n, nw, 3), np.float32)
         bg[:] = BOARD_BGR
         bg += grain.astype(np.float32)
         box = self.profile.box
         aruco = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, box.marker_dict))
         m_px = int(round(box.marker_size_mm * TEXTURE_PX_PER_MM))
         s = TEXTURE_PX_PER_MM
-        for mid, corners in box.marker_corners_mm().items():
+        for mid, corners in self.profile.markers_mm.items():
             tl_x, tl_y = corners[0]  # the printed marker's top-left, board mm
             c0 = int(round((tl_x - self.board.x0_mm) * s))
             r0 = int(round((self.board.y_top_mm - tl_y) * s))
@@ -149,7 +150,7 @@ class VirtualCamera:
             bg[r0:r0 + m_px, c0:c0 + m_px] = shade * np.float32(BOARD_BGR) + (1 - shade) * 25.0
         self._bg = bg
         # streaky ink density: low-frequency noise along the board
-        tex = cv2.GaussianBlur(rng.normal(0, 1, (n, n)).astype(np.float32), (0, 0), 3.0)
+        tex = cv2.GaussianBlur(rng.normal(0, 1, (n, nw)).astype(np.float32), (0, 0), 3.0)
         tex /= max(float(tex.std()), 1e-6)
         self._ink_density = np.clip(1.0 - self.effects.ink_texture * np.abs(tex), 0.5, 1.0).astype(np.float32)
 
@@ -170,8 +171,8 @@ class VirtualCamera:
         dens = cv2.remap(self._ink_density, self.map_x, self.map_y, cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=1.0)
         self._density_cam = np.where(self._table_mask, 0.0, dens / 255.0).astype(np.float32)
-        n = self._tex_n
-        inside = (self.map_x > -1) & (self.map_x < n) & (self.map_y > -1) & (self.map_y < n)
+        n, nw = self._tex_hw
+        inside = (self.map_x > -1) & (self.map_x < nw) & (self.map_y > -1) & (self.map_y < n)
         rows, cols = np.nonzero(inside)
         pad = 4 + int(math.ceil(3 * e.blur_sigma_px))
         if len(rows):
@@ -189,8 +190,8 @@ class VirtualCamera:
     # ---- rendering ---------------------------------------------------------------------------------
     def render(self, ink: np.ndarray) -> np.ndarray:
         """One camera frame (uint8 BGR, height x width) of the board with this ink raster (uint8, 10 px/mm)."""
-        n = self._tex_n
-        small = cv2.resize(ink, (n, n), interpolation=cv2.INTER_AREA)
+        n, nw = self._tex_hw
+        small = cv2.resize(ink, (nw, n), interpolation=cv2.INTER_AREA)
         ry, rx = self._roi
         img = self._bg_blurred.copy()
         cov = cv2.remap(small, self.map_x[ry, rx], self.map_y[ry, rx], cv2.INTER_LINEAR,
@@ -273,14 +274,17 @@ class _QuietHTTPServer(ThreadingHTTPServer):
 
 
 class CameraServer:
-    """`/snapshot.jpg` and `/stream.mjpg` on 127.0.0.1, in a daemon thread.
+    """`/snapshot.jpg` and `/stream.mjpg` on 127.0.0.1, in a daemon thread; `POST /NAME` runs one of the
+    emulator-only `controls` (`POST /wipe`: a clean whiteboard, docs/hil.md).
 
     `grab()` is called per request and must return JPEG bytes of the board *now* (or None when a
     camera fault drops the frame); nothing is cached, so a snapshot is never stale.
     """
 
-    def __init__(self, grab, fps: float, host: str = "127.0.0.1", port: int = 0) -> None:
+    def __init__(self, grab, fps: float, host: str = "127.0.0.1", port: int = 0,
+                 controls: dict[str, Callable[[], None]] | None = None) -> None:
         self._grab = grab
+        self._controls = dict(controls or {})
         self._period = 1.0 / max(fps, 1.0)
         self._stop = threading.Event()
         server = self
@@ -299,6 +303,15 @@ class CameraServer:
                     server._stream(self)
                 else:
                     self.send_error(404, "try /snapshot.jpg or /stream.mjpg")
+
+            def do_POST(self):  # noqa: N802
+                control = server._controls.get(self.path.split("?", 1)[0].strip("/"))
+                if control is None:
+                    self.send_error(404, f"controls: {', '.join('POST /' + c for c in server._controls) or 'none'}")
+                    return
+                control()
+                self.send_response(204)
+                self.end_headers()
 
         self.httpd = _QuietHTTPServer((host, port), Handler)
         self.httpd.daemon_threads = True

@@ -6,6 +6,8 @@ Prints one line per endpoint on stdout, flushed, then serves until SIGINT/SIGTER
     camera: http://127.0.0.1:PORT/snapshot.jpg
     stream: http://127.0.0.1:PORT/stream.mjpg
     ready
+
+    cal-hil wipe http://127.0.0.1:PORT/snapshot.jpg   # a running emulator's whiteboard, clean again
 """
 
 from __future__ import annotations
@@ -110,7 +112,24 @@ def _record(emu: Emulator, out: str) -> int:
     return 0
 
 
+def wipe_main(argv: list[str]) -> int:
+    ap = Parser(prog="cal-hil wipe", description="Wipe the whiteboard of a running cal-hil (emulator only).")
+    ap.add_argument("camera_url", help="the camera URL cal-hil printed (http://127.0.0.1:PORT/snapshot.jpg)")
+    a = ap.parse_args(argv)
+    from .harness import wipe_board
+
+    try:
+        wipe_board(a.camera_url)
+    except OSError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["wipe"]:
+        return wipe_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:  # the inputs are checked before the heavy imports, so a typo fails fast
         profile, faults = _inputs(args)

@@ -279,6 +279,12 @@ class Emulator:
         """JPEG of the board as it is now; None when a camera fault drops the frame."""
         return self.camera_feed.snapshot_jpeg()
 
+    def wipe(self) -> None:
+        """A clean whiteboard, the arm and firmware as they are (emulator only: `POST /wipe` on the camera
+        port, `cal-hil wipe URL`), so many samples can be written on one emulator."""
+        with self.lock:
+            self.board.clear()
+
     @property
     def path(self) -> list[PathSample]:
         return self.recorder.path

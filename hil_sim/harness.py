@@ -52,6 +52,12 @@ class HilProcess:
     camera = property(lambda self: self.endpoints.get("camera"))
     stream = property(lambda self: self.endpoints.get("stream"))
 
+    def wipe(self) -> None:
+        """A clean whiteboard (the emulator's `POST /wipe`)."""
+        if not self.camera:
+            raise HilStartError("this cal-hil serves no camera, so it has no wipe control")
+        wipe_board(self.camera)
+
     @property
     def slcan_channel(self) -> str | None:
         """python-can `slcan` channel string for the CAN pty."""
@@ -141,6 +147,25 @@ class HilProcess:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def wipe_board(camera_url: str, timeout_s: float = 10.0) -> None:
+    """Wipe the whiteboard of the cal-hil serving `camera_url` (its snapshot URL or any URL on its port).
+    OSError (one line) when nothing answers there."""
+    import urllib.error
+    import urllib.parse
+    import urllib.request
+
+    u = urllib.parse.urlsplit(camera_url)
+    url = urllib.parse.urlunsplit((u.scheme or "http", u.netloc, "/wipe", "", ""))
+    try:
+        with urllib.request.urlopen(urllib.request.Request(url, data=b"", method="POST"), timeout=timeout_s) as r:
+            if r.status != 204:
+                raise OSError(f"{url} answered {r.status}, not 204: is that a cal-hil camera?")
+    except urllib.error.HTTPError as e:
+        raise OSError(f"{url} answered {e.code}: is that a cal-hil camera?") from None
+    except (urllib.error.URLError, TimeoutError) as e:
+        raise OSError(f"nothing answers at {url} ({getattr(e, 'reason', e)}); is cal-hil running?") from None
 
 
 @contextmanager

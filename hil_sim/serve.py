@@ -32,6 +32,7 @@ class Served(Protocol):
     def can_handle(self, msg: can.Message) -> list[can.Message]: ...
     def can_poll(self) -> list[can.Message]: ...
     def snapshot_jpeg(self) -> bytes | None: ...
+    def wipe(self) -> None: ...
 
 
 class Services:
@@ -56,7 +57,7 @@ class Services:
 
     def camera(self, port: int) -> CameraServer:
         emu = self.emu
-        srv = CameraServer(emu.snapshot_jpeg, emu.profile.camera.fps, port=port).start()
+        srv = CameraServer(emu.snapshot_jpeg, emu.profile.camera.fps, port=port, controls={"wipe": emu.wipe}).start()
         self._closers.append(srv.close)
         return srv
 

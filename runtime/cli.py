@@ -7,6 +7,8 @@
   cal-runtime --digit 3 --dry-run                                 # plan, IK, limits, time estimate
   cal-runtime --digit 3 --dry-run --export d3.svg --export d3.gcode   # also .npz (stroke-3), .json
   cal-runtime --port PORT --replay out/digit3_000.json            # write a saved trajectory again
+  cal-runtime --port PORT --text 2026 --save out/                 # digits across the page, a box each
+  cal-runtime --port PORT --digit 3 --count 8 --pause             # a page-full, then Enter for the next page
   cal-runtime --port PORT --status | --home | --pen up | --estop
   cal-runtime --port PORT --profile arm.toml --digit 3            # refused unless the device is that arm
 
@@ -14,6 +16,8 @@ Ports: /dev/ttyUSB0 or /dev/ttyACM0 (Linux), /dev/cu.usbserial-XXXX (macOS: cu.*
 (Windows; COM10 and up too), socket://HOST:PORT (cal-hil --serial tcp), loop:// (a loopback for tests).
 
 Ctrl-C or SIGTERM while writing: pen up, hold position, partial record saved, exit 130 (143 for SIGTERM).
+Ctrl-Z (SIGTSTP) while writing: feed hold (pen up, arm held, watchdog fed); SIGCONT or Ctrl-Z again resumes
+where it stopped.
 The writing itself is runtime.session (the library API); this module is its command line.
 """
 
@@ -35,16 +39,20 @@ from runtime.camera import CameraError
 from runtime.digits import DIGITS
 from runtime.exports import ExportError, check_exports, export_sample
 from runtime.outputs import ascii_canvas, save_sample
+from runtime.page import PageError
+from runtime.page_run import glyph_plan, simulate_glyphs, write_glyphs
 from runtime.planner import DEFAULT_SPEED_MM_S, Planner
 from runtime.policy import DEFAULT_MODELS_DIR, ModelError, Policy, load_policy
 from runtime.profile_check import profile_reach
 from runtime.replay import ReplayPolicy
 from runtime.session import (
     DEFAULT_RETRIES,
+    FeedHold,
     OutputError,
     Session,
     Terminated,
     check_output_dir,
+    hold_signals,
     open_arm_link,
     simulate,
     stop_signals,
@@ -52,7 +60,7 @@ from runtime.session import (
 from runtime.vision import VisionError
 
 TYPED_ERRORS = (LinkError, ArmError, ModelError, CameraError, VisionError, K.KinematicsError, ProfileError,
-                OutputError, ExportError)
+                OutputError, ExportError, PageError)
 MAX_SPEED_MM_S = 500.0
 
 
@@ -71,6 +79,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help=f"retries before a device counts as silent (default {DEFAULT_RETRIES})")
     w = ap.add_argument_group("writing")
     w.add_argument("--digit", type=int, choices=DIGITS, help="the digit to write (0-9)")
+    w.add_argument("--text", metavar="DIGITS",
+                   help="write these digits across the page, each in its own box (the profile's [page])")
+    w.add_argument("--pause", action="store_true",
+                   help="when a page is full (--count, --text), home, torque off and wait for Enter to go on")
     w.add_argument("--models", type=Path, default=DEFAULT_MODELS_DIR, help="directory with digit_D.onnx")
     w.add_argument("--camera", help="camera: USB index (0) or URL (default: the endpoint the device reports)")
     w.add_argument("--count", type=integer(1, 10000), default=1, help="samples to write (default 1)")
@@ -149,6 +161,8 @@ def run_simulated(a: argparse.Namespace, pol: Policy, prof: DeviceProfile | None
         raise ArmError(why)
     mode = "dry-run" if a.dry_run else "preview"
     _log(f"{mode}: {source}, model {pol.path}")
+    if a.text is not None:
+        return simulate_glyphs(a, info, prof, _Policies(a, pol), _log)
     ex = None
     for i in range(a.count):
         seed = a.seed + i
@@ -215,13 +229,33 @@ def run_commands(a: argparse.Namespace, arm: Arm, planner: Planner) -> int:
     return 0
 
 
+class _Policies:
+    """The policy of each digit a page needs, loaded once (--replay: the one trajectory)."""
+
+    def __init__(self, a: argparse.Namespace, first: Policy) -> None:
+        self.a, self.loaded = a, {first.digit: first}
+
+    def __call__(self, digit: int) -> Policy:
+        if digit not in self.loaded:
+            self.loaded[digit] = load_policy(self.a.models, digit)
+        return self.loaded[digit]
+
+
 def run_arm(a: argparse.Namespace, pol: Policy | None, prof: DeviceProfile | None) -> int:
-    session = Session(_open_link(a), pace=a.pace, speed_mm_s=a.speed, warn=_warn, profile=prof)
-    with session:
+    hold = FeedHold()
+    session = Session(_open_link(a), pace=a.pace, speed_mm_s=a.speed, warn=_warn, profile=prof, hold=hold)
+    with session, hold_signals(hold):
+        info = session.info
         _log(f"device: {session.arm.driver.describe()}")
         if pol is None:
             return run_commands(a, session.arm, session.planner)
+        glyphs = glyph_plan(a, info, prof, pol.digit)  # refused here, before torque, when it does not fit
         _note_recovered(session.prepare(pol, a.camera))
+        if glyphs is not None:
+            rc = write_glyphs(session, glyphs, _Policies(a, pol), a, _log, prof)
+            if not a.no_home:
+                session.home()
+            return rc
         for i in range(a.count):
             seed = a.seed + i
             try:
@@ -241,9 +275,14 @@ def run_arm(a: argparse.Namespace, pol: Policy | None, prof: DeviceProfile | Non
 
 def _checked(a: argparse.Namespace, commands: bool) -> DeviceProfile | None:
     """Refuse a bad command line before anything loads; the profile is read (and refused if wrong) first."""
-    if not commands and a.digit is None and a.replay is None:
-        raise UsageError("pass --digit D (0-9) or --replay FILE, or an arm command (--status, --home, "
-                         "--pen, --estop)")
+    if not commands and a.digit is None and a.replay is None and a.text is None:
+        raise UsageError("pass --digit D (0-9), --text DIGITS or --replay FILE, or an arm command (--status, "
+                         "--home, --pen, --estop)")
+    if a.text is not None and (a.digit is not None or a.replay is not None or a.count != 1):
+        raise UsageError("--text writes its own digits once each: it does not combine with --digit, --replay "
+                         "or --count")
+    if a.text is not None and not (a.text.isascii() and a.text.isdigit()):
+        raise UsageError(f"--text takes digits only (0-9), got {a.text!r}")
     check_exports(a.export)
     if commands and not _has_link(a):
         raise UsageError("arm commands need a link: --port PORT, --can-channel CH or --link NAME --channel CH")
@@ -258,7 +297,8 @@ def _checked(a: argparse.Namespace, commands: bool) -> DeviceProfile | None:
 def _run(a: argparse.Namespace) -> int:
     commands = bool(a.status or a.home or a.pen or a.estop or a.clear_estop)
     prof = _checked(a, commands)
-    pol = None if commands else (ReplayPolicy(a.replay, a.digit) if a.replay else load_policy(a.models, a.digit))
+    first = a.digit if a.text is None else int(a.text[0])
+    pol = None if commands else (ReplayPolicy(a.replay, a.digit) if a.replay else load_policy(a.models, first))
     if a.dry_run or a.preview:
         if commands:
             raise UsageError("--dry-run/--preview do not combine with arm commands")

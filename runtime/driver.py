@@ -22,7 +22,7 @@ import numpy as np
 
 from firmware_proto.control_table import SERVO_TABLE, StatusWord, hardware_error_text, ticks_to_deg
 from firmware_proto.link import Link
-from firmware_proto.profile import DeviceProfile, Pen, WritingBox
+from firmware_proto.profile import DeviceProfile, Page, Pen, WritingBox, all_markers_mm
 from runtime import kinematics as K
 
 STATUS_FAULTS = (StatusWord.ESTOP, StatusWord.WATCHDOG, StatusWord.HW_ERROR, StatusWord.LIMIT_REJECT)
@@ -67,6 +67,12 @@ class DeviceInfo:
     servo_ids: tuple[int, int, int]
     bridge_id: int
     topology: str = "bridge"
+    page: Page | None = None  # where the page is (its layout keys are the profile's: runtime/page.py)
+
+    @property
+    def markers_mm(self) -> dict[int, list[tuple[float, float]]]:
+        """Every marker on the board, board mm (vision picks the ones nearest the box it rectifies)."""
+        return all_markers_mm(self.box, self.page)
 
     def as_json(self) -> dict:
         return {"model_number": self.model_number, "firmware_version": self.firmware_version,
@@ -79,14 +85,17 @@ class DeviceInfo:
                         "marker_ids": list(self.box.marker_ids)},
                 "pen": {"contact_z": self.pen.contact_z, "width_at_contact_px": self.pen.width_at_contact_px,
                         "width_at_zero_px": self.pen.width_at_zero_px},
-                "home_deg": list(self.home_deg), "camera_url": self.camera_url}
+                "home_deg": list(self.home_deg), "camera_url": self.camera_url,
+                "page": None if self.page is None else {"center_mm": list(self.page.center_mm),
+                                                        "size_mm": list(self.page.size_mm),
+                                                        "marker_ids": list(self.page.marker_ids)}}
 
 
 def device_info_from_profile(p: DeviceProfile) -> DeviceInfo:
     """The DeviceInfo a profile describes (--dry-run / --preview, and the whole truth in direct mode)."""
     return DeviceInfo(p.model_number, p.firmware_version, p.protocol_version, p.name, K.ArmGeometry.from_profile(p),
                       p.box, p.pen, (p.shoulder.home_deg, p.elbow.home_deg, p.pen_joint.home_deg), p.camera.url,
-                      (p.shoulder.id, p.elbow.id, p.pen_joint.id), p.bridge_id, p.topology)
+                      (p.shoulder.id, p.elbow.id, p.pen_joint.id), p.bridge_id, p.topology, p.page)
 
 
 def describe_status(word: int, servos: dict[int, dict]) -> list[str]:

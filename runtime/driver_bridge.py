@@ -11,9 +11,9 @@ from __future__ import annotations
 import sys
 from dataclasses import replace
 
-from firmware_proto.control_table import BRIDGE_TABLE, SERVO_TABLE, StatusWord, ticks_to_deg
+from firmware_proto.control_table import BRIDGE_TABLE, NO_MARKER, SERVO_TABLE, StatusWord, ticks_to_deg
 from firmware_proto.link import HOST_PROTOCOL_VERSION, MIN_FIRMWARE_MAJOR, LinkError, LinkTimeout, VersionMismatch
-from firmware_proto.profile import Pen, WritingBox
+from firmware_proto.profile import Page, Pen, WritingBox
 from firmware_proto.servo_models import model_text
 from runtime import kinematics as K
 from runtime.driver import (
@@ -52,12 +52,17 @@ def device_info_from_table(t: dict[str, int | str], bridge_id: int) -> DeviceInf
     pen = Pen(contact_z=int(t["pen_contact_z"]) / 1000.0, width_at_contact_px=int(t["pen_width_at_contact"]) / 1000.0,
               width_at_zero_px=int(t["pen_width_at_zero"]) / 1000.0,
               lift_mm_per_unit=int(t["pen_lift_mm_per_unit"]) / 1000.0)
+    page_ids = tuple(int(t.get(f"page_marker_id_{c}", NO_MARKER)) for c in ("tl", "tr", "br", "bl"))
+    page = None if NO_MARKER in page_ids else Page(
+        (int(t["page_center_x"]) / d10, int(t["page_center_y"]) / d10),
+        (int(t["page_width"]) / d10, int(t["page_height"]) / d10), page_ids,
+        glyph_mm=box.size_mm, spacing_mm=0.0, line_mm=int(t["page_height"]) / d10)
     return DeviceInfo(
         model_number=int(t["model_number"]), firmware_version=int(t["firmware_version"]),
         protocol_version=int(t["protocol_version"]), profile_name=str(t["profile_name"]), geom=geom, box=box, pen=pen,
         home_deg=(int(t["shoulder_home"]) / d10, int(t["elbow_home"]) / d10, int(t["pen_home"]) / d10),
         camera_url=str(t["camera_url"]),
-        servo_ids=(int(t["shoulder_id"]), int(t["elbow_id"]), int(t["pen_id"])), bridge_id=bridge_id)
+        servo_ids=(int(t["shoulder_id"]), int(t["elbow_id"]), int(t["pen_id"])), bridge_id=bridge_id, page=page)
 
 
 def check_versions(t: dict[str, int | str]) -> None:
@@ -84,6 +89,9 @@ class BridgeDriver(ArmDriver):
             self._no_bridge(e)
             self.link.ping(bid)  # a noisy line, perhaps: now with every retry the link has
         self.table = decode_bridge(self.read_chunked(bid, 0, BRIDGE_TABLE["profile_name"].end))
+        page0 = BRIDGE_TABLE["page_center_x"].address  # the page registers, after the RAM area
+        raw = bytes(page0) + self.read_chunked(bid, page0, BRIDGE_TABLE.size - page0)
+        self.table.update({k: v for k, v in decode_bridge(raw).items() if BRIDGE_TABLE[k].address >= page0})
         check_versions(self.table)
         self.info = self._narrow_to_servo_limits(device_info_from_table(self.table, bid))
         self.link.servo_ids = self.info.servo_ids

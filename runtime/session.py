@@ -30,11 +30,13 @@ import numpy as np
 from firmware_proto.argtypes import OutputDirError, check_writable_dir
 from firmware_proto.link import Link, open_link
 from firmware_proto.link_backends import BACKENDS
-from firmware_proto.profile import DeviceProfile
+from firmware_proto.profile import DeviceProfile, WritingBox
 from runtime.arm import Arm, ArmError, DeviceInfo
 from runtime.camera import CameraError, open_camera
+from runtime.hold import FeedHold, hold_here, hold_signals
 from runtime.loop import Observation, SampleRecord, SimulatedExecutor, write_sample
 from runtime.outputs import save_sample
+from runtime.page import write_box
 from runtime.planner import DEFAULT_SPEED_MM_S, Planner
 from runtime.policy import Policy
 from runtime.vision import BoardVision, Lens, to_canvas
@@ -116,9 +118,12 @@ class ArmExecutor:
 
     KEEPALIVE_S = 0.1
 
-    def __init__(self, arm: Arm, camera, vision: BoardVision) -> None:
+    def __init__(self, arm: Arm, camera, vision: BoardVision, planner: Planner | None = None,
+                 hold: FeedHold | None = None, warn: Callable[[str], None] = print) -> None:
         self.arm, self.camera, self.vision = arm, camera, vision
+        self.planner, self.feed_hold, self.warn = planner, hold, warn
         self.baseline: np.ndarray | None = None  # ink already in the box when the sample began
+        self.holds = 0  # feed holds this executor served
 
     def begin_sample(self) -> float:
         """Look at the box before writing. Ink already there (an unwiped board, the previous sample of
@@ -131,6 +136,8 @@ class ArmExecutor:
         return self.arm.joints()
 
     def execute(self, motion) -> dict:
+        if self.feed_hold is not None and self.feed_hold.held and self.planner is not None:
+            hold_here(self, motion)
         return self.arm.execute(motion)
 
     def status(self) -> dict:
@@ -210,12 +217,14 @@ class Session:
     """One connected arm. `write()` a sample at a time; `close()` (or `with`) makes it safe and lets go."""
 
     def __init__(self, link: Link, *, pace: str = "auto", speed_mm_s: float = DEFAULT_SPEED_MM_S,
-                 warn: Callable[[str], None] = _stderr, profile: DeviceProfile | None = None) -> None:
+                 warn: Callable[[str], None] = _stderr, profile: DeviceProfile | None = None,
+                 hold: FeedHold | None = None) -> None:
         self.link = link
         self.arm = Arm(link, profile=profile)  # the profile's topology picks the driver (runtime/driver.py)
         self.warn = warn
         # the profile's camera calibration (cal-proto calibrate-camera), when it has one: frames are undistorted
         self.lens = Lens.from_profile(profile) if profile is not None else None
+        self.feed_hold = hold
         self.executor: ArmExecutor | None = None
         self.camera_source: str | int | None = None
         self._safe = True  # nothing moved since the last make_safe
@@ -225,6 +234,7 @@ class Session:
             self.info: DeviceInfo = self.arm.connect()
             self.arm.pace = detect_pace(self.arm) if pace == "auto" else pace
             self.planner = Planner(self.info.geom, self.info.box, speed_mm_s)
+            self.box: WritingBox = self.info.box  # what the device's box registers hold
             self.watchdog_ms = self.arm.driver.watchdog_ms()
         except BaseException:
             link.close()
@@ -266,9 +276,26 @@ class Session:
             raise ArmError("the device's e-stop is latched; clear it with --clear-estop once the arm is safe")
         st = self.arm.check_before_session()
         if self.executor is None:
-            self.executor = ArmExecutor(self.arm, open_camera(source), BoardVision(self.info.box, lens=self.lens))
+            self.executor = ArmExecutor(self.arm, open_camera(source), self._vision(self.box), self.planner,
+                                        self.feed_hold, self.warn)
             self.camera_source = source
         return st
+
+    def _vision(self, box: WritingBox) -> BoardVision:
+        return BoardVision(box, lens=self.lens, markers_mm=self.info.markers_mm)
+
+    def use_box(self, box: WritingBox) -> None:
+        """Write into `box` from now on (a glyph of the page): its registers on the device, the planner, the
+        camera crop. Checked before it is sent: reachable (kinematics.box_fits) and, by the device, on the page."""
+        if box == self.box:
+            return
+        self.arm.require_box_fits(box)
+        if self.info.topology == "bridge":  # a direct bus has no bridge table: the page is the profile's alone
+            write_box(self.link, box)
+        self.box = box
+        self.planner = Planner(self.info.geom, box, self.planner.speed)
+        if self.executor is not None:
+            self.executor.vision, self.executor.planner = self._vision(box), self.planner
 
     def _warn_pen_mismatch(self, pol: Policy) -> None:
         """The model learnt stroke widths from its writer's pen; a different brush changes what it sees."""
@@ -282,12 +309,15 @@ class Session:
 
     # ---- writing ---------------------------------------------------------------------------------
     def write(self, policy: Policy, seed: int, sample: int = 0, save: str | Path | None = None,
-              context: dict | None = None, camera: str | int | None = None, overwrite: bool = False
-              ) -> SampleResult:
-        """Write one sample. On any error (or Ctrl-C / SIGTERM) the pen goes up, the partial record is
-        saved naming the error (when `save`), and the error propagates. A box already inked (more than
-        DIRTY_BOX of it) is refused with DirtyBoxError before torque goes on, unless `overwrite`."""
+              context: dict | None = None, camera: str | int | None = None, overwrite: bool = False,
+              box: WritingBox | None = None) -> SampleResult:
+        """Write one sample (in `box`, a glyph's box on the page; default the box in use). On any error (or
+        Ctrl-C / SIGTERM) the pen goes up, the partial record is saved naming the error (when `save`), and
+        the error propagates. A box already inked (more than DIRTY_BOX of it) is refused with DirtyBoxError
+        before torque goes on, unless `overwrite`."""
         out = check_output_dir(save) if save is not None else None
+        if box is not None:
+            self.use_box(box)
         if self.executor is None:
             self.prepare(policy, camera)
         ex = self.executor
@@ -324,10 +354,19 @@ class Session:
     def record_context(self, policy: Policy, res: SampleResult, extra: dict | None = None) -> dict:
         model = {"path": str(policy.path), "fitness": policy.info.fitness, "versions": policy.info.versions,
                  "preset": policy.info.raw.get("preset"), "curve": policy.info.curve.as_metadata()}
+        box = {"center_mm": list(self.box.center_mm), "size_mm": self.box.size_mm}
         return {"mode": "arm", "model": model, "device": self.info.as_json(), "speed_mm_s": self.planner.speed,
+                "box": box,
                 "link": {"channel": self.link.channel, "backend": type(self.link).__name__, "pace": self.arm.pace},
                 "camera": str(self.camera_source), **(extra or {}),
                 "setpoints_sent": res.setpoints, "baseline_ink": round(res.baseline_ink, 5)}
+
+    def page_image(self, bounds_mm: tuple[float, float, float, float], px_per_mm: float = 4.0) -> np.ndarray:
+        """The camera's view of a board region (the page) now, rectified (runtime/vision.py BoardVision.region)."""
+        if self.executor is None:
+            raise ArmError("page_image before any sample: call prepare() first")
+        ex = self.executor
+        return ex.vision.region(ex._grab_keeping_link_alive(), bounds_mm, px_per_mm)
 
     def home(self) -> None:
         self._safe = False
@@ -343,6 +382,9 @@ class Session:
     def close(self) -> None:
         try:
             self.make_safe()
+            if self.box != self.info.box and self.info.topology == "bridge":  # the profile's box back for the next host
+                with contextlib.suppress(Exception):
+                    write_box(self.link, self.info.box)
         finally:
             if self.executor is not None:
                 with contextlib.suppress(Exception):
@@ -363,6 +405,6 @@ def simulate(policy: Policy, info: DeviceInfo, seed: int, sample: int = 0, speed
     return rec, ex
 
 
-__all__ = ["DEFAULT_RETRIES", "DIRTY_BOX", "ArmExecutor", "DirtyBoxError",
+__all__ = ["DEFAULT_RETRIES", "DIRTY_BOX", "ArmExecutor", "DirtyBoxError", "FeedHold", "hold_signals",
            "OutputError", "SampleResult", "Session", "Terminated",
            "check_output_dir", "open_arm_link", "simulate", "stop_signals"]

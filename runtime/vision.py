@@ -1,9 +1,10 @@
 """Camera frame -> the 28x28 image the GRU sees (the paper's W(.), docs/contracts.md).
 
-Pipeline: find the four ArUco markers just outside the writing box corners -> homography from
-their corners to the paper frame -> rectify the box to 280x280 (10 px per paper unit) ->
-binarise ink against the board's own white level -> cv2.INTER_AREA to 28x28, float32 in [0, 1],
-1 = ink. runtime/render.py computes the same quantity analytically.
+Pipeline: find the ArUco markers nearest the writing box (its own four just outside its corners, and a
+page's when glyphs are written away from them) -> homography from their corners to the box's paper
+frame (the nearest four seen, so the lens distortion is mostly absorbed) -> rectify the box to 280x280
+(10 px per paper unit) -> binarise ink against the board's own white level -> cv2.INTER_AREA to
+28x28, float32 in [0, 1], 1 = ink. runtime/render.py computes the same quantity analytically.
 
 The trainer imports this module, so it holds no device or link code.
 """
@@ -78,8 +79,11 @@ class BoardVision:
     """Finds the box in a frame and turns it into the GRU's input. Keeps the last good homography,
     so a frame where the arm hides a marker still rectifies (the camera is fixed to the board)."""
 
+    NEAREST = 4  # markers that make one box's homography: the ones nearest it, so distortion stays local
+
     def __init__(self, box: WritingBox, gap_mm: float = MARKER_GAP_MM, ink_fraction: float = INK_FRACTION,
-                 lens: Lens | None = None) -> None:
+                 lens: Lens | None = None, markers_mm: dict[int, list[tuple[float, float]]] | None = None) -> None:
+        """`markers_mm`: every marker on the board (`DeviceInfo.markers_mm`); default the box's own four."""
         self.box = box
         self.lens = lens
         self._maps = lens.undistort_maps() if lens is not None else None
@@ -92,7 +96,13 @@ class BoardVision:
         # default pixel-contour corners sit about half a pixel inside the true ones
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
         self._detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name)), params)
-        self._targets = {mid: c * PX_PER_UNIT for mid, c in marker_layout_paper(box, gap_mm).items()}
+        layout = box.marker_corners_mm(gap_mm) if markers_mm is None else markers_mm
+        self._layout_mm = {int(mid): np.asarray(c, dtype=np.float64) for mid, c in layout.items()}
+        self._targets = {int(mid): np.array([box.board_to_paper(x, y) for x, y in c]) * PX_PER_UNIT
+                         for mid, c in layout.items()}
+        # nearest first: a marker's centre distance to the box centre (paper px)
+        mid_px = PAPER_SIZE / 2 * PX_PER_UNIT
+        self._rank = {mid: float(np.hypot(*(t.mean(axis=0) - mid_px))) for mid, t in self._targets.items()}
         self.homography: np.ndarray | None = None
         self._roi: tuple[int, int, int, int] | None = None  # x0, y0, x1, y1 around the last markers seen
 
@@ -130,6 +140,8 @@ class BoardVision:
     def locate(self, grey: np.ndarray) -> tuple[np.ndarray, tuple[int, ...], bool]:
         found = self.find_markers(grey)
         # Two markers give 8 non-collinear correspondences: enough for a homography; more is better.
+        if len(found) > self.NEAREST:
+            found = {i: found[i] for i in sorted(found, key=self._rank.__getitem__)[:self.NEAREST]}
         if len(found) >= 2:
             src = np.concatenate([found[i] for i in sorted(found)])
             dst = np.concatenate([self._targets[i] for i in sorted(found)])
@@ -140,7 +152,7 @@ class BoardVision:
         if self.homography is not None:
             return self.homography, tuple(sorted(found)), True
         raise VisionError(f"board markers not found (saw ids {sorted(found)}, need >= 2 of "
-                          f"{list(self.box.marker_ids)} from {self.box.marker_dict}); point the camera at the box")
+                          f"{sorted(self._targets)} from {self.box.marker_dict}); point the camera at the box")
 
     def undistort(self, grey: np.ndarray) -> np.ndarray:
         """The frame as a distortion-free pinhole camera would see it (unchanged without a Lens)."""
@@ -163,6 +175,25 @@ class BoardVision:
         # (all white) stays empty instead of being split in two by an adaptive threshold.
         white = white_level(board)
         return board < self.ink_fraction * white
+
+    def region(self, frame: np.ndarray, bounds_mm: tuple[float, float, float, float], px_per_mm: float = 4.0
+               ) -> np.ndarray:
+        """A board region (left, bottom, right, top mm; a page) rectified from every marker seen, grey,
+        `px_per_mm`, image up = away from the base: the page image of --text."""
+        grey = self.undistort(frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
+        self._roi = None  # the whole frame: every marker counts here
+        found = self.find_markers(grey)
+        if len(found) < 2:
+            raise VisionError(f"board markers not found for the page view (saw ids {sorted(found)})")
+        x0, y0, x1, y1 = bounds_mm
+        src = np.concatenate([found[i] for i in sorted(found)])
+        mm = np.concatenate([self._layout_mm[i] for i in sorted(found)])
+        dst = np.stack([(mm[:, 0] - x0) * px_per_mm, (y1 - mm[:, 1]) * px_per_mm], axis=1)
+        H, _ = cv2.findHomography(src, dst, 0)
+        if H is None:
+            raise VisionError("the page's markers give no homography (are they in a line?)")
+        size = (int(round((x1 - x0) * px_per_mm)), int(round((y1 - y0) * px_per_mm)))
+        return cv2.warpPerspective(grey, H, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
     def process(self, frame: np.ndarray) -> VisionResult:
         board, seen, reused = self.rectify(frame)

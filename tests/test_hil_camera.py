@@ -101,8 +101,8 @@ def test_stream_is_mjpeg_for_videocapture_and_plain_http(hil_module) -> None:
 
 def test_markers_sit_where_the_pinhole_model_puts_the_box_corners() -> None:
     """In-process: the ArUco corner on each box corner is found where `VirtualCamera.project` maps that
-    corner (pose, intrinsics and distortion agree with the renderer), and every marker corner sits where
-    `WritingBox.marker_corners_mm` (the one layout, also the host vision's) says."""
+    corner (pose, intrinsics and distortion agree with the renderer), and every marker corner (the box's and
+    the page's) sits where `DeviceProfile.markers_mm` (the one layout, also the host vision's) says."""
     from hil_sim.board import Whiteboard
     from hil_sim.camera import VirtualCamera
 
@@ -113,14 +113,14 @@ def test_markers_sit_where_the_pinhole_model_puts_the_box_corners() -> None:
                                   cv2.aruco.DetectorParameters())
     corners, ids, _ = det.detectMarkers(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
     found = {int(i): c.reshape(4, 2) for c, i in zip(corners, ids.ravel(), strict=True)}
-    assert sorted(found) == sorted(PROFILE.box.marker_ids)
+    assert sorted(found) == sorted(PROFILE.markers_mm) == [0, 1, 2, 3, 4, 5, 6, 7]  # the box's and the page's
     # ArUco corner order is TL, TR, BR, BL of the printed marker; the one on the box corner is the
     # marker's BR for the box's TL, BL for TR, TL for BR, TR for BL
     on_box = (2, 3, 0, 1)
     for mid, k, corner_mm in zip(PROFILE.box.marker_ids, on_box, PROFILE.box.corners_mm(), strict=True):
         u, v = cam.project(*corner_mm)
         assert np.hypot(*(found[mid][k] - (u, v))) < 1.5, (mid, found[mid][k], (u, v))
-    for mid, corners_mm in PROFILE.box.marker_corners_mm().items():
+    for mid, corners_mm in PROFILE.markers_mm.items():
         for k, corner_mm in enumerate(corners_mm):
             u, v = cam.project(*corner_mm)
             assert np.hypot(*(found[mid][k] - (u, v))) < 1.5, (mid, k, found[mid][k], (u, v))

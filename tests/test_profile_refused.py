@@ -17,6 +17,15 @@ from runtime import cli
 SHIPPED = DEFAULT_PROFILE.read_text()
 
 
+def moved(tmp_path: Path, center: str) -> Path:
+    """The shipped profile with its writing box and the page it lies on both centred at `center`."""
+    text, n = re.subn(r"^center_mm = \[0.0, 130.0\]", f"center_mm = {center}", SHIPPED, flags=re.M)
+    assert n == 2
+    p = tmp_path / "arm.toml"
+    p.write_text(text)
+    return p
+
+
 def variant(tmp_path: Path, old: str, new: str, name: str = "arm.toml") -> Path:
     """The shipped profile with one line changed (the change must apply)."""
     text, n = re.subn(old, new, SHIPPED, count=1, flags=re.M)
@@ -59,7 +68,7 @@ def test_runtime_refuses_before_opening_the_link(tmp_path: Path, capsys, case: s
     """loop:// answers nothing: the refusal must come from the profile alone, for a real run and a dry run."""
     path = {"missing": lambda: tmp_path / "nonexistent.toml",
             "unknown": lambda: variant(tmp_path, r"^contact_z = 4.0", "contact_z = 4.0\npen_offset = 1"),
-            "unreachable": lambda: variant(tmp_path, r"^center_mm = \[0.0, 130.0\]", "center_mm = [0.0, 230.0]"),
+            "unreachable": lambda: moved(tmp_path, "[0.0, 230.0]"),
             }[case]()
     for extra in ([], ["--dry-run"]):
         rc = cli.main(["--port", "loop://", "--profile", str(path), "--digit", "3", *extra])

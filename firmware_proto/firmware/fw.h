@@ -16,7 +16,7 @@
 #define FW_RX_BUF 1100u
 /* "CAL1", seq u32, the three servos' EEPROM areas (64 bytes each), CRC-16 */
 #define FW_STORE_RECORD (10u + (FW_NUM_UNITS - 1u) * FW_S_TORQUE_ENABLE)
-#define FW_TX_BUF 300u /* one status packet: 11 + a 192-byte read stuffed (+1 FD per FF FF FD) */
+#define FW_TX_BUF 300u /* one status packet: 11 + a 204-byte read (the bridge table) stuffed (+1 FD per FF FF FD) */
 
 typedef struct {
     void (*uart_write)(void *ctx, const uint8_t *bytes, size_t n);

@@ -263,10 +263,12 @@ def keyboard_loop(jogger: Jogger, args: argparse.Namespace) -> int:  # pragma: n
     keys = KeyJog(jogger, args.points)
     fd = sys.stdin.fileno()
     saved = termios.tcgetattr(fd)
-    print("arrows: 1 mm, shift+arrows: 0.1 mm, p: pen up/down, Enter: record the next corner "
-          f"({', '.join(CORNERS)}), q: quit", flush=True)
     try:
+        # cbreak first, then the help: setcbreak flushes pending input (TCSAFLUSH), so a key typed as soon as
+        # the help shows would otherwise be lost
         tty.setcbreak(fd)
+        print("arrows: 1 mm, shift+arrows: 0.1 mm, p: pen up/down, Enter: record the next corner "
+              f"({', '.join(CORNERS)}), q: quit", flush=True)
         while True:
             if not select.select([fd], [], [], IDLE_POLL_S)[0]:
                 jogger.where()  # traffic for the watchdog
