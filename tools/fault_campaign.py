@@ -11,7 +11,7 @@ runtime's library API (runtime.session) with the DEFAULT options, and checks the
   differ (min/max position limit, model number of every servo) on the same faulty line, counted wrong;
 - an aborted run left the pen up and a partial JSON naming the error.
 
-  python -m tools.fault_campaign                       # all ten digits, serial and CAN (~30-60 min here)
+  python -m tools.fault_campaign                       # all ten digits, serial and CAN (17 min here, loaded)
   python -m tools.fault_campaign --digits 1 --links serial --seed 3
 
 Prints one row per run and a last line `runs=N complete=N wrong_replies=N outside_limits=N
