@@ -97,14 +97,15 @@ def test_cal_eval_through_hil_writes_on_the_emulator(tmp_path):
     scripted.export_scripted(SEVEN, 7, models / "digit_7.onnx", point_std=0.0)
     out = tmp_path / "out"
     rc = cli.main(["--models", str(models), "--out", str(out), "--samples", "3", "--through", "hil",
-                   "--hil-samples", "1", "--no-order", "--gan-train-epochs", "1"])
+                   "--hil-samples", "2", "--no-order", "--gan-train-epochs", "1"])
     assert rc == 0
     res = json.loads((out / "results.json").read_text())
     hil = res["hil"]["7"]
-    assert hil["samples"] == 1 and (out / "hil_grid.png").is_file()
-    # the arm wrote the same commanded points; its camera image is a 7 the classifier reads
-    traj = np.load(out / "samples.npz")["traj_7"][0]
-    assert traj == pytest.approx(SEVEN, abs=0.05)
+    assert hil["samples"] == 2 and (out / "hil_grid.png").is_file()
+    # the arm wrote the same commanded points, twice on one emulator wiped between them; both camera
+    # images are a 7 the classifier reads (the second is not written over the first)
+    for traj in np.load(out / "samples.npz")["traj_7"][:2]:
+        assert traj == pytest.approx(SEVEN, abs=0.05)
     assert hil["recognisability"] == 1.0
     assert "HIL loop" in (out / "README.md").read_text()
 
