@@ -19,6 +19,7 @@ import threading
 from typing import TYPE_CHECKING
 
 from firmware_proto.argtypes import Parser, integer, writable_dir
+from firmware_proto.cli_common import exit_codes_epilog
 from firmware_proto.profile import TOPOLOGIES, DeviceProfile, ProfileError, load_profile
 
 from .backend import BACKENDS, BackendError, backend_class
@@ -29,7 +30,8 @@ if TYPE_CHECKING:  # the emulator (pymunk, OpenCV) loads only once the inputs ar
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = Parser(prog="cal-hil", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap = Parser(prog="cal-hil", description=__doc__, formatter_class=argparse.RawTextHelpFormatter,
+                epilog=exit_codes_epilog())
     ap.add_argument("--profile", metavar="FILE", help="device profile TOML (default: the shipped hobby SCARA)")
     mode = ap.add_mutually_exclusive_group()
     mode.add_argument("--realtime", dest="mode", action="store_const", const="realtime",

@@ -24,12 +24,13 @@ The writing itself is runtime.session (the library API); this module is its comm
 from __future__ import annotations
 
 import argparse
-import os
+import json
 import sys
 import time
 from pathlib import Path
 
 from firmware_proto.argtypes import Parser, integer, number
+from firmware_proto.cli_common import QUIET, VERBOSE, add_verbosity, closed_pipe, exit_codes_epilog
 from firmware_proto.link import LinkError
 from firmware_proto.link_backends import BACKENDS, LinkArgsError, add_link_arguments, chosen_links, link_target
 from firmware_proto.profile import DeviceProfile, ProfileError, load_profile
@@ -69,7 +70,11 @@ class UsageError(ValueError):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = Parser(prog="cal-runtime", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = Parser(prog="cal-runtime", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                epilog=exit_codes_epilog())
+    add_verbosity(ap)
+    ap.add_argument("--json", action="store_true",
+                    help="machine-readable output: --status as one JSON document, --dry-run one JSON line per sample")
     link = ap.add_argument_group("link (one of --port, --can-channel or --link NAME --channel CH)")
     add_link_arguments(link)
     timeouts = ", ".join(f"{b.reply_timeout_s:g} {name}" for name, b in BACKENDS.items())
@@ -135,12 +140,45 @@ def _open_link(a: argparse.Namespace):
         raise UsageError(f"{backend} link {channel}: {e}") from None
 
 
-def _log(msg: str) -> None:
-    print(msg, flush=True)
+_LEVEL = [0]  # the run's verbosity (firmware_proto.cli_common): set by main
+
+
+def _log(msg: str, level: int = 0) -> None:
+    if _LEVEL[0] >= level:
+        print(msg, flush=True)
+
+
+def _data(doc: dict) -> None:
+    """--json output: one JSON document per line on stdout, whatever the verbosity."""
+    print(json.dumps(doc), flush=True)
 
 
 def _warn(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
+
+
+def _report_simulated(a: argparse.Namespace, pol: Policy, mode: str, i: int, seed: int, rec, gen: float) -> float:
+    """One planned sample as text (or one JSON line with --json); returns its motion estimate, s."""
+    moves = [m for s in rec.steps for m in s.motions]
+    est = sum(m["duration_s"] for m in moves)
+    q1, q2 = zip(*[(m["target_deg"][0], m["target_deg"][1]) for m in moves], strict=True)
+    if a.json:
+        _data({"sample": i, "seed": seed, "digit": pol.digit, "mode": mode, "points": len(rec.steps),
+               "setpoints": sum(m["setpoints"] for m in moves), "within_limits": True,
+               "shoulder_deg": [round(min(q1), 3), round(max(q1), 3)],
+               "elbow_deg": [round(min(q2), 3), round(max(q2), 3)], "motion_estimate_s": round(est, 4),
+               "speed_mm_s": a.speed, "generated_s": round(gen, 6),
+               "trajectory": [[round(v, 4) for v in s.point] + [bool(s.pen_down)] for s in rec.steps]})
+    else:
+        _log(f"sample {i} seed {seed}: {len(rec.steps)} points, {sum(m['setpoints'] for m in moves)} setpoints, "
+             f"all within limits (shoulder {min(q1):.1f}..{max(q1):.1f}, elbow {min(q2):.1f}..{max(q2):.1f} "
+             f"deg); motion estimate {est:.2f} s at {a.speed:g} mm/s; generated in {gen * 1000:.1f} ms")
+    for s in rec.steps if not a.json else ():
+        x, y, z = s.point
+        _log(f"  Q{s.index + 1}: x={x:5.2f} y={y:5.2f} z={z:4.2f} {'ink' if s.pen_down else 'air'}")
+    if a.preview and not a.json:
+        _log(ascii_canvas(rec.final.image))
+    return est
 
 
 def run_simulated(a: argparse.Namespace, pol: Policy, prof: DeviceProfile | None) -> int:
@@ -160,7 +198,8 @@ def run_simulated(a: argparse.Namespace, pol: Policy, prof: DeviceProfile | None
     if why:
         raise ArmError(why)
     mode = "dry-run" if a.dry_run else "preview"
-    _log(f"{mode}: {source}, model {pol.path}")
+    if not a.json:
+        _log(f"{mode}: {source}, model {pol.path}")
     if a.text is not None:
         return simulate_glyphs(a, info, prof, _Policies(a, pol), _log)
     ex = None
@@ -169,17 +208,7 @@ def run_simulated(a: argparse.Namespace, pol: Policy, prof: DeviceProfile | None
         t0 = time.perf_counter()
         rec, ex = simulate(pol, info, seed, i, a.speed, ex)
         gen = time.perf_counter() - t0
-        moves = [m for s in rec.steps for m in s.motions]
-        est = sum(m["duration_s"] for m in moves)
-        q1, q2 = zip(*[(m["target_deg"][0], m["target_deg"][1]) for m in moves], strict=True)
-        _log(f"sample {i} seed {seed}: {len(rec.steps)} points, {sum(m['setpoints'] for m in moves)} setpoints, "
-             f"all within limits (shoulder {min(q1):.1f}..{max(q1):.1f}, elbow {min(q2):.1f}..{max(q2):.1f} deg); "
-             f"motion estimate {est:.2f} s at {a.speed:g} mm/s; generated in {gen * 1000:.1f} ms")
-        for s in rec.steps:
-            x, y, z = s.point
-            _log(f"  Q{s.index + 1}: x={x:5.2f} y={y:5.2f} z={z:4.2f} {'ink' if s.pen_down else 'air'}")
-        if a.preview:
-            _log(ascii_canvas(rec.final.image))
+        est = _report_simulated(a, pol, mode, i, seed, rec, gen)
         model = {"path": str(pol.path), "fitness": pol.info.fitness, "versions": pol.info.versions,
                  "preset": pol.info.raw.get("preset"), "curve": pol.info.curve.as_metadata()}
         ctx = {"mode": mode, "model": model, "device": info.as_json(), "speed_mm_s": a.speed,
@@ -209,6 +238,10 @@ def run_commands(a: argparse.Namespace, arm: Arm, planner: Planner) -> int:
         return 0
     if a.status:
         st = arm.status()
+        if a.json:
+            _data({"status_word": st.get("status_word"), "flags": st["flags"], "faults": st["faults"],
+                   "servos": {str(k): v for k, v in st["servos"].items()}})
+            return 0
         _log(f"status: {' '.join(st['flags']) or '-'}; faults: {'; '.join(st['faults']) or 'none'}")
         for sid, s in st["servos"].items():
             _log(f"  id {sid}: {s['present_deg']:8.2f} deg  moving={s['moving']} load={s['present_load']} "
@@ -265,6 +298,9 @@ def run_arm(a: argparse.Namespace, pol: Policy | None, prof: DeviceProfile | Non
                     _log(f"sample {i}: saved {', '.join(str(p) for p in session.last_paths.values())}")
             rec = res.record
             _log(f"sample {i} seed {seed}: {len(rec.steps)} points, {res.setpoints} setpoints, {rec.wall_s:.2f} s")
+            for st in rec.steps:
+                x, y, z = st.point
+                _log(f"  Q{st.index + 1}: x={x:5.2f} y={y:5.2f} z={z:4.2f} {'ink' if st.pen_down else 'air'}", VERBOSE)
             ctx = session.record_context(pol, res)
             for p in export_sample(a.export, rec, session.info, a.speed, a.count, ctx, curve=pol.info.curve):
                 _log(f"  exported {p}")
@@ -311,6 +347,7 @@ def _run(a: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
+    _LEVEL[0] = QUIET if a.json and a.verbosity == 0 and (a.dry_run or a.status) else a.verbosity
     # Ctrl-C and SIGTERM are the user's stop (pen up, hold, partial record): see runtime.session.stop_signals
     with stop_signals():
         try:
@@ -323,8 +360,7 @@ def main(argv: list[str] | None = None) -> int:
             return 130
         except BrokenPipeError:
             # the reader went away (`| head`): stop quietly; the session has already made the arm safe
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-            return 141  # 128 + SIGPIPE, what a shell reports for a writer killed by a closed pipe
+            return closed_pipe()
         except UsageError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2

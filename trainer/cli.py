@@ -6,10 +6,12 @@ import argparse
 import sys
 
 from firmware_proto.argtypes import Parser
+from firmware_proto.cli_common import exit_codes_epilog
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = Parser(prog="cal-train", description=__doc__)
+    ap = Parser(prog="cal-train", description=__doc__, epilog=exit_codes_epilog(),
+                formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", metavar="COMMAND")
     from trainer.data.cli import add_parser as add_data_parser
 

@@ -10,6 +10,7 @@ import threading
 from collections.abc import Callable
 
 from firmware_proto.argtypes import device_id, integer, number
+from firmware_proto.cli_common import exit_codes_epilog
 from firmware_proto.link_backends import add_link_arguments, int_auto
 
 from .errors import ToolError
@@ -55,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     from . import calib_cmds, check, commands, decode, jog, monitor, replay, sniff
 
     ap = _Parser(prog="cal-proto", description="cal-proto: the servo-protocol debugging tool "
-                 "(decode, sniff, monitor, one-shot commands, replay).")
+                 "(decode, sniff, monitor, one-shot commands, replay).", epilog=exit_codes_epilog(),
+                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", metavar="COMMAND", parser_class=_Parser)
     link = _link_options()
 

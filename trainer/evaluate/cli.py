@@ -17,6 +17,7 @@ import numpy as np
 
 from firmware_proto.argtypes import Parser, integer
 from firmware_proto.atomic import atomic_write_text
+from firmware_proto.cli_common import exit_codes_epilog
 from runtime.policy import ModelError, model_path
 
 
@@ -25,7 +26,8 @@ class EvalError(Exception):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = Parser(prog="cal-eval", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap = Parser(prog="cal-eval", description=__doc__, formatter_class=argparse.RawTextHelpFormatter,
+                epilog=exit_codes_epilog())
     ap.add_argument("--models", type=Path, required=True, help="directory with digit_D.onnx files")
     ap.add_argument("--out", type=Path, required=True, help="output directory (results.json, README.md, figures)")
     ap.add_argument("--samples", type=integer(2, 100_000), default=100,
