@@ -233,3 +233,23 @@ def test_jog_drives_a_direct_dynamixel_arm(hil_factory, capsys) -> None:
     assert main(["jog", "--port", h.serial, "--profile", prof, "--to", "tl", "--json"]) == 0
     got = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert np.hypot(got["x_mm"] - corner[0], got["y_mm"] - corner[1]) < 1.5, got
+
+
+def test_tenth_of_a_millimetre_key_steps_add_up_below_a_tick(hil) -> None:
+    """A 0.1 mm step is less than one tick at the shoulder (~0.2 mm at the box): within one keyboard session
+    the aim is kept in mm, so five shift+right presses aim 0.5 mm right and the goals follow that aim."""
+    from firmware_proto.link_serial import SerialLink
+    from runtime import servo_frame as SF
+    from tools.cal_proto.jog import Jogger, KeyJog
+
+    prof = load_profile()
+    with SerialLink(hil.serial) as link:
+        j = Jogger(link, prof)
+        keys = KeyJog(j, None)
+        j.move_to(prof.box.corners_mm()[0])
+        for _ in range(5):
+            assert keys.press("shift-right").startswith("pen at")
+        assert j.target == pytest.approx((-28.0 + 0.5, 158.0))
+        want = [deg_to_ticks(float(d)) for d in SF.board_to_servo(prof, *j.target, 90.0)[:2]]
+        assert [int(link.read_field(i, "goal_position")) for i in (1, 2)] == want
+        assert "nothing to record" in keys.press("enter") and keys.press("q") is None

@@ -75,6 +75,7 @@ class Jogger:
     def __init__(self, link: Link, profile: DeviceProfile) -> None:
         self.link, self.p = link, profile
         self.ids = tuple(j.id for j in profile.joints)
+        self.target: tuple[float, float] | None = None  # this process's last aim, board mm (finer than a tick)
 
     def present_deg(self) -> np.ndarray:
         return np.array([ticks_to_deg(int(self.link.read_field(i, "present_position"))) for i in self.ids])
@@ -87,7 +88,10 @@ class Jogger:
 
     def aim(self) -> tuple[float, float]:
         """Where the last jog aimed, while the arm is still near it; else where it is. A servo stops within
-        its deadband of the goal, so relative jogs from the present position would add up those misses."""
+        its deadband of the goal, so relative jogs from the present position would add up those misses; and
+        a 0.1 mm step is less than a tick at the shoulder, so within one process the aim is kept in mm."""
+        if self.target is not None:
+            return self.target
         s = self.present_deg()
         goal = np.array([ticks_to_deg(int(self.link.read_field(i, "goal_position"))) for i in self.ids])
         if np.abs(goal[:2] - s[:2]).max() > AIM_NEAR_DEG:
@@ -145,11 +149,12 @@ class Jogger:
         if abs(pen - s[2]) > 0.5:  # the pen first, in place
             self.send(np.array([[s[0], s[1], pen]]))
         self.send(path)
+        self.target = (float(goal[0]), float(goal[1]))
         return self.where()
 
     def set_pen(self, pen: float) -> None:
-        x, y, s = self.where()
-        self.move_to((x, y), pen)
+        """The pen to this angle, in place (at the aim)."""
+        self.move_to(self.aim(), pen)
 
 
 def record(points_file: Path, name: str, servo_deg: np.ndarray, board_mm: tuple[float, float],
