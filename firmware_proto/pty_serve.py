@@ -270,3 +270,13 @@ class TcpServer:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def stop_event() -> threading.Event:
+    """An event that SIGINT and SIGTERM set: a serving command runs until it is set, then closes cleanly."""
+    import signal
+
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    return done

@@ -13,7 +13,6 @@ Prints one line per endpoint on stdout, flushed, then serves until SIGINT/SIGTER
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 from typing import TYPE_CHECKING
@@ -21,6 +20,7 @@ from typing import TYPE_CHECKING
 from firmware_proto.argtypes import Parser, integer, writable_dir
 from firmware_proto.cli_common import exit_codes_epilog
 from firmware_proto.profile import TOPOLOGIES, DeviceProfile, ProfileError, load_profile
+from firmware_proto.pty_serve import stop_event
 
 from .backend import BACKENDS, BackendError, backend_class
 from .faults import FAULTS, FaultError, FaultSet
@@ -142,9 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ProfileError, FaultError, BackendError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    done = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: done.set())
+    done = stop_event()
     rc = 0
     try:
         for line in _start(emu, args):

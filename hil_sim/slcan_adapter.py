@@ -16,7 +16,6 @@ channel `/dev/pts/N@1000000`) or on a TCP port (channel `socket://127.0.0.1:PORT
 from __future__ import annotations
 
 import argparse
-import signal
 import socket
 import sys
 import threading
@@ -25,7 +24,7 @@ from collections.abc import Callable, Iterable
 
 import can
 
-from firmware_proto.pty_serve import Pty, Pump, serve_tcp
+from firmware_proto.pty_serve import Pty, Pump, serve_tcp, stop_event
 
 OK = b"\r"
 ERR = b"\a"
@@ -384,9 +383,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ProfileError, ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    done = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: done.set())
+    done = stop_event()
     with server:
         print(f"slcan channel: {server.channel}", flush=True)  # type: ignore[attr-defined]
         while not done.wait(0.2):
