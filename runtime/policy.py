@@ -20,9 +20,11 @@ from runtime.digits import CANVAS, HIDDEN, K_RANGE, T_SCALE
 from runtime.style import StyleDistribution, StyleError
 
 # "1": straight segments, no style. "2" adds `curve` (required) and `style` (optional): runtime/curve.py,
-# runtime/style.py. A runtime refuses versions it does not list.
-FORMAT_VERSIONS = ("1", "2")
-FORMAT_VERSION = FORMAT_VERSIONS[-1]
+# runtime/style.py. "3" (several writers per digit) adds `mixture` (required: one share per writing style) and
+# the graph input `component` (int64 [1], the style of the sample). A runtime refuses versions it does not list.
+FORMAT_VERSIONS = ("1", "2", "3")
+FORMAT_VERSION = "2"  # what a one-GRU export writes
+FORMAT_MIXTURE = "3"  # what a mixture export writes (trainer/export_mixture.py)
 DEFAULT_MODELS_DIR = Path(__file__).resolve().parent / "models"
 
 
@@ -45,6 +47,7 @@ class ModelInfo:
     raw: dict = field(repr=False, default_factory=dict)
     curve: Curve = POLYLINE
     style: StyleDistribution | None = None
+    mixture: tuple[float, ...] | None = None  # format 3: the share of each writing style, summing to 1
 
 
 def model_path(models_dir: str | Path, digit: int) -> Path:
@@ -80,8 +83,9 @@ def parse_metadata(meta: dict, path: Path, expect_digit: int | None = None) -> M
         raise ModelError(f"{path}: the model carries an h0 bank (trained with h0_source=sample, an option removed "
                          "after git tag ablations-2026-12); run it with that tag's cal-runtime or retrain it")
     fitness = _fitness(meta, path)
+    mixture = _shares(_json(meta, "mixture", path), path) if meta.get("format_version") == FORMAT_MIXTURE else None
     return ModelInfo(path=path, digit=digit, k=k, T=T, h0_mean=_vector(meta, "h0_mean", HIDDEN, path), h0_std=h0s,
-                     point_std=ps, curve=curve, style=style, pen=_object(meta, "pen", path),
+                     point_std=ps, curve=curve, style=style, mixture=mixture, pen=_object(meta, "pen", path),
                      fitness=fitness, versions=_object(meta, "versions", path), raw=dict(meta))
 
 
@@ -141,6 +145,14 @@ def _fitness(meta: dict, path: Path) -> float | None:
     return value
 
 
+def _shares(v, path: Path) -> tuple[float, ...]:
+    if not isinstance(v, list) or not v or not all(isinstance(c, dict) and _is_number(c.get("share")) and
+                                                   c["share"] > 0 for c in v):
+        raise ModelError(f"{path}: metadata 'mixture' must list each writing style with a share > 0; re-export it")
+    total = sum(c["share"] for c in v)
+    return tuple(c["share"] / total for c in v)
+
+
 def _is_number(v) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and bool(np.isfinite(v))
 
@@ -190,6 +202,10 @@ class Policy:
         self._binding = self.session.io_binding()
         for name, buf in (("image", self._image), ("h", self._h)):
             self._binding.bind_input(name, "cpu", 0, np.float32, list(buf.shape), buf.ctypes.data)
+        self._cum = np.cumsum(self.info.mixture) if self.info.mixture else None
+        if self._cum is not None:  # format 3: the sample's writing style is a third input
+            self._component = np.zeros(1, np.int64)
+            self._binding.bind_input("component", "cpu", 0, np.int64, [1], self._component.ctypes.data)
         for name, buf in (("mean", self._mean), ("h_out", self._h_out)):
             self._binding.bind_output(name, "cpu", 0, np.float32, list(buf.shape), buf.ctypes.data)
 
@@ -198,9 +214,12 @@ class Policy:
         export must fail here, not at the first step with the pen on the board."""
         ins = {i.name: i for i in self.session.get_inputs()}
         outs = {o.name: o for o in self.session.get_outputs()}
-        if set(ins) != {"image", "h"} or not {"mean", "h_out"} <= set(outs):
-            raise ModelError(f"{self.path}: expected inputs image,h and outputs mean,h_out; got "
+        names = {"image", "h", "component"} if self.info.mixture else {"image", "h"}
+        if set(ins) != names or not {"mean", "h_out"} <= set(outs):
+            raise ModelError(f"{self.path}: expected inputs {','.join(sorted(names))} and outputs mean,h_out; got "
                              f"inputs {sorted(ins)} outputs {sorted(outs)}")
+        if self.info.mixture and ins["component"].type != "tensor(int64)":
+            raise ModelError(f"{self.path}: input 'component' must be int64 [1] (the writing style); re-export it")
         want = {"image": CANVAS * CANVAS, "h": HIDDEN, "mean": 3, "h_out": HIDDEN}
         for kind, group in (("input", ins), ("output", outs)):
             for name, arg in group.items():
@@ -221,18 +240,35 @@ class Policy:
     def k(self) -> int:
         return self.info.k
 
-    def initial_hidden(self, rng: np.random.Generator) -> np.ndarray:
-        """h0 ~ N(h0_mean, h0_std^2)."""
+    def initial_hidden(self, rng: np.random.Generator):
+        """h0 ~ N(h0_mean, h0_std^2); a format-3 model first draws the sample's writing style by the shares and
+        returns (style [1] int64, h0): the state step() takes and returns is opaque to the caller."""
+        c = None
+        if self._cum is not None:
+            c = np.array([min(int(np.searchsorted(self._cum, rng.random(), side="right")), len(self._cum) - 1)],
+                         np.int64)
         h = self._h0m + self._h0s * rng.standard_normal(HIDDEN).astype(np.float32)
-        return h.astype(np.float32).reshape(1, HIDDEN)
+        h = h.astype(np.float32).reshape(1, HIDDEN)
+        return h if c is None else (c, h)
 
-    def step(self, image: np.ndarray, h: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """One GRU step: image 28x28 (or 784) float in [0,1], h [1,28] -> (mean [3] in 0..1, h_out [1,28])."""
+    def step(self, image: np.ndarray, h):
+        """One GRU step: image 28x28 (or 784) float in [0,1], h [1,28] -> (mean [3] in 0..1, h_out [1,28])
+        (format 3: the state is (style, h) in and out)."""
+        style = None
+        if self._cum is not None:
+            style, h = h
+            self._component[0] = style[0]
         # (copyto checks the shapes: a wrong size raises ValueError here, as the session would)
         np.copyto(self._image, np.reshape(image, (1, CANVAS * CANVAS)), casting="same_kind")
         np.copyto(self._h, h, casting="same_kind")
         self.session.run_with_iobinding(self._binding)
-        return self._mean[0].copy(), self._h_out.copy()  # copies: the buffers are overwritten by the next step
+        # copies: the buffers are overwritten by the next step
+        h_out = self._h_out.copy()
+        return self._mean[0].copy(), (h_out if style is None else (style, h_out))
+
+    def style_of(self, h) -> int:
+        """The writing style of a sample's state (0 for a one-GRU model)."""
+        return int(h[0][0]) if self._cum is not None else 0
 
     def sample_point(self, mean: np.ndarray, rng: np.random.Generator) -> tuple[float, float, float]:
         """Q = T * clip(N(mean, point_std), 0, 1) in paper units (x, y in 0..28, z in 0..5)."""

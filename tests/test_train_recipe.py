@@ -23,7 +23,7 @@ EXPORT_EXTRAS = {"chosen", "fitness_best_ever_train", "generations_done", "elaps
 OFF = {"h0_source": "digit", "init_affine": 0.0, "init_closed_loop": 0, "fitness.diversity": 0.0,
        "fitness.draw_combine": "mean", "fitness.shape_blur_px": 0.0, "fitness.seq_metric": "cosine",
        "fitness.seq_sigma_px": 4.0, "curve": "polyline", "curve_samples": 4, "style_scale": 0.0,
-       "mixture": False, "cluster": -1}
+       "mixture": False, "cluster": -1, "styles": 0}
 
 
 def without_off(cfg: dict) -> dict:

@@ -1,7 +1,7 @@
 """`make models`, second step: ship the models of a finished sweep (default trainer/sweeps/shipped.toml).
 
     cal-train sweep trainer/sweeps/shipped.toml --local     # step 1: train (a re-run skips finished digits)
-    python -m tools.make_models [--spec SPEC] [--storage DIR] [--models DIR] [--renote]
+    python -m tools.make_models [--spec SPEC] [--digits D ...] [--storage DIR] [--models DIR] [--renote]
 
 For every task of the spec (one per digit: one seed, no variants) this exports the run to
 <models>/digit_D.onnx, copies its fitness history to <models>/history/ (so the report's Fig. 11 needs no
@@ -36,12 +36,12 @@ def digit_record(task, rec: dict, spec_rel: str) -> dict:
             "model": f"digit_{task.digit}.onnx"}
 
 
-def ship(spec_path: Path, storage: str | None, models: Path) -> dict:
+def ship(spec_path: Path, storage: str | None, models: Path, digits: list[int] | None = None) -> dict:
     """Export every digit of the finished sweep; returns the training record written beside the models."""
     from trainer.export import export_digit
     from trainer.sweep.spec import SweepError, load_spec, read_record
 
-    spec = load_spec(spec_path, storage=storage)
+    spec = load_spec(spec_path, storage=storage, only_digits=digits)
     digits = [t.digit for t in spec.tasks]
     if len(set(digits)) != len(digits):
         raise SweepError(f"spec {spec_path} trains a digit more than once (seeds or variants); shipping needs one "
@@ -98,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="make_models", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--spec", type=Path, default=SHIPPED, help="the sweep spec trained (default the shipped one)")
+    ap.add_argument("--digits", type=int, nargs="+", default=None, help="ship only these digits (default all)")
     ap.add_argument("--storage", default=None, help="the sweep's storage, if it was given --storage")
     ap.add_argument("--models", type=Path, default=REPO / "runtime" / "models")
     ap.add_argument("--renote", action="store_true", help="rewrite the note of <models>/training.json and exit")
@@ -113,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
             atomic_write_text(rec_path, json.dumps(rec, indent=1) + "\n")
             print(rec["note"])
             return 0
-        ship(args.spec, args.storage, args.models)
+        ship(args.spec, args.storage, args.models, args.digits)
     except (SweepError, ExportError, OSError, json.JSONDecodeError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2

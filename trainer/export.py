@@ -24,6 +24,7 @@ from runtime.policy import FORMAT_VERSION
 from .checkpoint import safe_torch_load
 from .fit import TRAINER_VERSION, run_dir
 from .gru import to_module
+from .mixture import MIXTURE
 
 OPSET = 17
 PARITY_ATOL = 1e-5
@@ -128,6 +129,13 @@ def check_parity(model: torch.nn.Module, data: bytes, trials: int = 8, seed: int
 
 
 def export_digit(runs: Path, digit: int, out_dir: Path) -> Path:
+    if (run_dir(Path(runs), digit) / MIXTURE).is_file():  # one GRU per writing style (trainer/mixture.py)
+        from .export_mixture import mixture_onnx_bytes
+
+        data = mixture_onnx_bytes(Path(runs), digit)
+        path = Path(out_dir) / f"digit_{digit}.onnx"
+        atomic_write_bytes(path, data)
+        return path
     res = load_result(Path(runs), digit)
     data = to_onnx_bytes(res["particle"], metadata(res))
     path = Path(out_dir) / f"digit_{digit}.onnx"

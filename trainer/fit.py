@@ -85,6 +85,12 @@ class TrainConfig:
     init_spread: float = 0.05
     init_fraction: float = 1.0
     points: int = 0  # trajectory points k; 0 = the paper's k for the digit (runtime.digits.K_PER_DIGIT)
+    # Several writers per digit (trainer/data/styles.py, trainer/mixture.py): mixture = one GRU per writing
+    # style of the pen-digits writers, each on its style's labels and nearest training images, shipped as one
+    # model that picks a style per sample by its share; cluster = C trains style C alone (-1: all writers)
+    mixture: bool = False
+    cluster: int = -1
+    styles: int = 0  # how many styles: 0 = the silhouette rule's choice (trainer/data/styles.py), K > 0 forces K
 
     def __post_init__(self) -> None:
         if self.digit not in range(10):
@@ -112,6 +118,11 @@ class TrainConfig:
             raise FitError(str(e)) from None
         if not (math.isfinite(self.style_scale) and self.style_scale >= 0):
             raise FitError(f"style_scale must be a finite number >= 0 (0 = no style), got {self.style_scale}")
+        if self.cluster < -1 or (self.mixture and self.cluster != -1):
+            raise FitError(f"cluster must be -1 (all writers) or a style 0, 1, ... (and -1 with mixture = true: the "
+                           f"mixture trains every style), got {self.cluster}")
+        if not 0 <= self.styles <= 6:
+            raise FitError(f"styles must be 0 (the silhouette rule) or 1..6, got {self.styles}")
         if self.points and self.points not in K_RANGE:
             raise FitError(f"points must be 0 (the paper's k) or {K_RANGE.start}..{K_RANGE.stop - 1}, "
                            f"got {self.points}")
@@ -184,9 +195,25 @@ def load_inputs(cfg: TrainConfig, data_dir: str | None) -> tuple[np.ndarray, np.
     from trainer.data.labels import load_labels
     from trainer.data.mnist import training_split
 
+    if cfg.cluster >= 0:  # one writing style: its nearest training images and its own labels
+        from trainer.data.styles import style_inputs
+
+        mine, labels, _ = style_inputs(cfg.digit, cfg.cluster, cfg.k, cfg.n_train, cfg.data_seed, cfg.label_seed,
+                                       data_dir, cfg.styles)
+        return mine, labels
     train, _ = training_split(cfg.digit, n=cfg.n_train, seed=cfg.data_seed, data_dir=data_dir)
     labels = load_labels(cfg.digit, k=cfg.k, data_dir=data_dir, seed=cfg.label_seed)
     return train, labels
+
+
+def vae_images(cfg: TrainConfig, train: np.ndarray, data_dir: str | None) -> np.ndarray:
+    """The VAE learns the digit's noise statistics from all its training images, also for one style, so the
+    styles of a mixture share h0 and point_std (one model, one sampling; trainer/mixture.py)."""
+    if cfg.cluster < 0:
+        return train
+    from trainer.data.mnist import training_split
+
+    return training_split(cfg.digit, n=cfg.n_train, seed=cfg.data_seed, data_dir=data_dir)[0]
 
 
 def make_problem(cfg: TrainConfig, train: np.ndarray, labels: np.ndarray, stats: dict) -> Problem:
@@ -246,6 +273,10 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
     ``inputs`` (train images, labels) bypasses the data layer; ``plots=False`` skips the two figures;
     ``on_generation(generation, best_f)`` is called after every generation (a sweep's progress view).
     """
+    if cfg.mixture:
+        from .mixture import fit_mixture
+
+        return fit_mixture(cfg, out, resume, data_dir, plots, on_generation)
     torch.set_num_threads(1)  # torch ops here are small; `threads` drives the kernels and the update pipeline
     rd = run_dir(out, cfg.digit)
     cp_path = rd / "checkpoint.pt"
@@ -256,7 +287,8 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
         stale.unlink(missing_ok=True)
     train, labels = inputs if inputs is not None else load_inputs(cfg, data_dir)
     t_start = time.perf_counter()
-    stats, history, swarm, elapsed0 = _resume(cp_path, config) if resume else _start(cfg, train)
+    vae_data = vae_images(cfg, train, data_dir) if inputs is None else train
+    stats, history, swarm, elapsed0 = _resume(cp_path, config) if resume else _start(cfg, vae_data)
     prob = make_problem(cfg, train, labels, stats)
     cso = CSO(*bounds(cfg), particles=cfg.particles, phi=cfg.phi, seed=cfg.seed,
               evaluate=lambda X, idx, t: prob.evaluate(X, idx, prob.noise(t)), reevaluate=cfg.reevaluate,

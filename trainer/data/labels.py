@@ -178,8 +178,9 @@ def _candidates(c: int, assign: np.ndarray, core: np.ndarray, core_dist: np.ndar
 
 
 def derive_labels(digit: int, k: int | None = None, data_dir: str | os.PathLike[str] | None = None,
-                  seed: int = 0, pen: Pen | None = None) -> LabelSet:
-    """Run the derivation (no cache). See the module docstring."""
+                  seed: int = 0, pen: Pen | None = None, among: frozenset[int] | None = None) -> LabelSet:
+    """Run the derivation (no cache). See the module docstring. ``among``: only these samples (PenSample.index),
+    e.g. one writing style's (trainer/data/styles.py)."""
     if not isinstance(digit, int | np.integer) or not 0 <= int(digit) <= 9:
         raise ValueError(f"digit must be an integer 0..9, got {digit!r}")
     digit = int(digit)
@@ -189,7 +190,7 @@ def derive_labels(digit: int, k: int | None = None, data_dir: str | os.PathLike[
     pen = pen or load_profile().pen
     z_down, z_up = default_z(pen)
     rng = np.random.default_rng([int(seed), digit, k])
-    samples = [s for s in load_pendigits("tra", data_dir) if s.label == digit]
+    samples = [s for s in load_pendigits("tra", data_dir) if s.label == digit and (among is None or s.index in among)]
     raw = [_real_strokes(s) for s in samples]
     prepared: dict[int, list[np.ndarray]] = {}
 
@@ -260,6 +261,33 @@ def _label_set_cached(digit: int, k: int, seed: int, data_dir: str | None, pen: 
     with contextlib.suppress(OSError):  # an unwritable cache only costs time
         atomic_write_bytes(path, buf.getvalue())
     return ls
+
+
+@lru_cache(maxsize=32)
+def _among_cached(digit: int, k: int, among: tuple[int, ...], data_dir: str | None, seed: int, pen: Pen) -> LabelSet:
+    key = _cache_key(digit, k, seed, pen, data_dir) + hashlib.sha256(json.dumps(among).encode()).hexdigest()[:12]
+    path = cache_dir(data_dir) / f"labels-d{digit}-k{k}-s{seed}-among-{key}.npz"
+    if path.is_file():
+        with contextlib.suppress(OSError, ValueError, KeyError), np.load(path) as z:
+            meta = json.loads(str(z["meta"]))
+            return LabelSet(digit, k, z["points"].astype(np.float32), tuple(meta["writers"]),
+                            tuple(meta["sample_indices"]), tuple(meta["rms_px"]), meta["strokes"],
+                            meta["group_size"])
+    ls = derive_labels(digit, k, data_dir, seed, pen, among=frozenset(among))
+    meta = {"writers": list(ls.writers), "sample_indices": list(ls.sample_indices), "rms_px": list(ls.rms_px),
+            "strokes": ls.strokes, "group_size": ls.group_size, "algo_version": ALGO_VERSION}
+    buf = io.BytesIO()
+    np.savez(buf, points=ls.points, meta=np.array(json.dumps(meta)))
+    with contextlib.suppress(OSError):
+        atomic_write_bytes(path, buf.getvalue())
+    return ls
+
+
+def label_set_among(digit: int, k: int | None, among: tuple[int, ...], data_dir=None, seed: int = 0) -> LabelSet:
+    """The cached LabelSet derived from the samples ``among`` only (one writing style's)."""
+    k = K_PER_DIGIT[int(digit)] if not k else int(k)
+    return _among_cached(int(digit), k, tuple(sorted(among)), None if data_dir is None else str(data_dir), int(seed),
+                         load_profile().pen)
 
 
 def label_set(digit: int, k: int | None = None, data_dir: str | os.PathLike[str] | None = None,

@@ -30,6 +30,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--num-cpus", type=integer(1, 1024), help="CPUs of the local Ray cluster (default: all)")
     p.add_argument("--workers", type=integer(1, 1024),
                    help="with --local: processes (default: CPUs / the largest threads)")
+    p.add_argument("--digits", type=int, nargs="+", help="only the tasks of these digits (e.g. to rebuild one model)")
     p.add_argument("--storage", help="override the spec's storage (a path or file:// URI every worker reaches)")
     p.add_argument("--retries", type=integer(0, 100), default=3,
                    help="Ray retries of a task whose worker died (default 3)")
@@ -50,7 +51,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from .spec import load_spec
 
     try:
-        spec = load_spec(args.spec, storage=args.storage)
+        spec = load_spec(args.spec, storage=args.storage, only_digits=args.digits)
+        if args.index and args.digits:
+            raise SweepError("--index writes the whole table: run it without --digits")
         if args.index and not (args.eval and spec.title):
             raise SweepError("--index needs --eval and a spec with a title = \"...\" (the section its rows form)")
         if args.dry_run:

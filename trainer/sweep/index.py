@@ -81,7 +81,8 @@ def section(spec: Spec, index: Path) -> tuple[dict, dict]:
     seeds = {t.seed for t in spec.tasks}
     command = f"cal-train sweep {rel} --eval --eval-samples {{n}} --index {_relative(index)}"
     commit = _commit()
-    sec: dict = {"title": spec.title, "note": spec.note, "variants": [], "sweep": rel}
+    # "people": the curvature and human-order ratios, which every task's --eval measures
+    sec: dict = {"title": spec.title, "note": spec.note, "variants": [], "sweep": rel, "people": True}
     variants = {}
     for row_key, tasks in rows.items():
         key = f"{spec.path.stem}/{row_key}"

@@ -212,8 +212,9 @@ def _recipe_ref(name: object, base: Path) -> tuple[str, str | Path]:
     return name, name
 
 
-def load_spec(path: Path | str, storage: str | None = None) -> Spec:
-    """Parse and validate the spec at ``path``; every task's TrainConfig is built (and so checked) here."""
+def load_spec(path: Path | str, storage: str | None = None, only_digits: list[int] | None = None) -> Spec:
+    """Parse and validate the spec at ``path``; every task's TrainConfig is built (and so checked) here.
+    ``only_digits``: keep the tasks of these digits (each must be one of the spec's)."""
     path = Path(path)
     spec = _read(path)
     root = storage_path(storage if storage is not None else spec.get("storage"), f"spec {path}")
@@ -224,12 +225,11 @@ def load_spec(path: Path | str, storage: str | None = None) -> Spec:
     if len({label for label, _ in refs}) != len(refs):
         raise SweepError(f"spec key 'recipes' names one recipe twice: {recipes}")
     digits = _int_list(spec, "digits", 0, 9)
+    if only_digits is not None:
+        digits = _only(spec, digits, only_digits)
     seeds = _int_list(spec, "seeds", 0, None)
     fixed, grid = _overrides(spec)
-    texts = {"title": spec.get("title", ""), "note": spec.get("note", "")}
-    for k, v in texts.items():
-        if not isinstance(v, str):
-            raise SweepError(f"spec key {k!r} must be a string")
+    texts = _texts(spec)
     sets = [f"{k}={value_text(k, v)}" for k, v in fixed.items()]
     named = _named_variants(spec, digits, recipes)
     tasks = []
@@ -251,6 +251,25 @@ def load_spec(path: Path | str, storage: str | None = None) -> Spec:
     for t in tasks:
         check_finished_matches(t)
     return Spec(path.resolve(), root, tuple(tasks), texts["title"], texts["note"])
+
+
+def _only(spec: dict, digits: list[int], only: list[int]) -> list[int]:
+    """The spec narrowed to the digits ``only`` (cal-train sweep --digits), its variants' digits too."""
+    if set(only) - set(digits) or not only:
+        raise SweepError(f"--digits {only}: the spec trains digits {digits}; choose among them")
+    spec["digits"] = digits = [d for d in digits if d in only]
+    if isinstance(spec.get("variants"), dict):
+        spec["variants"] = {k: {**v, "digits": [d for d in v.get("digits", digits) if d in only]}
+                            for k, v in spec["variants"].items() if any(d in only for d in v.get("digits", digits))}
+    return digits
+
+
+def _texts(spec: dict) -> dict[str, str]:
+    texts = {"title": spec.get("title", ""), "note": spec.get("note", "")}
+    for k, v in texts.items():
+        if not isinstance(v, str):
+            raise SweepError(f"spec key {k!r} must be a string")
+    return texts
 
 
 def _read(path: Path) -> dict:

@@ -64,9 +64,10 @@ def _attempt(run_dir: Path) -> int:
 
 def _fit(task: Task, data_dir: str | None, attempts: int) -> dict:
     from trainer.fit import fit
+    from trainer.mixture import has_started
 
     rd = task.run_dir
-    resume = (rd / "checkpoint.pt").exists()
+    resume = (rd / "checkpoint.pt").exists() or has_started(task.out, task.digit)
     progress = _Progress(rd / PROGRESS, task.cfg.generations)
     t0 = time.perf_counter()
     summary = fit(task.cfg, task.out, resume=resume, data_dir=data_dir, plots=False, on_generation=progress)
