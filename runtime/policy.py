@@ -24,7 +24,7 @@ from runtime.style import StyleDistribution, StyleError
 # the graph input `component` (int64 [1], the style of the sample). A runtime refuses versions it does not list.
 FORMAT_VERSIONS = ("1", "2", "3")
 FORMAT_VERSION = "2"  # what a one-GRU export writes
-FORMAT_MIXTURE = "3"  # what a mixture export writes (trainer/export_mixture.py)
+FORMAT_MIXTURE = "3"  # what a mixture export writes (trainer/export.py)
 DEFAULT_MODELS_DIR = Path(__file__).resolve().parent / "models"
 
 

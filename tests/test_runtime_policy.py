@@ -75,7 +75,7 @@ def test_missing_model_names_the_digit_and_file(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("over, msg", [
-    ({"format_version": "3"}, "format_version '3'"),
+    ({"format_version": "4"}, "format_version '4'"),
     ({"format_version": "2"}, "no 'curve'"),
     ({"k": "1"}, "k must be 2..32 trajectory points, got 1"),
     ({"k": "x"}, "must be integers"),

@@ -273,10 +273,10 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
     ``inputs`` (train images, labels) bypasses the data layer; ``plots=False`` skips the two figures;
     ``on_generation(generation, best_f)`` is called after every generation (a sweep's progress view).
     """
-    if cfg.mixture:
+    if cfg.mixture:  # one fit of this function per writing style (trainer/mixture.py)
         from .mixture import fit_mixture
 
-        return fit_mixture(cfg, out, resume, data_dir, plots, on_generation)
+        return fit_mixture(cfg, out, resume, fit, FitError, data_dir, plots, on_generation)
     torch.set_num_threads(1)  # torch ops here are small; `threads` drives the kernels and the update pipeline
     rd = run_dir(out, cfg.digit)
     cp_path = rd / "checkpoint.pt"

@@ -29,21 +29,21 @@ def has_started(out: Path, digit: int) -> bool:
     return (Path(out) / f"digit_{digit}" / "styles").is_dir()
 
 
-def fit_mixture(cfg, out: Path, resume: bool, data_dir: str | None = None, plots: bool = True,
+def fit_mixture(cfg, out: Path, resume: bool, fit_one: Callable[..., dict], error: type[Exception],
+                data_dir: str | None = None, plots: bool = True,
                 on_generation: Callable[[int, float], None] | None = None) -> dict:
+    """Called by trainer.fit.fit for ``cfg.mixture``; ``fit_one`` is that fit (per style), ``error`` its FitError."""
     from firmware_proto.atomic import atomic_write_text
     from runtime.style import measure
     from trainer.data.styles import assign_images, styles
 
-    from .fit import FitError, fit, run_dir
-
-    rd = run_dir(out, cfg.digit)
+    rd = Path(out) / f"digit_{cfg.digit}"
     if has_started(out, cfg.digit) and not resume:
-        raise FitError(f"{rd} already holds a mixture run; pass --resume to continue it or choose another --out")
+        raise error(f"{rd} already holds a mixture run; pass --resume to continue it or choose another --out")
     try:
         st = styles(cfg.digit, data_dir, force_k=cfg.styles)
     except (OSError, ValueError) as e:
-        raise FitError(f"digit {cfg.digit}: the writing styles cannot be derived ({e})") from None
+        raise error(f"digit {cfg.digit}: the writing styles cannot be derived ({e})") from None
     from trainer.data.mnist import training_split
 
     train = training_split(cfg.digit, n=cfg.n_train, seed=cfg.data_seed, data_dir=data_dir)[0]
@@ -52,16 +52,16 @@ def fit_mixture(cfg, out: Path, resume: bool, data_dir: str | None = None, plots
     for c in range(st.k):
         sub = replace(cfg, mixture=False, cluster=c)
         where = style_dir(out, cfg.digit, c)
-        sub_rd = run_dir(where, cfg.digit)
+        sub_rd = where / f"digit_{cfg.digit}"
         if (sub_rd / "result.pt").is_file() and not (sub_rd / "checkpoint.pt").is_file():
-            raise FitError(f"{sub_rd} has a result but no checkpoint; delete {sub_rd} and resume")
+            raise error(f"{sub_rd} has a result but no checkpoint; delete {sub_rd} and resume")
         hist_path = sub_rd / "history.json"
         done = hist_path.is_file() and json.loads(hist_path.read_text())["summary"]["generations_done"] \
             >= cfg.generations
         if done:
             summary = json.loads(hist_path.read_text())["summary"]
         else:
-            summary = fit(sub, where, resume=(sub_rd / "checkpoint.pt").is_file(), data_dir=data_dir, plots=plots,
+            summary = fit_one(sub, where, resume=(sub_rd / "checkpoint.pt").is_file(), data_dir=data_dir, plots=plots,
                           on_generation=on_generation)
         histories.append(json.loads(hist_path.read_text()))
         comps.append({"cluster": c, "share": st.shares[c], "run": str(sub_rd.relative_to(rd)),
