@@ -71,13 +71,16 @@ def bench_step_overhead(models: Path, reps: int) -> tuple[float, ...]:
             rng = np.random.default_rng(r)
             ex.reset(home)
             h = pol.initial_hidden(rng)
+            comp = None
+            if pol.info.mixture:  # format 3: the state is (writing style, h); the graph takes the style too
+                comp, h = h
             style = pol.info.style.sample(rng) if pol.info.style is not None else None
             view = CanonicalView(style) if style is not None else None
             curve = pol.info.curve
             img = np.zeros((1, 784), np.float32)
             pts: list = []
             for i in range(pol.k):
-                feeds = {"image": img, "h": h}
+                feeds = {"image": img, "h": h} if comp is None else {"image": img, "h": h, "component": comp}
                 c0, t0 = cpu(), clock()
                 mean, h = sess.run(outs, feeds)
                 t1, c1 = clock(), cpu()

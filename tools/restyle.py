@@ -18,7 +18,7 @@ from pathlib import Path
 
 from firmware_proto.atomic import atomic_write_bytes
 from runtime.curve import POLYLINE, Curve
-from runtime.policy import FORMAT_VERSION, ModelError, Policy, model_path
+from runtime.policy import FORMAT_MIXTURE, FORMAT_VERSION, ModelError, Policy, model_path
 from runtime.style import measure
 
 
@@ -32,7 +32,7 @@ def restyle(src: Path, dst: Path, digit: int, with_style: bool = True, data_dir:
     proto = onnx.load(str(model_path(src, digit)))
     meta = {p.key: p.value for p in proto.metadata_props}
     cfg = json.loads(meta.get("train_config", "{}"))
-    meta["format_version"] = FORMAT_VERSION
+    meta["format_version"] = FORMAT_MIXTURE if info.mixture else FORMAT_VERSION  # a mixture stays one
     meta["curve"] = json.dumps((curve or info.curve or POLYLINE).as_metadata())
     meta.pop("style", None)
     if with_style:
