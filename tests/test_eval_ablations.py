@@ -56,4 +56,7 @@ def test_the_committed_index_names_every_variant_it_uses() -> None:
 
     index = Path(__file__).resolve().parents[1] / "report" / "ablations.json"
     doc = load_index(index)
-    assert len(doc["variants"]) >= 60 and all(v["evaluate"].startswith("cal-eval ") for v in doc["variants"].values())
+    # a hand-run row names its cal-eval command; a sweep's row (trainer/sweep/index.py) its spec, which evaluates
+    assert len(doc["variants"]) >= 60 and all(v["evaluate"].startswith("cal-eval ") or
+                                              (v.get("sweep") and v["train"].startswith("cal-train sweep "))
+                                              for v in doc["variants"].values())
