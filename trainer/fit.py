@@ -273,10 +273,17 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
     ``inputs`` (train images, labels) bypasses the data layer; ``plots=False`` skips the two figures;
     ``on_generation(generation, best_f)`` is called after every generation (a sweep's progress view).
     """
-    if cfg.mixture:  # one fit of this function per writing style (trainer/mixture.py)
+    if cfg.mixture:  # one fit per writing style (trainer/mixture.py)
         from .mixture import fit_mixture
 
-        return fit_mixture(cfg, out, resume, fit, FitError, data_dir, plots, on_generation)
+        return fit_mixture(cfg, out, resume, _fit_one, FitError, data_dir, plots, on_generation)
+    return _fit_one(cfg, out, resume, data_dir, inputs, plots, on_generation)
+
+
+def _fit_one(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None = None,
+             inputs: tuple[np.ndarray, np.ndarray] | None = None, plots: bool = True,
+             on_generation: Callable[[int, float], None] | None = None) -> dict:
+    """fit() of one GRU (the whole design unless ``cfg.mixture``)."""
     torch.set_num_threads(1)  # torch ops here are small; `threads` drives the kernels and the update pipeline
     rd = run_dir(out, cfg.digit)
     cp_path = rd / "checkpoint.pt"
@@ -285,9 +292,8 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
         raise FitError(f"{rd} already holds a run; pass --resume to continue it or choose another --out")
     for stale in rd.glob("*.tmp"):  # left by a kill -9 during an atomic write; never read
         stale.unlink(missing_ok=True)
-    train, labels = inputs if inputs is not None else load_inputs(cfg, data_dir)
+    train, labels, vae_data = _inputs(cfg, inputs, data_dir)
     t_start = time.perf_counter()
-    vae_data = vae_images(cfg, train, data_dir) if inputs is None else train
     stats, history, swarm, elapsed0 = _resume(cp_path, config) if resume else _start(cfg, vae_data)
     prob = make_problem(cfg, train, labels, stats)
     cso = CSO(*bounds(cfg), particles=cfg.particles, phi=cfg.phi, seed=cfg.seed,
@@ -323,6 +329,15 @@ def fit(cfg: TrainConfig, out: Path, resume: bool = False, data_dir: str | None 
     save_checkpoint()
     cso.close()
     return finish(cfg, prob, swarm, stats, history, rd, elapsed0 + time.perf_counter() - t_start, plots)
+
+
+def _inputs(cfg: TrainConfig, inputs: tuple[np.ndarray, np.ndarray] | None,
+            data_dir: str | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(shape targets, labels, the VAE's images): given ``inputs`` serve as all three, else the data layer's."""
+    if inputs is not None:
+        return inputs[0], inputs[1], inputs[0]
+    train, labels = load_inputs(cfg, data_dir)
+    return train, labels, vae_images(cfg, train, data_dir)
 
 
 def _show(bar, swarm: SwarmState, history: dict) -> None:
