@@ -84,8 +84,9 @@ def test_missing_models_dir_is_a_clear_error(tmp_path, capsys):
 def test_empty_models_dir_and_bad_digits_are_clear_errors(tmp_path, capsys):
     rc = cli.main(["--models", str(tmp_path), "--out", str(tmp_path / "o")])
     assert rc == 1 and "no digit_D.onnx" in capsys.readouterr().err
-    rc = cli.main(["--models", str(tmp_path), "--out", str(tmp_path / "o"), "--digits", "12"])
-    assert rc == 1 and "0..9" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # refused by the parser (argtypes.integer), before anything is read
+        cli.main(["--models", str(tmp_path), "--out", str(tmp_path / "o"), "--digits", "12"])
+    assert e.value.code == 2 and "--digits: 12 is outside 0..9" in capsys.readouterr().err
     rc = cli.main(["--models", str(tmp_path), "--out", str(tmp_path / "o"), "--digits", "3"])
     assert rc == 1 and "digit_3.onnx" in capsys.readouterr().err
 
