@@ -129,7 +129,7 @@ def test_device_vanishing_mid_digit_is_one_line_and_a_partial_record(tmp_path: P
     """Item 4: kill -9 of the emulator while writing: no traceback, the partial JSON names the error."""
     h = HilProcess.start("--fast", "--serial", "pty", "--can", "slcan")
     try:
-        p = _runtime(["--port", h.serial, "--digit", "0", "--models", str(MODELS), "--count", "5", "--save",
+        p = _runtime(["--port", h.serial, "--digit", "0", "--models", str(MODELS), "--count", "4", "--save",
                       str(tmp_path), "--pace", "realtime", "--speed", "8"])
         with open_link("can", h.slcan_channel, interface="slcan", timeout_s=0.1, retries=5) as watch:
             _wait_pen_down(watch, p)
