@@ -21,6 +21,7 @@ import math
 from firmware_proto.control_table import SERVO_TABLE, StatusWord
 from firmware_proto.device_direct import BUS_WATCHDOG_ERROR, NO_BRIDGE
 from firmware_proto.link import LinkError, LinkTimeout
+from firmware_proto.link_serial import SerialLink
 from firmware_proto.packet import BROADCAST_ID
 from firmware_proto.profile import WATCHDOG_STEP_MS, DeviceProfile
 from firmware_proto.servo_models import DXL_MODELS, model_text
@@ -61,8 +62,9 @@ class DirectDriver(ArmDriver):
         super().__init__(link, profile)
         self.profile: DeviceProfile = profile
         self.ids = tuple(j.id for j in profile.joints)
-        if not hasattr(link, "fence_id"):
-            raise DeviceMismatch(f"dxl-direct speaks DYNAMIXEL serial (a U2D2 port), not {type(link).__name__}")
+        if not isinstance(link, SerialLink):
+            raise DeviceMismatch(f"a dxl-direct arm is reached over DYNAMIXEL serial (a U2D2 port: --port), not a "
+                                 f"{type(link).__name__}; drop the CAN options")
         link.bridge_id = NO_BRIDGE  # no id on this bus has the bridge's table
         link.fence_id = self.ids[0]  # waiting out late replies asks a servo instead
         link.servo_ids = self.ids

@@ -124,3 +124,12 @@ def test_cal_hil_refuses_bridge_options_on_a_direct_bus(capsys, extra: tuple[str
     assert hil_cli.main(["--topology", "dxl-direct", *extra]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and why in err and len(err.splitlines()) == 1
+
+
+def test_a_direct_arm_over_can_is_refused() -> None:
+    from firmware_proto.link_can import CanLink
+    from runtime.driver import DeviceMismatch
+    from runtime.driver_direct import DirectDriver
+
+    with pytest.raises(DeviceMismatch, match="DYNAMIXEL serial"):
+        DirectDriver(CanLink("virtual:direct-test"), PROFILE)
