@@ -86,8 +86,8 @@ class BridgeDriver(ArmDriver):
         try:
             self._quick(lambda: self.link.ping(bid))
         except LinkTimeout as e:
-            self._no_bridge(e)
-            self.link.ping(bid)  # a noisy line, perhaps: now with every retry the link has
+            if not self._no_bridge(e):
+                self.link.ping(bid)  # a noisy line, perhaps: now with every retry the link has
         self.table = decode_bridge(self.read_chunked(bid, 0, BRIDGE_TABLE["profile_name"].end))
         page0 = BRIDGE_TABLE["page_center_x"].address  # the page registers, after the RAM area
         raw = bytes(page0) + self.read_chunked(bid, page0, BRIDGE_TABLE.size - page0)
@@ -113,12 +113,19 @@ class BridgeDriver(ArmDriver):
         finally:
             self.link.retries = retries
 
-    def _no_bridge(self, err: LinkTimeout) -> None:
-        """No bridge answers. If a DYNAMIXEL servo does, this is a direct arm run without its profile: say so."""
+    def _no_bridge(self, err: LinkTimeout) -> bool:
+        """No bridge answered a first look. If a servo answers and the bridge still does not, this is a direct
+        arm run without its profile: say so. True when the bridge answered after all (it was only slow, as a
+        loaded emulator's first reply is)."""
         try:
             model = self._quick(lambda: self.link.ping(self.link.servo_ids[0]))
         except LinkError:
-            return
+            return False
+        try:
+            self._quick(lambda: self.link.ping(self.link.bridge_id))
+            return True
+        except LinkTimeout:
+            pass
         raise DeviceMismatch(f"no bridge (id {self.link.bridge_id}) answers on {self.link.channel}, but servo id "
                              f"{self.link.servo_ids[0]} does ({model_text(model)}): a DYNAMIXEL arm without a bridge; "
                              "pass --profile ARM.toml with [device] topology = \"dxl-direct\" (see "
