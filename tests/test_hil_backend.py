@@ -37,11 +37,23 @@ IDS = tuple(j.id for j in PROFILE.joints)
 
 # in-process backends; one that serves the host itself (qemu: its own UART pty) has tests of its own
 IN_PROCESS = sorted(n for n in BACKENDS if not backend_class(n).external_host)
+# the bridge's own duties (its watchdog and e-stop registers, CAN) have no place on a bus without a
+# bridge (dxl-direct: tests/test_direct_device.py checks its Bus Watchdog instead)
+WITH_BRIDGE = [n for n in IN_PROCESS if backend_class(n)(PROFILE).bridge_id == PROFILE.bridge_id]
 
 
 @pytest.fixture(params=IN_PROCESS)
 def backend(request) -> DeviceBackend:
     return backend_class(request.param)(PROFILE)
+
+
+@pytest.fixture(params=WITH_BRIDGE)
+def bridge_backend(request) -> DeviceBackend:
+    return backend_class(request.param)(PROFILE)
+
+
+def test_every_backend_but_the_direct_bus_has_a_bridge() -> None:
+    assert set(IN_PROCESS) - set(WITH_BRIDGE) == {"dxl-direct"}
 
 
 def _status(backend: DeviceBackend, pkt, now_ms: int) -> Status | None:
@@ -100,7 +112,8 @@ def test_shutdown_keeps_torque_off_until_reboot(backend: DeviceBackend) -> None:
     assert backend.commands[0].reboots == reboots + 1
 
 
-def test_watchdog_trips_on_simulated_silence(backend: DeviceBackend) -> None:
+def test_watchdog_trips_on_simulated_silence(bridge_backend: DeviceBackend) -> None:
+    backend = bridge_backend
     timeout = _read(backend, PROFILE.bridge_id, "watchdog_timeout", 0, BRIDGE_TABLE)
     for i in IDS:
         _write(backend, i, "torque_enable", 1, 10)
@@ -110,14 +123,16 @@ def test_watchdog_trips_on_simulated_silence(backend: DeviceBackend) -> None:
     assert not any(c.torque for c in backend.commands) and backend.counters.watchdog_trips == 1
 
 
-def test_estop_is_counted_and_drops_torque(backend: DeviceBackend) -> None:
+def test_estop_is_counted_and_drops_torque(bridge_backend: DeviceBackend) -> None:
+    backend = bridge_backend
     _write(backend, 3, "torque_enable", 1, 1)
     _write(backend, PROFILE.bridge_id, "estop", 1, 2, BRIDGE_TABLE)
     assert backend.counters.estops == 1 and not backend.commands[2].torque
     assert _write(backend, 3, "torque_enable", 1, 3) != 0  # refused while latched
 
 
-def test_can_frames_reach_the_same_tables(backend: DeviceBackend) -> None:
+def test_can_frames_reach_the_same_tables(bridge_backend: DeviceBackend) -> None:
+    backend = bridge_backend
     goals = [deg_to_ticks((j.min_deg + j.max_deg) / 2) for j in PROFILE.joints]
     out = backend.can_handle(cc.encode("SETPOINT", {"ShoulderGoal": goals[0], "ElbowGoal": goals[1],
                                                     "PenGoal": goals[2], "Seq": 0}), 5)
