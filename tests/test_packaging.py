@@ -105,7 +105,9 @@ def test_a_clone_runs_its_data_tests_with_nothing_beside_it(clone: Path, tmp_pat
     assert re.search(r"\d+ passed", tail)
     for reason in re.findall(r"SKIPPED \[\d+\] [^\n]*", out.stdout):
         assert "cal-train data fetch" in reason, reason  # only files the clone does not carry are skipped
-    ours = [p for p in home.rglob("*") if "cal-robot" in p.name]  # (matplotlib keeps its font cache there)
+    # compiled training kernels are a per-machine build cache (~/.cache/cal-robot/kernels, trainer/native.py),
+    # like matplotlib's font cache there; data and data caches must stay in the clone's data/
+    ours = [p for p in home.rglob("*") if p.is_file() and "cal-robot" in p.parts and "kernels" not in p.parts]
     assert not ours, f"data or caches went to HOME instead of the clone's data/: {ours}"
 
 
